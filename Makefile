@@ -1,0 +1,33 @@
+# tcdiag — the two commands of the quick start are `make demo` and `make test`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench fixtures clean install
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/tcdiag demo --out demo-output
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/decode_throughput.py
+	$(BIN)/python benchmarks/converter_throughput.py
+
+fixtures: $(STAMP)
+	$(BIN)/python -m tcdiag.fixtures fixtures/candumps
+
+clean:
+	rm -rf $(VENV) demo-output build *.egg-info
