@@ -1,0 +1,11 @@
+"""Torque converter models: physics from geometry (3 regimes), curve fits, ADVISOR lookup."""
+
+from .geometry import FlowPath, Geometry, default_geometry, load_geometry, preset_names
+from .models import MODE_NAMES, MODEL_NAMES, get_model, solve
+from .physics import LOCKED, NO_FLOW, REGIME_NAMES, ConverterPhysics, OperatingPoints, physics_for
+
+__all__ = [
+    "FlowPath", "Geometry", "default_geometry", "load_geometry", "preset_names",
+    "MODE_NAMES", "MODEL_NAMES", "get_model", "solve",
+    "LOCKED", "NO_FLOW", "REGIME_NAMES", "ConverterPhysics", "OperatingPoints", "physics_for",
+]
