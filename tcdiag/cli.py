@@ -159,6 +159,123 @@ def converter_curves(
         out.print(f"  wrote {v}")
 
 
+# -- capture and decode ------------------------------------------------------------------
+
+def _source_filter(text: Optional[str]):
+    if not text:
+        return None
+    try:
+        return [int(x, 0) for x in text.split(",")]
+    except ValueError:
+        raise typer.BadParameter(f"{text!r}: give source addresses like 0x00,0x03", param_hint="--source")
+
+
+@app.command()
+def decode(
+    capture: Path = typer.Argument(..., help="capture file: candump log or screen output (.gz too), .asc, .blf, .trc, .csv, .mf4"),
+    dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat for several (default: the bundled J1939 and hybrid DBCs)"),
+    out_dir: Path = typer.Option(..., "-o", "--out", help="output folder for signals.parquet, wide.parquet (and frames.parquet)"),
+    rate: float = typer.Option(10.0, "--rate", help="wide table rate, Hz"),
+    staleness: Optional[float] = typer.Option(None, "--staleness", help="zero-order-hold limit, s (default: 3 periods of each signal)"),
+    frames_out: bool = typer.Option(False, "--frames", help="also write frames.parquet"),
+    fmt: Optional[str] = typer.Option(None, "--format", help="force the capture format (candump-log, candump-screen, asc, blf, trc, csv, mf4)"),
+    source: Optional[str] = typer.Option(None, "--source", help="J1939 source addresses to keep, e.g. 0x00,0x03"),
+    strict: bool = typer.Option(False, "--strict", help="fail on the first bad line instead of skipping and counting"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+):
+    """Decode a capture into Parquet time series of canonical signals.
+
+    [bold]Examples[/]
+
+      tcdiag decode bus.log -o out/
+
+      tcdiag decode truck.log --dbc j1939_demo.dbc -o out/ --frames
+
+      tcdiag decode logger.blf --dbc dbc/j1939_bus.dbc --dbc dbc/enova_hybrid.dbc --rate 20 -o out/
+    """
+    from .decode import decode_capture, write_decoded
+
+    try:
+        with console.status(f"decoding {capture} ..."):
+            frames, decoded, dbcs = decode_capture(capture, dbc or None, fmt=fmt, strict=strict, source_filter=_source_filter(source))
+            summary = write_decoded(out_dir, capture, frames, decoded, dbcs, rate_hz=rate, staleness_s=staleness, write_frames=frames_out)
+    except TcdiagError as e:
+        _fail(e)
+    summary.update(frames=len(frames), skipped=frames.skipped.as_dict(), stats=decoded.stats)
+    if as_json:
+        out.print_json(json.dumps(summary, default=str))
+        return
+    st = decoded.stats
+    out.print(f"[bold]{capture}[/]: {len(frames)} frames, {st['decoded_frames']} decoded into {len(decoded.signals)} signals; "
+              f"{st['unknown_frames']} frames of {len(st['unknown_ids'])} unknown ids")
+    if frames.skipped.total:
+        out.print(f"[yellow]{frames.skipped.describe()}[/]")
+    for k, v in summary["files"].items():
+        out.print(f"  wrote {v}")
+
+
+@app.command()
+def info(
+    capture: Path = typer.Argument(..., help="capture file"),
+    dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
+    fmt: Optional[str] = typer.Option(None, "--format", help="force the capture format"),
+    strict: bool = typer.Option(False, "--strict", help="fail on bad lines"),
+    as_json: bool = typer.Option(False, "--json", help="print as JSON (the frame count is `frames`)"),
+):
+    """Duration, frame count, ids with rates, bus load, error frames, unknown ids, skipped lines.
+
+    [bold]Examples[/]
+
+      tcdiag info bus.log
+
+      tcdiag info truck.log --dbc j1939_demo.dbc --json
+    """
+    from .decode import capture_info
+
+    try:
+        i = capture_info(capture, dbc or None, fmt=fmt, strict=strict)
+    except TcdiagError as e:
+        _fail(e)
+    if as_json:
+        out.print_json(json.dumps(i, default=str))
+        return
+    out.print(f"[bold]{i['capture']}[/] ({i['format']}): {i['frames']} frames over {i['duration_s']:.3f} s, "
+              f"channels {', '.join(i['channels']) or '-'}")
+    for ch, l in i["bus_load"].items():
+        bl = l["bus_load_pct"]
+        out.print(f"  {ch}: bus load {bl:.1f} % of {l['assumed_bitrate'] // 1000} kbit/s" if bl is not None else f"  {ch}: bus load n/a")
+    out.print(f"  error frames {i['error_frames']}, remote frames {i['remote_frames']}, FD frames {i['fd_frames']}")
+    out.print(f"  unknown ids {len(i['unknown_ids'])} ({i['unknown_frames']} frames)")
+    sk = i["skipped"]
+    out.print(f"  skipped lines {sk['total']}" + (f": {sk['counts']}, first at {sk['first_lines']}" if sk["total"] else ""))
+    t = Table(title="ids")
+    for c in ("channel", "id", "message", "frames", "rate Hz"):
+        t.add_column(c)
+    for r in i["ids"][:60]:
+        t.add_row(r["channel"], r["id"], r["message"] or "[dim]unknown[/]", str(r["frames"]), f"{r['rate_hz']:.1f}" if r["rate_hz"] else "-")
+    out.print(t)
+    if len(i["ids"]) > 60:
+        out.print(f"  ... {len(i['ids']) - 60} more ids (--json lists all)")
+
+
+@app.command()
+def demo(
+    out_dir: Path = typer.Option(Path("demo-output"), "-o", "--out", help="output folder"),
+):
+    """Run the main job on the bundled sample capture and write its outputs.
+
+    [bold]Example[/]
+
+      tcdiag demo --out demo-output
+    """
+    from .demo import run_demo
+
+    try:
+        run_demo(out_dir, console=out)
+    except TcdiagError as e:
+        _fail(e)
+
+
 def main():  # pragma: no cover
     try:
         app()

@@ -1,0 +1,67 @@
+"""Capture readers: one entry point, a registry keyed by suffix, content sniffing for the rest.
+
+>>> from tcdiag.capture import read_capture
+>>> frames = read_capture("bus.log")          # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import CaptureFormatError
+from .candump import read_candump_log, read_candump_screen, sniff_candump
+from .frames import Frames, SkipReport
+from .pycan import read_mf4, read_python_can
+
+FORMATS = {
+    "candump-log": read_candump_log,
+    "candump-screen": read_candump_screen,
+    "asc": lambda p, strict=False: read_python_can(p, strict, ".asc"),
+    "blf": lambda p, strict=False: read_python_can(p, strict, ".blf"),
+    "trc": lambda p, strict=False: read_python_can(p, strict, ".trc"),
+    "csv": lambda p, strict=False: read_python_can(p, strict, ".csv"),
+    "mf4": read_mf4,
+}
+SUFFIXES = {".asc": "asc", ".blf": "blf", ".trc": "trc", ".csv": "csv", ".mf4": "mf4", ".mdf": "mf4"}
+
+
+def detect_format(path: str | Path) -> str:
+    """Format name from the suffix (ignoring .gz), else from the content."""
+    p = Path(path)
+    if not p.exists():
+        raise CaptureFormatError(f"capture not found: {p}")
+    suffixes = [s.lower() for s in p.suffixes]
+    if suffixes and suffixes[-1] == ".gz":
+        suffixes = suffixes[:-1]
+    if suffixes and suffixes[-1] in SUFFIXES:
+        return SUFFIXES[suffixes[-1]]
+    from .candump import open_maybe_gzip
+
+    with open_maybe_gzip(p) as fh:
+        head = fh.read(8192)
+    if head[:4] == b"LOGG":
+        return "blf"
+    if head[:3] == b"MDF":
+        return "mf4"
+    kind = sniff_candump(head)
+    if kind:
+        return kind
+    if b"date " in head[:200].lower() and b"base " in head[:400].lower():
+        return "asc"
+    if not head.strip():
+        return "candump-log"  # empty: let the reader report it
+    raise CaptureFormatError(
+        f"{p}: cannot tell the capture format from its name or content; supported: candump -l logs, candump "
+        f"screen output, .asc, .blf, .trc, .csv (python-can), .mf4 (asammdf); pass --format to force one"
+    )
+
+
+def read_capture(path: str | Path, fmt: str | None = None, strict: bool = False) -> Frames:
+    """Read any supported capture into a :class:`Frames` table."""
+    fmt = fmt or detect_format(path)
+    if fmt not in FORMATS:
+        raise CaptureFormatError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    return FORMATS[fmt](path, strict=strict)
+
+
+__all__ = ["Frames", "SkipReport", "read_capture", "detect_format", "FORMATS"]

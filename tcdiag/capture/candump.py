@@ -1,0 +1,463 @@
+"""candump captures, parsed whole-file with numpy (no Python loop per line).
+
+Two formats:
+
+* ``candump -l`` log files: ``(1635188455.020850) can0 18F00E00#821639C4FFFFFFFF [R|T]``, CAN FD as
+  ``123##<flags><data>``, remote frames ``123#R`` (optionally ``#R<len>``), error frames with the
+  CAN_ERR_FLAG (0x20000000) in an 8-digit id, classic frames with a ``_<dlc>`` suffix.
+* candump screen output: ``  can0  18F00E00   [8]  82 16 39 C4 FF FF FF FF`` with or without a
+  ``-t`` timestamp (``-ta``/``-tz`` seconds, ``-td`` deltas, ``-tA`` date and time).
+
+The log parser reads the file in chunks that end at a newline (so files larger than memory stream
+through), locates each line's delimiters with vectorized searches, and converts hex and decimal
+fields by gathering fixed-width windows of bytes. Lines that do not parse are skipped and counted by
+reason with their line numbers; nothing around them is lost.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CaptureFormatError
+from .frames import Frames, SkipReport, build_frames
+
+CHUNK_BYTES = 4 << 20
+FD_LENGTHS = np.zeros(65, dtype=bool)
+FD_LENGTHS[[0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64]] = True
+
+_HEX = np.full(256, 255, dtype=np.uint8)
+for _i, _c in enumerate(b"0123456789"):
+    _HEX[_c] = _i
+for _i, _c in enumerate(b"abcdef"):
+    _HEX[_c] = 10 + _i
+    _HEX[_c - 32] = 10 + _i
+_DIGIT = np.full(256, 255, dtype=np.uint8)
+for _i, _c in enumerate(b"0123456789"):
+    _DIGIT[_c] = _i
+
+SP, HASH, DOT, LPAR, RPAR, NL, CR = 32, 35, 46, 40, 41, 10, 13
+POW10_12 = 10.0 ** np.arange(11, -1, -1)
+POW10_9 = 10.0 ** np.arange(8, -1, -1)
+POW16_8 = (16 ** np.arange(7, -1, -1)).astype(np.uint64)
+
+
+def _first_at_or_after(sorted_pos: np.ndarray, q: np.ndarray, k: int = 0) -> np.ndarray:
+    """The k-th element of sorted_pos at or after each q (sentinel-padded: never out of range)."""
+    i = np.searchsorted(sorted_pos, q) + k
+    return sorted_pos[np.minimum(i, sorted_pos.size - 1)]
+
+
+def _gather(buf: np.ndarray, pos: np.ndarray, width: int, valid_lo=None, valid_hi=None, fill=48):
+    """Bytes buf[pos + j] for j < width as an (n, width) array; outside [valid_lo, valid_hi) -> fill."""
+    idx = pos[:, None] + np.arange(width)
+    ok = np.ones(idx.shape, dtype=bool)
+    if valid_lo is not None:
+        ok &= idx >= valid_lo[:, None]
+    if valid_hi is not None:
+        ok &= idx < valid_hi[:, None]
+    out = buf[np.clip(idx, 0, buf.size - 1)]
+    out[~ok] = fill
+    return out, ok
+
+
+def parse_log_chunk(b: bytes | memoryview, first_line: int, final: bool, prefer_width: int = 8):
+    """Parse one chunk of ``candump -l`` text. Returns (Frames, line_count)."""
+    rep = SkipReport()
+    buf = np.frombuffer(b, dtype=np.uint8)
+    if buf.size == 0:
+        return None, 0
+    truncated = buf[-1] != NL
+    if truncated:
+        buf = np.concatenate([buf, np.array([NL], np.uint8)])
+    ends = np.flatnonzero(buf == NL)
+    n_lines = ends.size
+    starts = np.empty_like(ends)
+    starts[0] = 0
+    starts[1:] = ends[:-1] + 1
+    has_cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == CR)
+    ends = ends - has_cr
+    line_no = first_line + np.arange(n_lines) + 1
+    keep = ends > starts  # blank lines: ignored without counting
+    if truncated:
+        rep.add("truncated last line", line_no[-1:][keep[-1:]])
+        keep[-1] = False
+    s, e, ln = starts[keep], ends[keep], line_no[keep]
+    sent = np.array([buf.size + 16] * 4, dtype=np.int64)
+    sp = np.concatenate([np.flatnonzero(buf == SP), sent])
+    s1 = _first_at_or_after(sp, s, 0)
+    s2 = _first_at_or_after(sp, s, 1)
+    s3 = _first_at_or_after(sp, s, 2)
+    s4 = _first_at_or_after(sp, s, 3)
+    has_flag = s3 < e
+    tok_end = np.where(has_flag, s3, e)
+    ok = (buf[s] == LPAR) & (s1 < e) & (s2 < e) & (s4 >= e) & (s1 > s + 2) & (s2 > s1 + 1) & (tok_end > s2 + 2)
+    ok &= buf[np.maximum(s1 - 1, 0)] == RPAR
+    ok &= ~has_flag | (e == s3 + 2)  # the direction flag is one character
+    bad = ~ok
+    if bad.any():
+        rep.add("malformed line", ln[bad])
+        s, e, ln, s1, s2, tok_end = s[ok], e[ok], ln[ok], s1[ok], s2[ok], tok_end[ok]
+    # -- timestamp ------------------------------------------------------------------------
+    dots = np.concatenate([np.flatnonzero(buf == DOT), sent])
+    d = _first_at_or_after(dots, s)
+    ts_ok = (d < s1 - 1) & (d > s + 1) & (d - s - 1 <= 12) & (s1 - 1 - d - 1 <= 9) & (s1 - 1 - d - 1 >= 1)
+    ichars, _ = _gather(buf, d - 12, 12, valid_lo=s + 1, valid_hi=d)
+    fchars, _ = _gather(buf, d + 1, 9, valid_lo=d + 1, valid_hi=s1 - 1)
+    idig = _DIGIT[ichars]
+    fdig = _DIGIT[fchars]
+    ts_ok &= (idig != 255).all(axis=1) & (fdig != 255).all(axis=1)
+    nf = (s1 - 1) - (d + 1)
+    # -- frame token: id '#' data ---------------------------------------------------------
+    hashes = np.concatenate([np.flatnonzero(buf == HASH), sent])
+    h = _first_at_or_after(hashes, s2)
+    id_len = h - (s2 + 1)
+    fr_ok = (h < tok_end) & ((id_len == 3) | (id_len == 8))
+    idc, _ = _gather(buf, h - 8, 8, valid_lo=s2 + 1, valid_hi=h)
+    idn = _HEX[idc]
+    fr_ok &= (idn != 255).all(axis=1)
+    after = buf[np.minimum(h + 1, buf.size - 1)]
+    is_fd = (after == HASH) & (h + 1 < tok_end)
+    is_rtr = (after == ord("R")) & ~is_fd & (h + 1 < tok_end)
+    data_start = np.where(is_fd, h + 3, h + 1)
+    data_end = tok_end.copy()
+    # classic frames may carry a raw DLC 9..F as "_X"
+    us = (~is_fd) & (data_end - data_start >= 2) & (buf[np.maximum(data_end - 2, 0)] == ord("_"))
+    data_end = np.where(us, data_end - 2, data_end)
+    nchar = data_end - data_start
+    rtr_len_char = buf[np.minimum(h + 2, buf.size - 1)]
+    rtr_len = np.where(is_rtr & (tok_end == h + 3), _DIGIT[rtr_len_char].astype(np.int64), 0)
+    rtr_ok = is_rtr & ((tok_end == h + 2) | ((tok_end == h + 3) & (rtr_len <= 8)))
+    nbytes = np.where(is_rtr, rtr_len, nchar // 2)
+    len_ok = np.where(is_rtr, rtr_ok, (nchar % 2 == 0) & (nchar >= 0) & np.where(is_fd, (nbytes <= 64), nbytes <= 8))
+    len_ok &= np.where(is_fd, FD_LENGTHS[np.clip(nbytes, 0, 64)] & (tok_end >= h + 3), True)
+    width = 64 if is_fd.any() else prefer_width
+    dchars, dvalid = _gather(buf, data_start, 2 * width, valid_lo=data_start, valid_hi=np.where(is_rtr, data_start, data_end))
+    dn = _HEX[dchars]
+    hex_ok = ((dn != 255) | ~dvalid).all(axis=1)
+    if is_fd.any():
+        hex_ok &= np.where(is_fd, _HEX[buf[np.minimum(h + 2, buf.size - 1)]] != 255, True)
+    # -- verdicts -------------------------------------------------------------------------
+    reasons = (("bad timestamp", ~ts_ok), ("bad identifier", ts_ok & ~fr_ok),
+               ("DLC/length mismatch", ts_ok & fr_ok & ~len_ok), ("non-hex data", ts_ok & fr_ok & len_ok & ~hex_ok))
+    good = ts_ok & fr_ok & len_ok & hex_ok
+    for reason, m in reasons:
+        if m.any():
+            rep.add(reason, ln[m])
+    if not good.all():
+        sel = np.flatnonzero(good)
+        (idig, fdig, nf, idn, is_fd, is_rtr, nbytes, dn, dvalid, s1, s2, s, ln) = (
+            a[sel] for a in (idig, fdig, nf, idn, is_fd, is_rtr, nbytes, dn, dvalid, s1, s2, s, ln))
+        id_len = id_len[sel]
+    # values
+    ipart = idig.astype(np.float64) @ POW10_12
+    fpart = fdig.astype(np.float64) @ POW10_9  # nanoseconds
+    if nf.size and nf.max() <= 6:
+        ts = (ipart * 1e6 + np.round(fpart / 1000.0)) / 1e6  # exact decimal -> nearest double
+    else:
+        ts = ipart + fpart / 1e9
+    raw_id = (idn.astype(np.uint64) @ POW16_8).astype(np.uint64)
+    is_err = (id_len == 8) & ((raw_id & np.uint64(0x20000000)) != 0)
+    is_ext = (id_len == 8) & ~is_err
+    ids = np.where(is_err, raw_id & np.uint64(0x1FFFFFFF), raw_id & np.uint64(0x1FFFFFFF)).astype(np.uint32)
+    dn = np.where(dvalid, dn, 0)
+    data = ((dn[:, 0::2] << 4) | dn[:, 1::2]).astype(np.uint8)
+    # channel names: compare raw bytes of the channel token
+    clen = s2 - s1 - 1
+    cw = int(clen.max()) if clen.size else 1
+    cchars, _ = _gather(buf, s1 + 1, cw, valid_hi=s2, fill=0)
+    if cchars.shape[0] and (cchars == cchars[0]).all():
+        codes = np.zeros(cchars.shape[0], dtype=np.int16)
+        names = [bytes(cchars[0][: clen[0]]).decode("ascii", "replace")]
+    else:
+        keys = np.ascontiguousarray(cchars).view(f"V{cw}").ravel()
+        uk, inv = np.unique(keys, return_inverse=True)
+        names = [bytes(np.frombuffer(k.tobytes(), np.uint8)).rstrip(b"\0").decode("ascii", "replace") for k in uk]
+        codes = inv.astype(np.int16)
+    fr = build_frames(ts, codes, names, ids, is_ext, is_fd, is_err, is_rtr, nbytes, data, lines_read=n_lines)
+    fr.skipped = rep
+    fr._line_numbers = ln
+    return fr, n_lines
+
+
+def _iter_chunks(fh, chunk_bytes: int):
+    """Yield (bytes, is_final) pieces that end at a newline (the last one may not)."""
+    rest = b""
+    while True:
+        block = fh.read(chunk_bytes)
+        if not block:
+            if rest:
+                yield rest, True
+            return
+        data = rest + block
+        cut = data.rfind(b"\n")
+        if cut < 0:
+            rest = data
+            continue
+        rest = data[cut + 1:]
+        yield data[: cut + 1], False
+
+
+def open_maybe_gzip(path: Path):
+    with open(path, "rb") as f:
+        magic = f.read(2)
+    if magic == b"\x1f\x8b":
+        return gzip.open(path, "rb")
+    return open(path, "rb")
+
+
+def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = CHUNK_BYTES, threads: int | None = None) -> Frames:
+    """Read a ``candump -l`` log (plain or gzip) into a :class:`Frames` table."""
+    path = Path(path)
+    if threads is None:
+        threads = min(2, os.cpu_count() or 1)
+    parts, line0 = [], 0
+    with open_maybe_gzip(path) as fh:
+        chunks = list(_iter_chunks(fh, chunk_bytes)) if threads > 1 else None
+        if chunks is not None:
+            firsts = []
+            for c, _ in chunks:
+                firsts.append(line0)
+                line0 += c.count(b"\n") + (0 if c.endswith(b"\n") else 1)
+            with ThreadPoolExecutor(threads) as ex:
+                res = list(ex.map(lambda a: parse_log_chunk(a[0][0], a[1], a[0][1]), zip(chunks, firsts)))
+            parts = [r[0] for r in res if r[0] is not None]
+        else:
+            for c, final in _iter_chunks(fh, chunk_bytes):
+                fr, n = parse_log_chunk(c, line0, final)
+                line0 += n
+                if fr is not None:
+                    parts.append(fr)
+    return _finish(parts, path, strict)
+
+
+def _finish(parts, path, strict) -> Frames:
+    lns = [getattr(p, "_line_numbers", np.zeros(0, np.int64)) for p in parts]
+    fr = Frames.concat(parts)
+    fr.source = str(path)
+    ln = np.concatenate(lns) if lns else np.zeros(0, np.int64)
+    if len(fr):
+        prev_max = np.maximum.accumulate(fr.timestamp_s)
+        back = np.zeros(len(fr), dtype=bool)
+        back[1:] = fr.timestamp_s[1:] < prev_max[:-1]
+        if back.any():
+            fr.skipped.add("non-monotonic timestamp", ln[back])
+            rep, lines = fr.skipped, fr.lines_read
+            fr = fr.take(np.flatnonzero(~back))
+            fr.skipped, fr.lines_read = rep, lines
+    if fr.lines_read == 0 and len(fr) == 0 and fr.skipped.total == 0:
+        fr.skipped.add("empty file", [0])
+    if strict and fr.skipped.total:
+        raise CaptureFormatError(f"{path}: {fr.skipped.describe()} (--strict)")
+    return fr
+
+
+# -- screen output -----------------------------------------------------------------------
+
+_SCREEN_RE = (
+    r"^\s*(?:\((?P<ts>[^)]*)\)\s+)?(?P<chan>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})\s+\[(?P<len>\d{1,2})\]"
+    r"(?P<rest>.*)$"
+)
+
+
+def read_candump_screen(path: str | Path, strict: bool = False, time_mode: str = "auto") -> Frames:
+    """Read candump's screen output (``candump can0``, ``candump -ta can0``, ...), vectorized with Arrow."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    path = Path(path)
+    with open_maybe_gzip(path) as fh:
+        raw = fh.read()
+    rep = SkipReport()
+    truncated = bool(raw) and not raw.endswith(b"\n")
+    text = raw.decode("utf-8", "replace")
+    lines = pa.array(text.split("\n"))  # C-level split; Arrow does the rest
+    if len(lines) and lines[len(lines) - 1].as_py() == "":
+        lines = lines.slice(0, len(lines) - 1)
+    n_lines = len(lines)
+    line_no = np.arange(1, n_lines + 1)
+    stripped = pc.utf8_trim_whitespace(lines)
+    nonblank = pc.greater(pc.utf8_length(stripped), 0).to_numpy(zero_copy_only=False)
+    if truncated and n_lines:
+        if nonblank[-1]:
+            rep.add("truncated last line", line_no[-1:])
+        nonblank[-1] = False
+    lines = lines.filter(pa.array(nonblank))
+    ln = line_no[nonblank]
+    m = pc.extract_regex(lines, _SCREEN_RE)
+    valid = m.is_valid().to_numpy(zero_copy_only=False)
+    if (~valid).any():
+        rep.add("malformed line", ln[~valid])
+    m = m.filter(pa.array(valid))
+    ln = ln[valid]
+    ids_s = m.field("id")
+    id_len = pc.utf8_length(ids_s).to_numpy(zero_copy_only=False)
+    raw_id = _hex_column(ids_s, 8)
+    dlc = pc.cast(m.field("len"), pa.int64()).to_numpy(zero_copy_only=False)
+    rest = m.field("rest")
+    is_rtr = pc.match_substring(rest, "remote request").to_numpy(zero_copy_only=False)
+    hexpart = pc.replace_substring_regex(pc.utf8_trim_whitespace(rest), r"\s+(ERRORFRAME.*|remote request.*)$|^(remote request.*|ERRORFRAME.*)$", "")
+    hexpart = pc.replace_substring(hexpart, " ", "")
+    hex_len = pc.utf8_length(hexpart).to_numpy(zero_copy_only=False)
+    is_fd = pc.match_substring_regex(m.field("len"), r"^\d\d$").to_numpy(zero_copy_only=False) & (dlc > 8)
+    width = 64 if (dlc > 8).any() else 8
+    data_ok = np.where(is_rtr, True, hex_len == 2 * dlc) & (dlc <= 64) & np.where(dlc > 8, FD_LENGTHS[np.clip(dlc, 0, 64)], True)
+    data, hex_ok = _hex_bytes(hexpart, width)
+    hex_ok |= is_rtr
+    ts_ok, ts = _screen_times(m.field("ts"), time_mode)
+    good = data_ok & hex_ok & ts_ok & np.isin(id_len, (3, 8))
+    for reason, mm in (("bad timestamp", ~ts_ok), ("bad identifier", ts_ok & ~np.isin(id_len, (3, 8))),
+                       ("DLC/length mismatch", ts_ok & ~data_ok), ("non-hex data", ts_ok & data_ok & ~hex_ok)):
+        if mm.any():
+            rep.add(reason, ln[mm])
+    chan = m.field("chan")
+    enc = pc.dictionary_encode(chan)
+    names = enc.dictionary.to_pylist()
+    codes = enc.indices.to_numpy(zero_copy_only=False).astype(np.int16)
+    is_err = (id_len == 8) & ((raw_id & 0x20000000) != 0)
+    is_ext = (id_len == 8) & ~is_err
+    sel = np.flatnonzero(good)
+    data = np.where(is_rtr[:, None], 0, data)
+    fr = build_frames(ts[sel], codes[sel], names, (raw_id & 0x1FFFFFFF)[sel], is_ext[sel], is_fd[sel], is_err[sel],
+                      is_rtr[sel], dlc[sel], data[sel], lines_read=n_lines)
+    fr.skipped = rep
+    fr._line_numbers = ln[sel]
+    return _finish([fr], path, strict)
+
+
+def _hex_column(arr, width: int) -> np.ndarray:
+    """Hex strings (≤ width chars) of an Arrow string array -> uint64 (invalid -> high bit set)."""
+    import pyarrow.compute as pc
+
+    padded = pc.utf8_lpad(arr, width, "0")
+    buf = np.frombuffer(padded.buffers()[2], dtype=np.uint8)
+    offs = np.frombuffer(padded.buffers()[1], dtype=np.int32)[padded.offset: padded.offset + len(padded) + 1]
+    starts = offs[:-1].astype(np.int64)
+    chars = buf[np.clip(starts[:, None] + np.arange(width), 0, max(buf.size - 1, 0))] if buf.size else np.zeros((len(arr), width), np.uint8)
+    nib = _HEX[chars]
+    bad = (nib == 255).any(axis=1)
+    val = (nib.astype(np.uint64) @ (16 ** np.arange(width - 1, -1, -1)).astype(np.uint64)).astype(np.int64)
+    return np.where(bad, -1, val)
+
+
+def _hex_bytes(arr, width: int):
+    import pyarrow.compute as pc
+
+    n = len(arr)
+    lens = pc.utf8_length(arr).to_numpy(zero_copy_only=False)
+    padded = pc.utf8_rpad(arr, 2 * width, "0")
+    buf = np.frombuffer(padded.buffers()[2], dtype=np.uint8) if padded.buffers()[2] is not None else np.zeros(1, np.uint8)
+    offs = np.frombuffer(padded.buffers()[1], dtype=np.int32)[padded.offset: padded.offset + n + 1].astype(np.int64)
+    idx = offs[:-1, None] + np.arange(2 * width)
+    chars = buf[np.clip(idx, 0, buf.size - 1)]
+    nib = _HEX[chars]
+    inrange = np.arange(2 * width)[None, :] < lens[:, None]
+    ok = ((nib != 255) | ~inrange).all(axis=1)
+    nib = np.where(inrange & (nib != 255), nib, 0)
+    data = ((nib[:, 0::2] << 4) | nib[:, 1::2]).astype(np.uint8)
+    return data, ok
+
+
+def _screen_times(ts_field, mode: str):
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    n = len(ts_field)
+    present = pc.greater(pc.utf8_length(ts_field), 0).to_numpy(zero_copy_only=False) if n else np.zeros(0, bool)
+    if n == 0 or not present.any():
+        # no -t option: candump shows no time; frames keep their order at 0 s
+        return np.ones(n, bool), np.zeros(n)
+    is_date = pc.match_substring_regex(ts_field, r"^\d{4}-\d\d-\d\d \d").to_numpy(zero_copy_only=False)
+    ok = present.copy()
+    ts = np.full(n, np.nan)
+    if is_date.any():
+        import pandas as pd
+
+        s = pd.to_datetime(pd.Series(ts_field.to_pylist()), errors="coerce", format="%Y-%m-%d %H:%M:%S.%f")
+        v = (s.astype("int64") / 1e9).to_numpy()
+        good = ~s.isna().to_numpy()
+        ts = np.where(is_date & good, v, ts)
+        ok &= ~is_date | good
+    num = ~is_date & present
+    if num.any():
+        vals = pc.cast(pc.if_else(pa.array(num), ts_field, pa.scalar("nan")), pa.float64(), safe=False) if False else None
+        # Arrow's string -> double cast is strict: map invalid strings to null first
+        valid_num = pc.match_substring_regex(ts_field, r"^\s*\d+(\.\d+)?\s*$").to_numpy(zero_copy_only=False)
+        use = num & valid_num
+        cleaned = pc.if_else(pa.array(use), pc.utf8_trim_whitespace(ts_field), pa.scalar(None, pa.string()))
+        vals = pc.cast(cleaned, pa.float64()).to_numpy(zero_copy_only=False)
+        ts = np.where(use, vals, ts)
+        ok &= ~num | valid_num
+    if mode == "delta" or (mode == "auto" and (~is_date).all() and ok.all() and n > 2 and np.any(np.diff(ts) < 0)
+                           and np.all(np.diff(np.cumsum(ts)) >= 0)):
+        ts = np.cumsum(np.where(ok, ts, 0.0))
+    return ok, ts
+
+
+def sniff_candump(head: bytes) -> str | None:
+    """'candump-log', 'candump-screen' or None from the first bytes of a file."""
+    import re
+
+    for line in head.splitlines()[:20]:
+        t = line.strip()
+        if not t:
+            continue
+        if re.match(rb"^\(\d+\.\d+\)\s+\S+\s+[0-9A-Fa-f]{1,8}#", t):
+            return "candump-log"
+        if re.match(rb"^(\([^)]*\)\s+)?\S+\s+[0-9A-Fa-f]{1,8}\s+\[\d{1,2}\]", t):
+            return "candump-screen"
+        return None
+    return None
+
+
+def write_candump_log(frames: Frames, path_or_fh, direction: str | None = None) -> None:
+    """Write frames as a ``candump -l`` log, vectorized (used by synth and the tests)."""
+    n = len(frames)
+    ts = frames.timestamp_s
+    sec = np.floor(ts).astype(np.int64)
+    us = np.round((ts - sec) * 1e6).astype(np.int64)
+    carry = us >= 1_000_000
+    sec = sec + carry
+    us = us - carry * 1_000_000
+    names = np.asarray(frames.channels + [""], dtype=object)[frames.channel]
+    ids = frames.arbitration_id.astype(np.int64)
+    out = io.StringIO()
+    hexd = np.frompyfunc(lambda b: b.hex().upper(), 1, 1)
+    payload = [bytes(r) for r in frames.data] if n < 0 else None  # placeholder for clarity
+    del payload
+    # build the data strings with one bytes.hex per frame is a Python loop: do it by bulk instead
+    hx = np.frombuffer(b"0123456789ABCDEF", np.uint8)
+    d = frames.data
+    chars = np.empty((n, d.shape[1] * 2), np.uint8)
+    chars[:, 0::2] = hx[d >> 4]
+    chars[:, 1::2] = hx[d & 15]
+    del hexd
+    lines = []
+    idfmt = np.where(frames.is_extended | frames.is_error, 8, 3)
+    err_flag = np.where(frames.is_error, 0x20000000, 0)
+    for i in range(n):  # writer (not the parsing hot path): used for fixtures and tests
+        ident = f"{ids[i] | err_flag[i]:08X}" if idfmt[i] == 8 else f"{ids[i]:03X}"
+        dl = int(frames.dlc[i])
+        if frames.is_remote[i]:
+            body = f"{ident}#R"
+        elif frames.is_fd[i]:
+            body = f"{ident}##0{chars[i, : 2 * dl].tobytes().decode()}"
+        else:
+            body = f"{ident}#{chars[i, : 2 * dl].tobytes().decode()}"
+        lines.append(f"({sec[i]:010d}.{us[i]:06d}) {names[i]} {body}" + (f" {direction}" if direction else ""))
+    out.write("\n".join(lines) + ("\n" if lines else ""))
+    text = out.getvalue()
+    if hasattr(path_or_fh, "write"):
+        path_or_fh.write(text)
+    else:
+        p = Path(path_or_fh)
+        if p.suffix == ".gz":
+            with gzip.open(p, "wt") as f:
+                f.write(text)
+        else:
+            p.write_text(text)

@@ -1,0 +1,207 @@
+"""Frames -> signals: message matching (exact ids, J1939 by PGN), decoding, long and wide tables."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+from ..capture.frames import Frames
+from .dbc import DBCSet, load_dbcs
+from .vectorized import decode_message, decode_message_fallback
+
+
+@dataclass
+class SignalSeries:
+    name: str
+    message: str
+    timestamp_s: np.ndarray
+    value: np.ndarray  # NaN where not available
+    raw: np.ndarray
+    channel: np.ndarray  # int16 codes into DecodedCapture.channels
+    source: np.ndarray | None  # J1939 source address per sample, None for non-J1939
+    choices: dict | None
+    unit: str = ""
+
+
+@dataclass
+class DecodedCapture:
+    signals: dict  # name -> SignalSeries
+    channels: list
+    stats: dict = field(default_factory=dict)
+
+    def names(self) -> list[str]:
+        return list(self.signals)
+
+    def long_table(self) -> pa.Table:
+        """Tidy long form: timestamp_s, signal, value, label, message, channel, source."""
+        names = list(self.signals)
+        if not names:
+            return pa.table({"timestamp_s": pa.array([], pa.float64()), "signal": pa.array([], pa.string()),
+                             "value": pa.array([], pa.float64()), "label": pa.array([], pa.string()),
+                             "message": pa.array([], pa.string()), "channel": pa.array([], pa.string()),
+                             "source": pa.array([], pa.uint8())})
+        ts = np.concatenate([self.signals[n].timestamp_s for n in names])
+        val = np.concatenate([self.signals[n].value for n in names])
+        counts = np.array([self.signals[n].timestamp_s.size for n in names])
+        sig_codes = np.repeat(np.arange(len(names), dtype=np.int32), counts)
+        msgs = sorted({self.signals[n].message for n in names})
+        msg_codes = np.repeat(np.array([msgs.index(self.signals[n].message) for n in names], dtype=np.int32), counts)
+        chan = np.concatenate([self.signals[n].channel for n in names]).astype(np.int32)
+        src = np.concatenate([self.signals[n].source if self.signals[n].source is not None
+                              else np.full(self.signals[n].timestamp_s.size, 255, np.uint8) for n in names])
+        src_valid = np.concatenate([np.full(self.signals[n].timestamp_s.size, self.signals[n].source is not None) for n in names])
+        # labels for signals with value tables
+        labels = []
+        label_codes = np.full(ts.size, -1, dtype=np.int32)
+        pos = 0
+        for n in names:
+            s = self.signals[n]
+            k = s.timestamp_s.size
+            if s.choices:
+                keys = np.array(sorted(s.choices), dtype=np.int64)
+                base = len(labels)
+                labels.extend(s.choices[int(x)] for x in keys)
+                r = s.raw.astype(np.int64)
+                j = np.searchsorted(keys, r)
+                jj = np.minimum(j, keys.size - 1)
+                hit = keys[jj] == r
+                label_codes[pos:pos + k] = np.where(hit, base + jj, -1)
+            pos += k
+        label_arr = pa.DictionaryArray.from_arrays(pa.array(label_codes, mask=label_codes < 0), pa.array(labels, pa.string()))
+        return pa.table({
+            "timestamp_s": ts,
+            "signal": pa.DictionaryArray.from_arrays(pa.array(sig_codes), pa.array(names, pa.string())),
+            "value": pa.array(val, mask=np.isnan(val)),
+            "label": label_arr,
+            "message": pa.DictionaryArray.from_arrays(pa.array(msg_codes), pa.array(msgs, pa.string())),
+            "channel": pa.DictionaryArray.from_arrays(pa.array(chan), pa.array(self.channels, pa.string())),
+            "source": pa.array(src, mask=~src_valid),
+        })
+
+    def wide(self, rate_hz: float = 10.0, staleness_s: float | None = None, signals=None,
+             t_start: float | None = None, t_end: float | None = None) -> pd.DataFrame:
+        """One column per signal on a fixed-rate grid, zero-order hold, gaps kept as gaps.
+
+        A grid point takes the latest sample at or before it, unless that sample is older than the
+        staleness limit (default: three of the signal's median periods, at least two grid steps),
+        or was itself not available: then it is NaN.
+        """
+        names = [n for n in (signals or self.signals) if n in self.signals]
+        if not names:
+            return pd.DataFrame({"timestamp_s": np.zeros(0)})
+        t0 = min(self.signals[n].timestamp_s[0] for n in names if self.signals[n].timestamp_s.size) if t_start is None else t_start
+        t1 = max(self.signals[n].timestamp_s[-1] for n in names if self.signals[n].timestamp_s.size) if t_end is None else t_end
+        dt = 1.0 / rate_hz
+        k0 = np.ceil(t0 * rate_hz - 1e-9)
+        k1 = np.floor(t1 * rate_hz + 1e-9)
+        grid = np.arange(k0, k1 + 1) / rate_hz
+        cols = {"timestamp_s": grid}
+        for n in names:
+            s = self.signals[n]
+            if s.timestamp_s.size == 0:
+                cols[n] = np.full(grid.size, np.nan)
+                continue
+            if staleness_s is None:
+                per = np.median(np.diff(s.timestamp_s)) if s.timestamp_s.size > 1 else dt
+                stale = max(3.0 * per, 2.0 * dt)
+            else:
+                stale = staleness_s
+            i = np.searchsorted(s.timestamp_s, grid, side="right") - 1
+            ok = i >= 0
+            ii = np.maximum(i, 0)
+            ok &= (grid - s.timestamp_s[ii]) <= stale
+            cols[n] = np.where(ok, s.value[ii], np.nan)
+        return pd.DataFrame(cols)
+
+
+class Decoder:
+    """Decode frames with a set of DBCs.
+
+    Parameters
+    ----------
+    dbcs : DBCSet or list of paths, optional
+        Default: the bundled ``j1939_bus.dbc`` and ``enova_hybrid.dbc``.
+    source_filter : int or iterable of int, optional
+        Keep only J1939 frames from these source addresses.
+    """
+
+    def __init__(self, dbcs=None, source_filter=None):
+        self.dbcs = dbcs if isinstance(dbcs, DBCSet) else load_dbcs(dbcs)
+        if source_filter is not None and not np.iterable(source_filter):
+            source_filter = [source_filter]
+        self.source_filter = None if source_filter is None else np.asarray(list(source_filter), dtype=np.uint32)
+        msgs = self.dbcs.messages
+        ex = [(m.frame_id | (int(m.is_extended) << 31), i) for i, m in enumerate(msgs) if not m.j1939]
+        ex.sort()
+        self._exact_keys = np.array([k for k, _ in ex], dtype=np.uint64)
+        self._exact_idx = np.array([i for _, i in ex], dtype=np.int32)
+        pg = sorted((m.pgn, i) for i, m in enumerate(msgs) if m.j1939)
+        self._pgn_keys = np.array([k for k, _ in pg], dtype=np.uint64)
+        self._pgn_idx = np.array([i for _, i in pg], dtype=np.int32)
+
+    def match(self, frames: Frames) -> np.ndarray:
+        """Index of the DBC message of every frame (-1: unknown id, error or remote frame)."""
+        n = len(frames)
+        out = np.full(n, -1, dtype=np.int32)
+        ids = frames.arbitration_id.astype(np.uint64)
+        usable = ~frames.is_error & ~frames.is_remote
+        if self._exact_keys.size:
+            key = ids | (frames.is_extended.astype(np.uint64) << np.uint64(31))
+            j = np.searchsorted(self._exact_keys, key)
+            jj = np.minimum(j, self._exact_keys.size - 1)
+            hit = (self._exact_keys[jj] == key) & usable
+            out[hit] = self._exact_idx[jj[hit]]
+        if self._pgn_keys.size:
+            ext = frames.is_extended & usable & (out < 0)
+            pf = (ids >> np.uint64(16)) & np.uint64(0xFF)
+            pgn = np.where(pf < 240, (ids >> np.uint64(8)) & np.uint64(0x3FF00), (ids >> np.uint64(8)) & np.uint64(0x3FFFF))
+            j = np.searchsorted(self._pgn_keys, pgn)
+            jj = np.minimum(j, self._pgn_keys.size - 1)
+            hit = ext & (self._pgn_keys[jj] == pgn)
+            if self.source_filter is not None:
+                hit &= np.isin(ids & np.uint64(0xFF), self.source_filter.astype(np.uint64))
+            out[hit] = self._pgn_idx[jj[hit]]
+        return out
+
+    def decode(self, frames: Frames) -> DecodedCapture:
+        midx = self.match(frames)
+        signals = {}
+        per_msg = {}
+        short = 0
+        na = {}
+        order = np.argsort(midx, kind="stable")
+        sorted_m = midx[order]
+        bounds = np.searchsorted(sorted_m, np.arange(-1, len(self.dbcs.messages) + 1))
+        for k, msg in enumerate(self.dbcs.messages):
+            idx = order[bounds[k + 1]:bounds[k + 2]]
+            if idx.size == 0:
+                continue
+            per_msg[msg.name] = int(idx.size)
+            data = frames.data[idx]
+            dlc = frames.dlc[idx]
+            short += int((dlc < msg.length).sum())
+            cols = decode_message(msg, data, dlc) if msg.vectorizable else decode_message_fallback(msg, data, dlc)
+            ts = frames.timestamp_s[idx]
+            ch = frames.channel[idx]
+            src = (frames.arbitration_id[idx] & 0xFF).astype(np.uint8) if msg.j1939 else None
+            for sig in msg.signals:
+                val, present, raw = cols[sig.out_name]
+                nn = int((present & np.isnan(val)).sum())
+                if nn:
+                    na[sig.out_name] = nn
+                sel = present if not present.all() else slice(None)
+                signals[sig.out_name] = SignalSeries(sig.out_name, msg.name, ts[sel], val[sel], raw[sel], ch[sel],
+                                                     None if src is None else src[sel], sig.choices, sig.unit)
+        unknown = midx < 0
+        unk_ids, unk_counts = np.unique(frames.arbitration_id[unknown & ~frames.is_error & ~frames.is_remote], return_counts=True)
+        stats = {
+            "frames": len(frames), "decoded_frames": int((~unknown).sum()), "messages": per_msg,
+            "unknown_frames": int((unknown & ~frames.is_error & ~frames.is_remote).sum()),
+            "unknown_ids": {f"0x{int(i):X}": int(c) for i, c in zip(unk_ids, unk_counts)},
+            "error_frames": int(frames.is_error.sum()), "remote_frames": int(frames.is_remote.sum()),
+            "short_frames": short, "not_available_samples": na,
+        }
+        return DecodedCapture(signals, list(frames.channels), stats)

@@ -1,0 +1,45 @@
+"""`make demo`: the main job on the bundled sample capture.
+
+Until the analysis pipeline lands, the demo decodes the sample two-bus capture, writes the Parquet
+signal store and the converter's characteristic curves, and prints their summaries.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+
+def sample_capture() -> Path:
+    here = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "sample_wvu_suburban_300s.log.gz"
+    if here.exists():
+        return here
+    p = resources.files("tcdiag.data").joinpath("samples", "sample_wvu_suburban_300s.log.gz")
+    return Path(str(p))
+
+
+def run_demo(out_dir, console=None):
+    from rich.console import Console
+
+    from .converter.report import write_curves
+    from .decode import capture_info, decode_capture, write_decoded
+
+    con = console or Console()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cap = sample_capture()
+    con.print(f"[bold]tcdiag demo[/] on {cap.name}")
+    info = capture_info(cap)
+    (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+    con.print(f"  {info['frames']} frames, {info['duration_s']:.1f} s, channels {', '.join(info['channels'])}, "
+              f"{len(info['unknown_ids'])} unknown ids, {info['skipped']['total']} skipped lines")
+    frames, decoded, dbcs = decode_capture(cap)
+    summ = write_decoded(out / "decoded", cap, frames, decoded, dbcs, write_frames=True)
+    con.print(f"  decoded {len(decoded.signals)} signals: {summ['rows_long']} samples, wide table {summ['rows_wide']} rows at 10 Hz")
+    for k, v in summ["files"].items():
+        con.print(f"  wrote {v}")
+    cs = write_curves(out / "converter")
+    con.print(f"  converter (TC-210): coupling point SR {cs['coupling_point']:.3f}, stall torque ratio {cs['stall_torque_ratio']:.3f}")
+    con.print(f"  wrote {out / 'converter' / 'curves.html'} and the coefficient tables")
+    return {"info": info, "decode": summ, "converter": cs}
