@@ -54,7 +54,8 @@ class DecodedCapture:
                               else np.full(self.signals[n].timestamp_s.size, 255, np.uint8) for n in names])
         src_valid = np.concatenate([np.full(self.signals[n].timestamp_s.size, self.signals[n].source is not None) for n in names])
         # labels for signals with value tables
-        labels = []
+        labels: list = []
+        label_index: dict = {}
         label_codes = np.full(ts.size, -1, dtype=np.int32)
         pos = 0
         for n in names:
@@ -62,13 +63,19 @@ class DecodedCapture:
             k = s.timestamp_s.size
             if s.choices:
                 keys = np.array(sorted(s.choices), dtype=np.int64)
-                base = len(labels)
-                labels.extend(s.choices[int(x)] for x in keys)
+                codes_of = []
+                for x in keys:  # per value-table entry, not per sample
+                    lab = s.choices[int(x)]
+                    if lab not in label_index:
+                        label_index[lab] = len(labels)
+                        labels.append(lab)
+                    codes_of.append(label_index[lab])
+                codes_of = np.asarray(codes_of, dtype=np.int32)
                 r = s.raw.astype(np.int64)
                 j = np.searchsorted(keys, r)
                 jj = np.minimum(j, keys.size - 1)
                 hit = keys[jj] == r
-                label_codes[pos:pos + k] = np.where(hit, base + jj, -1)
+                label_codes[pos:pos + k] = np.where(hit, codes_of[jj], -1)
             pos += k
         label_arr = pa.DictionaryArray.from_arrays(pa.array(label_codes, mask=label_codes < 0), pa.array(labels, pa.string()))
         return pa.table({

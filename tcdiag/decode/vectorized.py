@@ -82,7 +82,9 @@ def physical(raw: np.ndarray, sig: CSignal) -> np.ndarray:
     L = sig.length
     if sig.is_float:
         if L == 32:
-            return raw.astype(np.uint32).view(np.float32).astype(np.float64) * sig.scale + sig.offset
+            with np.errstate(invalid="ignore"):  # signalling NaN payloads
+                f = raw.astype(np.uint32).view(np.float32).astype(np.float64)
+            return f * sig.scale + sig.offset
         if L == 64:
             return raw.view(np.float64) * sig.scale + sig.offset
         raise ValueError(f"float signal {sig.name} has length {L}")

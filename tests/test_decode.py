@@ -1,0 +1,213 @@
+"""Vectorized decoding against cantools frame by frame, and against the real truck reference."""
+
+import math
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tcdiag.capture import read_capture
+from tcdiag.capture.frames import build_frames
+from tcdiag.decode import Decoder, bundled_dbc_paths, j1939_pgn, load_dbcs
+from tcdiag.decode.vectorized import encode_message
+from tcdiag.errors import DBCError
+
+HERE = Path(__file__).resolve().parent
+EDGE = HERE / "data" / "edge_cases.dbc"
+SHARED = HERE.parents[1] / "shared"
+REAL = SHARED / "real"
+needs_shared = pytest.mark.skipif(not (REAL / "j1939_truck_1.log").exists(), reason=f"shared data not found at {REAL}")
+
+
+def _frames_for(msg, payloads, dlc=None, ids=None):
+    n = len(payloads)
+    data = np.frombuffer(b"".join(p.ljust(8, b"\0") for p in payloads), np.uint8).reshape(n, 8).copy()
+    return build_frames(np.arange(n) * 0.01, np.zeros(n), ["can0"], np.full(n, msg.frame_id) if ids is None else ids,
+                        np.full(n, msg.is_extended), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool),
+                        np.full(n, msg.length) if dlc is None else dlc, data)
+
+
+def _check_against_cantools(dbcs, msg, payloads):
+    dec = Decoder(dbcs)
+    out = dec.decode(_frames_for(msg, payloads))
+    cm = msg.cantools_message
+    for i, p in enumerate(payloads):
+        try:
+            ref = cm.decode(p[: msg.length], decode_choices=False, scaling=True)
+        except cantools.database.DecodeError:
+            # a multiplexer value with no page: cantools refuses the frame; here only the
+            # non-multiplexed signals may appear for it
+            present = {n for n, sr in out.signals.items() if np.any(np.isclose(sr.timestamp_s, i * 0.01, atol=1e-9, rtol=0))}
+            assert all(sig.mux_ids is None for sig in msg.signals if sig.out_name in present)
+            continue
+        for sig in msg.signals:
+            if sig.name not in ref:
+                continue  # multiplexed signal absent from this frame
+            s = out.signals[sig.out_name]
+            j = np.flatnonzero(np.isclose(s.timestamp_s, i * 0.01, atol=1e-9, rtol=0))
+            assert j.size == 1, (msg.name, sig.name, i)
+            got = s.value[j[0]]
+            want = float(ref[sig.name])
+            if np.isnan(got) and math.isnan(want):
+                continue  # IEEE NaN payloads of float signals
+            if np.isnan(got):
+                # only J1939 error / not-available codes decode to missing
+                assert sig.j1939_na, (msg.name, sig.name, p.hex())
+                raw = int(s.raw[j[0]])
+                lim = (0xFE << (sig.length - 8)) if sig.length >= 8 else (1 << sig.length) - 2
+                assert raw >= lim
+            elif math.isnan(want):
+                assert np.isnan(got)
+            else:
+                assert got == want, (msg.name, sig.name, p.hex(), got, want)
+        # multiplexed signals absent from cantools' decode must be absent here too
+        present = {n for n, sr in out.signals.items() if np.any(np.isclose(sr.timestamp_s, i * 0.01, atol=1e-9, rtol=0))}
+        for sig in msg.signals:
+            if sig.mux_ids is not None:
+                assert (sig.out_name in present) == (sig.name in ref), (msg.name, sig.name)
+
+
+ALL_DBCS = load_dbcs(bundled_dbc_paths() + [EDGE])
+MESSAGES = [m for m in ALL_DBCS.messages]
+
+
+@pytest.mark.parametrize("msg", MESSAGES, ids=[m.name for m in MESSAGES])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payloads=st.lists(st.binary(min_size=8, max_size=8), min_size=1, max_size=40))
+def test_vectorized_decode_equals_cantools(msg, payloads):
+    _check_against_cantools(ALL_DBCS, msg, payloads)
+
+
+def test_edge_cases_hit_their_corners():
+    # deterministic corners the random payloads may miss: all zeros, all ones, sign bits
+    corners = [b"\x00" * 8, b"\xff" * 8, b"\x80" * 8, b"\x7f" * 8, bytes(range(8)), bytes(range(0xF8, 0x100))]
+    for msg in MESSAGES:
+        _check_against_cantools(ALL_DBCS, msg, corners + [bytes([m, 0, 0, 0, 0, 0, 0, 0]) for m in range(4)])
+
+
+def test_vectorized_encode_equals_cantools():
+    rng = np.random.default_rng(7)
+    for msg in load_dbcs().messages:
+        cm = msg.cantools_message
+        vals = {s.name: rng.uniform(s.minimum, s.maximum, 300) for s in cm.signals}
+        data = encode_message(msg, vals, 300)
+        for i in range(300):
+            assert bytes(data[i]) == cm.encode({k: float(v[i]) for k, v in vals.items()}, strict=False)
+
+
+def test_j1939_matches_by_pgn_not_by_id():
+    dbcs = load_dbcs()
+    eec1 = dbcs.by_name("EEC1")
+    p = bytes.fromhex("F07D7DC012000000")
+    # priority 6 instead of 3, source address 0x17 instead of 0x00
+    other = (6 << 26) | (0xF004 << 8) | 0x17
+    fr = _frames_for(eec1, [p, p], ids=np.array([eec1.frame_id, other], np.uint32))
+    out = Decoder(dbcs).decode(fr)
+    s = out.signals["engine_speed_rpm"]
+    assert s.value.tolist() == [0x12C0 * 0.125] * 2
+    assert s.source.tolist() == [0x00, 0x17]
+    only = Decoder(dbcs, source_filter=[0x17]).decode(fr).signals["engine_speed_rpm"]
+    assert only.source.tolist() == [0x17]
+
+
+def test_pdu1_destination_is_not_part_of_the_pgn():
+    assert j1939_pgn(0x18EAFF00) == 0xEA00
+    assert j1939_pgn(0x18EA0300) == 0xEA00
+    assert j1939_pgn(0x18FEF100) == 0xFEF1
+    assert j1939_pgn(0x0CF00400) == 0xF004
+
+
+def test_not_available_values_become_missing():
+    dbcs = load_dbcs()
+    etc1 = dbcs.by_name("ETC1")
+    # input speed 0xFFFF (not available), output 0xFE00 (error), lockup bits 0b11
+    p = bytes([0b00001100, 0x00, 0xFE, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF])
+    good = bytes([0b00000100, 0x40, 0x1F, 0xFF, 0xFF, 0x80, 0x25, 0xFF])
+    out = Decoder(dbcs).decode(_frames_for(etc1, [p, good]))
+    assert np.isnan(out.signals["trans_output_speed_rpm"].value[0])
+    assert np.isnan(out.signals["trans_input_speed_rpm"].value[0])
+    assert np.isnan(out.signals["tc_lockup_engaged"].value[0])
+    assert out.signals["tc_lockup_engaged"].value[1] == 1.0
+    assert out.signals["trans_output_speed_rpm"].value[1] == 0x1F40 * 0.125
+    assert out.signals["trans_input_speed_rpm"].value[1] == 0x2580 * 0.125
+    assert out.stats["not_available_samples"]["trans_input_speed_rpm"] == 1
+    lt = out.long_table().to_pandas()
+    row = lt[(lt.signal == "tc_lockup_engaged")].sort_values("timestamp_s")
+    assert row.label.tolist() == ["not_available", "engaged"]
+
+
+def test_short_frames_leave_their_missing_signals_out():
+    dbcs = load_dbcs()
+    eec1 = dbcs.by_name("EEC1")
+    p = bytes.fromhex("F07D7DC012000000")
+    out = Decoder(dbcs).decode(_frames_for(eec1, [p, p], dlc=np.array([8, 3])))
+    assert out.signals["engine_speed_rpm"].value.size == 1  # needs bytes 3-4
+    assert out.signals["engine_torque_pct"].value.size == 2
+    assert out.stats["short_frames"] == 1
+
+
+@needs_shared
+def test_real_truck_capture_reproduces_reference_exactly():
+    frames = read_capture(REAL / "j1939_truck_1.log")
+    out = Decoder([REAL / "j1939_demo.dbc"]).decode(frames)
+    lt = out.long_table().to_pandas()
+    ref = pd.read_csv(REAL / "j1939_truck_1.reference.csv", dtype={"arbitration_id": str})
+    # frame order: the reference lists values as decoded frame by frame
+    lt = lt.sort_values(["timestamp_s", "signal"], kind="stable").reset_index(drop=True)
+    ref = ref.sort_values(["timestamp", "signal"], kind="stable").reset_index(drop=True)
+    assert len(lt) == len(ref) == 13991
+    assert (lt.signal.astype(str).to_numpy() == ref.signal.to_numpy()).all()
+    assert (lt.message.astype(str).to_numpy() == ref.message.to_numpy()).all()
+    assert np.array_equal(lt.value.to_numpy(), ref.value.to_numpy())
+    # the same timestamps, to the printed microsecond and as parsed doubles
+    assert (np.array([f"{x:.6f}" for x in lt.timestamp_s]) == np.array([f"{x:.6f}" for x in ref.timestamp])).all()
+    assert np.array_equal(lt.timestamp_s.to_numpy(), ref.timestamp.to_numpy())
+
+
+def test_wide_table_holds_and_keeps_gaps():
+    dbcs = load_dbcs()
+    eec1 = dbcs.by_name("EEC1")
+    n = 300
+    ts = np.arange(n) * 0.01
+    ts = np.concatenate([ts[:100], ts[200:]])  # a 1 s hole
+    vals = {"engine_speed_rpm": np.linspace(700, 1500, ts.size)}
+    data = encode_message(eec1, vals, ts.size)
+    fr = build_frames(ts, np.zeros(ts.size), ["can0"], np.full(ts.size, eec1.frame_id), np.ones(ts.size, bool),
+                      np.zeros(ts.size, bool), np.zeros(ts.size, bool), np.zeros(ts.size, bool), np.full(ts.size, 8), data)
+    w = Decoder(dbcs).decode(fr).wide(rate_hz=10)
+    assert w.timestamp_s.iloc[0] == 0.0 and np.allclose(np.diff(w.timestamp_s), 0.1)
+    # staleness: 3 periods (0.03 s) but at least 2 grid steps (0.2 s) after the last sample at 0.99 s
+    gap = (w.timestamp_s > 0.99 + 0.2) & (w.timestamp_s < 1.95)
+    assert w.loc[gap, "engine_speed_rpm"].isna().all()
+    assert w.loc[~gap, "engine_speed_rpm"].notna().all()
+    # zero-order hold: the value at t is the last sample at or before t
+    k = 5
+    t = w.timestamp_s.iloc[k]
+    j = np.searchsorted(ts, t + 1e-12) - 1
+    assert w.engine_speed_rpm.iloc[k] == pytest.approx(np.round(vals["engine_speed_rpm"][j] / 0.125) * 0.125)
+
+
+def test_conflicting_dbcs_are_refused(tmp_path):
+    with pytest.raises(DBCError, match="already defined"):
+        load_dbcs([bundled_dbc_paths()[0], bundled_dbc_paths()[0]])
+    with pytest.raises(DBCError, match="not found"):
+        load_dbcs([tmp_path / "nope.dbc"])
+    bad = tmp_path / "bad.dbc"
+    bad.write_text("this is not a dbc")
+    with pytest.raises(DBCError, match="cannot load"):
+        load_dbcs([bad])
+
+
+def test_multiplexed_pages_decode_only_where_present():
+    msg = ALL_DBCS.by_name("MUXED")
+    p0 = bytes([0x30, 0x10, 0x27, 0xFE, 0, 0, 0, 0])
+    p1 = bytes([0x31, 0x10, 0x27, 0xFE, 0, 0, 0, 0])
+    out = Decoder(ALL_DBCS).decode(_frames_for(msg, [p0, p1, p0]))
+    assert out.signals["page0_a"].value.size == 2
+    assert out.signals["page1_a"].value.size == 1
+    assert out.signals["common"].value.size == 3
+    assert "page2_x" not in out.signals or out.signals["page2_x"].value.size == 0
