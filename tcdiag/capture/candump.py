@@ -379,13 +379,12 @@ def _screen_times(ts_field, mode: str):
         import pandas as pd
 
         s = pd.to_datetime(pd.Series(ts_field.to_pylist()), errors="coerce", format="%Y-%m-%d %H:%M:%S.%f")
-        v = (s.astype("int64") / 1e9).to_numpy()
+        v = ((s - pd.Timestamp("1970-01-01")) / pd.Timedelta(seconds=1)).to_numpy(dtype=float, na_value=np.nan)
         good = ~s.isna().to_numpy()
         ts = np.where(is_date & good, v, ts)
         ok &= ~is_date | good
     num = ~is_date & present
     if num.any():
-        vals = pc.cast(pc.if_else(pa.array(num), ts_field, pa.scalar("nan")), pa.float64(), safe=False) if False else None
         # Arrow's string -> double cast is strict: map invalid strings to null first
         valid_num = pc.match_substring_regex(ts_field, r"^\s*\d+(\.\d+)?\s*$").to_numpy(zero_copy_only=False)
         use = num & valid_num

@@ -1,0 +1,236 @@
+"""Capture readers: round trips through python-can's writers, candump variants, bad input."""
+
+import gzip
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from tcdiag.capture import detect_format, read_capture
+from tcdiag.capture.candump import read_candump_log, write_candump_log
+from tcdiag.decode import Decoder, load_dbcs
+from tcdiag.decode.vectorized import encode_message
+from tcdiag.errors import CaptureFormatError
+from tcdiag.fixtures import BAD_LINES
+
+RNG = np.random.default_rng(42)
+T0 = 1_760_000_000.0
+
+
+def _messages(n_per=40):
+    """Frames encoded with cantools for every bundled message: J1939 on can0, hybrid on can1."""
+    dbcs = load_dbcs()
+    msgs = []
+    for k, m in enumerate(dbcs.messages):
+        cm = m.cantools_message
+        for i in range(n_per):
+            vals = {s.name: float(RNG.uniform(s.minimum, s.maximum)) for s in cm.signals}
+            data = cm.encode(vals, strict=False)
+            ch = "can0" if m.j1939 else "can1"
+            ts = T0 + 0.001 * (i * len(dbcs.messages) + k) + 0.0000013 * k
+            msgs.append(can.Message(timestamp=round(ts, 6), arbitration_id=m.frame_id, is_extended_id=m.is_extended,
+                                    data=data, channel=ch, is_rx=True))
+    msgs.sort(key=lambda x: x.timestamp)
+    return dbcs, msgs
+
+
+def _write(msgs, path, writer_cls, **kw):
+    w = writer_cls(str(path), **kw)
+    for m in msgs:
+        w.on_message_received(m)
+    w.stop()
+
+
+def _decoded_values(frames, dbcs):
+    out = Decoder(dbcs).decode(frames)
+    return {k: (s.timestamp_s, s.value) for k, s in out.signals.items()}
+
+
+@pytest.mark.parametrize("suffix,writer", [
+    (".log", can.CanutilsLogWriter), (".asc", can.ASCWriter), (".blf", can.BLFWriter),
+    (".trc", can.TRCWriter), (".csv", can.CSVWriter), (".mf4", can.MF4Writer),
+])
+def test_round_trip_through_python_can_writers(tmp_path, suffix, writer):
+    dbcs, msgs = _messages()
+    p = tmp_path / f"cap{suffix}"
+    _write(msgs, p, writer)
+    fr = read_capture(p)
+    assert len(fr) == len(msgs), fr.skipped.describe()
+    ids = np.array([m.arbitration_id for m in msgs], np.uint32)
+    np.testing.assert_array_equal(fr.arbitration_id, ids)
+    np.testing.assert_array_equal(fr.is_extended, [m.is_extended_id for m in msgs])
+    for i in (0, len(msgs) // 2, len(msgs) - 1):
+        assert bytes(fr.data[i, : fr.dlc[i]]) == bytes(msgs[i].data)
+    # timestamps: each format keeps at least 10 µs (ASC and TRC print fewer digits than candump)
+    ts = np.array([m.timestamp for m in msgs])
+    tol = {".log": 1e-6, ".csv": 1e-6, ".blf": 1e-6, ".mf4": 1e-6}.get(suffix, 1e-4)
+    np.testing.assert_allclose(fr.timestamp_s - fr.timestamp_s[0], ts - ts[0], atol=tol)
+    # decoded values equal the values decoded from the original frames
+    orig = read_capture(_canutils(tmp_path, msgs))
+    a, b = _decoded_values(fr, dbcs), _decoded_values(orig, dbcs)
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k][1], b[k][1])
+
+
+def _canutils(tmp_path, msgs):
+    p = tmp_path / "reference.log"
+    if not p.exists():
+        _write(msgs, p, can.CanutilsLogWriter)
+    return p
+
+
+def test_multichannel_captures_keep_their_channel(tmp_path):
+    dbcs, msgs = _messages(5)
+    p = tmp_path / "two.log"
+    _write(msgs, p, can.CanutilsLogWriter)
+    fr = read_capture(p)
+    names = fr.channel_names()
+    assert set(fr.channels) == {"can0", "can1"}
+    assert list(names) == [m.channel for m in msgs]
+
+
+def test_gzip_and_plain_read_the_same(tmp_path):
+    dbcs, msgs = _messages(10)
+    p = tmp_path / "a.log"
+    _write(msgs, p, can.CanutilsLogWriter)
+    g = tmp_path / "a.log.gz"
+    g.write_bytes(gzip.compress(p.read_bytes()))
+    a, b = read_capture(p), read_capture(g)
+    np.testing.assert_array_equal(a.data, b.data)
+    np.testing.assert_array_equal(a.timestamp_s, b.timestamp_s)
+
+
+def test_chunked_parse_equals_one_chunk(tmp_path):
+    dbcs, msgs = _messages(30)
+    p = tmp_path / "a.log"
+    _write(msgs, p, can.CanutilsLogWriter)
+    whole = read_candump_log(p, chunk_bytes=1 << 30, threads=1)
+    tiny = read_candump_log(p, chunk_bytes=997, threads=1)
+    threaded = read_candump_log(p, chunk_bytes=4096, threads=2)
+    for other in (tiny, threaded):
+        np.testing.assert_array_equal(whole.data, other.data)
+        np.testing.assert_array_equal(whole.timestamp_s, other.timestamp_s)
+        np.testing.assert_array_equal(whole.arbitration_id, other.arbitration_id)
+
+
+def test_candump_log_variants():
+    text = "\n".join([
+        "(1760000000.000100) can0 123#DEADBEEF",            # no direction flag
+        "(1760000000.000200) can0 123#DEADBEEF R",          # with flag
+        "(1760000000.000300) vcan0 1ABCDEF0#00 T",          # extended, 1 byte
+        "(1760000000.000400) can1 321##211223344556677889900AABB",  # CAN FD, 12 bytes, flags 2
+        "(1760000000.000500) can0 7FF#R",                   # remote
+        "(1760000000.000600) can0 7FF#R3",                  # remote with length
+        "(1760000000.000700) can0 20000004#0000080000000000",  # error frame (controller)
+        "(1760000000.000800) can0 123#",                    # zero-length data
+        "(1760000000.000900) can0 123#1122334455667788_C",  # classic with raw DLC 12
+    ]) + "\n"
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
+        f.write(text)
+    fr = read_capture(f.name)
+    assert len(fr) == 9 and fr.skipped.total == 0, fr.skipped.describe()
+    assert fr.arbitration_id.tolist()[:3] == [0x123, 0x123, 0x1ABCDEF0]
+    assert fr.is_extended.tolist() == [False, False, True, False, False, False, False, False, False]
+    assert fr.is_fd.tolist()[3] and fr.dlc[3] == 12 and bytes(fr.data[3, :12]).hex() == "11223344556677889900aabb"
+    assert fr.is_remote.tolist()[4:6] == [True, True] and fr.dlc[5] == 3
+    assert fr.is_error[6] and fr.arbitration_id[6] == 0x4
+    assert fr.dlc[7] == 0 and fr.dlc[8] == 8
+    assert set(fr.channels) == {"can0", "vcan0", "can1"}
+    assert fr.timestamp_s[0] == 1760000000.0001
+
+
+def test_candump_screen_output_variants(tmp_path):
+    plain = "  can0  18FEF100   [8]  F7 00 00 04 00 00 00 FF\n  can0  123   [2]  DE AD\n  can0  123   [0]  remote request\n"
+    p = tmp_path / "screen.txt"
+    p.write_text(plain)
+    assert detect_format(p) == "candump-screen"
+    fr = read_capture(p)
+    assert len(fr) == 3 and fr.is_extended.tolist() == [True, False, False] and fr.is_remote[2]
+    assert bytes(fr.data[0]).hex() == "f7000004000000ff"
+    ta = (" (1760000000.100000)  can0  18FEF100   [8]  F7 00 00 04 00 00 00 FF\n"
+          " (1760000000.200000)  can1  120   [8]  01 02 03 04 05 06 07 08\n")
+    p.write_text(ta)
+    fr = read_capture(p)
+    assert fr.timestamp_s.tolist() == [1760000000.1, 1760000000.2] and fr.channels == ["can0", "can1"]
+    tA = " (2025-10-09 08:53:20.100000)  can0  18FEF100   [8]  F7 00 00 04 00 00 00 FF\n (2025-10-09 08:53:20.350000)  can0  123   [1]  AA\n"
+    p.write_text(tA)
+    fr = read_capture(p)
+    assert fr.timestamp_s[1] - fr.timestamp_s[0] == pytest.approx(0.25)
+    td = " (000.000000)  can0  123   [1]  AA\n (000.010000)  can0  123   [1]  AB\n (000.005000)  can0  123   [1]  AC\n (000.020000)  can0  123   [1]  AD\n"
+    p.write_text(td)
+    fr = read_capture(p)
+    np.testing.assert_allclose(fr.timestamp_s, [0.0, 0.01, 0.015, 0.035])
+    bad = "  can0  123   [2]  DE\n  can0  123   [2]  DE AD\ngarbage\n  can0  12G   [1]  AA\n"
+    p.write_text(bad)
+    fr = read_capture(p, fmt="candump-screen")
+    assert len(fr) == 1
+    assert fr.skipped.counts == {"DLC/length mismatch": 1, "malformed line": 2}
+
+
+def test_bad_lines_are_counted_and_good_frames_survive(tmp_path):
+    p = tmp_path / "bad.log"
+    p.write_text(BAD_LINES)
+    fr = read_capture(p)
+    assert fr.skipped.counts == {
+        "malformed line": 2, "bad timestamp": 1, "bad identifier": 1, "DLC/length mismatch": 2,
+        "non-hex data": 1, "truncated last line": 1, "non-monotonic timestamp": 1,
+    }
+    assert fr.skipped.first_lines["malformed line"] == [4, 17]
+    assert fr.skipped.first_lines["non-monotonic timestamp"] == [7]
+    assert fr.skipped.first_lines["truncated last line"] == [19]
+    assert len(fr) == 9
+    good_ts = [0.0, 0.02, 0.04, 0.07, 0.09, 0.10, 0.11, 0.12, 0.14]
+    np.testing.assert_allclose(fr.timestamp_s - 1760000000.0, good_ts, atol=1e-6)
+    # decoding keeps working on what survived
+    out = Decoder().decode(fr)
+    assert out.signals["engine_speed_rpm"].value.size == 5
+    with pytest.raises(CaptureFormatError, match="--strict"):
+        read_capture(p, strict=True)
+
+
+def test_empty_and_unknown_files(tmp_path):
+    e = tmp_path / "empty.log"
+    e.write_text("")
+    fr = read_capture(e)
+    assert len(fr) == 0 and fr.skipped.counts == {"empty file": 1}
+    with pytest.raises(CaptureFormatError, match="empty file"):
+        read_capture(e, strict=True)
+    u = tmp_path / "mystery.bin"
+    u.write_bytes(b"\x00\x01\x02 nothing like a capture")
+    with pytest.raises(CaptureFormatError, match="cannot tell the capture format"):
+        read_capture(u)
+    with pytest.raises(CaptureFormatError, match="not found"):
+        read_capture(tmp_path / "missing.log")
+
+
+def test_truncated_blf_keeps_what_was_read(tmp_path):
+    dbcs, msgs = _messages(200)
+    p = tmp_path / "a.blf"
+    _write(msgs, p, can.BLFWriter)
+    raw = p.read_bytes()
+    t = tmp_path / "t.blf"
+    t.write_bytes(raw[: int(len(raw) * 0.6)])
+    fr = read_capture(t)
+    assert 0 < len(fr) < len(msgs)
+    np.testing.assert_array_equal(fr.arbitration_id, [m.arbitration_id for m in msgs[: len(fr)]])
+
+
+def test_writer_round_trip_of_own_candump_writer(tmp_path):
+    dbcs = load_dbcs()
+    m = dbcs.by_name("MOTOR_STATUS")
+    n = 50
+    data = encode_message(m, {"motor_speed_rpm": np.linspace(-500, 3000, n), "motor_torque_nm": np.linspace(-800, 900, n)}, n)
+    from tcdiag.capture.frames import build_frames
+
+    fr = build_frames(T0 + np.arange(n) * 0.01, np.zeros(n), ["can1"], np.full(n, m.frame_id), np.zeros(n, bool),
+                      np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.full(n, 8), data)
+    p = tmp_path / "w.log"
+    write_candump_log(fr, p)
+    back = read_capture(p)
+    np.testing.assert_array_equal(back.data, fr.data)
+    np.testing.assert_allclose(back.timestamp_s, fr.timestamp_s, atol=1e-6)
+    assert Path(p).read_text().splitlines()[0].startswith("(1760000000.000000) can1 120#")
