@@ -57,7 +57,7 @@ def _check_against_cantools(dbcs, msg, payloads):
             if np.isnan(got):
                 # only J1939 error / not-available codes decode to missing
                 assert sig.j1939_na, (msg.name, sig.name, p.hex())
-                raw = int(s.raw[j[0]])
+                raw = int(round((want - sig.offset) / sig.scale))
                 lim = (0xFE << (sig.length - 8)) if sig.length >= 8 else (1 << sig.length) - 2
                 assert raw >= lim
             elif math.isnan(want):

@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import CaptureFormatError
 from .frames import Frames, SkipReport, build_frames
 
-CHUNK_BYTES = 4 << 20
+CHUNK_BYTES = 1 << 20
 FD_LENGTHS = np.zeros(65, dtype=bool)
 FD_LENGTHS[[0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64]] = True
 
@@ -88,6 +88,210 @@ def parse_log_chunk(b: bytes | memoryview, first_line: int, final: bool, prefer_
         rep.add("truncated last line", line_no[-1:][keep[-1:]])
         keep[-1] = False
     s, e, ln = starts[keep], ends[keep], line_no[keep]
+    fast, fv = _parse_fast(buf, _words(buf), s, e)
+    parts = [(ln[fast], fv)] if fv is not None else []
+    slow = ~fast
+    if slow.any():
+        gv = _parse_generic(buf, s[slow], e[slow], ln[slow], rep, prefer_width)
+        if gv is not None:
+            parts.append((gv.pop("ln"), gv))
+    if not parts:
+        fr = build_frames(np.zeros(0), np.zeros(0), [], np.zeros(0), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, bool),
+                          np.zeros(0, bool), np.zeros(0), np.zeros((0, prefer_width)), lines_read=n_lines)
+        fr.skipped = rep
+        fr._line_numbers = np.zeros(0, np.int64)
+        return fr, n_lines
+    if len(parts) == 1:
+        ln_all, v = parts[0]
+    else:
+        ln_all = np.concatenate([p[0] for p in parts])
+        order = np.argsort(ln_all, kind="stable")
+        ln_all = ln_all[order]
+        width = max(p[1]["data"].shape[1] for p in parts)
+        v = {}
+        for k in parts[0][1]:
+            if k == "data":
+                cols = [np.pad(p[1]["data"], ((0, 0), (0, width - p[1]["data"].shape[1]))) for p in parts]
+            else:
+                cols = [p[1][k] for p in parts]
+            v[k] = np.concatenate(cols)[order]
+    names, codes = _channel_codes(v["chan_key"], v["chan_len"])
+    fr = build_frames(v["ts"], codes, names, v["ids"], v["is_ext"], v["is_fd"], v["is_err"], v["is_rtr"], v["dlc"], v["data"],
+                      lines_read=n_lines)
+    fr.skipped = rep
+    fr._line_numbers = ln_all
+    return fr, n_lines
+
+
+def _words(buf: np.ndarray) -> np.ndarray:
+    """Every 8-byte window of buf as a little-endian uint64 (an unaligned strided view, no copy)."""
+    padded = np.concatenate([buf, np.zeros(16, np.uint8)])
+    return np.ndarray(shape=(padded.size - 7,), dtype="<u8", buffer=padded, offset=0, strides=(1,))
+
+
+_HEX_OK_CACHE = None
+
+
+def _hex_lut(chars: np.ndarray) -> np.ndarray:
+    return _HEX[chars]
+
+
+U = np.uint64
+_M0F = U(0x0F0F0F0F0F0F0F0F)
+_M01 = U(0x0101010101010101)
+_M30 = U(0x3030303030303030)
+_MF0 = U(0xF0F0F0F0F0F0F0F0)
+_M06 = U(0x0606060606060606)
+_M20 = U(0x2020202020202020)
+_M80 = U(0x8080808080808080)
+
+
+def _swar_hex(x):
+    """8 ASCII hex characters per uint64 (first character in the low byte) -> (nibbles, valid).
+
+    nibble = (c & 0xF) + 9·bit6(c); a character is valid exactly when re-encoding its nibble gives
+    the character back (letters compared in lower case) and the nibble is below 16.
+    """
+    lo = x & _M0F
+    hi = (x >> U(6)) & _M01
+    nib = lo + hi * U(9)
+    norm = x | (hi << U(5))
+    r = nib + _M30 + (((nib + _M06) >> U(4)) & _M01) * U(0x27)
+    ok = ((nib & _MF0) == 0) & (r == norm)
+    return nib, ok
+
+
+def _swar_pack(nib):
+    """Nibble bytes n0..n7 -> the 4 bytes (n0n1, n2n3, n4n5, n6n7) in the low 32 bits, in order."""
+    t = ((nib << U(4)) | (nib >> U(8))) & U(0x00FF00FF00FF00FF)
+    t = (t | (t >> U(8))) & U(0x0000FFFF0000FFFF)
+    return (t | (t >> U(16))) & U(0x00000000FFFFFFFF)
+
+
+def _swar_digits(x):
+    """8 ASCII decimal digits per uint64 (most significant first) -> (value, valid)."""
+    ok = ((x & _MF0) == _M30) & ((((x & _M0F) + _M06) & _MF0) == 0)
+    v = x & _M0F
+    v = (v * U(10)) + (v >> U(8))
+    v = (((v & U(0x000000FF000000FF)) * U(100 + (1000000 << 32)))
+         + (((v >> U(16)) & U(0x000000FF000000FF)) * U(1 + (10000 << 32)))) >> U(32)
+    return v, ok
+
+
+def _first_space(x):
+    """Index (0..7) of the first space byte of each word, 8 if there is none."""
+    y = x ^ _M20
+    t = (y - _M01) & ~y & _M80
+    low = t & (~t + U(1))
+    _, exp = np.frexp(low.astype(np.float64))
+    idx = (exp - 8) >> 3
+    idx[t == 0] = 8
+    return idx
+
+
+def _keep_bytes(k):
+    """Mask of the low k bytes (k = 0..8) of a uint64."""
+    return _LEN_MASK[np.clip(k, 0, 8)]
+
+
+def _parse_fast(buf, words, s, e):
+    """The common candump -l line, fixed-width timestamp: (1234567890.123456) chan ID#DATA [flag].
+
+    Word-parallel: every field is read as 64-bit words at computed offsets and converted with SWAR
+    arithmetic (eight characters per operation). Returns (mask of lines it parsed, values); the lines
+    it does not take go to the generic parser, which also names what is wrong with bad ones.
+    """
+    n = s.size
+    if n == 0:
+        return np.zeros(0, bool), None
+    last = buf.size - 1
+    cand = (buf[s] == LPAR) & (buf[np.minimum(s + 11, last)] == DOT) & (buf[np.minimum(s + 18, last)] == RPAR)
+    cand &= (buf[np.minimum(s + 19, last)] == SP) & (e > s + 24)
+    cwrd = words[s + 20]
+    chan_len = _first_space(cwrd)
+    cand &= (chan_len > 0) & (chan_len < 8)
+    p_id = s + 21 + chan_len
+    hash3 = buf[np.minimum(p_id + 3, last)] == HASH
+    hash8 = buf[np.minimum(p_id + 8, last)] == HASH
+    id_len = 8 - 5 * hash3.view(np.int8).astype(np.int64)
+    cand &= hash3 | hash8
+    has_flag = buf[np.maximum(e - 2, 0)] == SP
+    tok_end = np.where(has_flag, e - 2, e)
+    d0 = p_id + id_len + 1
+    nchar = tok_end - d0
+    first = buf[np.minimum(d0, last)]
+    cand &= (nchar >= 0) & (nchar <= 16) & ((nchar & 1) == 0) & (first != HASH) & (first != ord("R"))
+    idx = np.flatnonzero(cand)
+    if idx.size == 0:
+        return cand, None
+    if idx.size < n:
+        s, chan_len, p_id, id_len, d0, nchar, cwrd = (a[idx] for a in (s, chan_len, p_id, id_len, d0, nchar, cwrd))
+    # timestamp: "(DDDDDDDDDD.FFFFFF)": digits 0-1, digits 2-9, 6 fraction digits
+    # digits 0-7, then digits 8-9 followed by the six fraction digits (the '.' skipped)
+    hi8, ok = _swar_digits(words[s + 1])
+    lo8, ok1 = _swar_digits((words[s + 9] & U(0xFFFF)) | (words[s + 12] << U(16)))
+    ok &= ok1
+    us = hi8 * U(100_000_000) + lo8
+    ts = us.astype(np.float64) / 1e6  # exact decimal -> nearest double, as float("...") gives
+    # identifier: 3 or 8 hex characters, right-aligned in one word
+    std = id_len == 3
+    iw = words[np.where(std, p_id - 5, p_id)]
+    iw = np.where(std, (iw & U(0xFFFFFF0000000000)) | U(0x0000003030303030), iw)
+    inib, iok = _swar_hex(iw)
+    ok &= iok
+    u = _swar_pack(inib)
+    raw_id = ((u & U(0xFF)) << U(24)) | ((u & U(0xFF00)) << U(8)) | ((u >> U(8)) & U(0xFF00)) | (u >> U(24))
+    # data: up to 16 hex characters in two words, the unused tail masked to '0'
+    x0 = words[d0]
+    x1 = words[d0 + 8]
+    if not (nchar == 16).all():
+        m0, m1 = _keep_bytes(np.minimum(nchar, 8)), _keep_bytes(np.maximum(nchar - 8, 0))
+        x0 = (x0 & m0) | (_M30 & ~m0)
+        x1 = (x1 & m1) | (_M30 & ~m1)
+    n0, ok0 = _swar_hex(x0)
+    n1, okb = _swar_hex(x1)
+    ok &= ok0 & okb
+    data64 = _swar_pack(n0) | (_swar_pack(n1) << U(32))
+    m = data64.size
+    data = data64.view(np.uint8).reshape(m, 8)
+    if not ok.all():
+        bad = ~ok
+        cand[idx[bad]] = False
+        keep = np.flatnonzero(ok)
+        ts, raw_id, data, chan_len, id_len, nchar, cwrd = (a[keep] for a in (ts, raw_id, data, chan_len, id_len, nchar, cwrd))
+    ck = cwrd & _keep_bytes(chan_len)
+    is_err = (id_len == 8) & ((raw_id & U(0x20000000)) != 0)
+    k = ts.size
+    vals = {
+        "ts": ts, "ids": (raw_id & U(0x1FFFFFFF)).astype(np.uint32), "is_ext": (id_len == 8) & ~is_err,
+        "is_fd": np.zeros(k, bool), "is_err": is_err, "is_rtr": np.zeros(k, bool), "dlc": (nchar // 2).astype(np.uint8),
+        "data": data, "chan_key": ck, "chan_len": chan_len,
+    }
+    return cand, vals
+
+
+POW10_16 = 10.0 ** np.arange(15, -1, -1)
+POW16_8F = 16.0 ** np.arange(7, -1, -1)
+_LEN_MASK = np.array([(1 << (8 * k)) - 1 if k < 8 else 0xFFFFFFFFFFFFFFFF for k in range(9)], dtype=np.uint64)
+
+
+def _channel_codes(keys: np.ndarray, lens: np.ndarray):
+    """Channel names and codes from 8-byte keys (few distinct values: peel them off one by one)."""
+    names, codes = [], np.zeros(keys.size, np.int16)
+    rest = np.arange(keys.size)
+    while rest.size:
+        k = keys[rest[0]]
+        same = keys[rest] == k
+        codes[rest[same]] = len(names)
+        names.append(int(k).to_bytes(8, "little")[: int(lens[rest[0]])].decode("ascii", "replace"))
+        rest = rest[~same]
+        if len(names) > 32000:
+            raise CaptureFormatError("more than 32000 distinct channel names: this is not a candump log")
+    return names, codes
+
+
+def _parse_generic(buf, s, e, ln, rep, prefer_width):
+    """Any candump -l line (variable timestamp width, FD, remote, error frames); explains bad lines."""
     sent = np.array([buf.size + 16] * 4, dtype=np.int64)
     sp = np.concatenate([np.flatnonzero(buf == SP), sent])
     s1 = _first_at_or_after(sp, s, 0)
@@ -167,22 +371,12 @@ def parse_log_chunk(b: bytes | memoryview, first_line: int, final: bool, prefer_
     ids = np.where(is_err, raw_id & np.uint64(0x1FFFFFFF), raw_id & np.uint64(0x1FFFFFFF)).astype(np.uint32)
     dn = np.where(dvalid, dn, 0)
     data = ((dn[:, 0::2] << 4) | dn[:, 1::2]).astype(np.uint8)
-    # channel names: compare raw bytes of the channel token
+    # channel key: first 8 bytes of the name (longer names are cut to 8 for the key, kept in full below)
     clen = s2 - s1 - 1
-    cw = int(clen.max()) if clen.size else 1
-    cchars, _ = _gather(buf, s1 + 1, cw, valid_hi=s2, fill=0)
-    if cchars.shape[0] and (cchars == cchars[0]).all():
-        codes = np.zeros(cchars.shape[0], dtype=np.int16)
-        names = [bytes(cchars[0][: clen[0]]).decode("ascii", "replace")]
-    else:
-        keys = np.ascontiguousarray(cchars).view(f"V{cw}").ravel()
-        uk, inv = np.unique(keys, return_inverse=True)
-        names = [bytes(np.frombuffer(k.tobytes(), np.uint8)).rstrip(b"\0").decode("ascii", "replace") for k in uk]
-        codes = inv.astype(np.int16)
-    fr = build_frames(ts, codes, names, ids, is_ext, is_fd, is_err, is_rtr, nbytes, data, lines_read=n_lines)
-    fr.skipped = rep
-    fr._line_numbers = ln
-    return fr, n_lines
+    words = _words(buf)
+    ck = words[s1 + 1] & _LEN_MASK[np.minimum(clen, 8)]
+    return {"ts": ts, "ids": ids, "is_ext": is_ext, "is_fd": is_fd, "is_err": is_err, "is_rtr": is_rtr,
+            "dlc": nbytes.astype(np.uint8), "data": data, "chan_key": ck, "chan_len": np.minimum(clen, 8), "ln": ln}
 
 
 def _iter_chunks(fh, chunk_bytes: int):
@@ -213,9 +407,15 @@ def open_maybe_gzip(path: Path):
 
 def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = CHUNK_BYTES, threads: int | None = None) -> Frames:
     """Read a ``candump -l`` log (plain or gzip) into a :class:`Frames` table."""
+    from .._tuning import tune_malloc
+
+    tune_malloc()
     path = Path(path)
     if threads is None:
-        threads = min(2, os.cpu_count() or 1)
+        # one thread streams the file chunk by chunk (memory ~ the frames it yields); threads
+        # would hold every chunk at once and, numpy's small ops being GIL-bound, gained nothing
+        # measurable on the 2-core machine (benchmarks/decode_throughput.py)
+        threads = 1
     parts, line0 = [], 0
     with open_maybe_gzip(path) as fh:
         chunks = list(_iter_chunks(fh, chunk_bytes)) if threads > 1 else None

@@ -19,7 +19,7 @@ class SignalSeries:
     message: str
     timestamp_s: np.ndarray
     value: np.ndarray  # NaN where not available
-    raw: np.ndarray
+    raw: np.ndarray | None  # raw fields, kept for signals with a value table
     channel: np.ndarray  # int16 codes into DecodedCapture.channels
     source: np.ndarray | None  # J1939 source address per sample, None for non-J1939
     choices: dict | None
@@ -112,7 +112,8 @@ class DecodedCapture:
                 cols[n] = np.full(grid.size, np.nan)
                 continue
             if staleness_s is None:
-                per = np.median(np.diff(s.timestamp_s)) if s.timestamp_s.size > 1 else dt
+                # the signal's typical period: median of (at most) its first 4096 intervals
+                per = float(np.median(np.diff(s.timestamp_s[:4097]))) if s.timestamp_s.size > 1 else dt
                 stale = max(3.0 * per, 2.0 * dt)
             else:
                 stale = staleness_s
@@ -141,36 +142,56 @@ class Decoder:
             source_filter = [source_filter]
         self.source_filter = None if source_filter is None else np.asarray(list(source_filter), dtype=np.uint32)
         msgs = self.dbcs.messages
-        ex = [(m.frame_id | (int(m.is_extended) << 31), i) for i, m in enumerate(msgs) if not m.j1939]
-        ex.sort()
-        self._exact_keys = np.array([k for k, _ in ex], dtype=np.uint64)
-        self._exact_idx = np.array([i for _, i in ex], dtype=np.int32)
-        pg = sorted((m.pgn, i) for i, m in enumerate(msgs) if m.j1939)
-        self._pgn_keys = np.array([k for k, _ in pg], dtype=np.uint64)
-        self._pgn_idx = np.array([i for _, i in pg], dtype=np.int32)
+        if len(msgs) > 32000:
+            raise ValueError("more than 32000 messages in the DBCs")
+        self._std_lut = np.full(2048, -1, dtype=np.int16)
+        ext = []
+        self._pgn_lut = None
+        for i, m in enumerate(msgs):
+            if m.j1939:
+                if self._pgn_lut is None:
+                    self._pgn_lut = np.full(1 << 18, -1, dtype=np.int16)
+                self._pgn_lut[m.pgn] = i
+            elif m.is_extended:
+                ext.append((m.frame_id, i))
+            else:
+                self._std_lut[m.frame_id & 0x7FF] = i
+        ext.sort()
+        self._ext_keys = np.array([k for k, _ in ext], dtype=np.uint32)
+        self._ext_idx = np.array([i for _, i in ext], dtype=np.int16)
 
     def match(self, frames: Frames) -> np.ndarray:
-        """Index of the DBC message of every frame (-1: unknown id, error or remote frame)."""
+        """Index of the DBC message of every frame (-1: unknown id, error or remote frame).
+
+        Lookup tables instead of searches: 11-bit ids index a 2048-entry table, J1939 PGNs an
+        18-bit table; only non-J1939 extended ids (rare) are searched.
+        """
         n = len(frames)
-        out = np.full(n, -1, dtype=np.int32)
-        ids = frames.arbitration_id.astype(np.uint64)
+        out = np.full(n, -1, dtype=np.int16)
+        ids = frames.arbitration_id
         usable = ~frames.is_error & ~frames.is_remote
-        if self._exact_keys.size:
-            key = ids | (frames.is_extended.astype(np.uint64) << np.uint64(31))
-            j = np.searchsorted(self._exact_keys, key)
-            jj = np.minimum(j, self._exact_keys.size - 1)
-            hit = (self._exact_keys[jj] == key) & usable
-            out[hit] = self._exact_idx[jj[hit]]
-        if self._pgn_keys.size:
-            ext = frames.is_extended & usable & (out < 0)
-            pf = (ids >> np.uint64(16)) & np.uint64(0xFF)
-            pgn = np.where(pf < 240, (ids >> np.uint64(8)) & np.uint64(0x3FF00), (ids >> np.uint64(8)) & np.uint64(0x3FFFF))
-            j = np.searchsorted(self._pgn_keys, pgn)
-            jj = np.minimum(j, self._pgn_keys.size - 1)
-            hit = ext & (self._pgn_keys[jj] == pgn)
-            if self.source_filter is not None:
-                hit &= np.isin(ids & np.uint64(0xFF), self.source_filter.astype(np.uint64))
-            out[hit] = self._pgn_idx[jj[hit]]
+        ext = frames.is_extended
+        std = usable & ~ext
+        if std.any():
+            j = np.flatnonzero(std)
+            out[j] = self._std_lut[ids[j] & 0x7FF]
+        ext_u = usable & ext
+        if ext_u.any():
+            j = np.flatnonzero(ext_u)
+            e = ids[j]
+            if self._ext_keys.size:
+                k = np.searchsorted(self._ext_keys, e)
+                kk = np.minimum(k, self._ext_keys.size - 1)
+                hit = self._ext_keys[kk] == e
+                out[j[hit]] = self._ext_idx[kk[hit]]
+                j, e = j[~hit], e[~hit]
+            if self._pgn_lut is not None and j.size:
+                pf = (e >> 16) & 0xFF
+                pgn = np.where(pf < 240, (e >> 8) & 0x3FF00, (e >> 8) & 0x3FFFF)
+                m = self._pgn_lut[pgn]
+                if self.source_filter is not None:
+                    m = np.where(np.isin(e & 0xFF, self.source_filter), m, -1)
+                out[j] = m
         return out
 
     def decode(self, frames: Frames) -> DecodedCapture:
@@ -179,7 +200,7 @@ class Decoder:
         per_msg = {}
         short = 0
         na = {}
-        order = np.argsort(midx, kind="stable")
+        order = np.argsort(midx, kind="stable")  # int16 keys: numpy's stable sort is a radix sort
         sorted_m = midx[order]
         bounds = np.searchsorted(sorted_m, np.arange(-1, len(self.dbcs.messages) + 1))
         for k, msg in enumerate(self.dbcs.messages):
@@ -196,11 +217,14 @@ class Decoder:
             src = (frames.arbitration_id[idx] & 0xFF).astype(np.uint8) if msg.j1939 else None
             for sig in msg.signals:
                 val, present, raw = cols[sig.out_name]
-                nn = int((present & np.isnan(val)).sum())
-                if nn:
-                    na[sig.out_name] = nn
+                if sig.j1939_na or sig.is_float:
+                    nn = int((present & np.isnan(val)).sum())
+                    if nn:
+                        na[sig.out_name] = nn
+                if not sig.choices:
+                    raw = None  # raw fields are kept only where a value table labels them
                 sel = present if not present.all() else slice(None)
-                signals[sig.out_name] = SignalSeries(sig.out_name, msg.name, ts[sel], val[sel], raw[sel], ch[sel],
+                signals[sig.out_name] = SignalSeries(sig.out_name, msg.name, ts[sel], val[sel], None if raw is None else raw[sel], ch[sel],
                                                      None if src is None else src[sel], sig.choices, sig.unit)
         unknown = midx < 0
         unk_ids, unk_counts = np.unique(frames.arbitration_id[unknown & ~frames.is_error & ~frames.is_remote], return_counts=True)

@@ -38,12 +38,19 @@ class _Words:
 
     def le(self, k0: int) -> np.ndarray:
         if k0 not in self._le:
-            self._le[k0] = _window(self.data, k0).view("<u8").ravel()
+            d = self.data
+            if k0 == 0 and d.shape[1] == 8 and d.flags.c_contiguous:
+                self._le[0] = d.view("<u8").ravel()  # the payload itself, no copy
+            else:
+                self._le[k0] = _window(d, k0).view("<u8").ravel()
         return self._le[k0]
 
     def be(self, k0: int) -> np.ndarray:
         if k0 not in self._be:
-            self._be[k0] = _window(self.data, k0).view(">u8").ravel().astype(np.uint64)
+            if k0 == 0 and self.data.shape[1] == 8:
+                self._be[0] = self.le(0).byteswap()
+            else:
+                self._be[k0] = _window(self.data, k0).view(">u8").ravel().astype(np.uint64)
         return self._be[k0]
 
     def byte(self, k: int) -> np.ndarray:
@@ -125,11 +132,12 @@ def decode_message(msg: CMessage, data: np.ndarray, dlc: np.ndarray) -> dict:
     mux = [s for s in msg.signals if s.is_multiplexer]
     if mux:
         mux_raw = extract_raw(words, mux[0])
+    full = bool((dlc >= msg.length).all()) if dlc.size else True
     for sig in msg.signals:
         raw = extract_raw(words, sig)
         val = physical(raw, sig)
         _, last = sig.byte_span
-        present = dlc > last
+        present = np.ones(dlc.size, bool) if (full and last < msg.length) else dlc > last
         if sig.mux_ids is not None and mux_raw is not None:
             present &= np.isin(mux_raw, np.asarray(sig.mux_ids, dtype=np.uint64))
         na = j1939_not_available(raw, sig) if sig.j1939_na else None

@@ -1,0 +1,35 @@
+"""Process tuning for the vectorized hot paths.
+
+numpy's elementwise expressions allocate and free many short-lived temporaries. With glibc's
+default malloc settings each free at the top of the heap may return memory to the kernel (trim) and
+each larger block is a fresh mmap, so the next temporary pays page faults: on the 2-core VM this
+project is measured on that tripled the cost of the candump parser (benchmarks/decode_throughput.py).
+Raising the trim and mmap thresholds with mallopt(3) keeps the memory in the process for reuse.
+It is done once, the first time a hot path runs; TCDIAG_NO_MALLOPT=1 opts out.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+
+_done = False
+M_TRIM_THRESHOLD = -1
+M_MMAP_THRESHOLD = -3
+
+
+def tune_malloc() -> bool:
+    global _done
+    if _done:
+        return True
+    _done = True
+    if os.environ.get("TCDIAG_NO_MALLOPT") or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        ok = libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) == 1
+        ok &= libc.mallopt(M_TRIM_THRESHOLD, 256 << 20) == 1
+        return bool(ok)
+    except (OSError, AttributeError):
+        return False
