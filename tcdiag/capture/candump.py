@@ -66,15 +66,24 @@ def _gather(buf: np.ndarray, pos: np.ndarray, width: int, valid_lo=None, valid_h
     return out, ok
 
 
-def parse_log_chunk(b: bytes | memoryview, first_line: int, final: bool, prefer_width: int = 8):
-    """Parse one chunk of ``candump -l`` text. Returns (Frames, line_count)."""
+def parse_log_chunk(b, first_line: int, final: bool, prefer_width: int = 8, words=None):
+    """Parse one chunk of ``candump -l`` text. Returns (Frames, line_count).
+
+    ``words``, when given, is an 8-byte-window view that may read past the chunk's end into zero
+    padding (see :func:`_iter_buffers`); otherwise the chunk is copied once with padding.
+    """
     rep = SkipReport()
-    buf = np.frombuffer(b, dtype=np.uint8)
+    buf = b if isinstance(b, np.ndarray) else np.frombuffer(b, dtype=np.uint8)
     if buf.size == 0:
         return None, 0
     truncated = buf[-1] != NL
     if truncated:
         buf = np.concatenate([buf, np.array([NL], np.uint8)])
+        words = None
+    if words is None:
+        padded = np.concatenate([buf, np.zeros(32, np.uint8)])
+        words = _words(padded)
+        buf = padded[: buf.size]
     ends = np.flatnonzero(buf == NL)
     n_lines = ends.size
     starts = np.empty_like(ends)
@@ -88,7 +97,7 @@ def parse_log_chunk(b: bytes | memoryview, first_line: int, final: bool, prefer_
         rep.add("truncated last line", line_no[-1:][keep[-1:]])
         keep[-1] = False
     s, e, ln = starts[keep], ends[keep], line_no[keep]
-    fast, fv = _parse_fast(buf, _words(buf), s, e)
+    fast, fv = _parse_fast(buf, words, s, e)
     parts = [(ln[fast], fv)] if fv is not None else []
     slow = ~fast
     if slow.any():
@@ -124,9 +133,46 @@ def parse_log_chunk(b: bytes | memoryview, first_line: int, final: bool, prefer_
 
 
 def _words(buf: np.ndarray) -> np.ndarray:
-    """Every 8-byte window of buf as a little-endian uint64 (an unaligned strided view, no copy)."""
-    padded = np.concatenate([buf, np.zeros(16, np.uint8)])
-    return np.ndarray(shape=(padded.size - 7,), dtype="<u8", buffer=padded, offset=0, strides=(1,))
+    """Every 8-byte window of buf as a little-endian uint64 (an unaligned strided view, no copy).
+
+    buf must carry at least 24 bytes of zero padding after the text the windows are taken in.
+    """
+    return np.ndarray(shape=(max(buf.size - 7, 0),), dtype="<u8", buffer=buf, offset=0, strides=(1,))
+
+
+def _iter_buffers(fh, chunk_bytes: int):
+    """Yield (text, words, final): chunks ending at a newline, read into one reused buffer.
+
+    The text is a view; 32 zero bytes follow it in the buffer, so ``words`` (8-byte windows of
+    the buffer) can be read at any offset inside the text. Nothing is copied but the partial line
+    carried to the next chunk. A view is valid until the next iteration.
+    """
+    pad = 32
+    store = np.zeros(chunk_bytes + 65536 + pad, dtype=np.uint8)
+    mv = memoryview(store)
+    rest = 0
+    while True:
+        if rest + chunk_bytes + pad > store.size:  # a line longer than the spare room: grow
+            bigger = np.zeros(rest + chunk_bytes + 65536 + pad, dtype=np.uint8)
+            bigger[:rest] = store[:rest]
+            store, mv = bigger, memoryview(bigger)
+        n = fh.readinto(mv[rest: rest + chunk_bytes])
+        if not n:
+            if rest:
+                store[rest: rest + pad] = 0
+                yield store[:rest], _words(store[: rest + pad]), True
+            return
+        total = rest + n
+        cut = bytes(mv[max(0, total - 65536): total]).rfind(b"\n")
+        cut = -1 if cut < 0 else cut + max(0, total - 65536)
+        if cut < 0:
+            rest = total
+            continue
+        remainder = bytes(mv[cut + 1: total])
+        store[cut + 1: cut + 1 + pad] = 0
+        yield store[: cut + 1], _words(store[: cut + 1 + pad]), False
+        store[: len(remainder)] = np.frombuffer(remainder, np.uint8)
+        rest = len(remainder)
 
 
 _HEX_OK_CACHE = None
@@ -277,14 +323,22 @@ _LEN_MASK = np.array([(1 << (8 * k)) - 1 if k < 8 else 0xFFFFFFFFFFFFFFFF for k 
 
 def _channel_codes(keys: np.ndarray, lens: np.ndarray):
     """Channel names and codes from 8-byte keys (few distinct values: peel them off one by one)."""
-    names, codes = [], np.zeros(keys.size, np.int16)
-    rest = np.arange(keys.size)
-    while rest.size:
-        k = keys[rest[0]]
-        same = keys[rest] == k
-        codes[rest[same]] = len(names)
-        names.append(int(k).to_bytes(8, "little")[: int(lens[rest[0]])].decode("ascii", "replace"))
-        rest = rest[~same]
+    n = keys.size
+    codes = np.zeros(n, np.int16)
+    names: list = []
+    todo = None
+    i = 0
+    while n:
+        k = keys[i]
+        same = keys == k
+        names.append(int(k).to_bytes(8, "little")[: int(lens[i])].decode("ascii", "replace"))
+        if todo is None and same.all():
+            break
+        codes[same] = len(names) - 1
+        todo = ~same if todo is None else (todo & ~same)
+        if not todo.any():
+            break
+        i = int(np.argmax(todo))
         if len(names) > 32000:
             raise CaptureFormatError("more than 32000 distinct channel names: this is not a candump log")
     return names, codes
@@ -292,6 +346,10 @@ def _channel_codes(keys: np.ndarray, lens: np.ndarray):
 
 def _parse_generic(buf, s, e, ln, rep, prefer_width):
     """Any candump -l line (variable timestamp width, FD, remote, error frames); explains bad lines."""
+    lo = int(s.min())
+    buf = buf[lo: int(e.max()) + 1]  # only the span of the lines handed over is searched
+    s = s - lo
+    e = e - lo
     sent = np.array([buf.size + 16] * 4, dtype=np.int64)
     sp = np.concatenate([np.flatnonzero(buf == SP), sent])
     s1 = _first_at_or_after(sp, s, 0)
@@ -428,8 +486,8 @@ def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = 
                 res = list(ex.map(lambda a: parse_log_chunk(a[0][0], a[1], a[0][1]), zip(chunks, firsts)))
             parts = [r[0] for r in res if r[0] is not None]
         else:
-            for c, final in _iter_chunks(fh, chunk_bytes):
-                fr, n = parse_log_chunk(c, line0, final)
+            for c, words, final in _iter_buffers(fh, chunk_bytes):
+                fr, n = parse_log_chunk(c, line0, final, words=words)
                 line0 += n
                 if fr is not None:
                     parts.append(fr)
