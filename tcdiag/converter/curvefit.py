@@ -99,17 +99,20 @@ def generate(geom: Geometry | None = None, regime3_max_sr: float = 2.5, n: int =
 
 def _seed_set() -> CurveFitSet:
     w = SEED_Q_REFERENCE_SPEED
-    turbine = {1: Fit(-0.0068, -0.0048, 0.0148, 0.9998), 2: Fit(-0.1631, 0.2715, -0.1070, 0.9999), 3: Fit(-0.0064, -0.0054, 0.0094, 0.9996)}
-    impeller = {1: Fit(0.0063, 0.00008, -0.0022, 0.9999), 2: Fit(-0.3735, 0.8244, -0.45, 0.9892), 3: Fit(0.0116, -0.0084, -0.0035, 0.9974)}
+    d1, d2, d3 = (0.0, 0.93), (0.93, 1.0), (1.0, 2.5)
+    turbine = {1: Fit(-0.0068, -0.0048, 0.0148, 0.9998, d1), 2: Fit(-0.1631, 0.2715, -0.1070, 0.9999, d2),
+               3: Fit(-0.0064, -0.0054, 0.0094, 0.9996, d3)}
+    impeller = {1: Fit(0.0063, 0.00008, -0.0022, 0.9999, d1), 2: Fit(-0.3735, 0.8244, -0.45, 0.9892, d2),
+                3: Fit(0.0116, -0.0084, -0.0035, 0.9974, d3)}
     # Table 3-5 prints k3a = +4.8074, which makes Q(SR=1) = 9.6 m³/s; with −4.8074 regime 3 continues
     # regime 2 through Q = 0 at SR = 1. Used with that sign fixed; Q per unit ω_i at 1800 rpm.
     flow = {
-        1: Fit(-0.0855 / w, 0.0106 / w, 0.124 / w, 0.9965),
-        2: Fit(-4.8074 / w, 8.6769 / w, -3.8579 / w, 0.9994),
-        3: Fit(-4.8074 / w, 8.6769 / w, -3.8579 / w, 0.9976),
+        1: Fit(-0.0855 / w, 0.0106 / w, 0.124 / w, 0.9965, d1),
+        2: Fit(-4.8074 / w, 8.6769 / w, -3.8579 / w, 0.9994, d2),
+        3: Fit(-4.8074 / w, 8.6769 / w, -3.8579 / w, 0.9976, d3),
     }
     return CurveFitSet(
-        turbine, impeller, flow, Fit(-0.5017, -0.6634, 2.0546, 0.9999), coupling_point=0.93,
+        turbine, impeller, flow, Fit(-0.5017, -0.6634, 2.0546, 0.9999, d1), coupling_point=0.93,
         idle_speed=73.3038, source="seed Tables 3-3, 3-4, 3-5 and Appendix 2 (published)",
         notes=("Table 3-5 k3a sign taken as −4.8074", "Table 3-5 Q fits referred to ω_i = 1800 rpm"),
     )
@@ -119,28 +122,73 @@ SEED = _seed_set()
 
 
 # -- the fast procedures --------------------------------------------------------------------
+#
+# Vectorized and blocked (CHUNK samples at a time, so temporaries stay in cache): every candidate
+# root is computed for every sample and the regime logic selects among them with array-only
+# np.where. Which of a quadratic's two roots is the physical one is fixed per fit (checked once at
+# the middle of the regime's SR range), so no per-sample root search is needed.
 
-def _quad_root(a, b, c, prefer_lo, prefer_hi):
-    """Real root of a x² + b x + c nearest the interval [prefer_lo, prefer_hi] (NaN if none)."""
-    a = np.asarray(a, dtype=float)
-    D = b * b - 4 * a * c
-    ok = D >= 0
-    s = np.sqrt(np.where(ok, D, 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r1 = np.where(a != 0, (-b + s) / (2 * a), -c / b)
-        r2 = np.where(a != 0, (-b - s) / (2 * a), -c / b)
-    mid = 0.5 * (prefer_lo + prefer_hi)
+CHUNK = 1 << 15
 
-    def dist(r):
-        d = np.where(r < prefer_lo, prefer_lo - r, np.where(r > prefer_hi, r - prefer_hi, 0.0))
-        return np.where(np.isfinite(r), d + 1e-12 * np.abs(r - mid), np.inf)
 
-    r = np.where(dist(r1) <= dist(r2), r1, r2)
-    return np.where(ok, r, np.nan), ok
+def _root_sign_turbine(f: Fit) -> float:
+    """Sign s so that ω_i = (−b ω_t + s√D)/(2c) lands inside the fit's SR range."""
+    lo, hi = f.domain
+    sr = 0.5 * (lo + hi) if np.isfinite(hi) else lo + 0.5
+    wt = 100.0
+    wi = wt / sr if sr > 0 else 100.0
+    tt = wi * wi * (f.a * sr * sr + f.b * sr + f.c)
+    D = (f.b * wt) ** 2 - 4 * f.c * (f.a * wt * wt - tt)
+    r = [(-f.b * wt + sg * math.sqrt(max(D, 0.0))) / (2 * f.c) for sg in (1.0, -1.0)]
+    return 1.0 if abs(r[0] - wi) <= abs(r[1] - wi) else -1.0
+
+
+def _root_sign_impeller(f: Fit) -> float:
+    """Sign s so that ω_t = (−b ω_i + s√D)/(2c) lands inside the fit's SR range."""
+    lo, hi = f.domain
+    sr = 0.5 * (lo + hi) if np.isfinite(hi) else lo + 0.5
+    wi = 100.0
+    wt = sr * wi
+    ti = wi * wi * (f.a + f.b * sr + f.c * sr * sr)
+    D = (f.b * wi) ** 2 - 4 * f.c * (f.a * wi * wi - ti)
+    r = [(-f.b * wi + sg * math.sqrt(max(D, 0.0))) / (2 * f.c) for sg in (1.0, -1.0)]
+    return 1.0 if abs(r[0] - wt) <= abs(r[1] - wt) else -1.0
+
+
+def _signs(fs: CurveFitSet):
+    cache = fs.__dict__.setdefault("_signs_cache", {})
+    if not cache:
+        cache["t"] = {k: _root_sign_turbine(fs.turbine[k]) for k in (1, 2, 3)}
+        cache["i"] = {k: _root_sign_impeller(fs.impeller[k]) for k in (1, 2, 3)}
+    return cache
 
 
 def _trf(fs: CurveFitSet, sr):
-    return fs.trf.a * sr * sr + fs.trf.b * sr + fs.trf.c
+    return (fs.trf.a * sr + fs.trf.b) * sr + fs.trf.c
+
+
+def _blocked(fn, n, *arrays):
+    """Apply fn to CHUNK-sized slices of the arrays; fn returns a tuple of arrays."""
+    if n <= CHUNK:
+        return fn(*arrays)
+    outs = None
+    for lo in range(0, n, CHUNK):
+        part = fn(*(a[lo:lo + CHUNK] for a in arrays))
+        if outs is None:
+            outs = [np.empty(n, dtype=p.dtype) for p in part]
+        for o, p in zip(outs, part):
+            o[lo:lo + CHUNK] = p
+    return tuple(outs)
+
+
+def _flow_of(fs: CurveFitSet, reg, wi, sr):
+    f1, f2, f3 = fs.flow[1], fs.flow[2], fs.flow[3]
+    q1 = (f1.a * sr + f1.b) * sr + f1.c
+    q2 = (f2.a * sr + f2.b) * sr + f2.c
+    q3 = (f3.a * sr + f3.b) * sr + f3.c
+    q = np.where(reg == REGIME_1, q1, np.where(reg == REGIME_3, q3, q2)) * wi
+    q[reg == NO_FLOW] = 0.0
+    return q
 
 
 def fast_known_turbine(fs: CurveFitSet, geom: Geometry, tau_t, omega_t, idle_floor=True):
@@ -154,43 +202,40 @@ def fast_known_turbine(fs: CurveFitSet, geom: Geometry, tau_t, omega_t, idle_flo
     wt = np.abs(np.atleast_1d(np.asarray(omega_t, dtype=float)))
     tt, wt = np.broadcast_arrays(tt, wt)
     idle = fs.idle_speed if idle_floor else 0.0
-    big = 1e9
+    sg = _signs(fs)["t"]
+    f1, f2, f3 = fs.turbine[1], fs.turbine[2], fs.turbine[3]
+    cp = fs.coupling_point
 
-    def solve(k, lo_sr, hi_sr):
-        f = fs.turbine[k]
-        # in x = ω_i: c x² + b ω_t x + (a ω_t² − τ_t) = 0; prefer ω_i in [ω_t/hi_sr, ω_t/lo_sr]
+    def block(tt, wt):
+        wt2 = wt * wt
+
+        def root(f, k):
+            bw = f.b * wt
+            D = bw * bw - 4.0 * f.c * (f.a * wt2 - tt)
+            with np.errstate(invalid="ignore"):
+                return (sg[k] * np.sqrt(D) - bw) * (0.5 / f.c)  # NaN where D < 0
+
+        w1 = root(f1, 1)
+        w1 = np.fmax(w1, idle)  # NaN (no real root) -> idle, as App. 2
         with np.errstate(divide="ignore", invalid="ignore"):
-            lo = np.where(hi_sr > 0, wt / hi_sr, 0.0)
-            hi = np.where(lo_sr > 0, wt / lo_sr, big)
-        return _quad_root(f.c, f.b * wt, f.a * wt * wt - tt, lo, hi)
+            sr1 = wt / w1
+        pos = tt > 0
+        coupled = pos & (sr1 > cp)
+        w2 = root(f2, 2)
+        w2 = np.where(np.isnan(w2), wt, np.fmax(w2, idle))
+        w3 = root(f3, 3)
+        w3 = np.fmax(w3, idle) if idle_floor else np.where(np.isnan(w3), 0.0, w3)
+        wi = np.where(pos, np.where(coupled, w2, w1), w3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ti = np.where(pos & ~coupled, tt / _trf(fs, sr1), tt)
+            sr = wt / wi
+        reg = np.where(pos, np.where(coupled, REGIME_2, REGIME_1), np.where(wt > wi, REGIME_3, REGIME_2)).astype(np.int8)
+        reg[(tt == 0) & (wt == 0)] = NO_FLOW
+        q = _flow_of(fs, reg, wi, np.where(np.isfinite(sr), sr, 0.0))
+        return reg, wi, ti, q
 
-    w1, ok1 = solve(1, 0.0, fs.coupling_point)
-    w1 = np.where(ok1, w1, idle)
-    w1 = np.maximum(w1, idle)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sr1 = np.where(w1 > 0, wt / w1, 0.0)
-    reg = np.full(tt.shape, REGIME_1, dtype=np.int8)
-    wi = w1.copy()
-    ti = np.where(_trf(fs, sr1) != 0, tt / _trf(fs, sr1), 0.0)
-    coupled = (tt > 0) & (sr1 > fs.coupling_point)
-    if coupled.any():
-        w2, ok2 = solve(2, fs.coupling_point, 1.0)
-        w2 = np.where(ok2, w2, wt)
-        wi = np.where(coupled, np.maximum(w2, idle), wi)
-        ti = np.where(coupled, tt, ti)
-        reg = np.where(coupled, REGIME_2, reg).astype(np.int8)
-    neg = tt <= 0
-    if neg.any():
-        w3, ok3 = solve(3, 1.0, 1e6)
-        w3 = np.where(ok3, w3, idle)
-        if idle_floor:
-            w3 = np.maximum(w3, idle)
-        wi = np.where(neg, w3, wi)
-        ti = np.where(neg, tt, ti)
-        reg = np.where(neg, np.where(wt > wi, REGIME_3, REGIME_2), reg).astype(np.int8)
-    reg = np.where((tt == 0) & (wt == 0), NO_FLOW, reg).astype(np.int8)
-    Q = _flow(fs, reg, wi, wt)
-    return OperatingPoints(reg, wi, wt, np.full(wi.shape, np.nan), Q, ti, tt, tt - ti)
+    reg, wi, ti, q = _blocked(block, tt.size, tt.ravel(), wt.ravel())
+    return OperatingPoints(reg, wi, wt.copy(), np.full(wi.shape, np.nan), q, ti, tt.copy(), tt - ti)
 
 
 def fast_known_impeller(fs: CurveFitSet, geom: Geometry, tau_i, omega_i):
@@ -203,47 +248,39 @@ def fast_known_impeller(fs: CurveFitSet, geom: Geometry, tau_i, omega_i):
     ti = np.atleast_1d(np.asarray(tau_i, dtype=float))
     wi = np.atleast_1d(np.asarray(omega_i, dtype=float))
     ti, wi = np.broadcast_arrays(ti, wi)
+    sg = _signs(fs)["i"]
+    f1, f2, f3 = fs.impeller[1], fs.impeller[2], fs.impeller[3]
+    cp = fs.coupling_point
 
-    def solve(k, lo_sr, hi_sr):
-        f = fs.impeller[k]
-        return _quad_root(f.c, f.b * wi, f.a * wi * wi - ti, lo_sr * wi, hi_sr * wi)
+    def block(ti, wi):
+        wi2 = wi * wi
 
-    w1, ok1 = solve(1, 0.0, fs.coupling_point)
-    w1 = np.where(ok1, np.maximum(w1, 0.0), 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sr = np.where(wi > 0, w1 / wi, 0.0)
-    reg = np.full(ti.shape, REGIME_1, dtype=np.int8)
-    wt = w1
-    coupled = (ti > 0) & (sr > fs.coupling_point)
-    if coupled.any():
-        w2, ok2 = solve(2, fs.coupling_point, 1.0)
-        wt = np.where(coupled, np.where(ok2, w2, wi), wt)
-        reg = np.where(coupled, REGIME_2, reg).astype(np.int8)
-    neg = ti < 0
-    if neg.any():
-        w3, ok3 = solve(3, 1.0, 1e6)
-        wt = np.where(neg, np.where(ok3, w3, wi), wt)
-        reg = np.where(neg, REGIME_3, reg).astype(np.int8)
-    zero = ti == 0
-    wt = np.where(zero, wi, wt)
-    reg = np.where(zero, np.where(wi == 0, NO_FLOW, REGIME_2), reg).astype(np.int8)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sr = np.where(wi > 0, wt / wi, 0.0)
-    tt = np.where(reg == REGIME_1, _trf(fs, sr) * ti, ti)
-    Q = _flow(fs, reg, wi, wt)
-    return OperatingPoints(reg, wi, wt, np.full(wi.shape, np.nan), Q, ti, tt, tt - ti)
+        def root(f, k):
+            bw = f.b * wi
+            D = bw * bw - 4.0 * f.c * (f.a * wi2 - ti)
+            with np.errstate(invalid="ignore"):
+                return (sg[k] * np.sqrt(D) - bw) * (0.5 / f.c)
 
+        w1 = np.fmax(root(f1, 1), 0.0)  # beyond stall (no real root): ω_t = 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sr1 = w1 / wi
+        pos = ti > 0
+        coupled = pos & (sr1 > cp)
+        w2 = root(f2, 2)
+        w2 = np.where(np.isnan(w2), wi, w2)
+        w3 = root(f3, 3)
+        w3 = np.where(np.isnan(w3), wi, w3)
+        wt = np.where(pos, np.where(coupled, w2, w1), np.where(ti < 0, w3, wi))
+        reg = np.where(pos, np.where(coupled, REGIME_2, REGIME_1), np.where(ti < 0, REGIME_3, REGIME_2)).astype(np.int8)
+        reg[(ti == 0) & (wi == 0)] = NO_FLOW
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sr = np.where(wi > 0, wt / wi, 0.0)
+        tt = np.where(reg == REGIME_1, _trf(fs, sr) * ti, ti)
+        q = _flow_of(fs, reg, wi, sr)
+        return reg, wt, tt, q
 
-def _flow(fs: CurveFitSet, reg, wi, wt):
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sr = np.where(wi > 0, wt / wi, 0.0)
-    Q = np.zeros(np.shape(wi))
-    for k in (1, 2, 3):
-        f = fs.flow[k]
-        m = reg == k
-        Q = np.where(m, (f.a * sr * sr + f.b * sr + f.c) * wi, Q)
-    # the fits are of the signed flow; regime 3's is negative
-    return Q
+    reg, wt, tt, q = _blocked(block, ti.size, ti.ravel(), wi.ravel())
+    return OperatingPoints(reg, wi.copy(), wt, np.full(wt.shape, np.nan), q, ti.copy(), tt, tt - ti)
 
 
 def fast_known_speeds(fs: CurveFitSet, geom: Geometry, omega_i, omega_t, locked=None):
@@ -252,24 +289,32 @@ def fast_known_speeds(fs: CurveFitSet, geom: Geometry, omega_i, omega_t, locked=
     wt = np.atleast_1d(np.asarray(omega_t, dtype=float))
     wi, wt = np.broadcast_arrays(wi, wt)
     cv = physics_for(geom)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sr = np.where(wi > 0, wt / wi, np.where(wt > 0, np.inf, 0.0))
-    reg = np.where(sr > 1, REGIME_3, np.where(sr < fs.coupling_point, REGIME_1, REGIME_2)).astype(np.int8)
-    reg = np.where((wi == 0) & (wt == 0), NO_FLOW, reg).astype(np.int8)
-    Q = _flow(fs, reg, wi, wt)
-    Qm = np.abs(Q)
-    ti = np.zeros(wi.shape)
-    for k in (1, 2, 3):
-        c = cv.coef[k]
-        m = reg == k
-        ti = np.where(m, Qm * (c.ti_i * wi + c.ti_t * wt + c.ti_q * Qm), ti)
-    srf = np.where(np.isfinite(sr), sr, 0.0)
-    tt = np.where(reg == REGIME_1, _trf(fs, srf) * ti, ti)
+    c1, c2, c3 = cv.coef[1], cv.coef[2], cv.coef[3]
+    cp = fs.coupling_point
+
+    def block(wi, wt):
+        over = wt > wi
+        below = wt < cp * wi
+        reg = (over.view(np.int8) + np.int8(2)) - below.view(np.int8)
+        reg[(wi == 0) & (wt == 0)] = NO_FLOW
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sr = wt / wi
+        sr[~np.isfinite(sr)] = 0.0
+        q = _flow_of(fs, reg, wi, sr)
+        qm = np.abs(q)
+        t1 = qm * (c1.ti_i * wi + c1.ti_t * wt + c1.ti_q * qm)
+        t2 = qm * (c2.ti_i * wi + c2.ti_t * wt + c2.ti_q * qm)
+        t3 = qm * (c3.ti_i * wi + c3.ti_t * wt + c3.ti_q * qm)
+        ti = np.where(reg == REGIME_1, t1, np.where(reg == REGIME_3, t3, t2))
+        tt = np.where(reg == REGIME_1, _trf(fs, sr) * ti, ti)
+        return reg, q, ti, tt
+
+    reg, q, ti, tt = _blocked(block, wi.size, wi.ravel(), wt.ravel())
     ws = np.full(wi.shape, np.nan)
     if locked is not None:
         lk = np.broadcast_to(np.asarray(locked, dtype=bool), reg.shape)
         reg = np.where(lk, LOCKED, reg).astype(np.int8)
-        Q = np.where(lk, 0.0, Q)
+        q = np.where(lk, 0.0, q)
         ti = np.where(lk, np.nan, ti)
         tt = np.where(lk, np.nan, tt)
-    return OperatingPoints(reg, wi, wt, ws, Q, ti, tt, tt - ti)
+    return OperatingPoints(reg, wi.copy(), wt.copy(), ws, q, ti, tt, tt - ti)
