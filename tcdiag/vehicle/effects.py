@@ -1,0 +1,120 @@
+"""Named, parameterized effects a run can switch on (the causes the sim-to-real gap is tested for).
+
+The baseline is the seed's original ADVISOR model: ADVISOR's lookup converter everywhere, the engine
+held at idle by the idle floor with no friction reaching the driveline, no electric accessories, and
+the vehicle parameters of the preset. Each effect changes one thing:
+
+| effect | physics | parameter (default) |
+|---|---|---|
+| converter_overrun | the physics converter (seed ch. 3, regime 3) instead of the lookup table in overrun | — |
+| engine_braking | the impeller speed is the engine–converter balance τ_i(ω_i, ω_t) = −friction(ω_i) above idle; in lockup the motor drags the fuel-cut engine; a disengaged retarder adds spin loss | retarder_spin_nm (15 N·m at the output shaft) |
+| accessory_load | electric accessories (HVAC blower, DC/DC, pumps) on the pack | kw (3.0) |
+| regen_limit | a lower regeneration power limit (the seed saw little regeneration, Fig 1-5) | kw (30) |
+| rolling_resistance | a higher tire rolling resistance (cold tires, road surface) | crr (0.010) |
+| payload_mass | more passengers and load | kg (2000) |
+| battery_resistance | an aged pack: internal resistance times a factor | factor (2.0) |
+| final_drive | another axle ratio | ratio (5.57) |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ..errors import TcdiagError
+from .params import Vehicle
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    vehicle: Vehicle
+    drive_model: str = "advisor-lookup"
+    overrun_model: str = "advisor-lookup"
+    engine_braking: bool = False
+    retarder_spin_nm: float = 0.0
+    formulation: str = "physical"  # or "seed": ADVISOR-style known-turbine with the idle floor
+    geometry: str = "allison_tc210"
+    effects: tuple = field(default=())
+
+    def with_(self, **kw) -> "RunConfig":
+        return dataclasses.replace(self, **kw)
+
+
+def _converter_overrun(cfg: RunConfig) -> RunConfig:
+    return cfg.with_(overrun_model="physics")
+
+
+def _engine_braking(cfg: RunConfig, retarder_spin_nm: float = 15.0) -> RunConfig:
+    return cfg.with_(engine_braking=True, retarder_spin_nm=float(retarder_spin_nm))
+
+
+def _accessory_load(cfg: RunConfig, kw: float = 3.0) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("control", accessory_kw=float(kw)))
+
+
+def _regen_limit(cfg: RunConfig, kw: float = 30.0) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("control", regen_max_kw=float(kw)))
+
+
+def _rolling_resistance(cfg: RunConfig, crr: float = 0.010) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("body", crr=float(crr)))
+
+
+def _payload_mass(cfg: RunConfig, kg: float = 2000.0) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("body", mass_kg=cfg.vehicle.body.mass_kg + float(kg)))
+
+
+def _battery_resistance(cfg: RunConfig, factor: float = 2.0) -> RunConfig:
+    b = cfg.vehicle.battery
+    return cfg.with_(vehicle=cfg.vehicle.replace("battery", resistance_ohm=b.resistance_ohm * float(factor)))
+
+
+def _final_drive(cfg: RunConfig, ratio: float = 5.57) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("driveline", final_drive=float(ratio)))
+
+
+EFFECTS = {
+    "converter_overrun": _converter_overrun,
+    "engine_braking": _engine_braking,
+    "accessory_load": _accessory_load,
+    "regen_limit": _regen_limit,
+    "rolling_resistance": _rolling_resistance,
+    "payload_mass": _payload_mass,
+    "battery_resistance": _battery_resistance,
+    "final_drive": _final_drive,
+}
+
+
+class EffectError(TcdiagError, ValueError):
+    """An unknown effect or a bad effect parameter."""
+
+
+def parse_effect(text: str) -> tuple[str, dict]:
+    """'payload_mass' or 'payload_mass:kg=3000' -> (name, params)."""
+    name, _, rest = text.partition(":")
+    name = name.strip()
+    if name not in EFFECTS:
+        raise EffectError(f"unknown effect {name!r}; choose from {', '.join(EFFECTS)}")
+    params = {}
+    if rest:
+        for item in rest.split(","):
+            k, eq, v = item.partition("=")
+            if not eq:
+                raise EffectError(f"effect {name}: parameters look like key=value, got {item!r}")
+            try:
+                params[k.strip()] = float(v)
+            except ValueError:
+                raise EffectError(f"effect {name}: {k.strip()} must be a number, got {v!r}") from None
+    return name, params
+
+
+def apply_effects(cfg: RunConfig, effects) -> RunConfig:
+    names = []
+    for e in effects or ():
+        name, params = parse_effect(e) if isinstance(e, str) else e
+        try:
+            cfg = EFFECTS[name](cfg, **params)
+        except TypeError as ex:
+            raise EffectError(f"effect {name}: {ex}") from None
+        names.append(name if not params else f"{name}:" + ",".join(f"{k}={v:g}" for k, v in params.items()))
+    return cfg.with_(effects=tuple(names))

@@ -1,0 +1,486 @@
+"""Backward-facing model of the post-transmission parallel hybrid bus, ADVISOR style.
+
+From the cycle speed the model computes the force at the wheel and walks back through the final
+drive to the transmission output shaft, where the motor (through a fixed reduction) and the
+transmission meet; through the gear to the converter turbine, through the converter to the
+engine. Vectorized over the whole cycle (0.1 s steps); the only sequential part is the speed
+tracking inside the rare episodes where the powertrain cannot deliver what the trace asks.
+
+Two formulations of the converter (docs/vehicle-model.md):
+
+* ``physical`` — in gear the turbine speed is fixed by the road; with the engine not commanded the
+  impeller speed is the engine–converter balance: the governor holds idle while the converter
+  load allows it; once the overrunning turbine pulls the impeller above idle the engine is
+  fuel-cut and τ_i(ω_i, ω_t) = −friction(ω_i) (effect ``engine_braking``; without it the impeller is
+  pinned at idle, ADVISOR's idle floor). The motor pays the drag τ_t·gear at the output.
+* ``seed`` — the seed's ADVISOR modification: the turbine torque and speed come from the backward
+  calculation (the engine's share of the demand), the impeller from the known-turbine mode with the
+  idle floor (Appendix 2); ``converter_overrun`` switches the lookup table for the seed's curve fits.
+
+Every energy sink is computed from its own physics, so the ledger closing (sources = sinks) checks
+the implementation rather than defining a residual.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from ..converter import get_model
+from ..samples import load_cycle
+from .effects import RunConfig, apply_effects
+from .params import Vehicle, load_vehicle
+
+G = 9.80665
+MPH = 0.44704
+RPM = math.pi / 30.0
+STATE_NAMES = {0: "no-flow", 1: "regime-1", 2: "regime-2", 3: "regime-3", 4: "locked", 5: "stall-at-stop", 6: "neutral"}
+
+
+@dataclass
+class SimResult:
+    trace: pd.DataFrame
+    ledger: dict
+    config: RunConfig = field(repr=False, default=None)
+
+
+def _schmitt(x, on, off):
+    """Hysteresis switch: 1 after x > on, 0 after x < off, else the previous state (vectorized)."""
+    ev = np.full(x.size, -1, dtype=np.int8)
+    ev[x > on] = 1
+    ev[x < off] = 0
+    idx = np.where(ev >= 0, np.arange(x.size), 0)
+    np.maximum.accumulate(idx, out=idx)
+    st = ev[idx]
+    st[st < 0] = 0
+    return st
+
+
+def gear_schedule(mph, veh: Vehicle):
+    d = veh.driveline
+    g = np.ones(mph.size, dtype=np.int64)
+    for up, dn in zip(d.upshift_mph, d.downshift_mph):
+        g += _schmitt(mph, up, dn)
+    return g
+
+
+def _since(change, t):
+    """Seconds since the last True of change (inf before the first)."""
+    idx = np.where(change, np.arange(change.size), -1)
+    np.maximum.accumulate(idx, out=idx)
+    out = np.full(change.size, np.inf)
+    ok = idx >= 0
+    out[ok] = t[ok] - t[idx[ok]]
+    return out
+
+
+def _fd_out_to_wheel(T_out, fd, eta):
+    return np.where(T_out >= 0, T_out * fd * eta, T_out * fd / eta)
+
+
+def _wheel_to_fd_out(T_w, fd, eta):
+    return np.where(T_w >= 0, T_w / (fd * eta), T_w * eta / fd)
+
+
+def _gear_turbine_to_out(tau_t, g, eta):
+    return np.where(tau_t >= 0, tau_t * g * eta, tau_t * g / eta)
+
+
+def _engine_tmax(veh: Vehicle, wi):
+    e = veh.engine
+    return np.interp(wi / RPM, e.max_torque_rpm, e.max_torque_nm, left=e.max_torque_nm[0], right=0.0)
+
+
+def _friction(veh: Vehicle, wi):
+    e = veh.engine
+    return np.where(wi > 0, e.friction_a_nm + e.friction_b_nm_per_rpm * wi / RPM, 0.0)
+
+
+class BusModel:
+    """The vehicle and its converter models, ready to run cycles."""
+
+    def __init__(self, cfg: RunConfig):
+        self.cfg = cfg
+        self.veh = cfg.vehicle
+        if cfg.formulation == "seed":
+            name = "seed-curvefit" if cfg.overrun_model == "physics" else "advisor-lookup"
+            self.drive = get_model(name, cfg.geometry)
+            self.over = self.drive
+        else:
+            self.drive = get_model(cfg.drive_model, cfg.geometry)
+            self.over = get_model(cfg.overrun_model, cfg.geometry)
+        self.idle = self.veh.engine.idle_rpm * RPM
+
+    # -- converter with the engine not commanded ---------------------------------------------
+    def idle_state(self, wt, stopped, locked):
+        """(ω_i, τ_i, τ_t) of the converter with the engine idling or dragged, per step."""
+        n = wt.size
+        cfg, veh = self.cfg, self.veh
+        wi = np.full(n, self.idle)
+        ti = np.zeros(n)
+        tt = np.zeros(n)
+        # below the idle speed: the converter works in drive at idle (creep), drive model
+        drv = (wt <= self.idle) & ~locked
+        if drv.any():
+            op = self.drive.known_speeds(wi[drv], wt[drv])
+            ti[drv], tt[drv] = np.nan_to_num(op.tau_i), np.nan_to_num(op.tau_t)
+        ovr = (wt > self.idle) & ~locked
+        if ovr.any():
+            j = np.flatnonzero(ovr)
+            op = self.over.known_speeds(wi[j], wt[j])
+            ti0, tt0 = np.nan_to_num(op.tau_i), np.nan_to_num(op.tau_t)
+            ti[j], tt[j] = ti0, tt0
+            if cfg.engine_braking:
+                fr = _friction(veh, wi[j])
+                pull = ti0 < -fr  # the governor cannot hold idle: fuel cut, the impeller speeds up
+                if pull.any():
+                    k = j[pull]
+                    w, a, b = self._balance(wt[k])
+                    wi[k], ti[k], tt[k] = w, a, b
+        if locked.any():
+            wi[locked] = wt[locked]
+            te = -_friction(veh, wt[locked]) if cfg.engine_braking else np.zeros(int(locked.sum()))
+            ti[locked] = te
+            tt[locked] = te
+        if not veh.driveline.idle_in_gear_at_stop:
+            ti[stopped] = 0.0
+            tt[stopped] = 0.0
+        return wi, ti, tt
+
+    def _balance(self, wt):
+        """Impeller speed where the overrunning converter's torque equals the fuel-cut engine's friction."""
+        lo = np.full(wt.size, self.idle)
+        hi = wt.copy()
+        for _ in range(48):  # vectorized bisection: f(ω_i) = τ_i + friction rises with ω_i
+            mid = 0.5 * (lo + hi)
+            op = self.over.known_speeds(mid, wt)
+            f = np.nan_to_num(op.tau_i) + _friction(self.veh, mid)
+            up = f < 0
+            lo = np.where(up, mid, lo)
+            hi = np.where(up, hi, mid)
+        w = 0.5 * (lo + hi)
+        op = self.over.known_speeds(w, wt)
+        return w, np.nan_to_num(op.tau_i), np.nan_to_num(op.tau_t)
+
+    def _full_load(self, wt, locked):
+        """Engine speed where the converter absorbs exactly the full-load torque (bisection)."""
+        e = self.veh.engine
+        lo = np.full(wt.size, self.idle)
+        hi = np.full(wt.size, e.max_torque_rpm[-1] * RPM)
+        for _ in range(48):
+            mid = 0.5 * (lo + hi)
+            op = self.drive.known_speeds(mid, np.minimum(wt, mid))
+            f = np.nan_to_num(op.tau_i) - _engine_tmax(self.veh, mid)
+            up = f < 0
+            lo = np.where(up, mid, lo)
+            hi = np.where(up, hi, mid)
+        w = 0.5 * (lo + hi)
+        op = self.drive.known_speeds(w, np.minimum(wt, w))
+        ti, tt = np.nan_to_num(op.tau_i), np.nan_to_num(op.tau_t)
+        if locked.any():  # locked: the engine turns with the turbine at its full-load torque
+            w = np.where(locked, wt, w)
+            ti = np.where(locked, _engine_tmax(self.veh, wt), ti)
+            tt = np.where(locked, ti, tt)
+        return w, ti, tt
+
+    def engine_drives(self, tau_t, wt, locked):
+        """Converter state with the engine supplying turbine torque τ_t > 0 (known-turbine mode)."""
+        op = self.drive.known_turbine(tau_t, wt, idle_floor=True)
+        wi, ti, tt = op.omega_i.copy(), op.tau_i.copy(), op.tau_t.copy()
+        wi[locked], ti[locked], tt[locked] = wt[locked], tau_t[locked], tau_t[locked]
+        return wi, ti, tt
+
+    # -- one pass over a speed trace ---------------------------------------------------------
+    def run_pass(self, t_nodes, v_nodes):
+        veh, cfg = self.veh, self.cfg
+        b, d, m, bat, c = veh.body, veh.driveline, veh.motor, veh.battery, veh.control
+        dt = np.diff(t_nodes)
+        v = 0.5 * (v_nodes[1:] + v_nodes[:-1])
+        a = np.diff(v_nodes) / dt
+        t = 0.5 * (t_nodes[1:] + t_nodes[:-1])
+        n = v.size
+        mph = v / MPH
+        moving = v > 0.05
+        stopped = ~moving
+        gear = gear_schedule(mph, veh)
+        gear[stopped] = 1
+        change = np.zeros(n, bool)
+        change[1:] = gear[1:] != gear[:-1]
+        shifting = _since(change, t) < d.shift_time_s
+        ratio = np.asarray(d.gear_ratios)[gear - 1]
+        w_w = v / b.wheel_radius_m
+        w_out = w_w * d.final_drive
+        w_t = w_out * ratio
+        w_m = w_out * m.reduction
+        locked = (gear >= d.lockup_min_gear) & (mph > d.lockup_min_mph) & ~shifting
+        # demand at the wheel
+        theta = math.atan(b.grade_pct / 100.0)
+        f_roll = np.where(moving, b.mass_kg * G * b.crr * math.cos(theta), 0.0)
+        f_aero = 0.5 * b.air_density_kg_m3 * b.cda_m2 * v * v
+        f_grade = b.mass_kg * G * math.sin(theta)
+        f_in = b.mass_kg * b.inertia_factor * a
+        T_w_req = (f_roll + f_aero + f_grade + f_in) * b.wheel_radius_m
+        T_out_target = _wheel_to_fd_out(T_w_req, d.final_drive, d.final_drive_efficiency)
+        T_ret = np.where(moving, cfg.retarder_spin_nm, 0.0)
+        # motor envelope at the output shaft
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_peak = np.where(w_m > 1e-6, np.minimum(m.max_torque_nm, m.peak_kw * 1e3 / w_m), m.max_torque_nm)
+            t_regen = np.where((w_m > 1e-6) & (mph >= c.regen_min_mph),
+                               np.minimum(m.max_torque_nm, c.regen_max_kw * 1e3 / w_m), 0.0)
+        cap_out = t_peak * m.reduction
+        regen_out = t_regen * m.reduction
+        # converter with the engine idling / dragged, and the motor's share
+        if cfg.formulation == "seed":
+            wi = np.full(n, self.idle)
+            ti = np.zeros(n)
+            tt = np.zeros(n)
+            wi[locked] = w_t[locked]
+        else:
+            wi, ti, tt = self.idle_state(w_t, stopped, locked)
+        T_conv_out = _gear_turbine_to_out(tt, ratio, d.gear_efficiency)
+        T_m_out = T_out_target - (T_conv_out - T_ret)
+        engine_on = (T_m_out > cap_out) & moving
+        if engine_on.any():
+            j = np.flatnonzero(engine_on)
+            need_out = T_out_target[j] - cap_out[j] + T_ret[j]
+            tau_t = need_out / (ratio[j] * d.gear_efficiency)
+            wi_e, ti_e, tt_e = self.engine_drives(tau_t, w_t[j], locked[j])
+            # engine torque limit: where the converter would need more than the torque curve gives,
+            # the engine runs where the curve meets the converter's absorption (full load)
+            tmax = _engine_tmax(veh, wi_e)
+            over = ti_e > tmax
+            if over.any():
+                k = np.flatnonzero(over)
+                w_fl, ti_fl, tt_fl = self._full_load(w_t[j][k], locked[j][k])
+                wi_e[k], ti_e[k], tt_e[k] = w_fl, ti_fl, tt_fl
+            wi[j], ti[j], tt[j] = wi_e, ti_e, tt_e
+            T_conv_out[j] = _gear_turbine_to_out(tt_e, ratio[j], d.gear_efficiency)
+            T_m_out[j] = cap_out[j]
+        T_m_out = np.clip(T_m_out, -regen_out, cap_out)
+        T_out = T_m_out + T_conv_out - T_ret
+        T_drv_w = _fd_out_to_wheel(T_out, d.final_drive, d.final_drive_efficiency)
+        T_brake_w = T_w_req - T_drv_w  # ≤ 0: friction brakes; > 0: shortfall
+        shortfall_w = np.maximum(T_brake_w, 0.0)
+        T_brake_w = np.minimum(T_brake_w, 0.0)
+        # powers (W)
+        p_road = (f_roll + f_aero + f_grade) * v
+        p_inertia = f_in * v
+        p_brake = -T_brake_w * w_w
+        p_out = T_out * w_out
+        p_fd = p_out - T_drv_w * w_w  # both directions: what enters the axle minus what leaves it
+        p_tt = tt * w_t
+        p_gear = p_tt - T_conv_out * w_out  # turbine side minus output side, either direction
+        p_ret = T_ret * w_out
+        p_e = ti * wi
+        p_slip = np.where(locked, 0.0, p_e - p_tt)
+        fr = _friction(veh, wi)
+        p_fric = fr * wi
+        p_fuel = np.maximum(p_e + p_fric, 0.0) / veh.engine.willans_efficiency
+        p_eb = np.maximum(-p_e, 0.0)
+        p_eng_loss = p_fuel - np.maximum(p_e, 0.0)
+        tau_m = T_m_out / m.reduction
+        p_mech = tau_m * w_m
+        p_mloss = np.where(moving | (np.abs(tau_m) > 0), m.loss_fixed_w, 0.0) + m.loss_copper_w_per_nm2 * tau_m**2 + m.loss_iron_w_per_rad_s * w_m
+        p_elec = p_mech + p_mloss
+        p_acc = np.full(n, c.accessory_kw * 1e3)
+        p_term = p_elec + p_acc
+        # battery: OCV from SOC (one fixed-point pass on the charge drawn)
+        cap_c = bat.capacity_kwh * 3.6e6 / (0.5 * (bat.ocv_empty_v + bat.ocv_full_v))  # coulombs
+        R = bat.resistance_ohm
+        soc = np.full(n, bat.soc_initial)
+        for _ in range(2):
+            ocv = bat.ocv_empty_v + (bat.ocv_full_v - bat.ocv_empty_v) * np.clip(soc, 0, 1)
+            disc = np.maximum(ocv * ocv - 4 * R * p_term, 0.0)
+            I = (ocv - np.sqrt(disc)) / (2 * R)
+            q = np.concatenate([[0.0], np.cumsum(I * dt)[:-1]])
+            soc = bat.soc_initial - q / cap_c
+        p_chem = ocv * I
+        p_r = I * I * R
+        v_term = ocv - I * R
+        # converter state
+        op_reg = np.where(wi > 0, w_t / np.maximum(wi, 1e-12), 0.0)
+        state = np.where(op_reg > 1, 3, np.where(op_reg < self.drive.coupling_point, 1, 2))
+        state = np.where(locked, 4, state)
+        state = np.where(stopped, np.where(d.idle_in_gear_at_stop, 5, 6), state)
+        state = np.where(np.abs(ti) + np.abs(tt) == 0, np.where(stopped, state, 0), state).astype(np.int8)
+        return dict(
+            t=t, dt=dt, v=v, a=a, mph=mph, gear=gear, ratio=ratio, shifting=shifting, locked=locked, w_w=w_w, w_out=w_out,
+            w_t=w_t, w_m=w_m, wi=wi, ti=ti, tt=tt, tau_m=tau_m, T_out=T_out, T_w_req=T_w_req, T_brake_w=T_brake_w,
+            shortfall_w=shortfall_w, engine_on=engine_on, state=state, fr=fr, I=I, soc=soc, ocv=ocv, v_term=v_term,
+            p_road=p_road, p_inertia=p_inertia, p_brake=p_brake, p_fd=p_fd, p_gear=p_gear, p_ret=p_ret, p_slip=p_slip,
+            p_e=p_e, p_fuel=p_fuel, p_eb=p_eb, p_eng_loss=p_eng_loss, p_mech=p_mech, p_mloss=p_mloss, p_elec=p_elec,
+            p_acc=p_acc, p_chem=p_chem, p_r=p_r, f_aero=f_aero, f_roll=f_roll,
+        )
+
+
+def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 6):
+    """Follow the trace where the powertrain can; where it cannot, fall behind and catch up.
+
+    Each pass is vectorized; between passes the speed is re-integrated with the shortfall taken
+    out of the trace's acceleration (a sequential sum, needed only when some step fell short).
+    """
+    veh = model.veh
+    m_eff = veh.body.mass_kg * veh.body.inertia_factor
+    rw = veh.body.wheel_radius_m
+    dt = np.diff(t_nodes)
+    v_cur = v_trace.copy()
+    short_total = np.zeros(dt.size)
+    for _ in range(max_iter):
+        r = model.run_pass(t_nodes, v_cur)
+        short = r["shortfall_w"] / rw  # N at the wheel not delivered
+        if not (short > 1e-6).any():
+            break
+        short_total = np.maximum(short_total, short)
+        a_trace = np.diff(v_trace) / dt
+        v_new = v_trace.copy()
+        lag = 0.0  # speed deficit carried forward
+        cur_a = np.diff(v_cur) / dt
+        vn = v_trace[0]
+        for k in range(dt.size):
+            a_k = (cur_a[k] if short[k] > 1e-6 else a_trace[k]) - short[k] / m_eff
+            vn = min(v_trace[k + 1], max(0.0, vn + a_k * dt[k])) if (short[k] > 1e-6 or lag > 1e-9) else v_trace[k + 1]
+            lag = v_trace[k + 1] - vn
+            v_new[k + 1] = vn
+        v_cur = v_new
+    r["ever_short"] = short_total > 1e-6
+    return r, v_cur
+
+
+def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, geometry="allison_tc210") -> SimResult:
+    """Run the bus on a drive cycle.
+
+    Parameters
+    ----------
+    cycle : str or DataFrame
+        Bundled cycle name, CSV path, or a DataFrame with ``time_s`` and ``speed_mph``.
+    vehicle : Vehicle, str or None
+        Preset name or TOML (default ``ic_bus_phev``).
+    effects : iterable of str
+        Effect names, optionally with parameters: ``"payload_mass:kg=3000"``.
+    formulation : "physical" or "seed"
+    """
+    veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
+    cfg = apply_effects(RunConfig(vehicle=veh, formulation=formulation, geometry=geometry), effects)
+    cyc = cycle if isinstance(cycle, pd.DataFrame) else load_cycle(cycle)
+    name = cycle if isinstance(cycle, str) else "custom"
+    t0, t1 = float(cyc.time_s.iloc[0]), float(cyc.time_s.iloc[-1])
+    t_nodes = np.arange(t0, t1 + dt / 2, dt)
+    v_trace = np.interp(t_nodes, cyc.time_s.to_numpy(float), cyc.speed_mph.to_numpy(float)) * MPH
+    model = BusModel(cfg)
+    r, v_act = _track(model, t_nodes, v_trace)
+    ledger = _ledger(r, v_trace, v_act, cfg, name)
+    trace = _trace(r, veh, v_trace)
+    return SimResult(trace, ledger, cfg)
+
+
+def _wh(p, dt):
+    return float(np.sum(p * dt) / 3600.0)
+
+
+def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
+    dt = r["dt"]
+    veh = cfg.vehicle
+    miles = float(np.sum(r["v"] * dt) / 1609.344)
+    sinks = {
+        "aero_wh": _wh(r["f_aero"] * r["v"], dt),
+        "rolling_wh": _wh(r["f_roll"] * r["v"], dt),
+        "grade_wh": _wh(r["p_road"] - (r["f_aero"] + r["f_roll"]) * r["v"], dt),
+        "kinetic_energy_change_wh": _wh(r["p_inertia"], dt),
+        "friction_brakes_wh": _wh(r["p_brake"], dt),
+        "final_drive_losses_wh": _wh(r["p_fd"], dt),
+        "transmission_gear_losses_wh": _wh(r["p_gear"], dt),
+        "retarder_spin_wh": _wh(r["p_ret"], dt),
+        "converter_slip_wh": _wh(r["p_slip"], dt),
+        "engine_braking_wh": _wh(r["p_eb"], dt),
+        "engine_losses_wh": _wh(r["p_eng_loss"], dt),
+        "motor_inverter_losses_wh": _wh(r["p_mloss"], dt),
+        "battery_resistance_wh": _wh(r["p_r"], dt),
+        "accessories_wh": _wh(r["p_acc"], dt),
+    }
+    sources = {"battery_chemical_wh": _wh(r["p_chem"], dt), "fuel_wh": _wh(r["p_fuel"], dt)}
+    total_src = sum(sources.values())
+    total_sink = sum(sinks.values())
+    fuel_kg = sources["fuel_wh"] * 3600.0 / veh.engine.fuel_lhv_j_kg
+    gal = fuel_kg / veh.engine.fuel_density_kg_l / 3.785411784
+    elec_kwh = sources["battery_chemical_wh"] / 1000.0
+    st = r["state"]
+    by_state = {}
+    for code, nm in STATE_NAMES.items():
+        msk = st == code
+        by_state[nm] = {"time_s": float(np.sum(dt[msk])), "converter_slip_wh": _wh(np.where(msk, r["p_slip"], 0.0), dt),
+                        "engine_braking_wh": _wh(np.where(msk, r["p_eb"], 0.0), dt)}
+    motor_drive = (r["tau_m"] > 0) & ~r["engine_on"]
+    err = (v_act - v_trace) / MPH
+    drive_wh = _wh(np.maximum(r["p_mech"], 0.0), dt)
+    return {
+        "cycle": cycle_name, "vehicle": veh.name, "formulation": cfg.formulation, "effects": list(cfg.effects),
+        "converter": {"drive": cfg.drive_model if cfg.formulation == "physical" else None,
+                      "overrun": cfg.overrun_model, "engine_braking": cfg.engine_braking},
+        "distance_mi": miles, "duration_s": float(np.sum(dt)),
+        "sources": sources, "sinks": sinks,
+        "closure_error_pct": 100.0 * (total_sink - total_src) / max(abs(total_src), 1e-9),
+        "fuel_gal": gal, "mpg": miles / gal if gal > 0 else None,
+        "electric_kwh": elec_kwh, "kwh_per_mile": elec_kwh / miles if miles > 0 else None,
+        "converter_loss_wh": sinks["converter_slip_wh"],
+        "converter_loss_share_of_electric_pct": 100.0 * sinks["converter_slip_wh"] / max(sources["battery_chemical_wh"], 1e-9),
+        "converter_loss_while_motor_drives_wh": _wh(np.where(motor_drive, r["p_slip"], 0.0), dt),
+        "engine_braking_while_motor_drives_wh": _wh(np.where(motor_drive, r["p_eb"], 0.0), dt),
+        "motor_traction_wh": drive_wh,
+        "motor_regen_wh": -_wh(np.minimum(r["p_mech"], 0.0), dt),
+        "by_state": by_state,
+        "shortfall_time_s": float(np.sum(dt[r.get("ever_short", r["shortfall_w"] > 1e-6)])),
+        "cycle_following_rms_mph": float(np.sqrt(np.mean(err * err))),
+        "cycle_following_max_mph": float(np.max(np.abs(err))),
+        "soc_final_pct": float(100.0 * r["soc"][-1]),
+    }
+
+
+def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
+    e = veh.engine
+    ref = e.reference_torque_nm
+    w = 30.0 / math.pi
+    p_el = r["p_elec"]
+    acc_pedal = np.where(r["engine_on"], np.clip(100 * r["ti"] / np.maximum(_engine_tmax(veh, r["wi"]), 1), 0, 100), 0.0)
+    mode = np.where(r["tau_m"] < 0, 3, 1)
+    return pd.DataFrame({
+        "time_s": r["t"],
+        "vehicle_speed_kph": r["v"] * 3.6,
+        "cycle_speed_kph": 0.5 * (v_trace[1:] + v_trace[:-1]) * 3.6,
+        "engine_speed_rpm": r["wi"] * w,
+        "trans_input_speed_rpm": r["w_t"] * w,
+        "trans_output_speed_rpm": r["w_out"] * w,
+        "motor_speed_rpm": r["w_m"] * w,
+        "motor_torque_nm": r["tau_m"],
+        "motor_current_a": np.abs(p_el) / np.maximum(r["v_term"], 1.0) / 0.9,
+        "dc_bus_voltage_v": r["v_term"],
+        "battery_voltage_v": r["v_term"],
+        "battery_current_a": r["I"],
+        "battery_soc_pct": 100.0 * r["soc"],
+        "battery_temp_c": np.full(r["t"].size, 28.0),
+        "motor_temp_c": np.full(r["t"].size, 60.0),
+        "inverter_temp_c": np.full(r["t"].size, 50.0),
+        "hybrid_mode": mode.astype(float),
+        "gear_current": r["gear"].astype(float),
+        "gear_selected": r["gear"].astype(float),
+        "gear_ratio_actual": r["ratio"],
+        "tc_lockup_engaged": r["locked"].astype(float),
+        "shift_in_process": r["shifting"].astype(float),
+        "driveline_engaged": np.ones(r["t"].size),
+        "engine_torque_pct": np.clip(100.0 * r["ti"] / ref, -125, 125),
+        "engine_demand_torque_pct": np.clip(100.0 * np.maximum(r["ti"], 0) / ref, -125, 125),
+        "engine_friction_torque_pct": np.clip(100.0 * r["fr"] / ref, -125, 125),
+        "accelerator_pedal_pct": acc_pedal,
+        "brake_switch": (r["T_brake_w"] < -1.0).astype(float),
+        "retarder_torque_pct": np.zeros(r["t"].size),
+        # ground truth, not on the bus
+        "turbine_torque_nm": r["tt"],
+        "impeller_torque_nm": r["ti"],
+        "converter_state": r["state"],
+        "converter_loss_w": r["p_slip"],
+        "engine_braking_w": r["p_eb"],
+        "battery_power_w": r["p_chem"],
+        "fuel_power_w": r["p_fuel"],
+    })

@@ -1,0 +1,160 @@
+"""Vehicle parameters: a TOML preset loaded into frozen dataclasses."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from ..errors import TcdiagError
+
+
+class VehicleConfigError(TcdiagError, ValueError):
+    """A vehicle preset is incomplete or out of range."""
+
+
+@dataclass(frozen=True)
+class Body:
+    mass_kg: float
+    inertia_factor: float
+    crr: float
+    cda_m2: float
+    air_density_kg_m3: float
+    wheel_radius_m: float
+    grade_pct: float = 0.0
+
+
+@dataclass(frozen=True)
+class Driveline:
+    final_drive: float
+    final_drive_efficiency: float
+    gear_ratios: tuple
+    gear_efficiency: float
+    upshift_mph: tuple
+    downshift_mph: tuple
+    shift_time_s: float
+    lockup_min_gear: int
+    lockup_min_mph: float
+    lockup_when_motor_drives: bool = True
+    idle_in_gear_at_stop: bool = True
+
+
+@dataclass(frozen=True)
+class Engine:
+    idle_rpm: float
+    reference_torque_nm: float
+    max_torque_rpm: tuple
+    max_torque_nm: tuple
+    friction_a_nm: float
+    friction_b_nm_per_rpm: float
+    willans_efficiency: float
+    fuel_lhv_j_kg: float
+    fuel_density_kg_l: float
+
+
+@dataclass(frozen=True)
+class Motor:
+    continuous_kw: float
+    peak_kw: float
+    max_torque_nm: float
+    reduction: float
+    loss_fixed_w: float
+    loss_copper_w_per_nm2: float
+    loss_iron_w_per_rad_s: float
+
+
+@dataclass(frozen=True)
+class Battery:
+    capacity_kwh: float
+    ocv_empty_v: float
+    ocv_full_v: float
+    resistance_ohm: float
+    soc_initial: float
+
+
+@dataclass(frozen=True)
+class Control:
+    regen_max_kw: float
+    regen_min_mph: float
+    accessory_kw: float
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    name: str
+    body: Body
+    driveline: Driveline
+    engine: Engine
+    motor: Motor
+    battery: Battery
+    control: Control
+    description: str = field(default="", compare=False)
+
+    def replace(self, section: str, **kw) -> "Vehicle":
+        return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **kw)})
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+_SECTIONS = {"body": Body, "driveline": Driveline, "engine": Engine, "motor": Motor, "battery": Battery, "control": Control}
+
+
+def vehicle_from_dict(d: dict, source: str = "<dict>") -> Vehicle:
+    kw = {}
+    for name, cls in _SECTIONS.items():
+        if name not in d:
+            raise VehicleConfigError(f"{source}: missing section [{name}]")
+        sec = dict(d[name])
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(sec) - fields
+        if unknown:
+            raise VehicleConfigError(f"{source}: [{name}] has unknown keys {sorted(unknown)}")
+        missing = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING} - set(sec)
+        if missing:
+            raise VehicleConfigError(f"{source}: [{name}] is missing {sorted(missing)}")
+        for k, v in sec.items():
+            if isinstance(v, list):
+                sec[k] = tuple(float(x) for x in v)
+        kw[name] = cls(**sec)
+    v = Vehicle(name=str(d.get("name", "custom")), description=str(d.get("description", "")), **kw)
+    _validate(v, source)
+    return v
+
+
+def _validate(v: Vehicle, source: str) -> None:
+    pos = [("body", "mass_kg"), ("body", "wheel_radius_m"), ("body", "cda_m2"), ("driveline", "final_drive"),
+           ("engine", "idle_rpm"), ("motor", "peak_kw"), ("motor", "max_torque_nm"), ("battery", "capacity_kwh"),
+           ("battery", "resistance_ohm")]
+    for sec, name in pos:
+        x = getattr(getattr(v, sec), name)
+        if not (x > 0):
+            raise VehicleConfigError(f"{source}: [{sec}] {name} must be > 0, got {x!r}")
+    for sec, name in (("driveline", "final_drive_efficiency"), ("driveline", "gear_efficiency"), ("engine", "willans_efficiency")):
+        x = getattr(getattr(v, sec), name)
+        if not (0 < x <= 1):
+            raise VehicleConfigError(f"{source}: [{sec}] {name} must be in (0, 1], got {x!r}")
+    d = v.driveline
+    if len(d.upshift_mph) != len(d.gear_ratios) - 1 or len(d.downshift_mph) != len(d.gear_ratios) - 1:
+        raise VehicleConfigError(f"{source}: [driveline] needs one up- and one downshift speed per gear change")
+    if any(dn >= up for dn, up in zip(d.downshift_mph, d.upshift_mph)):
+        raise VehicleConfigError(f"{source}: [driveline] each downshift speed must lie below its upshift speed")
+
+
+def load_vehicle(name_or_path: str | Path | None = None) -> Vehicle:
+    """A vehicle preset by name (default ``ic_bus_phev``) or a TOML file."""
+    s = str(name_or_path or "ic_bus_phev")
+    root = resources.files("tcdiag.data").joinpath("vehicles")
+    presets = {p.name[:-5]: p for p in root.iterdir() if p.name.endswith(".toml")}
+    if s in presets:
+        return vehicle_from_dict(tomllib.loads(presets[s].read_text()), source=f"preset {s}")
+    p = Path(s)
+    if not p.exists():
+        raise VehicleConfigError(f"unknown vehicle {s!r}: not a preset ({', '.join(sorted(presets))}) nor a file")
+    try:
+        d = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise VehicleConfigError(f"{p}: not valid TOML: {e}") from None
+    return vehicle_from_dict(d, source=str(p))
