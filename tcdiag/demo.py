@@ -12,11 +12,11 @@ from pathlib import Path
 
 
 def sample_capture() -> Path:
-    here = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "sample_wvu_suburban_300s.log.gz"
+    name = "wvu_suburban_overrun_braking.log.xz"
+    here = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / name
     if here.exists():
         return here
-    p = resources.files("tcdiag.data").joinpath("samples", "sample_wvu_suburban_300s.log.gz")
-    return Path(str(p))
+    return Path(str(resources.files("tcdiag.data").joinpath("samples", name)))
 
 
 def run_demo(out_dir, console=None):

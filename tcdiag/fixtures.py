@@ -1,23 +1,30 @@
-"""`make fixtures`: regenerate the small captures under fixtures/candumps/ (seeded, reproducible)."""
+"""`make fixtures`: regenerate the captures under fixtures/candumps/ (seeded, reproducible).
+
+Each simulated capture is a full drive cycle run through the vehicle model and written through the
+project's DBCs by `tcdiag synth` logic, with its ground-truth JSON beside it. Timestamps are exactly
+periodic (jitter 0) to keep the committed files small; `tcdiag synth` defaults to 0.3 ms jitter.
+"""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
-START_EPOCH = 1_760_000_000.0  # 2025-10-09, an arbitrary fixed epoch so captures carry real timestamps
+EFFECTS = ("converter_overrun", "engine_braking")
+SIMULATED = (
+    ("wvu_suburban", "baseline", (), 1),
+    ("wvu_suburban", "overrun_braking", EFFECTS, 2),
+    ("udds_hdv", "baseline", (), 3),
+    ("udds_hdv", "overrun_braking", EFFECTS, 4),
+)
 
 
-def make_sample(out: Path, cycle: str = "wvu_suburban", duration_s: float = 300.0, seed: int = 1) -> Path:
-    from .capture.candump import write_candump_log
-    from .samples import kinematic_trace
-    from .vehicle.synth import frames_from_trace
+def make_simulated(out: Path, cycle: str, label: str, effects, seed: int) -> Path:
+    from .vehicle.synthcap import synth_capture
 
-    tr = kinematic_trace(cycle, duration_s=duration_s)
-    fr = frames_from_trace(tr, seed=seed, t0=START_EPOCH, drop_rate=0.0005,
-                           noise={"engine_speed_rpm": 1.0, "motor_torque_nm": 2.0})
-    p = out / f"sample_{cycle}_{int(duration_s)}s.log.gz"
-    write_candump_log(fr, p)
+    p = out / f"{cycle}_{label}.log.xz"
+    synth_capture(cycle, p, effects=effects, seed=seed, jitter_ms=0.0, drop_rate=0.0005,
+                  bus=f"bus-{seed:03d}", district="fixture-district", date="2025-10-09")
     return p
 
 
@@ -53,8 +60,11 @@ def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     out = Path(argv[0] if argv else "fixtures/candumps")
     out.mkdir(parents=True, exist_ok=True)
-    for p in (make_sample(out), make_bad(out)):
+    for cycle, label, effects, seed in SIMULATED:
+        p = make_simulated(out, cycle, label, effects, seed)
         print(f"wrote {p} ({p.stat().st_size} bytes)")
+    p = make_bad(out)
+    print(f"wrote {p} ({p.stat().st_size} bytes)")
 
 
 if __name__ == "__main__":

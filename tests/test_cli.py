@@ -12,7 +12,7 @@ from tcdiag.decode.pipeline import file_sha256
 
 HERE = Path(__file__).resolve().parent
 REAL = HERE.parents[1] / "shared" / "real"
-SAMPLE = HERE.parent / "fixtures" / "candumps" / "sample_wvu_suburban_300s.log.gz"
+SAMPLE = HERE.parent / "fixtures" / "candumps" / "wvu_suburban_overrun_braking.log.xz"
 runner = CliRunner()
 
 

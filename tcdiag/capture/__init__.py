@@ -31,7 +31,7 @@ def detect_format(path: str | Path) -> str:
     if not p.exists():
         raise CaptureFormatError(f"capture not found: {p}")
     suffixes = [s.lower() for s in p.suffixes]
-    if suffixes and suffixes[-1] == ".gz":
+    if suffixes and suffixes[-1] in (".gz", ".xz", ".bz2"):
         suffixes = suffixes[:-1]
     if suffixes and suffixes[-1] in SUFFIXES:
         return SUFFIXES[suffixes[-1]]

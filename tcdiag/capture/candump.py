@@ -456,10 +456,19 @@ def _iter_chunks(fh, chunk_bytes: int):
 
 
 def open_maybe_gzip(path: Path):
+    """Open a capture for reading, decompressing gzip, xz or bzip2 by their magic bytes."""
     with open(path, "rb") as f:
-        magic = f.read(2)
-    if magic == b"\x1f\x8b":
+        magic = f.read(6)
+    if magic[:2] == b"\x1f\x8b":
         return gzip.open(path, "rb")
+    if magic == b"\xfd7zXZ\x00":
+        import lzma
+
+        return lzma.open(path, "rb")
+    if magic[:3] == b"BZh":
+        import bz2
+
+        return bz2.open(path, "rb")
     return open(path, "rb")
 
 
@@ -714,7 +723,17 @@ def write_candump_log(frames: Frames, path_or_fh, direction: str | None = None) 
     else:
         p = Path(path_or_fh)
         if p.suffix == ".gz":
-            with gzip.open(p, "wt") as f:
+            with gzip.open(p, "wt", compresslevel=9) as f:
+                f.write(text)
+        elif p.suffix == ".xz":
+            import lzma
+
+            with lzma.open(p, "wt", preset=9) as f:
+                f.write(text)
+        elif p.suffix == ".bz2":
+            import bz2
+
+            with bz2.open(p, "wt") as f:
                 f.write(text)
         else:
             p.write_text(text)

@@ -227,7 +227,9 @@ class BusModel:
         T_ret = np.where(moving, cfg.retarder_spin_nm, 0.0)
         # motor envelope at the output shaft
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_peak = np.where(w_m > 1e-6, np.minimum(m.max_torque_nm, m.peak_kw * 1e3 / w_m), m.max_torque_nm)
+            # the charge-depleting control asks the motor for up to its continuous rating (thermal: a
+            # route is sustained operation); the peak rating is not used for traction
+            t_peak = np.where(w_m > 1e-6, np.minimum(m.max_torque_nm, m.continuous_kw * 1e3 / w_m), m.max_torque_nm)
             t_regen = np.where((w_m > 1e-6) & (mph >= c.regen_min_mph),
                                np.minimum(m.max_torque_nm, c.regen_max_kw * 1e3 / w_m), 0.0)
         cap_out = t_peak * m.reduction
@@ -242,10 +244,12 @@ class BusModel:
             wi, ti, tt = self.idle_state(w_t, stopped, locked)
         T_conv_out = _gear_turbine_to_out(tt, ratio, d.gear_efficiency)
         T_m_out = T_out_target - (T_conv_out - T_ret)
-        engine_on = (T_m_out > cap_out) & moving
+        engine_on = T_m_out > cap_out + 1e-9
         if engine_on.any():
             j = np.flatnonzero(engine_on)
-            need_out = T_out_target[j] - cap_out[j] + T_ret[j]
+            # the engine takes what the motor cannot; if that is less than the idle drag it was
+            # causing, it only fuels up to turbine speed (zero converter torque) and the motor drives
+            need_out = np.maximum(T_out_target[j] - cap_out[j] + T_ret[j], 0.0)
             tau_t = need_out / (ratio[j] * d.gear_efficiency)
             wi_e, ti_e, tt_e = self.engine_drives(tau_t, w_t[j], locked[j])
             # engine torque limit: where the converter would need more than the torque curve gives,
@@ -258,7 +262,7 @@ class BusModel:
                 wi_e[k], ti_e[k], tt_e[k] = w_fl, ti_fl, tt_fl
             wi[j], ti[j], tt[j] = wi_e, ti_e, tt_e
             T_conv_out[j] = _gear_turbine_to_out(tt_e, ratio[j], d.gear_efficiency)
-            T_m_out[j] = cap_out[j]
+            T_m_out[j] = np.minimum(cap_out[j], T_out_target[j] - (T_conv_out[j] - T_ret[j]))
         T_m_out = np.clip(T_m_out, -regen_out, cap_out)
         T_out = T_m_out + T_conv_out - T_ret
         T_drv_w = _fd_out_to_wheel(T_out, d.final_drive, d.final_drive_efficiency)
@@ -316,36 +320,69 @@ class BusModel:
         )
 
 
-def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 6):
-    """Follow the trace where the powertrain can; where it cannot, fall behind and catch up.
+def _capability(model: BusModel, v_grid, locked_state: bool):
+    """Largest wheel force the powertrain gives at each speed in each gear: motor at its traction
+    limit plus the engine at full load through the converter, unlocked or locked. Shape (gears, v)."""
+    veh = model.veh
+    b, d, m = veh.body, veh.driveline, veh.motor
+    w_out = v_grid / b.wheel_radius_m * d.final_drive
+    w_m = w_out * m.reduction
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_cap = np.where(w_m > 1e-6, np.minimum(m.max_torque_nm, m.continuous_kw * 1e3 / w_m), m.max_torque_nm)
+    mph = v_grid / MPH
+    out = []
+    for gi, ratio in enumerate(d.gear_ratios):
+        w_t = w_out * ratio
+        locked = np.full(v_grid.size, locked_state)
+        _, _, tt = model._full_load(w_t, locked)
+        T_out = t_cap * m.reduction + _gear_turbine_to_out(tt, ratio, d.gear_efficiency) - model.cfg.retarder_spin_nm
+        out.append(_fd_out_to_wheel(T_out, d.final_drive, d.final_drive_efficiency) / b.wheel_radius_m)
+    return np.array(out)
 
-    Each pass is vectorized; between passes the speed is re-integrated with the shortfall taken
-    out of the trace's acceleration (a sequential sum, needed only when some step fell short).
+
+def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4):
+    """Follow the trace where the powertrain can; where it cannot, accelerate at its limit and catch up.
+
+    Vectorized passes; between them the speed is integrated forward with the acceleration capped by
+    the powertrain's capability at each speed (a sequential sum, needed only when some step fell
+    short), with a margin that grows if a pass still falls short.
     """
     veh = model.veh
-    m_eff = veh.body.mass_kg * veh.body.inertia_factor
-    rw = veh.body.wheel_radius_m
+    b = veh.body
+    m_eff = b.mass_kg * b.inertia_factor
     dt = np.diff(t_nodes)
+    r = model.run_pass(t_nodes, v_trace)
+    short = r["shortfall_w"] > 1e-6
+    ever = short.copy()
+    if not short.any():
+        r["ever_short"] = ever
+        return r, v_trace.copy()
+    v_grid = np.linspace(0.0, max(float(v_trace.max()), 1.0) * 1.05, 400)
+    caps = (_capability(model, v_grid, False), _capability(model, v_grid, True))
+    theta = math.atan(b.grade_pct / 100.0)
     v_cur = v_trace.copy()
-    short_total = np.zeros(dt.size)
+    margin = 0.995
     for _ in range(max_iter):
-        r = model.run_pass(t_nodes, v_cur)
-        short = r["shortfall_w"] / rw  # N at the wheel not delivered
-        if not (short > 1e-6).any():
-            break
-        short_total = np.maximum(short_total, short)
-        a_trace = np.diff(v_trace) / dt
+        gear = r["gear"]
+        lk = r["locked"]
+        start = int(np.argmax(ever))  # from the first step that ever fell short, every pass
         v_new = v_trace.copy()
-        lag = 0.0  # speed deficit carried forward
-        cur_a = np.diff(v_cur) / dt
-        vn = v_trace[0]
-        for k in range(dt.size):
-            a_k = (cur_a[k] if short[k] > 1e-6 else a_trace[k]) - short[k] / m_eff
-            vn = min(v_trace[k + 1], max(0.0, vn + a_k * dt[k])) if (short[k] > 1e-6 or lag > 1e-9) else v_trace[k + 1]
-            lag = v_trace[k + 1] - vn
+        vn = v_trace[start]
+        for k in range(start, dt.size):
+            f_cap = np.interp(vn, v_grid, caps[int(lk[k])][gear[k] - 1])
+            f_road = (b.mass_kg * G * b.crr * math.cos(theta) if vn > 0.05 else 0.0) + 0.5 * b.air_density_kg_m3 * b.cda_m2 * vn * vn \
+                + b.mass_kg * G * math.sin(theta)
+            a_max = (margin * f_cap - f_road) / m_eff
+            vn = min(v_trace[k + 1], max(0.0, vn + a_max * dt[k]))
             v_new[k + 1] = vn
         v_cur = v_new
-    r["ever_short"] = short_total > 1e-6
+        r = model.run_pass(t_nodes, v_cur)
+        short = r["shortfall_w"] > 1e-6
+        ever |= short
+        if not short.any():
+            break
+        margin -= 0.02
+    r["ever_short"] = ever
     return r, v_cur
 
 
@@ -443,7 +480,9 @@ def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
     ref = e.reference_torque_nm
     w = 30.0 / math.pi
     p_el = r["p_elec"]
-    acc_pedal = np.where(r["engine_on"], np.clip(100 * r["ti"] / np.maximum(_engine_tmax(veh, r["wi"]), 1), 0, 100), 0.0)
+    # accelerator: the engine's fuelling fraction while it is commanded, 0 when it idles or is dragged
+    tmax = _engine_tmax(veh, r["wi"])
+    acc_pedal = np.where(r["engine_on"], np.clip(100 * (r["ti"] + r["fr"]) / np.maximum(tmax + r["fr"], 1), 0.5, 100), 0.0)
     mode = np.where(r["tau_m"] < 0, 3, 1)
     return pd.DataFrame({
         "time_s": r["t"],

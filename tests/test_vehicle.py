@@ -1,0 +1,147 @@
+"""The bus model: energy conservation, cycle following, where overrun appears, synth round trip."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tcdiag.capture import read_capture
+from tcdiag.decode import Decoder, load_dbcs
+from tcdiag.errors import TcdiagError
+from tcdiag.vehicle.effects import EFFECTS, parse_effect
+from tcdiag.vehicle.model import simulate
+from tcdiag.vehicle.params import VehicleConfigError, load_vehicle
+from tcdiag.vehicle.synthcap import synth_capture
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "candumps"
+ALL = ["converter_overrun", "engine_braking", "accessory_load", "regen_limit", "rolling_resistance",
+       "payload_mass", "battery_resistance", "final_drive"]
+
+
+@pytest.mark.parametrize("cycle", ["wvu_suburban", "udds_hdv", "cbd_bus"])
+@pytest.mark.parametrize("effects", [[], ["converter_overrun"], ["converter_overrun", "engine_braking"], ALL])
+@pytest.mark.parametrize("formulation", ["physical", "seed"])
+def test_ledger_closes(cycle, effects, formulation):
+    L = simulate(cycle, effects=effects, formulation=formulation).ledger
+    src = sum(L["sources"].values())
+    sink = sum(L["sinks"].values())
+    assert abs(sink - src) <= 0.005 * src, (sink, src)
+    assert all(v >= -1e-6 for k, v in L["sinks"].items() if k not in ("kinetic_energy_change_wh", "grade_wh")), L["sinks"]
+    # rest to rest: the kinetic energy change is (close to) zero
+    assert abs(L["sinks"]["kinetic_energy_change_wh"]) < 0.01 * src
+
+
+@pytest.mark.parametrize("cycle", ["wvu_suburban", "udds_hdv", "wvu_city", "bus_route"])
+def test_cycle_following(cycle):
+    for eff in ([], ["converter_overrun", "engine_braking"]):
+        L = simulate(cycle, effects=eff).ledger
+        assert L["cycle_following_rms_mph"] < 0.5, L["cycle_following_rms_mph"]
+
+
+def test_falls_behind_only_where_the_powertrain_is_at_its_limit():
+    # the New York bus cycle asks for launches this bus cannot make: it lags there, then catches up
+    r = simulate("new_york_bus")
+    tr = r.trace
+    lag = (tr.cycle_speed_kph - tr.vehicle_speed_kph) / 1.609344
+    assert lag.min() > -1e-9  # never ahead of the trace
+    assert lag.max() > 1.0 and r.ledger["shortfall_time_s"] > 0
+    assert abs(lag.iloc[-1]) < 1e-9
+    # a lag only starts while the trace accelerates
+    starts = np.flatnonzero((lag.to_numpy()[1:] > 1e-6) & (lag.to_numpy()[:-1] <= 1e-6)) + 1
+    acc = np.gradient(tr.cycle_speed_kph.to_numpy(), tr.time_s.to_numpy())
+    assert (acc[starts] > 0).all()
+
+
+def test_overrun_appears_in_motor_launches_in_low_gears_at_idle():
+    r = simulate("wvu_suburban", effects=["converter_overrun"])
+    tr = r.trace
+    idle = 700.0
+    # motor-driven launches in 1st and 2nd with the engine not commanded (accelerator released)
+    launch = (tr.motor_torque_nm > 0) & (tr.gear_current <= 2) & (tr.accelerator_pedal_pct == 0) & (tr.vehicle_speed_kph > 1)
+    fast_turbine = launch & (tr.trans_input_speed_rpm > idle * 1.02)
+    assert fast_turbine.sum() > 200
+    assert (tr.converter_state[fast_turbine] == 3).mean() > 0.99
+    # there the engine sits at idle (this run pins it: engine_braking is off) and the turbine overruns it
+    assert np.allclose(tr.engine_speed_rpm[fast_turbine], idle)
+    # with engine braking the converter drags the impeller above idle
+    eb = simulate("wvu_suburban", effects=["converter_overrun", "engine_braking"]).trace
+    over = eb.converter_state == 3
+    pulled = over & (eb.engine_speed_rpm > idle + 1)
+    assert pulled.sum() > 100
+    assert (eb.engine_speed_rpm[over] < eb.trans_input_speed_rpm[over]).all()
+    # there the fuel-cut engine's friction balances the converter: τ_i = −(60 + 0.03 rpm)
+    fric = 60.0 + 0.03 * eb.engine_speed_rpm[pulled]
+    np.testing.assert_allclose(-eb.impeller_torque_nm[pulled], fric, rtol=1e-6)
+    # never overrun while locked, never overrun standing still
+    assert not ((tr.tc_lockup_engaged == 1) & (tr.converter_state == 3)).any()
+    assert not ((tr.vehicle_speed_kph < 0.1) & (tr.converter_state == 3)).any()
+
+
+def test_physics_converter_costs_the_motor_more_in_overrun():
+    base = simulate("wvu_suburban").ledger
+    phys = simulate("wvu_suburban", effects=["converter_overrun"]).ledger
+    both = simulate("wvu_suburban", effects=["converter_overrun", "engine_braking"]).ledger
+    assert phys["by_state"]["regime-3"]["converter_slip_wh"] > 3 * base["by_state"]["regime-3"]["converter_slip_wh"]
+    assert phys["electric_kwh"] > base["electric_kwh"]
+    assert both["electric_kwh"] > phys["electric_kwh"]
+    # realism, not targets: near 1.0 kWh/mi with the lookup, rising toward the 1.5 seen in service
+    assert 0.8 < base["kwh_per_mile"] < 1.3
+    assert both["kwh_per_mile"] > base["kwh_per_mile"] + 0.2
+    # engine braking and slip are separate sinks
+    assert both["sinks"]["engine_braking_wh"] > 0 and both["sinks"]["converter_slip_wh"] > 0
+
+
+def test_every_effect_changes_the_run():
+    base = simulate("udds_hdv").ledger
+    for name in EFFECTS:
+        L = simulate("udds_hdv", effects=[name]).ledger
+        assert L["electric_kwh"] != pytest.approx(base["electric_kwh"], rel=1e-6) or L["fuel_gal"] != pytest.approx(base["fuel_gal"], rel=1e-6), name
+    heavy = simulate("udds_hdv", effects=["payload_mass:kg=4000"]).ledger
+    assert heavy["electric_kwh"] > simulate("udds_hdv", effects=["payload_mass:kg=1000"]).ledger["electric_kwh"]
+
+
+def test_effect_and_preset_errors(tmp_path):
+    with pytest.raises(TcdiagError, match="unknown effect"):
+        parse_effect("warp_drive")
+    with pytest.raises(TcdiagError, match="key=value"):
+        parse_effect("payload_mass:3000")
+    with pytest.raises(TcdiagError, match="unknown vehicle"):
+        load_vehicle("no_such_bus")
+    bad = tmp_path / "v.toml"
+    text = (Path(__file__).resolve().parents[1] / "tcdiag/data/vehicles/ic_bus_phev.toml").read_text()
+    bad.write_text(text.replace("mass_kg = 12000.0", "mass_kg = -5.0"))
+    with pytest.raises(VehicleConfigError, match="mass_kg"):
+        load_vehicle(bad)
+
+
+def test_synth_decode_round_trip_within_quantization(tmp_path):
+    res = synth_capture("cbd_bus", tmp_path / "cbd.log", seed=5, jitter_ms=0.0, drop_rate=0.0, noise={})
+    truth = json.loads((tmp_path / "cbd.truth.json").read_text())
+    assert truth["cycle"] == "cbd_bus" and truth["district"] == "demo-district" and truth["ledger"]["distance_mi"] > 0
+    fr = read_capture(tmp_path / "cbd.log")
+    assert len(fr) == res["frames"]
+    out = Decoder().decode(fr)
+    tr = res["result"].trace
+    t0 = truth["start_epoch_s"]
+    dbcs = load_dbcs()
+    for sig, name in [("engine_speed_rpm", "EEC1"), ("trans_input_speed_rpm", "ETC1"), ("motor_torque_nm", "MOTOR_STATUS"),
+                      ("vehicle_speed_kph", "CCVS1"), ("battery_current_a", "BATTERY_STATUS"), ("gear_current", "ETC2")]:
+        s = out.signals[sig]
+        q = [x for x in dbcs.by_name(name).signals if x.name == sig][0].scale
+        want = np.interp(s.timestamp_s - t0, tr.time_s, tr[sig])
+        ok = np.isfinite(s.value)
+        err = np.abs(s.value[ok] - want[ok])
+        # timestamps are written to the microsecond and read back as epoch doubles (ulp 0.24 µs)
+        slope = np.max(np.abs(np.diff(tr[sig]) / np.diff(tr.time_s)))
+        assert err.max() <= q / 2 + slope * 1.5e-6 + 1e-9, (sig, err.max(), q)  # µs rounding + epoch ulp
+
+
+def test_fixtures_match_their_truth():
+    for p in sorted(FIX.glob("*.truth.json")):
+        t = json.loads(p.read_text())
+        cap = FIX / t["capture"]
+        assert cap.exists(), cap
+        L = simulate(t["cycle"], effects=t["effects"], formulation=t["formulation"]).ledger
+        assert L["converter_loss_wh"] == pytest.approx(t["ledger"]["converter_loss_wh"], rel=1e-9)
+        assert L["electric_kwh"] == pytest.approx(t["ledger"]["electric_kwh"], rel=1e-9)
