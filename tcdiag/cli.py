@@ -276,6 +276,63 @@ def demo(
         _fail(e)
 
 
+# -- analysis ----------------------------------------------------------------------------
+
+@app.command()
+def analyze(
+    capture: Path = typer.Argument(..., help="capture file (any supported format)"),
+    out_dir: Path = typer.Option(Path("analysis"), "-o", "--out", help="output folder"),
+    dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
+    vehicle: str = typer.Option("ic_bus_phev", "--vehicle", help="vehicle preset or TOML (gear ratios, final drive, reference torque)"),
+    model: str = typer.Option("physics", "--model", help="converter model for all regimes: physics, curvefit, seed-curvefit, advisor-lookup"),
+    drive_model: Optional[str] = typer.Option(None, "--drive-model", help="override the model for regimes 1-2"),
+    overrun_model: Optional[str] = typer.Option(None, "--overrun-model", help="override the model for regime 3"),
+    geometry: str = typer.Option("allison_tc210", "--geometry", "-g", help="converter geometry preset or TOML"),
+    rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz"),
+    fmt: Optional[str] = typer.Option(None, "--format", help="force the capture format"),
+    png: bool = typer.Option(False, "--png", help="also write PNG figures (needs a static renderer: pip install kaleido)"),
+    strict: bool = typer.Option(False, "--strict", help="fail on bad input lines"),
+    as_json: bool = typer.Option(False, "--json", help="print the ledger as JSON"),
+):
+    """Every sample's converter regime and loss, engine braking, the trip ledger, the seed's figures
+    and one self-contained report.html.
+
+    [bold]Examples[/]
+
+      tcdiag analyze capture.log
+
+      tcdiag analyze bus.blf --dbc my_bus.dbc -o out/ --json
+
+      tcdiag analyze fixtures/candumps/udds_hdv_baseline.log.xz --drive-model advisor-lookup -o out/
+    """
+    from .analysis.report import run_analyze
+
+    try:
+        with console.status(f"analyzing {capture} ..."):
+            a, paths = run_analyze(capture, out_dir, dbc or None, vehicle, rate, drive_model or model, overrun_model or model,
+                                   geometry, fmt, strict, png=png)
+    except (TcdiagError, FileNotFoundError, ValueError) as e:
+        _fail(e)
+    L = a.ledger
+    if as_json:
+        out.print_json(json.dumps({"ledger": L, "notes": a.notes, "files": paths}, default=float))
+        return
+    out.print(f"[bold]{capture}[/]: {L['duration_s']:.0f} s, {L['distance_mi'] or 0:.2f} mi")
+    t = Table(title="converter and engine braking")
+    for c in ("state", "time (s)", "converter loss (Wh)", "engine braking (Wh)"):
+        t.add_column(c, justify="right" if c != "state" else "left")
+    for k, v in L["by_state"].items():
+        if v["time_s"] > 0:
+            t.add_row(k, f"{v['time_s']:,.1f}", f"{v['converter_loss_wh']:,.1f}", f"{v['engine_braking_wh']:,.1f}")
+    out.print(t)
+    kpm = L.get("kwh_per_mile")
+    out.print(f"  converter loss {L['converter_loss_wh']:,.0f} Wh, engine braking {L['engine_braking_wh']:,.0f} Wh"
+              + (f", {kpm:.2f} kWh/mi" if kpm else ""))
+    for n in a.notes:
+        out.print(f"  [yellow]note:[/] {n}")
+    out.print(f"  wrote {paths['report']} (and states.parquet, ledger.json, figures)")
+
+
 # -- simulation --------------------------------------------------------------------------
 
 @app.command()

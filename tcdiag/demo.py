@@ -1,7 +1,8 @@
 """`make demo`: the main job on the bundled sample capture.
 
-Until the analysis pipeline lands, the demo decodes the sample two-bus capture, writes the Parquet
-signal store and the converter's characteristic curves, and prints their summaries.
+Analyzes the simulated WVU suburban capture (converter overrun and engine braking on): every sample's
+converter state and loss, the trip ledger, the seed's figures and report.html; also writes the
+decoded signal store and the converter's characteristic curves.
 """
 
 from __future__ import annotations
@@ -39,7 +40,14 @@ def run_demo(out_dir, console=None):
     con.print(f"  decoded {len(decoded.signals)} signals: {summ['rows_long']} samples, wide table {summ['rows_wide']} rows at 10 Hz")
     for k, v in summ["files"].items():
         con.print(f"  wrote {v}")
+    from .analysis.report import run_analyze
+
+    a, paths = run_analyze(cap, out / "analysis")
+    L = a.ledger
+    con.print(f"  analysis: converter loss {L['converter_loss_wh']:,.0f} Wh (overrun {L['by_state']['regime-3']['converter_loss_wh']:,.0f} Wh), "
+              f"engine braking {L['engine_braking_wh']:,.0f} Wh, {L['kwh_per_mile']:.2f} kWh/mi")
+    con.print(f"  wrote {paths['report']}")
     cs = write_curves(out / "converter")
     con.print(f"  converter (TC-210): coupling point SR {cs['coupling_point']:.3f}, stall torque ratio {cs['stall_torque_ratio']:.3f}")
     con.print(f"  wrote {out / 'converter' / 'curves.html'} and the coefficient tables")
-    return {"info": info, "decode": summ, "converter": cs}
+    return {"info": info, "decode": summ, "converter": cs, "analysis": paths}

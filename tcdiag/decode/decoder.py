@@ -89,12 +89,16 @@ class DecodedCapture:
         })
 
     def wide(self, rate_hz: float = 10.0, staleness_s: float | None = None, signals=None,
-             t_start: float | None = None, t_end: float | None = None) -> pd.DataFrame:
-        """One column per signal on a fixed-rate grid, zero-order hold, gaps kept as gaps.
+             t_start: float | None = None, t_end: float | None = None, method: str = "zoh") -> pd.DataFrame:
+        """One column per signal on a fixed-rate grid, gaps kept as gaps.
 
-        A grid point takes the latest sample at or before it, unless that sample is older than the
-        staleness limit (default: three of the signal's median periods, at least two grid steps),
-        or was itself not available: then it is NaN.
+        ``method="zoh"`` (zero-order hold): a grid point takes the latest sample at or before it,
+        unless that sample is older than the staleness limit (default: three of the signal's median
+        periods, at least two grid steps), or was itself not available: then it is NaN.
+        ``method="linear"``: signals without a value table are interpolated between the samples that
+        bracket the grid point when those lie within the staleness limit of each other (signals
+        sent by different ECUs then line up in time instead of lagging by up to a period); signals
+        with a value table are held as with zoh.
         """
         names = [n for n in (signals or self.signals) if n in self.signals]
         if not names:
@@ -121,7 +125,17 @@ class DecodedCapture:
             ok = i >= 0
             ii = np.maximum(i, 0)
             ok &= (grid - s.timestamp_s[ii]) <= stale
-            cols[n] = np.where(ok, s.value[ii], np.nan)
+            held = np.where(ok, s.value[ii], np.nan)
+            if method == "linear" and not s.choices and s.timestamp_s.size > 1:
+                j = np.minimum(ii + 1, s.timestamp_s.size - 1)
+                ta, tb = s.timestamp_s[ii], s.timestamp_s[j]
+                span = tb - ta
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    f = np.where(span > 0, (grid - ta) / span, 0.0)
+                lin = s.value[ii] + f * (s.value[j] - s.value[ii])
+                use = ok & (span > 0) & (span <= stale) & (f >= 0) & (f <= 1)
+                held = np.where(use, lin, held)
+            cols[n] = held
         return pd.DataFrame(cols)
 
 

@@ -307,9 +307,9 @@ class BusModel:
         # converter state
         op_reg = np.where(wi > 0, w_t / np.maximum(wi, 1e-12), 0.0)
         state = np.where(op_reg > 1, 3, np.where(op_reg < self.drive.coupling_point, 1, 2))
+        state = np.where(np.abs(ti) + np.abs(tt) == 0, 0, state)  # engine fuelled to turbine speed: no flow
         state = np.where(locked, 4, state)
-        state = np.where(stopped, np.where(d.idle_in_gear_at_stop, 5, 6), state)
-        state = np.where(np.abs(ti) + np.abs(tt) == 0, np.where(stopped, state, 0), state).astype(np.int8)
+        state = np.where(stopped, np.where(d.idle_in_gear_at_stop, 5, 6), state).astype(np.int8)
         return dict(
             t=t, dt=dt, v=v, a=a, mph=mph, gear=gear, ratio=ratio, shifting=shifting, locked=locked, w_w=w_w, w_out=w_out,
             w_t=w_t, w_m=w_m, wi=wi, ti=ti, tt=tt, tau_m=tau_m, T_out=T_out, T_w_req=T_w_req, T_brake_w=T_brake_w,

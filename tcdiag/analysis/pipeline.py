@@ -1,0 +1,321 @@
+"""Every logged sample's converter state and loss, engine braking, and the trip ledger.
+
+Input is the decoded wide table (one column per canonical signal on a fixed grid). The method:
+
+* **impeller speed** = engine speed (EEC1).
+* **turbine speed** = transmission input speed (ETC1) when logged; else output speed (ETC1, else the
+  motor speed over its reduction, else the wheel speed times the final drive) times the gear ratio of
+  the current gear (ETC2); with no gear either, the gear is inferred (below).
+* **gear inference**: the bus's own shift schedule applied to the vehicle speed (with its hysteresis),
+  corrected wherever the speeds pin the gear: with lockup engaged the engine turns with the turbine,
+  so the gear is the one whose ratio brings the output speed to the engine speed. Failure cases:
+  a different shift schedule (another calibration, kick-down, manual hold), and grade or load shifts;
+  then the inferred gear is wrong between shift points, which shows as a jump of the speed ratio.
+* **state** per sample: regime 1 (SR below the coupling point), regime 2, regime 3 (SR above 1),
+  locked (ETC1 lockup engaged), no-flow (|SR − 1| below 0.5 %: no torque either way), neutral (gear
+  0), unknown (a needed speed is missing); a separate ``shifting`` column flags ETC1's shift in
+  process (where the turbine speed is derived from the gear it is least certain there).
+* **torques, flow and loss** from the known-speeds mode of the converter model (physics by default;
+  the drive and overrun models can be chosen separately, as a simulation run used them); where the
+  engine torque is logged (EEC1), the known-impeller solution gives a turbine speed as a cross-check.
+* **engine braking**: the power the driveline pushes into the engine, −τ_e·ω_i where positive: τ_e is
+  the converter's impeller torque when unlocked; when locked it is the logged engine torque, or
+  with none, minus the friction torque (EEC3) while the accelerator is released.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from ..converter import get_model
+from ..vehicle.params import Vehicle, load_vehicle
+
+RPM = math.pi / 30.0
+STATES = ("unknown", "regime-1", "regime-2", "regime-3", "locked", "no-flow", "neutral", "shifting")
+ST = {n: i for i, n in enumerate(STATES)}
+
+
+@dataclass
+class Analysis:
+    states: pd.DataFrame
+    ledger: dict
+    notes: list = field(default_factory=list)  # what was missing and how it was worked around
+    capabilities: dict = field(default_factory=dict)  # what could and could not be computed
+
+
+def _col(w: pd.DataFrame, name: str):
+    if name in w.columns and w[name].notna().any():
+        return w[name].to_numpy(float)
+    return None
+
+
+def _schmitt_gear(mph, veh: Vehicle):
+    from ..vehicle.model import gear_schedule
+
+    m = np.nan_to_num(mph, nan=0.0)
+    return gear_schedule(m, veh).astype(float)
+
+
+def infer_gear(w_out, w_e, mph, locked, veh: Vehicle):
+    """Gear from the shift schedule, corrected by the speeds where lockup pins it (see module doc)."""
+    g = _schmitt_gear(mph, veh)
+    ratios = np.asarray(veh.driveline.gear_ratios)
+    if w_e is not None and w_out is not None and locked is not None:
+        lk = (locked > 0.5) & (w_out > 1) & np.isfinite(w_e)
+        if lk.any():
+            cand = w_out[lk, None] * ratios[None, :]
+            best = np.argmin(np.abs(np.log(np.maximum(cand, 1e-9) / np.maximum(w_e[lk, None], 1e-9))), axis=1) + 1
+            g[lk] = best
+    return g
+
+
+def analyze_wide(wide: pd.DataFrame, vehicle=None, drive_model="physics", overrun_model="physics",
+                 geometry="allison_tc210", no_flow_band=0.005, drop=()) -> Analysis:
+    """Classify every sample and compute its loss. ``drop`` removes signals (to test the fallbacks)."""
+    veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
+    w = wide.drop(columns=[c for c in drop if c in wide.columns])
+    n = len(w)
+    notes: list = []
+    caps: dict = {}
+    t = w["timestamp_s"].to_numpy(float)
+    dt = np.empty(n)
+    if n > 1:
+        step = float(np.median(np.diff(t)))
+        dt[:] = step
+    else:
+        dt[:] = 0.0
+    ref = veh.engine.reference_torque_nm
+    d = veh.driveline
+    ratios = np.asarray(d.gear_ratios)
+
+    eng = _col(w, "engine_speed_rpm")
+    w_e = eng * RPM if eng is not None else None
+    vkph = _col(w, "vehicle_speed_kph")
+    mph = vkph / 1.609344 if vkph is not None else None
+    # output shaft speed
+    if _col(w, "trans_output_speed_rpm") is not None:
+        w_out = _col(w, "trans_output_speed_rpm") * RPM
+        out_src = "ETC1 output shaft speed"
+    elif _col(w, "motor_speed_rpm") is not None:
+        w_out = _col(w, "motor_speed_rpm") * RPM / veh.motor.reduction
+        out_src = "motor speed / reduction"
+        notes.append("transmission output speed (ETC1) missing: taken from the motor speed over its reduction")
+    elif vkph is not None:
+        w_out = vkph / 3.6 / veh.body.wheel_radius_m * d.final_drive
+        out_src = "vehicle speed × final drive / wheel radius"
+        notes.append("output speed missing: taken from the vehicle speed, final drive and tire radius")
+    else:
+        w_out = None
+        out_src = None
+    if mph is None and w_out is not None:
+        mph = w_out / d.final_drive * veh.body.wheel_radius_m / 0.44704
+        notes.append("vehicle speed (CCVS1) missing: taken from the output shaft speed")
+    locked = _col(w, "tc_lockup_engaged")
+    if locked is None:
+        notes.append("lockup state (ETC1) missing: no sample is classified locked")
+    locked_b = (np.nan_to_num(locked, nan=0.0) > 0.5) if locked is not None else np.zeros(n, bool)
+    shifting = np.nan_to_num(_col(w, "shift_in_process"), nan=0.0) > 0.5 if _col(w, "shift_in_process") is not None else np.zeros(n, bool)
+    gear = _col(w, "gear_current")
+    gear_src = "ETC2 current gear"
+    if gear is None:
+        if mph is not None:
+            gear = infer_gear(w_out, w_e, mph, locked, veh)
+            gear_src = "inferred (shift schedule, corrected by lockup speeds)"
+            notes.append("current gear (ETC2) missing: inferred from the vehicle speed with the bus's shift schedule, "
+                         "corrected by the engine/output speed ratio wherever lockup is engaged")
+        else:
+            gear_src = None
+    # turbine speed
+    tis = _col(w, "trans_input_speed_rpm")
+    if tis is not None:
+        w_t = tis * RPM
+        t_src = "ETC1 input shaft speed"
+        derived = np.zeros(n, bool)
+    elif w_out is not None and gear is not None:
+        g = np.clip(np.nan_to_num(gear, nan=0).astype(int), 0, len(ratios))
+        r_g = np.where(g > 0, ratios[np.maximum(g, 1) - 1], np.nan)
+        w_t = w_out * r_g
+        t_src = f"output speed × ratio of the {'logged' if gear_src and gear_src.startswith('ETC2') else 'inferred'} gear"
+        notes.append("transmission input speed (ETC1) missing: turbine speed = output speed × gear ratio")
+        derived = np.ones(n, bool)
+    else:
+        w_t = None
+        t_src = None
+        derived = np.zeros(n, bool)
+    caps["impeller_speed"] = "EEC1 engine speed" if w_e is not None else None
+    caps["turbine_speed"] = t_src
+    caps["output_speed"] = out_src
+    caps["gear"] = gear_src
+    caps["engine_torque"] = "EEC1 actual percent torque" if _col(w, "engine_torque_pct") is not None else None
+    caps["motor"] = "MOTOR_STATUS" if _col(w, "motor_torque_nm") is not None else None
+    caps["battery"] = "BATTERY_STATUS" if _col(w, "battery_current_a") is not None else None
+
+    state = np.full(n, ST["unknown"], dtype=np.int8)
+    Q = np.full(n, np.nan)
+    tau_i = np.full(n, np.nan)
+    tau_t = np.full(n, np.nan)
+    loss = np.full(n, np.nan)
+    sr = np.full(n, np.nan)
+    drv = get_model(drive_model, geometry)
+    ovr = get_model(overrun_model, geometry)
+    cp = drv.coupling_point
+    if w_e is not None and w_t is not None:
+        ok = np.isfinite(w_e) & np.isfinite(w_t)
+        wi_ = np.where(ok, np.maximum(w_e, 0.0), 0.0)
+        wt_ = np.where(ok, np.maximum(w_t, 0.0), 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sr = np.where(wi_ > 0, wt_ / wi_, np.where(wt_ > 0, np.inf, np.nan))
+        st = np.where(sr > 1 + no_flow_band, ST["regime-3"],
+                      np.where(sr < cp, ST["regime-1"], np.where(sr < 1 - no_flow_band, ST["regime-2"], ST["no-flow"])))
+        st = np.where((wi_ == 0) & (wt_ == 0), ST["no-flow"], st)
+        st = np.where(locked_b, ST["locked"], st)
+        if gear is not None:
+            st = np.where(np.nan_to_num(gear, nan=1) == 0, ST["neutral"], st)
+        # during a shift the ratio changes; the regime keeps being computed from the derived turbine
+        # speed (ETC2 changes the gear at the shift), and the `shifting` column flags those samples
+        st = np.where(ok, st, ST["unknown"])
+        state = st.astype(np.int8)
+        # torques and loss from the converter model, per regime
+        for sel, model in (((state == ST["regime-1"]) | (state == ST["regime-2"]), drv), (state == ST["regime-3"], ovr)):
+            j = np.flatnonzero(sel)
+            if j.size:
+                op = model.known_speeds(wi_[j], wt_[j])
+                Q[j], tau_i[j], tau_t[j], loss[j] = op.Q, op.tau_i, op.tau_t, op.loss
+        nf = (state == ST["no-flow"]) | (state == ST["locked"]) | (state == ST["neutral"])
+        loss[nf] = 0.0
+        Q[nf] = 0.0
+        tau_i[state == ST["no-flow"]] = 0.0
+        tau_t[state == ST["no-flow"]] = 0.0
+    else:
+        notes.append("engine speed or turbine speed unavailable: no converter state or loss can be computed")
+
+    # engine torque, cross-check, engine braking
+    etq = _col(w, "engine_torque_pct")
+    tau_e_log = etq * ref / 100.0 if etq is not None else None
+    fric = _col(w, "engine_friction_torque_pct")
+    tau_f = fric * ref / 100.0 if fric is not None else None
+    acc = _col(w, "accelerator_pedal_pct")
+    tau_e = tau_i.copy()
+    if locked_b.any():
+        if tau_e_log is not None:
+            tau_e[locked_b] = tau_e_log[locked_b]
+        elif tau_f is not None:
+            released = np.nan_to_num(acc, nan=0.0) <= 0.0 if acc is not None else np.ones(n, bool)
+            tau_e[locked_b] = np.where(released[locked_b], -tau_f[locked_b], np.nan)
+            notes.append("engine torque (EEC1) missing: locked engine braking from the friction torque (EEC3) while the accelerator is released")
+    p_eb = np.where(np.isfinite(tau_e) & (w_e is not None), np.maximum(-np.nan_to_num(tau_e) * (w_e if w_e is not None else 0.0), 0.0), 0.0)
+    wt_check = np.full(n, np.nan)
+    if tau_e_log is not None and w_e is not None:
+        sel = np.flatnonzero((state == ST["regime-1"]) & (tau_e_log > 20.0))
+        if sel.size:
+            op = drv.known_impeller(tau_e_log[sel], w_e[sel])
+            wt_check[sel] = op.omega_t / RPM
+    # motor, battery
+    tm = _col(w, "motor_torque_nm")
+    ms = _col(w, "motor_speed_rpm")
+    p_motor = tm * ms * RPM if (tm is not None and ms is not None) else np.full(n, np.nan)
+    bv, bi = _col(w, "battery_voltage_v"), _col(w, "battery_current_a")
+    p_batt = bv * bi if (bv is not None and bi is not None) else np.full(n, np.nan)
+    if bv is None or bi is None:
+        notes.append("battery voltage or current (BATTERY_STATUS) missing: no battery energy or kWh per mile")
+
+    states = pd.DataFrame({
+        "timestamp_s": t, "state": pd.Categorical.from_codes(state, STATES), "state_code": state,
+        "speed_ratio": sr, "engine_speed_rpm": eng if eng is not None else np.nan,
+        "turbine_speed_rpm": w_t / RPM if w_t is not None else np.nan,
+        "gear": gear if gear is not None else np.nan, "vehicle_speed_kph": vkph if vkph is not None else np.nan,
+        "q_m3_s": Q, "impeller_torque_nm": tau_i, "turbine_torque_nm": tau_t, "converter_loss_w": loss,
+        "engine_torque_nm": tau_e, "engine_braking_w": p_eb, "turbine_speed_from_engine_torque_rpm": wt_check,
+        "motor_torque_nm": tm if tm is not None else np.nan, "motor_speed_rpm": ms if ms is not None else np.nan,
+        "motor_power_w": p_motor, "battery_power_w": p_batt, "shifting": shifting, "locked": locked_b,
+    })
+    ledger = trip_ledger(states, dt, mph)
+    ledger["method"] = {"turbine_speed": t_src, "gear": gear_src, "output_speed": out_src,
+                        "drive_model": drive_model, "overrun_model": overrun_model, "geometry": geometry,
+                        "vehicle": veh.name, "no_flow_band": no_flow_band}
+    return Analysis(states, ledger, notes, caps)
+
+
+def _bursts(t, loss, v, threshold_w=2000.0, gap_s=1.0, top=5):
+    """Contiguous intervals of converter loss above a threshold (seed Fig 4-6), largest first."""
+    hot = np.nan_to_num(loss) > threshold_w
+    if not hot.any():
+        return []
+    idx = np.flatnonzero(hot)
+    dtm = np.median(np.diff(t)) if t.size > 1 else 0.1
+    breaks = np.flatnonzero(np.diff(t[idx]) > gap_s) + 1
+    out = []
+    for seg in np.split(idx, breaks):
+        lo, hi = seg[0], seg[-1]
+        e = float(np.nansum(loss[lo:hi + 1]) * dtm / 3600.0)
+        out.append({"start_s": float(t[lo]), "end_s": float(t[hi] + dtm), "energy_wh": e,
+                    "peak_kw": float(np.nanmax(loss[lo:hi + 1]) / 1000.0),
+                    "mean_speed_kph": float(np.nanmean(v[lo:hi + 1])) if v is not None else None})
+    out.sort(key=lambda b: -b["energy_wh"])
+    return out[:top]
+
+
+def trip_ledger(states: pd.DataFrame, dt, mph) -> dict:
+    def wh(p):
+        return float(np.nansum(np.asarray(p, float) * dt) / 3600.0)
+
+    code = states.state_code.to_numpy()
+    miles = float(np.nansum(mph * dt) / 3600.0) if mph is not None else None
+    loss = states.converter_loss_w.to_numpy()
+    eb = states.engine_braking_w.to_numpy()
+    pm = states.motor_power_w.to_numpy()
+    pb = states.battery_power_w.to_numpy()
+    motor_drives = np.nan_to_num(states.motor_torque_nm.to_numpy()) > 0
+    motor_regen = np.nan_to_num(states.motor_torque_nm.to_numpy()) < 0
+    by_state = {}
+    for i, name in enumerate(STATES):
+        m = code == i
+        by_state[name] = {"time_s": float(np.sum(dt[m])), "converter_loss_wh": wh(np.where(m, loss, 0.0)),
+                          "engine_braking_wh": wh(np.where(m, eb, 0.0))}
+    batt = wh(pb) if np.isfinite(pb).any() else None
+    t = states.timestamp_s.to_numpy()
+    v = states.vehicle_speed_kph.to_numpy()
+    cum = np.nancumsum(np.nan_to_num(loss) * dt) / 3600.0
+    return {
+        "duration_s": float(np.sum(dt)), "samples": int(len(states)), "distance_mi": miles,
+        "battery_energy_wh": batt,
+        "motor_traction_wh": wh(np.maximum(np.nan_to_num(pm), 0.0)) if np.isfinite(pm).any() else None,
+        "motor_regen_wh": wh(np.maximum(-np.nan_to_num(pm), 0.0)) if np.isfinite(pm).any() else None,
+        "kwh_per_mile": (batt / 1000.0 / miles) if (batt is not None and miles) else None,
+        "converter_loss_wh": wh(loss),
+        "engine_braking_wh": wh(eb),
+        "engine_braking_while_motor_drives_wh": wh(np.where(motor_drives, eb, 0.0)),
+        "engine_braking_while_motor_regenerates_wh": wh(np.where(motor_regen, eb, 0.0)),
+        "converter_loss_while_motor_drives_wh": wh(np.where(motor_drives, loss, 0.0)),
+        "converter_loss_share_of_battery_pct": (100.0 * wh(loss) / batt) if batt else None,
+        "by_state": by_state,
+        "loss_bursts": _bursts(t, loss, v),
+        "cumulative_loss_final_wh": float(cum[-1]) if cum.size else 0.0,
+    }
+
+
+def analyze_capture(path, dbc_paths=None, vehicle=None, rate_hz: float = 20.0, drive_model="physics",
+                    overrun_model="physics", geometry="allison_tc210", fmt=None, strict=False, drop=(),
+                    source_filter=None):
+    """Read, decode and analyze a capture. Returns (Analysis, frames, decoded)."""
+    from ..decode import decode_capture
+
+    frames, decoded, dbcs = decode_capture(path, dbc_paths, fmt=fmt, strict=strict, source_filter=source_filter)
+    wide = decoded.wide(rate_hz=rate_hz, method="linear")
+    a = analyze_wide(wide, vehicle=vehicle, drive_model=drive_model, overrun_model=overrun_model, geometry=geometry, drop=drop)
+    a.ledger["capture"] = {"path": str(path), "frames": len(frames), "skipped": frames.skipped.as_dict(),
+                           "unknown_frames": decoded.stats["unknown_frames"], "signals": sorted(decoded.signals),
+                           "rate_hz": rate_hz}
+    missing = [s for s in REQUIRED + USEFUL if s not in decoded.signals]
+    a.ledger["missing_signals"] = missing
+    return a, frames, decoded
+
+
+REQUIRED = ("engine_speed_rpm",)
+USEFUL = ("trans_input_speed_rpm", "trans_output_speed_rpm", "gear_current", "tc_lockup_engaged", "shift_in_process",
+          "vehicle_speed_kph", "engine_torque_pct", "engine_friction_torque_pct", "motor_speed_rpm", "motor_torque_nm",
+          "battery_voltage_v", "battery_current_a")

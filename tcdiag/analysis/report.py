@@ -1,0 +1,139 @@
+"""`tcdiag analyze`: states.parquet, ledger.json, figures and one self-contained report.html."""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .. import __version__
+from ..vehicle.params import load_vehicle
+from .pipeline import analyze_capture
+
+
+def _fmt(x, unit="", digits=1):
+    if x is None:
+        return "—"
+    return f"{x:,.{digits}f}{(' ' + unit) if unit else ''}"
+
+
+def write_outputs(out_dir, capture, analysis, vehicle, png: bool = False) -> dict:
+    from ..plots import analysis as P
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    st = analysis.states
+    t = pa.Table.from_pandas(st.assign(state=st.state.astype(str)), preserve_index=False)
+    t = t.replace_schema_metadata({b"tcdiag.tcdiag_version": __version__.encode(), b"tcdiag.capture": str(capture).encode(),
+                                   b"tcdiag.method": json.dumps(analysis.ledger.get("method", {})).encode()})
+    pq.write_table(t, out / "states.parquet", compression="zstd")
+    (out / "ledger.json").write_text(json.dumps({"ledger": analysis.ledger, "notes": analysis.notes,
+                                                 "capabilities": analysis.capabilities}, indent=2, default=float))
+    figs = {}
+    have_speeds = st.engine_speed_rpm.notna().any()
+    if have_speeds and st.motor_speed_rpm.notna().any():
+        figs["slip_areas"] = P.slip_areas(st, vehicle)
+    if st.motor_torque_nm.notna().any():
+        figs["motor_map"] = P.motor_map(st, vehicle)
+    if st.speed_ratio.notna().any():
+        figs["operating_points"] = P.operating_points(st, analysis.ledger["method"]["drive_model"])
+    if st.converter_loss_w.notna().any():
+        figs["cumulative_loss"] = P.cumulative_loss(st)
+        bursts = analysis.ledger.get("loss_bursts") or []
+        figs["loss_burst"] = P.loss_burst(st, bursts[0] if bursts else None)
+    paths = {"states": str(out / "states.parquet"), "ledger": str(out / "ledger.json")}
+    for k, f in figs.items():
+        p = out / f"{k}.html"
+        f.write_html(p, include_plotlyjs=True)
+        paths[k] = str(p)
+        if png:
+            try:
+                f.write_image(out / f"{k}.png")
+                paths[k + "_png"] = str(out / f"{k}.png")
+            except Exception as e:  # no static renderer installed
+                analysis.notes.append(f"PNG of {k} not written: {type(e).__name__}: {e}".split("\n")[0])
+    rp = out / "report.html"
+    rp.write_text(render_report(capture, analysis, figs))
+    paths["report"] = str(rp)
+    return paths
+
+
+def render_report(capture, analysis, figs) -> str:
+    L = analysis.ledger
+    rows = [
+        ("duration", _fmt(L["duration_s"], "s", 0)), ("distance", _fmt(L["distance_mi"], "mi", 2)),
+        ("battery energy out", _fmt(L["battery_energy_wh"], "Wh", 0)), ("electric consumption", _fmt(L["kwh_per_mile"], "kWh/mi", 2)),
+        ("motor traction / regeneration", f"{_fmt(L['motor_traction_wh'], 'Wh', 0)} / {_fmt(L['motor_regen_wh'], 'Wh', 0)}"),
+        ("converter loss", _fmt(L["converter_loss_wh"], "Wh", 0)),
+        ("converter loss share of battery energy", _fmt(L["converter_loss_share_of_battery_pct"], "%", 1)),
+        ("engine braking", _fmt(L["engine_braking_wh"], "Wh", 0)),
+        ("engine braking while the motor drives / regenerates",
+         f"{_fmt(L['engine_braking_while_motor_drives_wh'], 'Wh', 0)} / {_fmt(L['engine_braking_while_motor_regenerates_wh'], 'Wh', 0)}"),
+    ]
+    summary = "\n".join(f"<tr><th>{html.escape(a)}</th><td>{html.escape(b)}</td></tr>" for a, b in rows)
+    st_rows = "\n".join(
+        f"<tr><td>{html.escape(k)}</td><td>{v['time_s']:,.1f}</td><td>{v['converter_loss_wh']:,.1f}</td><td>{v['engine_braking_wh']:,.1f}</td></tr>"
+        for k, v in L["by_state"].items() if v["time_s"] > 0)
+    bursts = "\n".join(
+        f"<tr><td>{i + 1}</td><td>{b['start_s'] - analysis.states.timestamp_s.iloc[0]:,.1f}</td><td>{b['end_s'] - b['start_s']:.1f}</td>"
+        f"<td>{b['energy_wh']:.1f}</td><td>{b['peak_kw']:.1f}</td><td>{_fmt(b['mean_speed_kph'], '', 1)}</td></tr>"
+        for i, b in enumerate(L.get("loss_bursts") or []))
+    caps = "\n".join(f"<tr><th>{html.escape(k.replace('_', ' '))}</th><td>{html.escape(v) if v else '<b>not available</b>'}</td></tr>"
+                     for k, v in analysis.capabilities.items())
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in analysis.notes) or "<li>every signal the analysis uses was in the capture</li>"
+    missing = ", ".join(L.get("missing_signals") or []) or "none"
+    cannot = []
+    if not analysis.capabilities.get("turbine_speed") or not analysis.capabilities.get("impeller_speed"):
+        cannot.append("the converter state and loss (the capture carries neither the turbine speed nor what derives it)")
+    if not analysis.capabilities.get("battery"):
+        cannot.append("battery energy and kWh per mile")
+    if not analysis.capabilities.get("motor"):
+        cannot.append("the motor map")
+    cannot_html = "".join(f"<li>{html.escape(c)}</li>" for c in cannot) or "<li>nothing: every part of the analysis ran</li>"
+    fig_html = []
+    first = True
+    for k, f in figs.items():
+        fig_html.append(f'<section class="fig" id="fig-{k}">' + f.to_html(full_html=False, include_plotlyjs=("inline" if first else False),
+                                                                            div_id=f"plot-{k}") + "</section>")
+        first = False
+    cap = L.get("capture", {})
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>tcdiag report — {html.escape(Path(str(capture)).name)}</title>
+<style>
+body{{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2rem auto;max-width:1100px;color:#222}}
+table{{border-collapse:collapse;margin:1rem 0}} th,td{{border-bottom:1px solid #ddd;padding:.3rem .8rem;text-align:left}}
+th{{font-weight:600}} h1{{font-size:1.6rem}} h2{{margin-top:2rem;font-size:1.25rem}} .fig{{margin:1.5rem 0}}
+code{{background:#f4f4f4;padding:0 .2rem}}
+</style></head><body>
+<h1>Torque converter and engine braking: {html.escape(Path(str(capture)).name)}</h1>
+<p>tcdiag {__version__} · {cap.get('frames', 0):,} frames · {cap.get('rate_hz', '')} Hz analysis grid ·
+converter model: drive <code>{html.escape(L['method']['drive_model'])}</code>, overrun <code>{html.escape(L['method']['overrun_model'])}</code>
+({html.escape(L['method']['geometry'])}) · vehicle <code>{html.escape(L['method']['vehicle'])}</code></p>
+<h2>Summary</h2><table id="summary">{summary}</table>
+<h2>Time and energy by converter state</h2>
+<table id="by-state"><tr><th>state</th><th>time (s)</th><th>converter loss (Wh)</th><th>engine braking (Wh)</th></tr>{st_rows}</table>
+<h2>Largest converter loss bursts</h2>
+<table id="bursts"><tr><th>#</th><th>start (s)</th><th>duration (s)</th><th>energy (Wh)</th><th>peak (kW)</th><th>mean speed (km/h)</th></tr>{bursts}</table>
+<h2>Figures</h2>
+{''.join(fig_html) if fig_html else '<p>No figure could be drawn from this capture.</p>'}
+<h2>What the capture held and how gaps were worked around</h2>
+<table id="sources">{caps}</table>
+<p>Signals the analysis would use that are missing: {html.escape(missing)}.</p>
+<ul id="notes">{notes}</ul>
+<h2>What could not be computed</h2><ul id="cannot">{cannot_html}</ul>
+<p>Skipped input lines: {cap.get('skipped', {}).get('total', 0)} · frames of unknown ids: {cap.get('unknown_frames', 0):,}.</p>
+<h2>Ledger</h2><pre id="ledger">{html.escape(json.dumps({k: v for k, v in L.items() if k not in ('by_state', 'loss_bursts')}, indent=1, default=float))}</pre>
+</body></html>
+"""
+
+
+def run_analyze(capture, out_dir, dbc=None, vehicle=None, rate_hz=20.0, drive_model="physics", overrun_model="physics",
+                geometry="allison_tc210", fmt=None, strict=False, drop=(), png=False):
+    veh = load_vehicle(vehicle)
+    a, frames, decoded = analyze_capture(capture, dbc, vehicle=veh, rate_hz=rate_hz, drive_model=drive_model,
+                                         overrun_model=overrun_model, geometry=geometry, fmt=fmt, strict=strict, drop=drop)
+    paths = write_outputs(out_dir, capture, a, veh, png=png)
+    return a, paths
