@@ -25,6 +25,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/decode_throughput.py
 	$(BIN)/python benchmarks/converter_throughput.py
+	$(BIN)/python benchmarks/analyze_throughput.py
 
 fixtures: $(STAMP)
 	$(BIN)/python -m tcdiag.fixtures fixtures/candumps

@@ -42,10 +42,18 @@ def run_demo(out_dir, console=None):
         con.print(f"  wrote {v}")
     from .analysis.report import run_analyze
 
-    a, paths = run_analyze(cap, out / "analysis")
+    # the fixture's bus has ADVISOR's lookup converter in drive and the physics one in overrun
+    # (its truth JSON says so); the analysis uses the same, as it would the real bus's converter
+    truth_p = cap.with_name(cap.name.split(".")[0] + ".truth.json")
+    conv = json.loads(truth_p.read_text())["ledger"]["converter"] if truth_p.exists() else {"drive": "physics", "overrun": "physics"}
+    a, paths = run_analyze(cap, out / "analysis", drive_model=conv["drive"] or "physics", overrun_model=conv["overrun"])
     L = a.ledger
     con.print(f"  analysis: converter loss {L['converter_loss_wh']:,.0f} Wh (overrun {L['by_state']['regime-3']['converter_loss_wh']:,.0f} Wh), "
               f"engine braking {L['engine_braking_wh']:,.0f} Wh, {L['kwh_per_mile']:.2f} kWh/mi")
+    if truth_p.exists():
+        T = json.loads(truth_p.read_text())["ledger"]
+        con.print(f"  against the simulation's truth: converter loss {T['converter_loss_wh']:,.0f} Wh, "
+                  f"engine braking {T['sinks']['engine_braking_wh']:,.0f} Wh")
     con.print(f"  wrote {paths['report']}")
     cs = write_curves(out / "converter")
     con.print(f"  converter (TC-210): coupling point SR {cs['coupling_point']:.3f}, stall torque ratio {cs['stall_torque_ratio']:.3f}")

@@ -4,8 +4,9 @@ Input is the decoded wide table (one column per canonical signal on a fixed grid
 
 * **impeller speed** = engine speed (EEC1).
 * **turbine speed** = transmission input speed (ETC1) when logged; else output speed (ETC1, else the
-  motor speed over its reduction, else the wheel speed times the final drive) times the gear ratio of
-  the current gear (ETC2); with no gear either, the gear is inferred (below).
+  motor speed over its reduction) times the gear ratio of the current gear (ETC2); with no gear
+  either, the gear is inferred (below). Never from the vehicle speed alone: that would rest on the
+  preset's tire radius, final drive and shift schedule at once.
 * **gear inference**: the bus's own shift schedule applied to the vehicle speed (with its hysteresis),
   corrected wherever the speeds pin the gear: with lockup engaged the engine turns with the turbine,
   so the gear is the one whose ratio brings the output speed to the engine speed. Failure cases:
@@ -104,11 +105,9 @@ def analyze_wide(wide: pd.DataFrame, vehicle=None, drive_model="physics", overru
         w_out = _col(w, "motor_speed_rpm") * RPM / veh.motor.reduction
         out_src = "motor speed / reduction"
         notes.append("transmission output speed (ETC1) missing: taken from the motor speed over its reduction")
-    elif vkph is not None:
-        w_out = vkph / 3.6 / veh.body.wheel_radius_m * d.final_drive
-        out_src = "vehicle speed × final drive / wheel radius"
-        notes.append("output speed missing: taken from the vehicle speed, final drive and tire radius")
     else:
+        # not from the vehicle speed: that would rest on the tire radius, the final drive and the shift
+        # schedule of the preset all at once, and on another vehicle give confident nonsense
         w_out = None
         out_src = None
     if mph is None and w_out is not None:

@@ -62,8 +62,8 @@ def motor_map(states, vehicle) -> go.Figure:
         t = np.minimum(m.max_torque_nm, kw * 1e3 / om)
         fig.add_trace(go.Scatter(x=w, y=t, mode="lines", name=f"{name} envelope ({kw:.0f} kW)", line=dict(color="#333", dash="dash" if name == "peak" else "solid")))
         fig.add_trace(go.Scatter(x=w, y=-t, mode="lines", showlegend=False, line=dict(color="#333", dash="dash" if name == "peak" else "solid")))
-    # the secondary curve: binned median of the engine-braking samples
-    sub = states[states.engine_braking_w > 1000.0]
+    # the secondary curve: binned median torque of the samples where the motor drives against engine braking
+    sub = states[(states.engine_braking_w > 1000.0) & (states.motor_torque_nm > 0)]
     if len(sub) > 20:
         bins = np.linspace(np.nanmin(sub.motor_speed_rpm), np.nanmax(sub.motor_speed_rpm), 25)
         idx = np.digitize(sub.motor_speed_rpm, bins)

@@ -1,0 +1,123 @@
+"""The analysis against synthetic captures with known truth, with missing signals, on the real truck."""
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tcdiag.analysis.pipeline import ST, analyze_capture
+from tcdiag.analysis.report import run_analyze
+from tcdiag.vehicle.model import simulate
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "candumps"
+REAL = Path(__file__).resolve().parents[2] / "shared" / "real"
+TRUTH_MAP = {0: ST["no-flow"], 1: ST["regime-1"], 2: ST["regime-2"], 3: ST["regime-3"], 4: ST["locked"],
+             5: ST["regime-1"], 6: ST["neutral"]}  # the sim's "stalled at a stop" is regime 1 at SR 0
+CAPTURES = ["wvu_suburban_overrun_braking", "wvu_suburban_baseline", "udds_hdv_overrun_braking", "udds_hdv_baseline"]
+_CACHE = {}
+
+
+def _truth(name):
+    if name not in _CACHE:
+        t = json.loads((FIX / f"{name}.truth.json").read_text())
+        sim = simulate(t["cycle"], effects=t["effects"], formulation=t["formulation"])
+        _CACHE[name] = (t, sim)
+    return _CACHE[name]
+
+
+def _accuracy(a, t, sim):
+    """State agreement at the simulation's own step times (the 20 Hz grid holds every one of them)."""
+    tt = sim.trace.time_s.to_numpy() + t["start_epoch_s"]
+    ts = np.vectorize(TRUTH_MAP.get)(sim.trace.converter_state.to_numpy())
+    s = a.states
+    x = s.timestamp_s.to_numpy()
+    k = np.clip(np.searchsorted(tt, x - 1e-4), 0, tt.size - 1)
+    hit = np.abs(tt[k] - x) < 1e-3
+    assert hit.sum() > 0.95 * tt.size
+    return float((s.state_code.to_numpy()[hit] == ts[k[hit]]).mean())
+
+
+@pytest.mark.parametrize("name", CAPTURES)
+def test_states_losses_and_engine_braking_match_truth(name):
+    t, sim = _truth(name)
+    conv = t["ledger"]["converter"]
+    a, _, _ = analyze_capture(FIX / f"{name}.log.xz", drive_model=conv["drive"], overrun_model=conv["overrun"])
+    assert _accuracy(a, t, sim) >= 0.99
+    L, T = a.ledger, t["ledger"]
+    assert L["converter_loss_wh"] == pytest.approx(T["converter_loss_wh"], rel=0.05)
+    assert L["engine_braking_wh"] == pytest.approx(T["sinks"]["engine_braking_wh"], rel=0.10)
+    assert L["distance_mi"] == pytest.approx(T["distance_mi"], rel=0.01)
+    # the battery's terminal energy is its chemical energy less the resistance loss
+    assert L["battery_energy_wh"] == pytest.approx(T["sources"]["battery_chemical_wh"] - T["sinks"]["battery_resistance_wh"], rel=0.02)
+
+
+@pytest.mark.parametrize("name", ["wvu_suburban_overrun_braking", "udds_hdv_overrun_braking"])
+def test_missing_signals_are_worked_around(name):
+    t, sim = _truth(name)
+    conv = t["ledger"]["converter"]
+    full, _, _ = analyze_capture(FIX / f"{name}.log.xz", drive_model=conv["drive"], overrun_model=conv["overrun"])
+    acc_full = _accuracy(full, t, sim)
+    a1, _, _ = analyze_capture(FIX / f"{name}.log.xz", drive_model=conv["drive"], overrun_model=conv["overrun"],
+                               drop=("trans_input_speed_rpm",))
+    assert any("input speed (ETC1) missing" in n for n in a1.notes)
+    assert a1.ledger["method"]["turbine_speed"].startswith("output speed × ratio of the logged gear")
+    assert _accuracy(a1, t, sim) >= acc_full - 0.02
+    a2, _, _ = analyze_capture(FIX / f"{name}.log.xz", drive_model=conv["drive"], overrun_model=conv["overrun"],
+                               drop=("trans_input_speed_rpm", "gear_current"))
+    assert any("gear (ETC2) missing: inferred" in n for n in a2.notes)
+    assert a2.ledger["method"]["gear"].startswith("inferred")
+    assert _accuracy(a2, t, sim) >= acc_full - 0.02
+
+
+@pytest.mark.skipif(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
+def test_real_truck_capture_gives_a_clear_report(tmp_path):
+    # the bundled J1939 DBC matches the truck by PGN: engine speed, vehicle speed, no converter signals
+    a, paths = run_analyze(REAL / "j1939_truck_1.log", tmp_path)
+    assert a.capabilities["impeller_speed"] == "EEC1 engine speed"
+    assert a.capabilities["turbine_speed"] is None and a.capabilities["motor"] is None
+    assert any("no converter state or loss can be computed" in n for n in a.notes)
+    assert (a.states.state == "unknown").all()
+    html = Path(paths["report"]).read_text()
+    assert "What could not be computed" in html and "the converter state and loss" in html
+    assert "trans_input_speed_rpm" in html  # listed as missing
+
+
+def _chromium():
+    for c in ("chromium", "chromium-browser", "google-chrome"):
+        p = shutil.which(c)
+        if p:
+            return p
+    return None
+
+
+@pytest.mark.skipif(_chromium() is None, reason="no chromium on this machine (.ci/run installs Debian's chromium)")
+def test_report_renders_in_headless_chromium(tmp_path):
+    a, paths = run_analyze(FIX / "udds_hdv_overrun_braking.log.xz", tmp_path)
+    report = Path(paths["report"]).resolve()
+    base = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=15000"]
+    dom = subprocess.run(base + ["--enable-logging=stderr", "--v=0", "--dump-dom", report.as_uri()],
+                         capture_output=True, text=True, timeout=180)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    console_errors = [ln for ln in dom.stderr.splitlines() if "CONSOLE" in ln and ("Uncaught" in ln or "Error" in ln)]
+    assert not console_errors, console_errors
+    html = dom.stdout
+    divs = [k for k in ("slip_areas", "motor_map", "operating_points", "cumulative_loss", "loss_burst")]
+    for k in divs:
+        start = html.find(f'id="plot-{k}"')
+        assert start > 0, k
+        chunk = html[start: start + 200000]
+        # plotly has drawn the figure: its root class and at least one data trace in the SVG
+        assert "js-plotly-plot" in html[max(0, start - 300): start + 300] or "js-plotly-plot" in chunk[:2000], k
+        assert 'class="trace' in chunk or "scatterlayer" in chunk, k
+    shot = tmp_path / "report.png"
+    r = subprocess.run(base + ["--window-size=1200,2400", f"--screenshot={shot}", report.as_uri()],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0 and shot.stat().st_size > 20000
+    out = Path(__file__).resolve().parents[1] / "test-artifacts"
+    out.mkdir(exist_ok=True)
+    shutil.copy(shot, out / "report.png")
