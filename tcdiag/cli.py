@@ -338,6 +338,7 @@ def analyze(
 @app.command()
 def simulate(
     cycle: str = typer.Option("wvu_suburban", "--cycle", "-c", help="bundled cycle name or CSV (time_s, speed_mph)"),
+    trace: Optional[Path] = typer.Option(None, "--trace", help="drive the bus with the vehicle speed logged in this capture instead"),
     effect: List[str] = typer.Option([], "--effect", "-e", help="effect to switch on, e.g. engine_braking or payload_mass:kg=3000; repeat"),
     compare_effect: Optional[str] = typer.Option(None, "--compare", help="run the baseline and the baseline plus this effect, both formulations"),
     formulation: str = typer.Option("physical", "--formulation", help="physical (engine-converter balance) or seed (ADVISOR known-turbine)"),
@@ -354,11 +355,17 @@ def simulate(
       tcdiag simulate --cycle udds_hdv --effect converter_overrun --effect engine_braking -o sim/
 
       tcdiag simulate --cycle my_route.csv --effect payload_mass:kg=1500 --json
+
+      tcdiag simulate --trace logged_route.log -e converter_overrun -e engine_braking
     """
     from .vehicle.compare import compare as run_compare
     from .vehicle.model import simulate as run_sim
 
     try:
+        if trace is not None:
+            from .samples import cycle_from_capture
+
+            cycle = cycle_from_capture(trace)
         if compare_effect:
             res = run_compare(cycle, compare_effect, base_effects=effect, vehicle=vehicle)
             if as_json:

@@ -145,3 +145,14 @@ def test_fixtures_match_their_truth():
         L = simulate(t["cycle"], effects=t["effects"], formulation=t["formulation"]).ledger
         assert L["converter_loss_wh"] == pytest.approx(t["ledger"]["converter_loss_wh"], rel=1e-9)
         assert L["electric_kwh"] == pytest.approx(t["ledger"]["electric_kwh"], rel=1e-9)
+
+
+def test_simulation_driven_by_a_logged_speed_trace():
+    from tcdiag.samples import cycle_from_capture
+
+    cyc = cycle_from_capture(FIX / "udds_hdv_baseline.log.xz")
+    assert cyc.time_s.iloc[0] == 0 and cyc.time_s.diff().dropna().max() == pytest.approx(1.0)
+    L = simulate(cyc).ledger
+    ref = simulate("udds_hdv").ledger
+    assert L["distance_mi"] == pytest.approx(ref["distance_mi"], rel=0.01)
+    assert L["electric_kwh"] == pytest.approx(ref["electric_kwh"], rel=0.05)

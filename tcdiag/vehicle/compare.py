@@ -34,7 +34,8 @@ def summary(ledger: dict) -> dict:
 
 def compare(cycle: str = "wvu_suburban", effect: str = "converter_overrun", base_effects=(), vehicle=None) -> dict:
     """Both formulations, baseline and with the effect; the seed's published figures beside them."""
-    res = {"cycle": cycle, "effect": effect, "seed": SEED if cycle == "wvu_suburban" else None, "formulations": {}}
+    name = cycle if isinstance(cycle, str) else "logged trace"
+    res = {"cycle": name, "effect": effect, "seed": SEED if name == "wvu_suburban" else None, "formulations": {}}
     for form in ("seed", "physical"):
         base = simulate(cycle, vehicle, effects=list(base_effects), formulation=form)
         eff = simulate(cycle, vehicle, effects=list(base_effects) + [effect], formulation=form)
