@@ -682,58 +682,102 @@ def sniff_candump(head: bytes) -> str | None:
 
 
 def write_candump_log(frames: Frames, path_or_fh, direction: str | None = None) -> None:
-    """Write frames as a ``candump -l`` log, vectorized (used by synth and the tests)."""
+    """Write frames as a ``candump -l`` log, vectorized: every line's bytes are laid out at computed
+    offsets of one output buffer (used by live recording, synth and the tests)."""
+    text = format_candump_log(frames, direction)
+    if hasattr(path_or_fh, "write"):
+        path_or_fh.write(text.decode("ascii") if not isinstance(path_or_fh, io.BufferedIOBase) and "b" not in getattr(path_or_fh, "mode", "") else text)
+        return
+    p = Path(path_or_fh)
+    if p.suffix == ".gz":
+        with gzip.open(p, "wb", compresslevel=9) as f:
+            f.write(text)
+    elif p.suffix == ".xz":
+        import lzma
+
+        with lzma.open(p, "wb", preset=9) as f:
+            f.write(text)
+    elif p.suffix == ".bz2":
+        import bz2
+
+        with bz2.open(p, "wb") as f:
+            f.write(text)
+    else:
+        p.write_bytes(text)
+
+
+_HEXCH = np.frombuffer(b"0123456789ABCDEF", np.uint8)
+
+
+def format_candump_log(frames: Frames, direction: str | None = None) -> bytes:
     n = len(frames)
+    if n == 0:
+        return b""
     ts = frames.timestamp_s
     sec = np.floor(ts).astype(np.int64)
     us = np.round((ts - sec) * 1e6).astype(np.int64)
     carry = us >= 1_000_000
     sec = sec + carry
     us = us - carry * 1_000_000
-    names = np.asarray(frames.channels + [""], dtype=object)[frames.channel]
-    ids = frames.arbitration_id.astype(np.int64)
-    out = io.StringIO()
-    hexd = np.frompyfunc(lambda b: b.hex().upper(), 1, 1)
-    payload = [bytes(r) for r in frames.data] if n < 0 else None  # placeholder for clarity
-    del payload
-    # build the data strings with one bytes.hex per frame is a Python loop: do it by bulk instead
-    hx = np.frombuffer(b"0123456789ABCDEF", np.uint8)
-    d = frames.data
-    chars = np.empty((n, d.shape[1] * 2), np.uint8)
-    chars[:, 0::2] = hx[d >> 4]
-    chars[:, 1::2] = hx[d & 15]
-    del hexd
-    lines = []
-    idfmt = np.where(frames.is_extended | frames.is_error, 8, 3)
-    err_flag = np.where(frames.is_error, 0x20000000, 0)
-    for i in range(n):  # writer (not the parsing hot path): used for fixtures and tests
-        ident = f"{ids[i] | err_flag[i]:08X}" if idfmt[i] == 8 else f"{ids[i]:03X}"
-        dl = int(frames.dlc[i])
-        if frames.is_remote[i]:
-            body = f"{ident}#R"
-        elif frames.is_fd[i]:
-            body = f"{ident}##0{chars[i, : 2 * dl].tobytes().decode()}"
-        else:
-            body = f"{ident}#{chars[i, : 2 * dl].tobytes().decode()}"
-        lines.append(f"({sec[i]:010d}.{us[i]:06d}) {names[i]} {body}" + (f" {direction}" if direction else ""))
-    out.write("\n".join(lines) + ("\n" if lines else ""))
-    text = out.getvalue()
-    if hasattr(path_or_fh, "write"):
-        path_or_fh.write(text)
-    else:
-        p = Path(path_or_fh)
-        if p.suffix == ".gz":
-            with gzip.open(p, "wt", compresslevel=9) as f:
-                f.write(text)
-        elif p.suffix == ".xz":
-            import lzma
+    names = [c.encode("ascii", "replace") for c in frames.channels] or [b"can0"]
+    code = np.clip(frames.channel.astype(np.int64), 0, len(names) - 1)
+    name_len = np.array([len(x) for x in names], np.int64)[code]
+    ext = frames.is_extended | frames.is_error
+    id_len = np.where(ext, 8, 3)
+    rtr = frames.is_remote
+    fd = frames.is_fd & ~rtr
+    dlc = frames.dlc.astype(np.int64)
+    data_chars = np.where(rtr, 1, np.where(fd, 3 + 2 * dlc - 1, 2 * dlc))  # 'R' | '#' flag hex | hex
+    flag = f" {direction}".encode() if direction else b""
+    # "(" 10 "." 6 ")" " " name " " id "#" data flag "\n"
+    length = 1 + 10 + 1 + 6 + 1 + 1 + name_len + 1 + id_len + 1 + data_chars + len(flag) + 1
+    end = np.cumsum(length)
+    start = end - length
+    out = np.zeros(int(end[-1]), np.uint8)
 
-            with lzma.open(p, "wt", preset=9) as f:
-                f.write(text)
-        elif p.suffix == ".bz2":
-            import bz2
+    def put(pos, chars):  # chars (n, k) at pos[:, None] + arange(k)
+        out[pos[:, None] + np.arange(chars.shape[1])] = chars
 
-            with bz2.open(p, "wt") as f:
-                f.write(text)
-        else:
-            p.write_text(text)
+    out[start] = ord("(")
+    put(start + 1, (48 + (sec[:, None] // 10 ** np.arange(9, -1, -1)) % 10).astype(np.uint8))
+    out[start + 11] = ord(".")
+    put(start + 12, (48 + (us[:, None] // 10 ** np.arange(5, -1, -1)) % 10).astype(np.uint8))
+    out[start + 18] = ord(")")
+    out[start + 19] = ord(" ")
+    p = start + 20
+    for k, nm in enumerate(names):  # channel names: a handful
+        sel = np.flatnonzero(code == k)
+        if sel.size:
+            put(p[sel], np.broadcast_to(np.frombuffer(nm, np.uint8), (sel.size, len(nm))))
+    p = p + name_len
+    out[p] = ord(" ")
+    p = p + 1
+    ident = frames.arbitration_id.astype(np.int64) | np.where(frames.is_error, 0x20000000, 0)
+    for L in (3, 8):
+        sel = np.flatnonzero(id_len == L)
+        if sel.size:
+            put(p[sel], _HEXCH[(ident[sel, None] >> (4 * np.arange(L - 1, -1, -1))) & 15])
+    p = p + id_len
+    out[p] = ord("#")
+    p = p + 1
+    if rtr.any():
+        out[p[rtr]] = ord("R")
+    if fd.any():
+        out[p[fd]] = ord("#")
+        out[p[fd] + 1] = ord("0")
+    d0 = np.where(fd, p + 2, p)
+    w = frames.data.shape[1]
+    hexd = np.empty((n, 2 * w), np.uint8)
+    hexd[:, 0::2] = _HEXCH[frames.data >> 4]
+    hexd[:, 1::2] = _HEXCH[frames.data & 15]
+    nd = np.where(rtr, 0, 2 * dlc)
+    for L in np.unique(nd):
+        if L == 0:
+            continue
+        sel = np.flatnonzero(nd == L)
+        put(d0[sel], hexd[sel, :L])
+    e = end - 1
+    if flag:
+        put(e - len(flag), np.broadcast_to(np.frombuffer(flag, np.uint8), (n, len(flag))))
+    out[e] = ord("\n")
+    return out.tobytes()

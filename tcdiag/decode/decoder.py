@@ -24,6 +24,7 @@ class SignalSeries:
     source: np.ndarray | None  # J1939 source address per sample, None for non-J1939
     choices: dict | None
     unit: str = ""
+    period_s: float | None = None  # the message's DBC cycle time, when it has one
 
 
 @dataclass
@@ -116,8 +117,12 @@ class DecodedCapture:
                 cols[n] = np.full(grid.size, np.nan)
                 continue
             if staleness_s is None:
-                # the signal's typical period: median of (at most) its first 4096 intervals
-                per = float(np.median(np.diff(s.timestamp_s[:4097]))) if s.timestamp_s.size > 1 else dt
+                # the signal's period: its DBC cycle time, else the median of (at most) its first
+                # 4096 intervals (the DBC's makes the grid independent of where a window starts)
+                if s.period_s:
+                    per = s.period_s
+                else:
+                    per = float(np.median(np.diff(s.timestamp_s[:4097]))) if s.timestamp_s.size > 1 else dt
                 stale = max(3.0 * per, 2.0 * dt)
             else:
                 stale = staleness_s
@@ -239,7 +244,8 @@ class Decoder:
                     raw = None  # raw fields are kept only where a value table labels them
                 sel = present if not present.all() else slice(None)
                 signals[sig.out_name] = SignalSeries(sig.out_name, msg.name, ts[sel], val[sel], None if raw is None else raw[sel], ch[sel],
-                                                     None if src is None else src[sel], sig.choices, sig.unit)
+                                                     None if src is None else src[sel], sig.choices, sig.unit,
+                                                     msg.cycle_time_ms / 1000.0 if msg.cycle_time_ms else None)
         unknown = midx < 0
         unk_ids, unk_counts = np.unique(frames.arbitration_id[unknown & ~frames.is_error & ~frames.is_remote], return_counts=True)
         stats = {

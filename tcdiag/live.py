@@ -1,0 +1,361 @@
+"""Live capture: decode and classify while the bus runs, record every frame, lose nothing.
+
+A receive thread pulls frames from any python-can bus (``virtual``, ``socketcan``, ``udp_multicast``,
+...) into a queue as plain tuples; the processing loop takes whatever has arrived every batch period
+(default 25 ms) and runs the same vectorized path as files: the batch becomes a :class:`Frames`
+table, is appended losslessly to a candump ``-l`` record, decoded, and the converter states of the
+grid points the batch completed are computed with the same wide-table and analysis functions as
+``tcdiag analyze`` — so live states equal the file analysis of the recorded frames.
+"""
+
+from __future__ import annotations
+
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .analysis.pipeline import STATES, analyze_wide
+from .capture.candump import write_candump_log
+from .capture.frames import Frames, build_frames
+from .decode.decoder import DecodedCapture, Decoder, SignalSeries
+from .vehicle.params import load_vehicle
+
+
+@dataclass
+class LiveStats:
+    received: int = 0
+    recorded: int = 0
+    error_frames: int = 0
+    bus_errors: int = 0
+    reconnects: int = 0
+    kernel_drops: int = 0
+    batches: int = 0
+    states: int = 0
+    latencies_s: list = field(default_factory=list)
+    started: float = field(default_factory=time.time)
+    last_error: str = ""
+
+    def as_dict(self):
+        lat = np.asarray(self.latencies_s)
+        return {"received": self.received, "recorded": self.recorded, "error_frames": self.error_frames,
+                "bus_errors": self.bus_errors, "reconnects": self.reconnects, "kernel_drops": self.kernel_drops,
+                "batches": self.batches, "states": self.states,
+                "latency_p50_ms": float(np.percentile(lat, 50) * 1e3) if lat.size else None,
+                "latency_p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else None,
+                "last_error": self.last_error}
+
+
+def _kernel_drops(channel: str) -> int | None:
+    """rx_dropped of a SocketCAN interface (the kernel's count of frames it could not queue)."""
+    p = Path(f"/sys/class/net/{channel}/statistics/rx_dropped")
+    try:
+        return int(p.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class LiveCapture:
+    """Receive, record, decode and classify a live bus.
+
+    Parameters
+    ----------
+    bus_kwargs : dict
+        Passed to ``can.Bus`` (``interface``, ``channel``, ...); or give ``bus`` directly.
+    record : path, optional
+        candump ``-l`` file every received frame is appended to.
+    out_dir : path, optional
+        Rolling Parquet segments of states (``states-00000.parquet`` ...) and, at the end, ``live.json``.
+    """
+
+    def __init__(self, bus_kwargs=None, bus=None, dbcs=None, record=None, out_dir=None, batch_s: float = 0.025,
+                 rate_hz: float = 20.0, segment_s: float = 10.0, vehicle=None, drive_model="physics",
+                 overrun_model="physics", window_s: float = 2.0, reconnect=True):
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self.bus = bus
+        self.decoder = Decoder(dbcs)
+        self.record = Path(record) if record else None
+        self.out_dir = Path(out_dir) if out_dir else None
+        self.batch_s = batch_s
+        self.rate_hz = rate_hz
+        self.segment_s = segment_s
+        self.vehicle = load_vehicle(vehicle)
+        self.models = (drive_model, overrun_model)
+        self.window_s = window_s
+        self.reconnect = reconnect
+        self.stats = LiveStats()
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._rx_thread = None
+        self._buffer: dict = {}  # signal -> SignalSeries of the recent window
+        self._next_grid = None
+        self._segment: list = []
+        self._segment_idx = 0
+        self._segment_t0 = None
+        self.states_all: list = []
+        self.latest: dict = {}
+        self.cumulative_wh = {s: 0.0 for s in STATES}
+        self.engine_braking_wh = 0.0
+        self._channel_names: list = []
+        self._kdrop0 = None
+        if self.record:
+            self.record.parent.mkdir(parents=True, exist_ok=True)
+            self._rec = open(self.record, "w")
+        else:
+            self._rec = None
+        if self.out_dir:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+
+    # -- receiving -----------------------------------------------------------------------
+    def _open(self):
+        import can
+
+        if self.bus is None:
+            self.bus = can.Bus(**self.bus_kwargs)
+        ch = str(self.bus_kwargs.get("channel", getattr(self.bus, "channel_info", "")))
+        self._kdrop0 = _kernel_drops(ch)
+
+    def _rx(self):
+        import can
+
+        put = self._q.put
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=0.05)
+            except (can.CanError, OSError) as e:
+                self.stats.bus_errors += 1
+                self.stats.last_error = f"{type(e).__name__}: {e}"
+                if not self.reconnect or self._stop.is_set():
+                    break
+                self._reopen()
+                continue
+            if msg is None:
+                continue
+            put((time.time(), msg.timestamp, str(msg.channel) if msg.channel is not None else "", msg.arbitration_id,
+                 msg.is_extended_id, msg.is_fd, msg.is_error_frame, msg.is_remote_frame, bytes(msg.data)))
+
+    def _reopen(self):
+        import can
+
+        try:
+            self.bus.shutdown()
+        except Exception:
+            pass
+        delay = 0.1
+        while not self._stop.is_set():
+            try:
+                self.bus = can.Bus(**self.bus_kwargs)
+                self.stats.reconnects += 1
+                return
+            except (can.CanError, OSError) as e:
+                self.stats.last_error = f"reconnect: {type(e).__name__}: {e}"
+                time.sleep(delay)
+                delay = min(delay * 2, 2.0)
+
+    # -- processing ----------------------------------------------------------------------
+    def _drain(self):
+        items = []
+        try:
+            while True:
+                items.append(self._q.get_nowait())
+        except queue.Empty:
+            pass
+        return items
+
+    def _to_frames(self, items) -> Frames:
+        n = len(items)
+        arrival, ts, ch, ids, ext, fd, err, rtr, data = zip(*items)
+        for c in ch:
+            if c not in self._channel_names:
+                self._channel_names.append(c)
+        lut = {c: i for i, c in enumerate(self._channel_names)}
+        width = 64 if any(fd) else 8
+        blob = b"".join(d.ljust(width, b"\0")[:width] for d in data)
+        payload = np.frombuffer(blob, np.uint8).reshape(n, width).copy()
+        dlc = np.fromiter((len(d) for d in data), np.uint8, n)
+        fr = build_frames(np.asarray(ts, float), np.fromiter((lut[c] for c in ch), np.int16, n), list(self._channel_names),
+                          np.asarray(ids, np.uint32), ext, fd, err, rtr, dlc, payload)
+        fr._arrival = np.asarray(arrival, float)
+        return fr
+
+    def _append_signals(self, dec: DecodedCapture, horizon: float):
+        for name, s in dec.signals.items():
+            old = self._buffer.get(name)
+            if old is None:
+                self._buffer[name] = s
+                continue
+            keep = old.timestamp_s >= horizon
+            self._buffer[name] = SignalSeries(
+                name, s.message, np.concatenate([old.timestamp_s[keep], s.timestamp_s]), np.concatenate([old.value[keep], s.value]),
+                None if (old.raw is None or s.raw is None) else np.concatenate([old.raw[keep], s.raw]),
+                np.concatenate([old.channel[keep], s.channel]),
+                None if (old.source is None or s.source is None) else np.concatenate([old.source[keep], s.source]),
+                s.choices, s.unit, s.period_s)
+
+    def process_batch(self, items, final=False):
+        if not items:
+            return None
+        fr = self._to_frames(items)
+        self.stats.received += len(fr)
+        self.stats.error_frames += int(fr.is_error.sum())
+        if self._rec:
+            write_candump_log(fr, self._rec)
+            self._rec.flush()
+        self.stats.recorded += len(fr)
+        dec = self.decoder.decode(fr)
+        t_last = float(fr.timestamp_s.max())
+        self._append_signals(dec, t_last - self.window_s)
+        buf = DecodedCapture(self._buffer, list(self._channel_names))
+        # grid points whose bracketing samples have all arrived: up to the latest sample minus the
+        # slowest needed signal's period (linear interpolation needs the sample after the point)
+        lag = 0.0 if final else max((s.period_s or 0.0) for s in self._buffer.values()) if self._buffer else 0.0
+        lag = min(lag, 0.2)
+        t_ready = t_last - lag
+        step = 1.0 / self.rate_hz
+        if self._next_grid is None:
+            first = min(s.timestamp_s[0] for s in self._buffer.values() if s.timestamp_s.size)
+            self._next_grid = np.ceil(first * self.rate_hz - 1e-9) / self.rate_hz
+        states = None
+        if t_ready >= self._next_grid:
+            wide = buf.wide(rate_hz=self.rate_hz, method="linear", t_start=self._next_grid, t_end=t_ready)
+            if len(wide):
+                an = analyze_wide(wide, vehicle=self.vehicle, drive_model=self.models[0], overrun_model=self.models[1])
+                states = an.states
+                self._next_grid = float(wide.timestamp_s.iloc[-1]) + step
+                self._emit(states)
+        now = time.time()
+        self.stats.latencies_s.extend((now - fr._arrival).tolist())
+        self.stats.batches += 1
+        return states
+
+    def _emit(self, st: pd.DataFrame):
+        self.states_all.append(st)
+        self.stats.states += len(st)
+        dt = 1.0 / self.rate_hz
+        for name, g in st.groupby("state", observed=True):
+            self.cumulative_wh[str(name)] += float(np.nansum(g.converter_loss_w) * dt / 3600.0)
+        self.engine_braking_wh += float(np.nansum(st.engine_braking_w) * dt / 3600.0)
+        last = st.iloc[-1]
+        self.latest = {"state": str(last.state), "speed_ratio": float(last.speed_ratio), "loss_kw": float(last.converter_loss_w) / 1000.0
+                       if np.isfinite(last.converter_loss_w) else float("nan"), "engine_rpm": float(last.engine_speed_rpm),
+                       "turbine_rpm": float(last.turbine_speed_rpm), "time_s": float(last.timestamp_s)}
+        if self.out_dir:
+            self._segment.append(st)
+            if self._segment_t0 is None:
+                self._segment_t0 = float(st.timestamp_s.iloc[0])
+            if float(st.timestamp_s.iloc[-1]) - self._segment_t0 >= self.segment_s:
+                self._flush_segment()
+
+    def _flush_segment(self):
+        if not self._segment or not self.out_dir:
+            return
+        seg = pd.concat(self._segment, ignore_index=True)
+        seg.assign(state=seg.state.astype(str)).to_parquet(self.out_dir / f"states-{self._segment_idx:05d}.parquet", index=False)
+        self._segment_idx += 1
+        self._segment = []
+        self._segment_t0 = None
+
+    # -- running -------------------------------------------------------------------------
+    def start(self):
+        self._open()
+        self._rx_thread = threading.Thread(target=self._rx, name="tcdiag-rx", daemon=True)
+        self._rx_thread.start()
+
+    def stop(self):
+        self._stop.set()
+
+    def run(self, duration: float | None = None, on_tick=None, install_signals=True):
+        """Receive and process until stopped (Ctrl-C, SIGTERM, ``stop()``) or ``duration`` seconds."""
+        old = {}
+        if install_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, lambda *_: self.stop())
+        if self._rx_thread is None:
+            self.start()
+        t_end = None if duration is None else time.time() + duration
+        try:
+            while not self._stop.is_set():
+                time.sleep(self.batch_s)
+                self.process_batch(self._drain())
+                if on_tick:
+                    on_tick(self)
+                if t_end is not None and time.time() >= t_end:
+                    break
+        finally:
+            self._stop.set()
+            if self._rx_thread:
+                self._rx_thread.join(timeout=2.0)
+            self.process_batch(self._drain(), final=True)  # everything received is recorded
+            self.close()
+            for sig, h in old.items():
+                signal.signal(sig, h)
+        return self.summary()
+
+    def close(self):
+        self._flush_segment()
+        if self._rec:
+            self._rec.close()
+            self._rec = None
+        if self._kdrop0 is not None:
+            ch = str(self.bus_kwargs.get("channel", ""))
+            k = _kernel_drops(ch)
+            if k is not None:
+                self.stats.kernel_drops = k - self._kdrop0
+        try:
+            if self.bus is not None:
+                self.bus.shutdown()
+        except Exception:
+            pass
+        if self.out_dir:
+            import json
+
+            (self.out_dir / "live.json").write_text(json.dumps(self.summary(), indent=2, default=float))
+
+    def summary(self) -> dict:
+        return {"stats": self.stats.as_dict(), "cumulative_converter_loss_wh": dict(self.cumulative_wh),
+                "engine_braking_wh": self.engine_braking_wh, "latest": self.latest,
+                "record": str(self.record) if self.record else None}
+
+    def states(self) -> pd.DataFrame:
+        return pd.concat(self.states_all, ignore_index=True) if self.states_all else pd.DataFrame()
+
+
+def replay(capture, bus=None, bus_kwargs=None, rate: float = 1.0, channel_map=None, max_frames=None, stop_event=None) -> int:
+    """Play a capture onto a bus with its original timing (``rate`` > 1 plays faster, 0 as fast as possible)."""
+    import can
+
+    from .capture import read_capture
+
+    fr = read_capture(capture)
+    own = bus is None
+    if own:
+        bus = can.Bus(**(bus_kwargs or {}))
+    names = fr.channel_names()
+    t0 = time.perf_counter()
+    ts0 = float(fr.timestamp_s[0]) if len(fr) else 0.0
+    n = len(fr) if max_frames is None else min(len(fr), max_frames)
+    sent = 0
+    try:
+        for i in range(n):  # sending is per frame by nature: the bus takes one frame at a time
+            if stop_event is not None and stop_event.is_set():
+                break
+            if rate > 0:
+                due = (fr.timestamp_s[i] - ts0) / rate
+                wait = due - (time.perf_counter() - t0)
+                if wait > 0.0005:
+                    time.sleep(wait)
+            ch = channel_map.get(names[i], names[i]) if channel_map else None
+            bus.send(can.Message(timestamp=float(fr.timestamp_s[i]), arbitration_id=int(fr.arbitration_id[i]),
+                                 is_extended_id=bool(fr.is_extended[i]), is_fd=bool(fr.is_fd[i]), is_remote_frame=bool(fr.is_remote[i]),
+                                 is_error_frame=bool(fr.is_error[i]), dlc=int(fr.dlc[i]),
+                                 data=bytes(fr.data[i, : fr.dlc[i]]) if not fr.is_remote[i] else b"", channel=ch))
+            sent += 1
+    finally:
+        if own:
+            bus.shutdown()
+    return sent
