@@ -73,7 +73,7 @@ class LiveCapture:
         Rolling Parquet segments of states (``states-00000.parquet`` ...) and, at the end, ``live.json``.
     """
 
-    def __init__(self, bus_kwargs=None, bus=None, dbcs=None, record=None, out_dir=None, batch_s: float = 0.025,
+    def __init__(self, bus_kwargs=None, bus=None, dbcs=None, record=None, out_dir=None, batch_s: float = 0.02,
                  rate_hz: float = 20.0, segment_s: float = 10.0, vehicle=None, drive_model="physics",
                  overrun_model="physics", window_s: float = 2.0, reconnect=True):
         self.bus_kwargs = dict(bus_kwargs or {})
@@ -110,6 +110,14 @@ class LiveCapture:
             self._rec = None
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._writes: queue.SimpleQueue = queue.SimpleQueue()
+        self._writer_thread = threading.Thread(target=self._writer, name="tcdiag-segments", daemon=True)
+        self._writer_thread.start()
+        # build the converter models now, not in the first batch (coefficients, lookup tables)
+        from .converter import get_model
+
+        get_model(drive_model)
+        get_model(overrun_model)
 
     # -- receiving -----------------------------------------------------------------------
     def _open(self):
@@ -209,7 +217,9 @@ class LiveCapture:
         self.stats.recorded += len(fr)
         dec = self.decoder.decode(fr)
         t_last = float(fr.timestamp_s.max())
-        self._append_signals(dec, t_last - self.window_s)
+        # keep what the grid points not yet computed can still need: the window before the next one
+        horizon = (self._next_grid if self._next_grid is not None else t_last) - self.window_s
+        self._append_signals(dec, horizon)
         buf = DecodedCapture(self._buffer, list(self._channel_names))
         # grid points whose bracketing samples have all arrived: up to the latest sample minus the
         # slowest needed signal's period (linear interpolation needs the sample after the point)
@@ -247,21 +257,34 @@ class LiveCapture:
         if self.out_dir:
             self._segment.append(st)
             if self._segment_t0 is None:
-                self._segment_t0 = float(st.timestamp_s.iloc[0])
-            if float(st.timestamp_s.iloc[-1]) - self._segment_t0 >= self.segment_s:
+                self._segment_t0 = time.monotonic()
+            if time.monotonic() - self._segment_t0 >= self.segment_s:  # wall-clock segments
                 self._flush_segment()
 
     def _flush_segment(self):
+        """Hand the finished segment to the writer thread (Parquet writes stay off the batch path)."""
         if not self._segment or not self.out_dir:
             return
-        seg = pd.concat(self._segment, ignore_index=True)
-        seg.assign(state=seg.state.astype(str)).to_parquet(self.out_dir / f"states-{self._segment_idx:05d}.parquet", index=False)
+        self._writes.put((self.out_dir / f"states-{self._segment_idx:05d}.parquet", self._segment))
         self._segment_idx += 1
         self._segment = []
         self._segment_t0 = None
 
+    def _writer(self):
+        while True:
+            job = self._writes.get()
+            if job is None:
+                return
+            path, parts = job
+            seg = pd.concat(parts, ignore_index=True)
+            seg.assign(state=seg.state.astype(str)).to_parquet(path, index=False)
+
     # -- running -------------------------------------------------------------------------
     def start(self):
+        import gc
+
+        gc.collect()
+        gc.freeze()  # what exists now is long-lived: keep the collector's pauses off the batch path
         self._open()
         self._rx_thread = threading.Thread(target=self._rx, name="tcdiag-rx", daemon=True)
         self._rx_thread.start()
@@ -298,6 +321,8 @@ class LiveCapture:
 
     def close(self):
         self._flush_segment()
+        self._writes.put(None)
+        self._writer_thread.join()
         if self._rec:
             self._rec.close()
             self._rec = None

@@ -27,7 +27,7 @@ def _pair(name):
 
 def test_frames_in_equal_frames_recorded_and_states_equal_the_file_analysis(tmp_path):
     rx, tx = _pair("live-eq")
-    lc = LiveCapture(bus=rx, record=tmp_path / "rec.log", out_dir=tmp_path / "live", segment_s=30.0)
+    lc = LiveCapture(bus=rx, record=tmp_path / "rec.log", out_dir=tmp_path / "live", segment_s=0.5)
     n = 40000  # about 110 s of the capture
     sender = threading.Thread(target=lambda: replay(CAP, bus=tx, rate=40.0, max_frames=n))
     lc.start()

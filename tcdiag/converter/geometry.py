@@ -6,6 +6,7 @@ Angles are stored in radians, radii in m, areas in m². Files (TOML) carry angle
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -185,9 +186,20 @@ class Geometry:
         Path(path).write_text(self.to_toml())
 
 
+@functools.lru_cache(maxsize=1)
+def _preset_names() -> tuple:
+    return tuple(preset_names())
+
+
 def preset_names() -> list[str]:
     root = resources.files("tcdiag.data").joinpath("geometry")
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+@functools.lru_cache(maxsize=None)
+def _preset(name: str) -> Geometry:
+    text = resources.files("tcdiag.data").joinpath("geometry", name + ".toml").read_text()
+    return Geometry.from_dict(tomllib.loads(text), source=f"preset {name}")
 
 
 def load_geometry(name_or_path: str | Path | None = None) -> Geometry:
@@ -197,9 +209,8 @@ def load_geometry(name_or_path: str | Path | None = None) -> Geometry:
     if isinstance(name_or_path, Geometry):
         return name_or_path
     s = str(name_or_path)
-    if s in preset_names():
-        text = resources.files("tcdiag.data").joinpath("geometry", s + ".toml").read_text()
-        return Geometry.from_dict(tomllib.loads(text), source=f"preset {s}")
+    if s in _preset_names():
+        return _preset(s)
     p = Path(s)
     if p.exists():
         return Geometry.load(p)
