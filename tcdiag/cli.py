@@ -501,6 +501,7 @@ def live(
     out_dir: Optional[Path] = typer.Option(None, "--out", "-o", help="rolling Parquet segments of states and live.json"),
     duration: Optional[float] = typer.Option(None, "--duration", help="stop after this many seconds"),
     model: str = typer.Option("physics", "--model", help="converter model"),
+    ready_file: Optional[Path] = typer.Option(None, "--ready-file", help="touch this file once the bus is open"),
     quiet: bool = typer.Option(False, "--quiet", help="no dashboard"),
 ):
     """Decode and classify a live bus; record it losslessly. Ctrl-C or SIGTERM flushes and exits.
@@ -516,6 +517,9 @@ def live(
     lc = LiveCapture({"interface": interface, "channel": channel}, dbcs=dbc or None, record=record, out_dir=out_dir,
                      drive_model=model, overrun_model=model)
     try:
+        lc.start()
+        if ready_file is not None:
+            ready_file.write_text("ready\n")
         if quiet:
             summary = lc.run(duration)
         else:

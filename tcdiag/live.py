@@ -51,6 +51,40 @@ class LiveStats:
                 "last_error": self.last_error}
 
 
+SO_MEMINFO = 55  # linux/sock_diag: struct sk_meminfo as u32[SK_MEMINFO_VARS]
+SK_MEMINFO_DROPS = 8
+SO_RCVBUFFORCE = 33
+
+
+def _socket_drops(bus) -> int | None:
+    """Frames the kernel dropped for this very socket (receive queue full), from SO_MEMINFO."""
+    import socket as _s
+    import struct
+
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return None
+    try:
+        raw = sock.getsockopt(_s.SOL_SOCKET, SO_MEMINFO, 4 * 9)
+        return struct.unpack("9I", raw[:36])[SK_MEMINFO_DROPS]
+    except OSError:
+        return None
+
+
+def _enlarge_rcvbuf(bus, size=16 << 20) -> None:
+    import socket as _s
+
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return
+    for opt in (SO_RCVBUFFORCE, _s.SO_RCVBUF):  # FORCE needs CAP_NET_ADMIN; plain is capped by rmem_max
+        try:
+            sock.setsockopt(_s.SOL_SOCKET, opt, size)
+            return
+        except OSError:
+            continue
+
+
 def _kernel_drops(channel: str) -> int | None:
     """rx_dropped of a SocketCAN interface (the kernel's count of frames it could not queue)."""
     p = Path(f"/sys/class/net/{channel}/statistics/rx_dropped")
@@ -103,6 +137,7 @@ class LiveCapture:
         self.engine_braking_wh = 0.0
         self._channel_names: list = []
         self._kdrop0 = None
+        self._sdrop0 = None
         if self.record:
             self.record.parent.mkdir(parents=True, exist_ok=True)
             self._rec = open(self.record, "w")
@@ -125,16 +160,21 @@ class LiveCapture:
 
         if self.bus is None:
             self.bus = can.Bus(**self.bus_kwargs)
+        _enlarge_rcvbuf(self.bus)
         ch = str(self.bus_kwargs.get("channel", getattr(self.bus, "channel_info", "")))
         self._kdrop0 = _kernel_drops(ch)
+        self._sdrop0 = _socket_drops(self.bus)
 
     def _rx(self):
         import can
 
         put = self._q.put
-        while not self._stop.is_set():
+        draining = False
+        while True:
+            if self._stop.is_set() and not draining:
+                draining = True  # stop asked: take what the socket still holds, then leave
             try:
-                msg = self.bus.recv(timeout=0.05)
+                msg = self.bus.recv(timeout=0.0 if draining else 0.05)
             except (can.CanError, OSError) as e:
                 self.stats.bus_errors += 1
                 self.stats.last_error = f"{type(e).__name__}: {e}"
@@ -143,6 +183,8 @@ class LiveCapture:
                 self._reopen()
                 continue
             if msg is None:
+                if draining:
+                    break
                 continue
             put((time.time(), msg.timestamp, str(msg.channel) if msg.channel is not None else "", msg.arbitration_id,
                  msg.is_extended_id, msg.is_fd, msg.is_error_frame, msg.is_remote_frame, bytes(msg.data)))
@@ -326,11 +368,16 @@ class LiveCapture:
         if self._rec:
             self._rec.close()
             self._rec = None
+        drops = 0
         if self._kdrop0 is not None:
             ch = str(self.bus_kwargs.get("channel", ""))
             k = _kernel_drops(ch)
             if k is not None:
-                self.stats.kernel_drops = k - self._kdrop0
+                drops += k - self._kdrop0
+        sd = _socket_drops(self.bus) if self.bus is not None else None
+        if sd is not None and getattr(self, "_sdrop0", None) is not None:
+            drops += sd - self._sdrop0
+        self.stats.kernel_drops = drops
         try:
             if self.bus is not None:
                 self.bus.shutdown()

@@ -1,0 +1,176 @@
+"""A real SocketCAN vcan0 in a Debian kernel under qemu: canplayer plays a fixture, `tcdiag live`
+records it, and `candump -L` records it too as the independent peer.
+
+This machine's kernel has no CAN support, so the test boots Debian's kernel (linux-image-amd64)
+under TCG with an initramfs of busybox and the CAN modules, mounts the host root read-only over
+virtio-9p, chroots into it and runs the test there. `.ci/run` installs qemu-system-x86,
+linux-image-amd64, busybox-static and can-utils; without them the test skips, saying which is missing.
+"""
+
+import glob
+import gzip
+import lzma
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tcdiag.capture import read_capture
+from tcdiag.capture.candump import write_candump_log
+
+REPO = Path(__file__).resolve().parents[1]
+FIX = REPO / "fixtures" / "candumps" / "udds_hdv_overrun_braking.log.xz"
+MODULES = ("virtio_pci", "9pnet_virtio", "9p", "can", "can-raw", "can-dev", "vcan")
+
+
+def _kernel():
+    ks = sorted(glob.glob("/boot/vmlinuz-*"))
+    if not ks:
+        return None, None
+    k = ks[-1]
+    return k, k.split("vmlinuz-", 1)[1]
+
+
+def _missing():
+    miss = []
+    k, ver = _kernel()
+    if not k or not Path(f"/lib/modules/{ver}/modules.dep").exists():
+        miss.append("linux-image-amd64 (kernel and modules)")
+    if not shutil.which("qemu-system-x86_64"):
+        miss.append("qemu-system-x86")
+    if not Path("/bin/busybox").exists() and not shutil.which("busybox"):
+        miss.append("busybox-static")
+    if not shutil.which("canplayer") or not shutil.which("candump"):
+        miss.append("can-utils")
+    return miss
+
+
+def _module_closure(ver):
+    """Module files for MODULES and their dependencies, in load order (modules.dep)."""
+    base = Path(f"/lib/modules/{ver}")
+    deps = {}
+    names = {}
+    for line in (base / "modules.dep").read_text().splitlines():
+        mod, _, rest = line.partition(":")
+        deps[mod] = rest.split()
+        nm = Path(mod).name.split(".ko")[0]
+        names[nm.replace("-", "_")] = mod
+    order = []
+
+    def visit(mod):
+        for d in deps.get(mod, []):
+            visit(d)
+        if mod not in order:
+            order.append(mod)
+
+    for m in MODULES:
+        key = m.replace("-", "_")
+        if key not in names:
+            continue  # built into the kernel
+        visit(names[key])
+    return [base / m for m in order]
+
+
+def _initramfs(tmp: Path, ver: str, results: Path) -> Path:
+    root = tmp / "initramfs"
+    for d in ("bin", "sbin", "proc", "sys", "dev", "mnt/host", "lib/modules"):
+        (root / d).mkdir(parents=True, exist_ok=True)
+    bb = Path("/bin/busybox") if Path("/bin/busybox").exists() else Path(shutil.which("busybox"))
+    shutil.copy(bb, root / "bin" / "busybox")
+    loads = []
+    for m in _module_closure(ver):
+        data = m.read_bytes()
+        if m.name.endswith(".xz"):
+            data = lzma.decompress(data)
+        elif m.name.endswith(".zst"):
+            import zstandard  # pragma: no cover - Debian 12 ships .ko (or .ko.xz)
+
+            data = zstandard.ZstdDecompressor().decompress(data)
+        elif m.name.endswith(".gz"):
+            data = gzip.decompress(data)
+        out = root / "lib" / "modules" / (m.name.split(".ko")[0] + ".ko")
+        out.write_bytes(data)
+        loads.append(out.name)
+    guest = results / "guest.sh"
+    init = f"""#!/bin/busybox sh
+/bin/busybox --install -s /bin
+mount -t proc proc /proc
+mount -t sysfs sys /sys
+mount -t devtmpfs dev /dev
+for m in {' '.join(loads)}; do insmod /lib/modules/$m || echo "insmod $m failed"; done
+mount -t 9p -o trans=virtio,version=9p2000.L,ro,cache=loose host /mnt/host
+mount -t proc proc /mnt/host/proc
+mount -t sysfs sys /mnt/host/sys
+mount -t devtmpfs dev /mnt/host/dev
+mount -t tmpfs tmp /mnt/host/tmp
+mkdir -p /mnt/host/tmp/results
+mount -t 9p -o trans=virtio,version=9p2000.L results /mnt/host/tmp/results
+chroot /mnt/host /bin/sh /tmp/results/guest.sh > /mnt/host/tmp/results/guest.out 2>&1
+sync
+poweroff -f
+"""
+    (root / "init").write_text(init)
+    os.chmod(root / "init", 0o755)
+    img = tmp / "initramfs.cpio.gz"
+    cmd = f"cd {root} && find . | cpio -o -H newc 2>/dev/null | gzip -1 > {img}"
+    subprocess.run(cmd, shell=True, check=True)
+    return img
+
+
+@pytest.mark.skipif(bool(_missing()), reason=f"needs {', '.join(_missing())}")
+def test_live_on_a_real_vcan_in_a_vm(tmp_path):
+    k, ver = _kernel()
+    results = tmp_path / "results"
+    results.mkdir()
+    # a short excerpt of the fixture, uncompressed, for canplayer (both buses onto vcan0)
+    src = read_capture(FIX)
+    n = 3000
+    ex = src.take(np.arange(n))
+    write_candump_log(ex, results / "play.log")
+    py = sys.executable
+    guest = f"""set -x
+export HOME=/tmp PYTHONDONTWRITEBYTECODE=1 TCDIAG_NO_MALLOPT=1
+ip link add dev vcan0 type vcan && ip link set up vcan0 || exit 3
+cd {REPO}
+candump -L vcan0 > /tmp/results/candump.log &
+CD=$!
+{py} -m tcdiag.cli live -i socketcan -c vcan0 --record /tmp/results/live.log --out /tmp/results/live --ready-file /tmp/results/ready --quiet > /tmp/results/live.json 2> /tmp/results/live.err &
+LV=$!
+i=0; while [ ! -f /tmp/results/ready ] && [ $i -lt 900 ]; do sleep 1; i=$((i+1)); done
+sleep 2
+canplayer -I /tmp/results/play.log vcan0=can0 vcan0=can1
+sleep 3
+kill -TERM $LV; wait $LV; echo "live exit $?"
+kill $CD
+cat /sys/class/net/vcan0/statistics/rx_dropped > /tmp/results/rx_dropped
+echo done > /tmp/results/finished
+"""
+    (results / "guest.sh").write_text(guest)
+    img = _initramfs(tmp_path, ver, results)
+    cmd = ["qemu-system-x86_64", "-machine", "q35,accel=tcg", "-cpu", "max", "-m", "3072", "-smp", "2",
+           "-kernel", k, "-initrd", str(img), "-append", "console=ttyS0 quiet panic=-1", "-nographic", "-no-reboot",
+           "-virtfs", "local,path=/,mount_tag=host,security_model=passthrough,readonly=on,multidevs=remap",
+           "-virtfs", f"local,path={results},mount_tag=results,security_model=passthrough"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
+    out = (results / "guest.out").read_text() if (results / "guest.out").exists() else r.stdout[-3000:]
+    assert (results / "finished").exists(), out[-4000:] + "\n" + (results / "live.err").read_text()[-3000:] if (results / "live.err").exists() else out[-4000:]
+    import json
+
+    peer = read_capture(results / "candump.log")
+    rec = read_capture(results / "live.log")
+    stats = json.loads((results / "live.json").read_text())["stats"]
+    drops = int((results / "rx_dropped").read_text().strip() or 0) + int(stats["kernel_drops"])
+    # a frame live did not record is only acceptable when the kernel reported dropping it
+    assert len(rec) + drops >= n, (len(rec), drops, stats)
+    # both recorders hold every frame, in order, with identical payloads (or a drop is reported)
+    assert len(peer) == n, f"candump saw {len(peer)} of {n}"
+    if drops == 0:
+        assert len(rec) == n, f"tcdiag live recorded {len(rec)} of {n}, no drop reported"
+    np.testing.assert_array_equal(rec.arbitration_id, peer.arbitration_id[: len(rec)])
+    np.testing.assert_array_equal(rec.data, peer.data[: len(rec)])
+    np.testing.assert_array_equal(peer.arbitration_id, ex.arbitration_id)
+    np.testing.assert_array_equal(peer.data, ex.data)
