@@ -181,6 +181,14 @@ def _blocked(fn, n, *arrays):
     return tuple(outs)
 
 
+def _fit_root(f: Fit, sign: float, w, w2, known):
+    """The unknown speed x of c x² + b w x + (a w² − known) = 0, the root of the given sign (NaN if none)."""
+    bw = f.b * w
+    D = bw * bw - 4.0 * f.c * (f.a * w2 - known)
+    with np.errstate(invalid="ignore"):
+        return (sign * np.sqrt(D) - bw) * (0.5 / f.c)
+
+
 def _flow_of(fs: CurveFitSet, reg, wi, sr):
     f1, f2, f3 = fs.flow[1], fs.flow[2], fs.flow[3]
     q1 = (f1.a * sr + f1.b) * sr + f1.c
@@ -210,10 +218,7 @@ def fast_known_turbine(fs: CurveFitSet, geom: Geometry, tau_t, omega_t, idle_flo
         wt2 = wt * wt
 
         def root(f, k):
-            bw = f.b * wt
-            D = bw * bw - 4.0 * f.c * (f.a * wt2 - tt)
-            with np.errstate(invalid="ignore"):
-                return (sg[k] * np.sqrt(D) - bw) * (0.5 / f.c)  # NaN where D < 0
+            return _fit_root(f, sg[k], wt, wt2, tt)
 
         w1 = root(f1, 1)
         w1 = np.fmax(w1, idle)  # NaN (no real root) -> idle, as App. 2
@@ -256,10 +261,7 @@ def fast_known_impeller(fs: CurveFitSet, geom: Geometry, tau_i, omega_i):
         wi2 = wi * wi
 
         def root(f, k):
-            bw = f.b * wi
-            D = bw * bw - 4.0 * f.c * (f.a * wi2 - ti)
-            with np.errstate(invalid="ignore"):
-                return (sg[k] * np.sqrt(D) - bw) * (0.5 / f.c)
+            return _fit_root(f, sg[k], wi, wi2, ti)
 
         w1 = np.fmax(root(f1, 1), 0.0)  # beyond stall (no real root): ω_t = 0
         with np.errstate(divide="ignore", invalid="ignore"):
