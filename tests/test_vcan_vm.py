@@ -75,7 +75,16 @@ def _module_closure(ver):
     return [base / m for m in order]
 
 
-def _initramfs(tmp: Path, ver: str, results: Path) -> Path:
+def _mountpoint() -> str:
+    """A directory of the host root to mount the results share on in the guest: one that holds
+    neither the repository nor the interpreter (they must stay visible through the host root)."""
+    for c in ("/mnt", "/srv", "/media", "/opt", "/home"):
+        if Path(c).is_dir() and not str(REPO).startswith(c + "/") and not sys.executable.startswith(c + "/"):
+            return c
+    raise RuntimeError("no directory to mount the results share on")
+
+
+def _initramfs(tmp: Path, ver: str, results: Path, mp: str) -> Path:
     root = tmp / "initramfs"
     for d in ("bin", "sbin", "proc", "sys", "dev", "mnt/host", "lib/modules"):
         (root / d).mkdir(parents=True, exist_ok=True)
@@ -106,10 +115,8 @@ mount -t 9p -o trans=virtio,version=9p2000.L,ro,cache=loose host /mnt/host
 mount -t proc proc /mnt/host/proc
 mount -t sysfs sys /mnt/host/sys
 mount -t devtmpfs dev /mnt/host/dev
-mount -t tmpfs tmp /mnt/host/tmp
-mkdir -p /mnt/host/tmp/results
-mount -t 9p -o trans=virtio,version=9p2000.L results /mnt/host/tmp/results
-chroot /mnt/host /bin/sh /tmp/results/guest.sh > /mnt/host/tmp/results/guest.out 2>&1
+mount -t 9p -o trans=virtio,version=9p2000.L results /mnt/host{mp}
+chroot /mnt/host /bin/sh {mp}/guest.sh > /mnt/host{mp}/guest.out 2>&1
 sync
 poweroff -f
 """
@@ -132,25 +139,27 @@ def test_live_on_a_real_vcan_in_a_vm(tmp_path):
     ex = src.take(np.arange(n))
     write_candump_log(ex, results / "play.log")
     py = sys.executable
+    R = _mountpoint()
     guest = f"""set -x
-export HOME=/tmp PYTHONDONTWRITEBYTECODE=1 TCDIAG_NO_MALLOPT=1
+export HOME={R} TMPDIR={R} PYTHONDONTWRITEBYTECODE=1 TCDIAG_NO_MALLOPT=1
 ip link add dev vcan0 type vcan && ip link set up vcan0 || exit 3
 cd {REPO}
-candump -L vcan0 > /tmp/results/candump.log &
+candump -L vcan0 > {R}/candump.log &
 CD=$!
-{py} -m tcdiag.cli live -i socketcan -c vcan0 --record /tmp/results/live.log --out /tmp/results/live --ready-file /tmp/results/ready --quiet > /tmp/results/live.json 2> /tmp/results/live.err &
+{py} -m tcdiag.cli live -i socketcan -c vcan0 --record {R}/live.log --out {R}/live --ready-file {R}/ready --quiet > {R}/live.json 2> {R}/live.err &
 LV=$!
-i=0; while [ ! -f /tmp/results/ready ] && [ $i -lt 900 ]; do sleep 1; i=$((i+1)); done
+i=0; while [ ! -f {R}/ready ] && kill -0 $LV 2>/dev/null && [ $i -lt 900 ]; do sleep 1; i=$((i+1)); done
+[ -f {R}/ready ] || {{ echo "tcdiag live did not start"; kill $CD; exit 4; }}
 sleep 2
-canplayer -I /tmp/results/play.log vcan0=can0 vcan0=can1
+canplayer -I {R}/play.log vcan0=can0 vcan0=can1
 sleep 3
 kill -TERM $LV; wait $LV; echo "live exit $?"
 kill $CD
-cat /sys/class/net/vcan0/statistics/rx_dropped > /tmp/results/rx_dropped
-echo done > /tmp/results/finished
+cat /sys/class/net/vcan0/statistics/rx_dropped > {R}/rx_dropped
+echo done > {R}/finished
 """
     (results / "guest.sh").write_text(guest)
-    img = _initramfs(tmp_path, ver, results)
+    img = _initramfs(tmp_path, ver, results, R)
     cmd = ["qemu-system-x86_64", "-machine", "q35,accel=tcg", "-cpu", "max", "-m", "3072", "-smp", "2",
            "-kernel", k, "-initrd", str(img), "-append", "console=ttyS0 quiet panic=-1", "-nographic", "-no-reboot",
            "-virtfs", "local,path=/,mount_tag=host,security_model=passthrough,readonly=on,multidevs=remap",
