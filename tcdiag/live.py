@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .analysis.pipeline import STATES, analyze_wide
+from .analysis.pipeline import ANALYSIS_SIGNALS, STATES, analyze_wide
 from .capture.candump import write_candump_log
 from .capture.frames import Frames, build_frames
 from .decode.decoder import DecodedCapture, Decoder, SignalSeries
@@ -274,9 +274,11 @@ class LiveCapture:
             self._next_grid = np.ceil(first * self.rate_hz - 1e-9) / self.rate_hz
         states = None
         if t_ready >= self._next_grid:
-            wide = buf.wide(rate_hz=self.rate_hz, method="linear", t_start=self._next_grid, t_end=t_ready)
+            wide = buf.wide(rate_hz=self.rate_hz, method="linear", t_start=self._next_grid, t_end=t_ready,
+                            signals=ANALYSIS_SIGNALS)
             if len(wide):
-                an = analyze_wide(wide, vehicle=self.vehicle, drive_model=self.models[0], overrun_model=self.models[1])
+                an = analyze_wide(wide, vehicle=self.vehicle, drive_model=self.models[0], overrun_model=self.models[1],
+                                  ledger=False)
                 states = an.states
                 self._next_grid = float(wide.timestamp_s.iloc[-1]) + step
                 self._emit(states)

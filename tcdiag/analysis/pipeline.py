@@ -48,10 +48,18 @@ class Analysis:
     capabilities: dict = field(default_factory=dict)  # what could and could not be computed
 
 
-def _col(w: pd.DataFrame, name: str):
-    if name in w.columns and w[name].notna().any():
-        return w[name].to_numpy(float)
+def _col(w, name: str):
+    if name in w.columns:
+        a = w[name].to_numpy(float)
+        if np.isfinite(a).any():
+            return a
     return None
+
+
+ANALYSIS_SIGNALS = ("engine_speed_rpm", "trans_input_speed_rpm", "trans_output_speed_rpm", "motor_speed_rpm",
+                    "motor_torque_nm", "vehicle_speed_kph", "gear_current", "tc_lockup_engaged", "shift_in_process",
+                    "engine_torque_pct", "engine_friction_torque_pct", "accelerator_pedal_pct", "battery_voltage_v",
+                    "battery_current_a")
 
 
 def _schmitt_gear(mph, veh: Vehicle):
@@ -75,10 +83,11 @@ def infer_gear(w_out, w_e, mph, locked, veh: Vehicle):
 
 
 def analyze_wide(wide: pd.DataFrame, vehicle=None, drive_model="physics", overrun_model="physics",
-                 geometry="allison_tc210", no_flow_band=0.005, drop=()) -> Analysis:
-    """Classify every sample and compute its loss. ``drop`` removes signals (to test the fallbacks)."""
+                 geometry="allison_tc210", no_flow_band=0.005, drop=(), ledger: bool = True) -> Analysis:
+    """Classify every sample and compute its loss. ``drop`` removes signals (to test the fallbacks);
+    ``ledger=False`` skips the trip ledger (the live path sums its own)."""
     veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
-    w = wide.drop(columns=[c for c in drop if c in wide.columns])
+    w = wide.drop(columns=[c for c in drop if c in wide.columns]) if drop else wide
     n = len(w)
     notes: list = []
     caps: dict = {}
@@ -232,7 +241,7 @@ def analyze_wide(wide: pd.DataFrame, vehicle=None, drive_model="physics", overru
         "motor_torque_nm": tm if tm is not None else np.nan, "motor_speed_rpm": ms if ms is not None else np.nan,
         "motor_power_w": p_motor, "battery_power_w": p_batt, "shifting": shifting, "locked": locked_b,
     })
-    ledger = trip_ledger(states, dt, mph)
+    ledger = trip_ledger(states, dt, mph) if ledger else {}
     ledger["method"] = {"turbine_speed": t_src, "gear": gear_src, "output_speed": out_src,
                         "drive_model": drive_model, "overrun_model": overrun_model, "geometry": geometry,
                         "vehicle": veh.name, "no_flow_band": no_flow_band}
