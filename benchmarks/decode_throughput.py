@@ -68,7 +68,7 @@ def run_tcdiag(path: str) -> dict:
     fr = read_capture(path)
     out = dec.decode(fr)
     w = out.wide(rate_hz=10.0)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    peak = _hwm()
     del fr, out, w
     times = []
     stages = {}
@@ -85,6 +85,16 @@ def run_tcdiag(path: str) -> dict:
         n = len(fr)
         del fr, out, w
     return {"frames": n, "best_s": min(times), "all_s": times, "stages_last": stages, "rss_before_bytes": rss0, "peak_rss_bytes": peak}
+
+
+def _hwm() -> int:
+    """Peak resident set of this process (VmHWM: unlike ru_maxrss it does not carry over the
+    parent's size from before exec)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def _rss_now() -> int:
