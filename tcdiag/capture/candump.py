@@ -175,13 +175,6 @@ def _iter_buffers(fh, chunk_bytes: int):
         rest = len(remainder)
 
 
-_HEX_OK_CACHE = None
-
-
-def _hex_lut(chars: np.ndarray) -> np.ndarray:
-    return _HEX[chars]
-
-
 U = np.uint64
 _M0F = U(0x0F0F0F0F0F0F0F0F)
 _M01 = U(0x0101010101010101)
@@ -316,8 +309,6 @@ def _parse_fast(buf, words, s, e):
     return cand, vals
 
 
-POW10_16 = 10.0 ** np.arange(15, -1, -1)
-POW16_8F = 16.0 ** np.arange(7, -1, -1)
 _LEN_MASK = np.array([(1 << (8 * k)) - 1 if k < 8 else 0xFFFFFFFFFFFFFFFF for k in range(9)], dtype=np.uint64)
 
 
