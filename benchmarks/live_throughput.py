@@ -3,7 +3,9 @@
 Run: ``python benchmarks/live_throughput.py [--fps 20000] [--seconds 60]``
 
 A sender thread plays the fixture captures (their timestamps preserved, back to back) onto a virtual
-bus at the requested frame rate, paced in 5 ms slices; ``LiveCapture`` receives, records (candump -l),
+bus at the requested frame rate, paced in 5 ms slices — by default straight into the receiving
+bus's queue with the copies VirtualBus.send would make prepared beforehand (``--feed send`` goes
+through VirtualBus.send, whose per-frame deepcopy then competes with the product for the interpreter); ``LiveCapture`` receives, records (candump -l),
 decodes and classifies in 25 ms batches. Printed: frames sent / received / recorded, the achieved
 rate, and the latency from a frame's arrival to the end of the batch that turned it into states
 (p50, p99). Targets: >= 20,000 frames/s (2.5x a saturated 1 Mbit/s bus) for 60 s, zero loss,
@@ -44,17 +46,20 @@ def messages(n: int):
     return out
 
 
-def send_paced(bus, msgs, fps, stop):
+def send_paced(bus, msgs, fps, stop, feed=None):
+    """Offer msgs at fps in 5 ms slices: through bus.send, or (feed = the receiving VirtualBus's queue)
+    straight into the queue VirtualBus.send would put copies of them in."""
     t0 = time.perf_counter()
     k = 0
     sl = max(1, int(fps * 0.005))
+    put = feed.put_nowait if feed is not None else bus.send
     while k < len(msgs) and not stop.is_set():
         due = k / fps
         wait = due - (time.perf_counter() - t0)
         if wait > 0:
             time.sleep(wait)
         for m in msgs[k:k + sl]:
-            bus.send(m)
+            put(m)
         k += sl
     return time.perf_counter() - t0
 
@@ -63,6 +68,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--fps", type=float, default=20000.0)
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--feed", choices=("queue", "send"), default="queue",
+                    help="queue: frames go into the virtual bus's receive queue pre-copied (the harness stays off "
+                         "the interpreter); send: through VirtualBus.send, which deep-copies each frame in this process")
     a = ap.parse_args()
     import can
 
@@ -96,7 +104,17 @@ def main() -> None:
     tx = can.Bus(interface="virtual", channel="bench", preserve_timestamps=True)
     lc = LiveCapture(bus=rx, record=tmp / "rec.log", out_dir=tmp / "out", batch_s=0.025)
     res = {}
-    sender = threading.Thread(target=lambda: res.setdefault("t", send_paced(tx, msgs, a.fps, stop)))
+    if a.feed == "queue":
+        import copy
+
+        for m in msgs:  # what VirtualBus.send does per frame, done before the clock starts
+            m.channel = "bench"
+            m.is_rx = True
+        feed = rx.queue
+        msgs = [copy.copy(m) for m in msgs]
+    else:
+        feed = None
+    sender = threading.Thread(target=lambda: res.setdefault("t", send_paced(tx, msgs, a.fps, stop, feed)))
     lc.start()
     sender.start()
 
