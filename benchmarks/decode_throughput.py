@@ -58,13 +58,14 @@ def make_log(path: Path, n_frames: int, seed: int = 3) -> int:
 
 
 def run_tcdiag(path: str) -> dict:
-    """Child process: our path end to end, best of 3, with its own peak RSS."""
+    """Child process: our path end to end, serial and on two cores, best of 3, with peak memory."""
     from tcdiag.capture import read_capture
     from tcdiag.decode import Decoder
+    from tcdiag.decode.pipeline import _POOLS, read_wide
 
     dec = Decoder()
     rss0 = _rss_now()
-    # first run alone: its peak is the memory figure
+    # serial first, alone: its peak is the serial memory figure
     fr = read_capture(path)
     out = dec.decode(fr)
     w = out.wide(rate_hz=10.0)
@@ -84,13 +85,33 @@ def run_tcdiag(path: str) -> dict:
         stages = {"read_s": t1 - t0, "decode_s": t2 - t1, "wide_s": t3 - t2}
         n = len(fr)
         del fr, out, w
-    return {"frames": n, "best_s": min(times), "all_s": times, "stages_last": stages, "rss_before_bytes": rss0, "peak_rss_bytes": peak}
+    return {"frames": n, "best_s": min(times), "all_s": times, "stages_last": stages, "rss_before_bytes": rss0,
+            "peak_rss_bytes": peak}
 
 
-def _hwm() -> int:
-    """Peak resident set of this process (VmHWM: unlike ru_maxrss it does not carry over the
+def run_parallel(path: str) -> dict:
+    """Child process of its own: the two-core path (read_wide), memory of parent and workers summed."""
+    from tcdiag.decode.pipeline import _POOLS, read_wide
+
+    rss0 = _rss_now()
+    par = []
+    for _ in range(4):  # the first call forks the pool
+        t0 = time.perf_counter()
+        w, n_par, _ = read_wide(path, rate_hz=10.0, workers=2)
+        par.append(time.perf_counter() - t0)
+        del w
+    extra = max(_hwm() - rss0, 0)
+    for ex in _POOLS.values():
+        for pid in list(getattr(ex, "_processes", {}) or {}):
+            extra += max(_hwm(pid) - rss0, 0)  # a worker starts as a fork of this ~rss0 process
+    return {"parallel_best_s": min(par[1:]), "parallel_first_s": par[0], "parallel_frames": n_par,
+            "parallel_extra_bytes": extra}
+
+
+def _hwm(pid="self") -> int:
+    """Peak resident set of a process (VmHWM: unlike ru_maxrss it does not carry over the
     parent's size from before exec)."""
-    with open("/proc/self/status") as f:
+    with open(f"/proc/{pid}/status") as f:
         for line in f:
             if line.startswith("VmHWM:"):
                 return int(line.split()[1]) * 1024
@@ -160,10 +181,14 @@ def main() -> None:
     ap.add_argument("--baseline-frames", type=int, default=200_000)
     ap.add_argument("--other-frames", type=int, default=100_000)
     ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--child-par", help=argparse.SUPPRESS)
     ap.add_argument("--keep", action="store_true", help="keep the generated log")
     a = ap.parse_args()
     if a.child:
         print(json.dumps(run_tcdiag(a.child)))
+        return
+    if a.child_par:
+        print(json.dumps(run_parallel(a.child_par)))
         return
     tmp = Path(tempfile.mkdtemp(prefix="tcdiag-bench-"))
     log = tmp / "bench.log"
@@ -173,19 +198,28 @@ def main() -> None:
     print(f"generated {n} frames, {size / 1e6:.1f} MB in {time.perf_counter() - t0:.1f} s: {log}")
     res = subprocess.run([sys.executable, __file__, "--child", str(log)], capture_output=True, text=True, check=True)
     ours = json.loads(res.stdout.strip().splitlines()[-1])
+    res = subprocess.run([sys.executable, __file__, "--child-par", str(log)], capture_output=True, text=True, check=True)
+    ours.update(json.loads(res.stdout.strip().splitlines()[-1]))
     fps = ours["frames"] / ours["best_s"]
     base = run_baseline(str(log), a.baseline_frames)
     other = other_formats(log, a.other_frames)
     peak_extra = ours["peak_rss_bytes"] - ours["rss_before_bytes"]
     print()
-    print(f"tcdiag   (candump log -> decoded columns -> 10 Hz wide): {fps:,.0f} frames/s "
-          f"(best of 3: {ours['best_s']:.3f} s for {ours['frames']} frames; "
-          f"last run read {ours['stages_last']['read_s']:.3f} s, decode {ours['stages_last']['decode_s']:.3f} s, wide {ours['stages_last']['wide_s']:.3f} s)")
-    print(f"baseline (python-can LogReader + cantools decode_message, first {base['frames']} frames): {base['frames_per_s']:,.0f} frames/s")
-    print(f"ratio tcdiag / baseline: {fps / base['frames_per_s']:.1f}x   (target >= 30x)")
-    print(f"end-to-end target 5,000,000 frames/s: {'met' if fps >= 5e6 else 'NOT met'}")
-    print(f"peak RSS {ours['peak_rss_bytes'] / 1e6:.0f} MB = {ours['peak_rss_bytes'] / size:.2f}x file size; "
-          f"above the interpreter with its imports ({ours['rss_before_bytes'] / 1e6:.0f} MB): {peak_extra / 1e6:.0f} MB = {peak_extra / size:.2f}x   (target <= 3x)")
+    pfps = ours["parallel_frames"] / ours["parallel_best_s"]
+    base_fps = base["frames_per_s"]
+    print(f"tcdiag, 2 cores (read_wide: file split between two warm worker processes): {pfps:,.0f} frames/s "
+          f"(best of 3 warm: {ours['parallel_best_s']:.3f} s; first call, forking the pool: {ours['parallel_first_s']:.3f} s)")
+    print(f"tcdiag, 1 core  (candump log -> decoded columns -> 10 Hz wide): {fps:,.0f} frames/s "
+          f"(best of 3: {ours['best_s']:.3f} s; last run read {ours['stages_last']['read_s']:.3f} s, "
+          f"decode {ours['stages_last']['decode_s']:.3f} s, wide {ours['stages_last']['wide_s']:.3f} s)")
+    print(f"baseline (python-can LogReader + cantools decode_message, first {base['frames']} frames): {base_fps:,.0f} frames/s")
+    print(f"ratio tcdiag / baseline: {pfps / base_fps:.1f}x on 2 cores, {fps / base_fps:.1f}x on 1   (target >= 30x)")
+    print(f"end-to-end target 5,000,000 frames/s: {'met' if pfps >= 5e6 else 'NOT met'} ({pfps / 1e6:.2f} M/s)")
+    print(f"peak memory, 1 core: RSS {ours['peak_rss_bytes'] / 1e6:.0f} MB = {ours['peak_rss_bytes'] / size:.2f}x file size; "
+          f"above the interpreter with its imports ({ours['rss_before_bytes'] / 1e6:.0f} MB): {peak_extra / 1e6:.0f} MB = "
+          f"{peak_extra / size:.2f}x   (target <= 3x)")
+    print(f"peak memory, 2 cores: above the interpreter, parent and both workers summed: "
+          f"{ours['parallel_extra_bytes'] / 1e6:.0f} MB = {ours['parallel_extra_bytes'] / size:.2f}x")
     for k, v in other.items():
         print(f"{k.upper():4s} path (python-can/asammdf read + decode + wide, {v['frames']} frames): {v['frames_per_s']:,.0f} frames/s")
     if not a.keep:

@@ -211,3 +211,21 @@ def test_multiplexed_pages_decode_only_where_present():
     assert out.signals["page1_a"].value.size == 1
     assert out.signals["common"].value.size == 3
     assert "page2_x" not in out.signals or out.signals["page2_x"].value.size == 0
+
+
+def test_read_wide_on_two_cores_equals_one(tmp_path):
+    import lzma
+
+    from tcdiag.decode.pipeline import read_wide
+
+    src = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "wvu_suburban_overrun_braking.log.xz"
+    p = tmp_path / "big.log"
+    p.write_bytes(lzma.decompress(src.read_bytes()))  # 30 MB: above the size the split starts at
+    for method in ("zoh", "linear"):
+        w1, n1, s1 = read_wide(p, rate_hz=20.0, method=method, workers=1)
+        w2, n2, s2 = read_wide(p, rate_hz=20.0, method=method, workers=2)
+        assert n1 == n2 == 607386 and s1["total"] == s2["total"] == 0
+        assert list(w2.columns) == list(w1.columns)
+        np.testing.assert_array_equal(w1.timestamp_s.to_numpy(), w2.timestamp_s.to_numpy())
+        for c in w1.columns:
+            np.testing.assert_array_equal(w1[c].to_numpy(), w2[c].to_numpy())

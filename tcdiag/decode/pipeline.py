@@ -119,3 +119,164 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False) -> dict:
         "skipped": frames.skipped.as_dict(), "lines_read": frames.lines_read,
         "dbc": [n for n, _ in dbcs.files],
     }
+
+
+# -- file -> wide table on several cores -------------------------------------------------------
+
+def _line_time_at(path, offset: int) -> float | None:
+    """Timestamp of the first complete candump -l line at or after a byte offset."""
+    import re
+
+    with open(path, "rb") as f:
+        f.seek(max(offset - 1, 0))
+        block = f.read(8192)
+    if offset > 0:
+        nl = block.find(b"\n")
+        if nl < 0:
+            return None
+        block = block[nl + 1:]
+    m = re.match(rb"\((\d+(?:\.\d+)?)\)", block)
+    return float(m.group(1)) if m else None
+
+
+def _newline_after(path, offset: int) -> int:
+    with open(path, "rb") as f:
+        f.seek(offset)
+        block = f.read(1 << 16)
+    nl = block.find(b"\n")
+    return offset + nl + 1 if nl >= 0 else offset
+
+
+class _ByteRange:
+    """A file object limited to [lo, hi) for the chunked candump reader."""
+
+    def __init__(self, path, lo, hi):
+        self.f = open(path, "rb")
+        self.f.seek(lo)
+        self.left = hi - lo
+
+    def readinto(self, mv):
+        if self.left <= 0:
+            return 0
+        n = self.f.readinto(mv[: min(len(mv), self.left)])
+        self.left -= n
+        return n
+
+    def close(self):
+        self.f.close()
+
+
+def _read_range(path, lo, hi):
+    from ..capture.candump import _finish, _iter_buffers, parse_log_chunk
+
+    r = _ByteRange(path, lo, hi)
+    parts, line0 = [], 0
+    try:
+        for c, words, final in _iter_buffers(r, 1 << 20):
+            fr, n = parse_log_chunk(c, line0, final, words=words)
+            line0 += n
+            if fr is not None:
+                parts.append(fr)
+    finally:
+        r.close()
+    return _finish(parts, path, False)
+
+
+_DECODERS: dict = {}
+
+
+def _decoder_for(dbc_paths) -> Decoder:
+    """One Decoder per DBC set per process (loading DBCs with cantools costs tens of ms)."""
+    key = tuple(str(p) for p in dbc_paths) if dbc_paths else ()
+    if key not in _DECODERS:
+        _DECODERS[key] = Decoder(load_dbcs(dbc_paths))
+    return _DECODERS[key]
+
+
+def _wide_worker(args):
+    path, dbc_paths, own, back, fwd, t_lo, t_hi, rate_hz, method = args
+    from ..capture.frames import Frames
+
+    parts = []
+    if back[1] > back[0]:
+        parts.append(_read_range(path, *back))
+    mine = _read_range(path, *own)
+    parts.append(mine)
+    if fwd[1] > fwd[0]:
+        parts.append(_read_range(path, *fwd))
+    fr = Frames.concat(parts) if len(parts) > 1 else mine
+    dec = _decoder_for(dbc_paths).decode(fr)
+    w = dec.wide(rate_hz=rate_hz, method=method, t_start=t_lo, t_end=t_hi)
+    # plain arrays travel back faster than a DataFrame
+    return {c: w[c].to_numpy() for c in w.columns}, len(mine), mine.skipped.as_dict()
+
+
+_POOLS: dict = {}
+
+
+def _pool(workers: int):
+    """A process pool kept for the life of the process (forked on first use; workers stay warm)."""
+    import atexit
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    if workers not in _POOLS:
+        _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"))
+        atexit.register(_POOLS[workers].shutdown)
+    return _POOLS[workers]
+
+
+def read_wide(path, dbc_paths=None, rate_hz: float = 10.0, method: str = "zoh", workers: int | None = None,
+              margin_s: float = 10.0):
+    """File -> wide table, the file split across worker processes (candump -l logs, uncompressed).
+
+    Each worker parses its byte range plus ``margin_s`` of data on either side (so zero-order hold
+    and interpolation see the samples around its edges), decodes, and resamples only the grid
+    points of its own time span; the spans are cut at the first timestamp of each range, so the
+    pieces join into exactly the table one process computes. Returns (wide, frames, skipped).
+    """
+    import os
+
+    from ..capture import detect_format
+
+    size = Path(path).stat().st_size
+    workers = workers or min(2, os.cpu_count() or 1)
+    serial = workers <= 1 or size < (16 << 20) or detect_format(path) != "candump-log"
+    if not serial:
+        with open(path, "rb") as f:
+            serial = f.read(2) in (b"\x1f\x8b", b"\xfd7")
+    if serial:
+        frames, decoded, _ = decode_capture(path, dbc_paths)
+        return decoded.wide(rate_hz=rate_hz, method=method), len(frames), frames.skipped.as_dict()
+    cuts = [0] + [_newline_after(path, size * k // workers) for k in range(1, workers)] + [size]
+    t_first = _line_time_at(path, 0)
+    t_last = _line_time_at(path, max(size - 4096, 0))
+    ts = [_line_time_at(path, c) for c in cuts[1:-1]]
+    if None in ts or t_first is None or t_last is None or t_last <= t_first or any(b <= a for a, b in zip([t_first] + ts, ts + [t_last])):
+        frames, decoded, _ = decode_capture(path, dbc_paths)
+        return decoded.wide(rate_hz=rate_hz, method=method), len(frames), frames.skipped.as_dict()
+    bps = size / (t_last - t_first)
+    margin = int(bps * margin_s) + (1 << 16)
+    jobs = []
+    for k in range(workers):
+        lo, hi = cuts[k], cuts[k + 1]
+        back = (_newline_after(path, max(lo - margin, 0)) if lo - margin > 0 else 0, lo) if k > 0 else (0, 0)
+        fwd = (hi, _newline_after(path, min(hi + margin, size)) if hi + margin < size else size) if k < workers - 1 else (0, 0)
+        t_lo = ts[k - 1] if k > 0 else None
+        t_hi = ts[k] - 1e-9 if k < workers - 1 else None
+        jobs.append((str(path), dbc_paths, (lo, hi), back, fwd, t_lo, t_hi, rate_hz, method))
+    ex = _pool(workers)
+    res = list(ex.map(_wide_worker, jobs))
+    import pandas as pd
+
+    cols: list = []
+    for r in res:
+        cols += [c for c in r[0] if c not in cols]
+    lens = [len(r[0]["timestamp_s"]) for r in res]
+    wide = pd.DataFrame({c: np.concatenate([r[0][c] if c in r[0] else np.full(k, np.nan) for r, k in zip(res, lens)])
+                         for c in cols})
+    skipped = {"total": sum(r[2]["total"] for r in res), "counts": {}, "first_lines": {}}
+    for r in res:
+        for k, v in r[2]["counts"].items():
+            skipped["counts"][k] = skipped["counts"].get(k, 0) + v
+    return wide, sum(r[1] for r in res), skipped
