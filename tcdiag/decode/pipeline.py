@@ -194,21 +194,26 @@ def _decoder_for(dbc_paths) -> Decoder:
 
 
 def _wide_worker(args):
+    """Parse [back margin | own range | forward margin] in one pass (no concatenation of the big
+    part), decode, resample the own time span. The margins are parsed alone as well, only to take
+    their frames and skipped lines out of the counts."""
     path, dbc_paths, own, back, fwd, t_lo, t_hi, rate_hz, method = args
-    from ..capture.frames import Frames
-
-    parts = []
-    if back[1] > back[0]:
-        parts.append(_read_range(path, *back))
-    mine = _read_range(path, *own)
-    parts.append(mine)
-    if fwd[1] > fwd[0]:
-        parts.append(_read_range(path, *fwd))
-    fr = Frames.concat(parts) if len(parts) > 1 else mine
+    lo = back[0] if back[1] > back[0] else own[0]
+    hi = fwd[1] if fwd[1] > fwd[0] else own[1]
+    fr = _read_range(path, lo, hi)
+    n = len(fr)
+    counts = dict(fr.skipped.counts)
+    for a, b in (back, fwd):
+        if b > a:
+            m = _read_range(path, a, b)
+            n -= len(m)
+            for k, v in m.skipped.counts.items():
+                counts[k] = counts.get(k, 0) - v
     dec = _decoder_for(dbc_paths).decode(fr)
     w = dec.wide(rate_hz=rate_hz, method=method, t_start=t_lo, t_end=t_hi)
+    skipped = {"total": sum(v for v in counts.values() if v > 0), "counts": {k: v for k, v in counts.items() if v > 0}}
     # plain arrays travel back faster than a DataFrame
-    return {c: w[c].to_numpy() for c in w.columns}, len(mine), mine.skipped.as_dict()
+    return {c: w[c].to_numpy() for c in w.columns}, n, skipped
 
 
 _POOLS: dict = {}
