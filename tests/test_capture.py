@@ -106,10 +106,10 @@ def test_chunked_parse_equals_one_chunk(tmp_path):
     dbcs, msgs = _messages(30)
     p = tmp_path / "a.log"
     _write(msgs, p, can.CanutilsLogWriter)
-    whole = read_candump_log(p, chunk_bytes=1 << 30, threads=1)
-    tiny = read_candump_log(p, chunk_bytes=997, threads=1)
-    threaded = read_candump_log(p, chunk_bytes=4096, threads=2)
-    for other in (tiny, threaded):
+    whole = read_candump_log(p, chunk_bytes=1 << 30)
+    tiny = read_candump_log(p, chunk_bytes=997)
+    small = read_candump_log(p, chunk_bytes=4096)
+    for other in (tiny, small):
         np.testing.assert_array_equal(whole.data, other.data)
         np.testing.assert_array_equal(whole.timestamp_s, other.timestamp_s)
         np.testing.assert_array_equal(whole.arbitration_id, other.arbitration_id)

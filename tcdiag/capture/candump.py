@@ -19,7 +19,6 @@ from __future__ import annotations
 import gzip
 import io
 import os
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -428,24 +427,6 @@ def _parse_generic(buf, s, e, ln, rep, prefer_width):
             "dlc": nbytes.astype(np.uint8), "data": data, "chan_key": ck, "chan_len": np.minimum(clen, 8), "ln": ln}
 
 
-def _iter_chunks(fh, chunk_bytes: int):
-    """Yield (bytes, is_final) pieces that end at a newline (the last one may not)."""
-    rest = b""
-    while True:
-        block = fh.read(chunk_bytes)
-        if not block:
-            if rest:
-                yield rest, True
-            return
-        data = rest + block
-        cut = data.rfind(b"\n")
-        if cut < 0:
-            rest = data
-            continue
-        rest = data[cut + 1:]
-        yield data[: cut + 1], False
-
-
 def open_maybe_gzip(path: Path):
     """Open a capture for reading, decompressing gzip, xz or bzip2 by their magic bytes."""
     with open(path, "rb") as f:
@@ -463,34 +444,24 @@ def open_maybe_gzip(path: Path):
     return open(path, "rb")
 
 
-def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = CHUNK_BYTES, threads: int | None = None) -> Frames:
-    """Read a ``candump -l`` log (plain or gzip) into a :class:`Frames` table."""
+def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = CHUNK_BYTES) -> Frames:
+    """Read a ``candump -l`` log (plain, gzip, xz or bzip2) into a :class:`Frames` table.
+
+    The file streams through one reused buffer chunk by chunk, so memory follows the frames it
+    yields, not the file. (Threads gained nothing measurable: numpy's many small operations are
+    GIL-bound; for both cores see :func:`tcdiag.decode.pipeline.read_wide`.)
+    """
     from .._tuning import tune_malloc
 
     tune_malloc()
     path = Path(path)
-    if threads is None:
-        # one thread streams the file chunk by chunk (memory ~ the frames it yields); threads
-        # would hold every chunk at once and, numpy's small ops being GIL-bound, gained nothing
-        # measurable on the 2-core machine (benchmarks/decode_throughput.py)
-        threads = 1
     parts, line0 = [], 0
     with open_maybe_gzip(path) as fh:
-        chunks = list(_iter_chunks(fh, chunk_bytes)) if threads > 1 else None
-        if chunks is not None:
-            firsts = []
-            for c, _ in chunks:
-                firsts.append(line0)
-                line0 += c.count(b"\n") + (0 if c.endswith(b"\n") else 1)
-            with ThreadPoolExecutor(threads) as ex:
-                res = list(ex.map(lambda a: parse_log_chunk(a[0][0], a[1], a[0][1]), zip(chunks, firsts)))
-            parts = [r[0] for r in res if r[0] is not None]
-        else:
-            for c, words, final in _iter_buffers(fh, chunk_bytes):
-                fr, n = parse_log_chunk(c, line0, final, words=words)
-                line0 += n
-                if fr is not None:
-                    parts.append(fr)
+        for c, words, final in _iter_buffers(fh, chunk_bytes):
+            fr, n = parse_log_chunk(c, line0, final, words=words)
+            line0 += n
+            if fr is not None:
+                parts.append(fr)
     return _finish(parts, path, strict)
 
 
@@ -677,7 +648,7 @@ def write_candump_log(frames: Frames, path_or_fh, direction: str | None = None) 
     offsets of one output buffer (used by live recording, synth and the tests)."""
     text = format_candump_log(frames, direction)
     if hasattr(path_or_fh, "write"):
-        path_or_fh.write(text.decode("ascii") if not isinstance(path_or_fh, io.BufferedIOBase) and "b" not in getattr(path_or_fh, "mode", "") else text)
+        path_or_fh.write(text.decode("ascii") if isinstance(path_or_fh, io.TextIOBase) else text)
         return
     p = Path(path_or_fh)
     if p.suffix == ".gz":

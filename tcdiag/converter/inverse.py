@@ -34,14 +34,13 @@ class _Tables:
             self.h_t = np.where(SR_GRID > 0, self.g_t / SR_GRID**2, np.inf)  # τ_t / ω_t²
 
 
-_TABLES: dict[int, _Tables] = {}
-
-
 def _tables(cv: ConverterPhysics) -> _Tables:
-    key = id(cv)
-    if key not in _TABLES:
-        _TABLES[key] = _Tables(cv)
-    return _TABLES[key]
+    """The bracket tables of this model, built once and kept on the model itself."""
+    tb = getattr(cv, "_inverse_tables", None)
+    if tb is None:
+        tb = _Tables(cv)
+        cv._inverse_tables = tb
+    return tb
 
 
 def _safeguarded_newton(fun, x0, lo, hi, tol=1e-13, max_iter=80):
