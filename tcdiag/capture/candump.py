@@ -65,11 +65,12 @@ def _gather(buf: np.ndarray, pos: np.ndarray, width: int, valid_lo=None, valid_h
     return out, ok
 
 
-def parse_log_chunk(b, first_line: int, final: bool, prefer_width: int = 8, words=None):
+def parse_log_chunk(b, first_line: int, final: bool, prefer_width: int = 8, padded=None):
     """Parse one chunk of ``candump -l`` text. Returns (Frames, line_count).
 
-    ``words``, when given, is an 8-byte-window view that may read past the chunk's end into zero
-    padding (see :func:`_iter_buffers`); otherwise the chunk is copied once with padding.
+    ``padded``, when given, is the chunk's bytes followed by at least 32 zero bytes (see
+    :func:`_iter_buffers`), so fields can be read as 8-byte words past a line's end; otherwise
+    the chunk is copied once with padding.
     """
     rep = SkipReport()
     buf = b if isinstance(b, np.ndarray) else np.frombuffer(b, dtype=np.uint8)
@@ -78,11 +79,11 @@ def parse_log_chunk(b, first_line: int, final: bool, prefer_width: int = 8, word
     truncated = buf[-1] != NL
     if truncated:
         buf = np.concatenate([buf, np.array([NL], np.uint8)])
-        words = None
-    if words is None:
+        padded = None
+    if padded is None:
         padded = np.concatenate([buf, np.zeros(32, np.uint8)])
-        words = _words(padded)
         buf = padded[: buf.size]
+    words = _words(padded)
     ends = np.flatnonzero(buf == NL)
     n_lines = ends.size
     starts = np.empty_like(ends)
@@ -96,7 +97,7 @@ def parse_log_chunk(b, first_line: int, final: bool, prefer_width: int = 8, word
         rep.add("truncated last line", line_no[-1:][keep[-1:]])
         keep[-1] = False
     s, e, ln = starts[keep], ends[keep], line_no[keep]
-    fast, fv = _parse_fast(buf, words, s, e)
+    fast, fv = _parse_fast(padded, words, s, e)
     parts = [(ln[fast], fv)] if fv is not None else []
     slow = ~fast
     if slow.any():
@@ -140,11 +141,11 @@ def _words(buf: np.ndarray) -> np.ndarray:
 
 
 def _iter_buffers(fh, chunk_bytes: int):
-    """Yield (text, words, final): chunks ending at a newline, read into one reused buffer.
+    """Yield (text, padded, final): chunks ending at a newline, read into one reused buffer.
 
-    The text is a view; 32 zero bytes follow it in the buffer, so ``words`` (8-byte windows of
-    the buffer) can be read at any offset inside the text. Nothing is copied but the partial line
-    carried to the next chunk. A view is valid until the next iteration.
+    The text is a view; ``padded`` is the same view with the 32 zero bytes that follow it, so
+    8-byte words can be read at any offset inside the text. Nothing is copied but the partial
+    line carried to the next chunk. A view is valid until the next iteration.
     """
     pad = 32
     store = np.zeros(chunk_bytes + 65536 + pad, dtype=np.uint8)
@@ -159,7 +160,7 @@ def _iter_buffers(fh, chunk_bytes: int):
         if not n:
             if rest:
                 store[rest: rest + pad] = 0
-                yield store[:rest], _words(store[: rest + pad]), True
+                yield store[:rest], store[: rest + pad], True
             return
         total = rest + n
         cut = bytes(mv[max(0, total - 65536): total]).rfind(b"\n")
@@ -169,7 +170,7 @@ def _iter_buffers(fh, chunk_bytes: int):
             continue
         remainder = bytes(mv[cut + 1: total])
         store[cut + 1: cut + 1 + pad] = 0
-        yield store[: cut + 1], _words(store[: cut + 1 + pad]), False
+        yield store[: cut + 1], store[: cut + 1 + pad], False
         store[: len(remainder)] = np.frombuffer(remainder, np.uint8)
         rest = len(remainder)
 
@@ -206,98 +207,86 @@ def _swar_pack(nib):
     return (t | (t >> U(16))) & U(0x00000000FFFFFFFF)
 
 
-def _swar_digits(x):
-    """8 ASCII decimal digits per uint64 (most significant first) -> (value, valid)."""
-    ok = ((x & _MF0) == _M30) & ((((x & _M0F) + _M06) & _MF0) == 0)
-    v = x & _M0F
-    v = (v * U(10)) + (v >> U(8))
-    v = (((v & U(0x000000FF000000FF)) * U(100 + (1000000 << 32)))
-         + (((v >> U(16)) & U(0x000000FF000000FF)) * U(1 + (10000 << 32)))) >> U(32)
-    return v, ok
+def _digits8(a):
+    """Eight decimal digit values, one per byte (most significant in the low byte) -> the number."""
+    v = (a * U(10)) + (a >> U(8))  # bytes 0, 2, 4, 6: two-digit values
+    return (((v & U(0x000000FF000000FF)) * U(100 + (1000000 << 32)))
+            + (((v >> U(16)) & U(0x000000FF000000FF)) * U(1 + (10000 << 32)))) >> U(32)
 
 
-def _first_space(x):
-    """Index (0..7) of the first space byte of each word, 8 if there is none."""
-    y = x ^ _M20
-    t = (y - _M01) & ~y & _M80
-    low = t & (~t + U(1))
-    _, exp = np.frexp(low.astype(np.float64))
-    idx = (exp - 8) >> 3
-    idx[t == 0] = 8
-    return idx
-
-
-def _keep_bytes(k):
-    """Mask of the low k bytes (k = 0..8) of a uint64."""
-    return _LEN_MASK[np.clip(k, 0, 8)]
-
-
-def _parse_fast(buf, words, s, e):
+def _parse_fast(pb, words, s, e):
     """The common candump -l line, fixed-width timestamp: (1234567890.123456) chan ID#DATA [flag].
 
     Word-parallel: every field is read as 64-bit words at computed offsets and converted with SWAR
-    arithmetic (eight characters per operation). Returns (mask of lines it parsed, values); the lines
-    it does not take go to the generic parser, which also names what is wrong with bad ones.
+    arithmetic (eight characters per operation); delimiters are checked inside the words already
+    read. ``pb`` is the chunk's bytes with at least 32 bytes of padding after the text, ``words``
+    its 8-byte windows. Returns (mask of lines it parsed, values); the lines it does not take go
+    to the generic parser, which also names what is wrong with bad ones.
     """
     n = s.size
     if n == 0:
         return np.zeros(0, bool), None
-    last = buf.size - 1
-    cand = (buf[s] == LPAR) & (buf[np.minimum(s + 11, last)] == DOT) & (buf[np.minimum(s + 18, last)] == RPAR)
-    cand &= (buf[np.minimum(s + 19, last)] == SP) & (e > s + 24)
-    cwrd = words[s + 20]
-    chan_len = _first_space(cwrd)
-    cand &= (chan_len > 0) & (chan_len < 8)
+    cand = e > s + 24  # shorter lines are never of this form (and the reads below stay in the padding)
+    sel = None if cand.all() else np.flatnonzero(cand)
+    if sel is not None:
+        s, e = s[sel], e[sel]
+    w1, w9, w12, cw = words[s + 1], words[s + 9], words[s + 12], words[s + 20]
+    # "(" at 0, "." at 11, ") " at 18..19: the last two are bytes of words already read
+    ok = (pb[s] == LPAR) & (((w9 >> U(16)) & U(0xFF)) == U(DOT)) & ((w12 >> U(48)) == U(0x2029))
+    # channel: up to 7 bytes before the first space of the word at 20
+    y = cw ^ _M20
+    t = (y - _M01) & ~y & _M80
+    low = t & (~t + U(1))  # bit 7 of the first space byte (exact for the lowest zero byte)
+    chan_len = (((low >> U(7)) * U(0x0102030405060708)) >> U(56)).astype(np.int64) - 1
+    ok &= chan_len >= 1
+    ck = cw & ((low >> U(7)) - U(1))  # the name's bytes
     p_id = s + 21 + chan_len
-    hash3 = buf[np.minimum(p_id + 3, last)] == HASH
-    hash8 = buf[np.minimum(p_id + 8, last)] == HASH
-    id_len = 8 - 5 * hash3.view(np.int8).astype(np.int64)
-    cand &= hash3 | hash8
-    has_flag = buf[np.maximum(e - 2, 0)] == SP
-    tok_end = np.where(has_flag, e - 2, e)
+    iw = words[p_id]
+    std = ((iw >> U(24)) & U(0xFF)) == U(HASH)
+    ok &= std | (pb[p_id + 8] == HASH)
+    id_len = 8 - 5 * std.view(np.int8).astype(np.int64)
+    has_flag = pb[e - 2] == SP
+    tok_end = e - 2 * has_flag.view(np.int8).astype(np.int64)
     d0 = p_id + id_len + 1
     nchar = tok_end - d0
-    first = buf[np.minimum(d0, last)]
-    cand &= (nchar >= 0) & (nchar <= 16) & ((nchar & 1) == 0) & (first != HASH) & (first != ord("R"))
-    idx = np.flatnonzero(cand)
-    if idx.size == 0:
-        return cand, None
-    if idx.size < n:
-        s, chan_len, p_id, id_len, d0, nchar, cwrd = (a[idx] for a in (s, chan_len, p_id, id_len, d0, nchar, cwrd))
-    # timestamp: "(DDDDDDDDDD.FFFFFF)": digits 0-1, digits 2-9, 6 fraction digits
-    # digits 0-7, then digits 8-9 followed by the six fraction digits (the '.' skipped)
-    hi8, ok = _swar_digits(words[s + 1])
-    lo8, ok1 = _swar_digits((words[s + 9] & U(0xFFFF)) | (words[s + 12] << U(16)))
-    ok &= ok1
-    us = hi8 * U(100_000_000) + lo8
+    first = pb[d0]
+    ok &= (nchar >= 0) & (nchar <= 16) & ((nchar & 1) == 0) & (first != HASH) & (first != ord("R"))
+    if not ok.all():
+        keep = np.flatnonzero(ok)
+        sel = keep if sel is None else sel[keep]
+        w1, w9, w12, ck, chan_len, iw, std, id_len, d0, nchar = (
+            x[keep] for x in (w1, w9, w12, ck, chan_len, iw, std, id_len, d0, nchar))
+    if sel is not None:
+        cand = np.zeros(n, bool)
+        cand[sel] = True
+    # timestamp "(DDDDDDDDDD.FFFFFF)": digits 0-7, then digits 8-9 followed by the six fraction digits
+    a = w1 ^ _M30
+    b = ((w9 & U(0xFFFF)) | (w12 << U(16))) ^ _M30
+    good = ((a | b | (a + _M06) | (b + _M06)) & _MF0) == 0  # every byte a digit 0..9
+    us = _digits8(a) * U(100_000_000) + _digits8(b)
     ts = us.astype(np.float64) / 1e6  # exact decimal -> nearest double, as float("...") gives
-    # identifier: 3 or 8 hex characters, right-aligned in one word
-    std = id_len == 3
-    iw = words[np.where(std, p_id - 5, p_id)]
-    iw = np.where(std, (iw & U(0xFFFFFF0000000000)) | U(0x0000003030303030), iw)
+    # identifier: 3 or 8 hex characters; a 3-character one moved to the top of the word behind '0's
+    iw = np.where(std, (iw << U(40)) | U(0x0000003030303030), iw)
     inib, iok = _swar_hex(iw)
-    ok &= iok
+    good &= iok
     u = _swar_pack(inib)
     raw_id = ((u & U(0xFF)) << U(24)) | ((u & U(0xFF00)) << U(8)) | ((u >> U(8)) & U(0xFF00)) | (u >> U(24))
     # data: up to 16 hex characters in two words, the unused tail masked to '0'
     x0 = words[d0]
     x1 = words[d0 + 8]
     if not (nchar == 16).all():
-        m0, m1 = _keep_bytes(np.minimum(nchar, 8)), _keep_bytes(np.maximum(nchar - 8, 0))
+        m0, m1 = _LEN_MASK[np.minimum(nchar, 8)], _LEN_MASK[np.maximum(nchar - 8, 0)]
         x0 = (x0 & m0) | (_M30 & ~m0)
         x1 = (x1 & m1) | (_M30 & ~m1)
     n0, ok0 = _swar_hex(x0)
-    n1, okb = _swar_hex(x1)
-    ok &= ok0 & okb
+    n1, ok1 = _swar_hex(x1)
+    good &= ok0 & ok1
     data64 = _swar_pack(n0) | (_swar_pack(n1) << U(32))
-    m = data64.size
-    data = data64.view(np.uint8).reshape(m, 8)
-    if not ok.all():
-        bad = ~ok
-        cand[idx[bad]] = False
-        keep = np.flatnonzero(ok)
-        ts, raw_id, data, chan_len, id_len, nchar, cwrd = (a[keep] for a in (ts, raw_id, data, chan_len, id_len, nchar, cwrd))
-    ck = cwrd & _keep_bytes(chan_len)
+    data = data64.view(np.uint8).reshape(data64.size, 8)
+    if not good.all():
+        cand[np.flatnonzero(cand)[~good]] = False
+        keep = np.flatnonzero(good)
+        ts, raw_id, data, chan_len, id_len, nchar, ck = (x[keep] for x in (ts, raw_id, data, chan_len, id_len, nchar, ck))
     is_err = (id_len == 8) & ((raw_id & U(0x20000000)) != 0)
     k = ts.size
     vals = {
@@ -451,18 +440,24 @@ def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = 
     yields, not the file. (Threads gained nothing measurable: numpy's many small operations are
     GIL-bound; for both cores see :func:`tcdiag.decode.pipeline.read_wide`.)
     """
+    path = Path(path)
+    with open_maybe_gzip(path) as fh:
+        parts = parse_log_stream(fh, chunk_bytes)
+    return _finish(parts, path, strict)
+
+
+def parse_log_stream(fh, chunk_bytes: int = CHUNK_BYTES) -> list:
+    """Parse a binary stream of candump -l text chunk by chunk: a list of Frames parts."""
     from .._tuning import tune_malloc
 
-    tune_malloc()
-    path = Path(path)
+    tune_malloc()  # in every process that parses (pool workers included), see tcdiag._tuning
     parts, line0 = [], 0
-    with open_maybe_gzip(path) as fh:
-        for c, words, final in _iter_buffers(fh, chunk_bytes):
-            fr, n = parse_log_chunk(c, line0, final, words=words)
-            line0 += n
-            if fr is not None:
-                parts.append(fr)
-    return _finish(parts, path, strict)
+    for c, padded, final in _iter_buffers(fh, chunk_bytes):
+        fr, n = parse_log_chunk(c, line0, final, padded=padded)
+        line0 += n
+        if fr is not None:
+            parts.append(fr)
+    return parts
 
 
 def _finish(parts, path, strict) -> Frames:

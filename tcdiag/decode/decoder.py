@@ -178,39 +178,42 @@ class Decoder:
         ext.sort()
         self._ext_keys = np.array([k for k, _ in ext], dtype=np.uint32)
         self._ext_idx = np.array([i for _, i in ext], dtype=np.int16)
+        # one table for both id kinds: key = bits 8..25 of a 29-bit id (J1939 PF, PS, DP, EDP, with
+        # PDU1 destinations folded in), or 2^18 + an 11-bit id
+        self._lut = np.full((1 << 18) + 2048, -1, dtype=np.int16)
+        if self._pgn_lut is not None:
+            x = np.arange(1 << 18, dtype=np.int64)
+            pgn = np.where(((x >> 8) & 0xFF) < 240, x & 0x3FF00, x)
+            self._lut[: 1 << 18] = self._pgn_lut[pgn]
+        self._lut[1 << 18:] = self._std_lut
 
     def match(self, frames: Frames) -> np.ndarray:
         """Index of the DBC message of every frame (-1: unknown id, error or remote frame).
 
-        Lookup tables instead of searches: 11-bit ids index a 2048-entry table, J1939 PGNs an
-        18-bit table; only non-J1939 extended ids (rare) are searched.
+        Lookup tables instead of searches: one table indexed by the J1939 PGN bits of 29-bit ids
+        (PDU1 destinations folded in) and by 11-bit ids; only non-J1939 extended ids (rare) are
+        searched.
         """
-        n = len(frames)
-        out = np.full(n, -1, dtype=np.int16)
         ids = frames.arbitration_id
-        usable = ~frames.is_error & ~frames.is_remote
         ext = frames.is_extended
-        std = usable & ~ext
+        key = (ids >> 8) & 0x3FFFF
+        std = ~ext
         if std.any():
-            j = np.flatnonzero(std)
-            out[j] = self._std_lut[ids[j] & 0x7FF]
-        ext_u = usable & ext
-        if ext_u.any():
-            j = np.flatnonzero(ext_u)
+            key = np.where(ext, key, (ids & 0x7FF) + (1 << 18))
+        out = self._lut[key]
+        if self.source_filter is not None and self._pgn_lut is not None:
+            j1939 = ext & (out >= 0)
+            out[j1939 & ~np.isin(ids & 0xFF, self.source_filter)] = -1
+        if self._ext_keys.size:
+            j = np.flatnonzero(ext)
             e = ids[j]
-            if self._ext_keys.size:
-                k = np.searchsorted(self._ext_keys, e)
-                kk = np.minimum(k, self._ext_keys.size - 1)
-                hit = self._ext_keys[kk] == e
-                out[j[hit]] = self._ext_idx[kk[hit]]
-                j, e = j[~hit], e[~hit]
-            if self._pgn_lut is not None and j.size:
-                pf = (e >> 16) & 0xFF
-                pgn = np.where(pf < 240, (e >> 8) & 0x3FF00, (e >> 8) & 0x3FFFF)
-                m = self._pgn_lut[pgn]
-                if self.source_filter is not None:
-                    m = np.where(np.isin(e & 0xFF, self.source_filter), m, -1)
-                out[j] = m
+            k = np.searchsorted(self._ext_keys, e)
+            kk = np.minimum(k, self._ext_keys.size - 1)
+            hit = self._ext_keys[kk] == e
+            out[j[hit]] = self._ext_idx[kk[hit]]
+        unusable = frames.is_error | frames.is_remote
+        if unusable.any():
+            out[unusable] = -1
         return out
 
     def decode(self, frames: Frames) -> DecodedCapture:
@@ -222,30 +225,34 @@ class Decoder:
         order = np.argsort(midx, kind="stable")  # int16 keys: numpy's stable sort is a radix sort
         sorted_m = midx[order]
         bounds = np.searchsorted(sorted_m, np.arange(-1, len(self.dbcs.messages) + 1))
+        # 8-byte payloads are gathered as one uint64 per frame (a 2-D row gather is ~6x slower)
+        d64 = frames.data.view(np.uint64).ravel() if frames.width == 8 and frames.data.flags.c_contiguous else None
+        all8 = d64 is not None and bool((frames.dlc == 8).all())  # then no per-message length check
         for k, msg in enumerate(self.dbcs.messages):
             idx = order[bounds[k + 1]:bounds[k + 2]]
             if idx.size == 0:
                 continue
             per_msg[msg.name] = int(idx.size)
-            data = frames.data[idx]
-            dlc = frames.dlc[idx]
-            short += int((dlc < msg.length).sum())
+            data = d64[idx].view(np.uint8).reshape(idx.size, 8) if d64 is not None else frames.data[idx]
+            dlc = frames.dlc[idx] if not all8 else np.broadcast_to(np.uint8(8), idx.shape)
+            short += int(np.count_nonzero(dlc < msg.length)) if not all8 else 0
             cols = decode_message(msg, data, dlc) if msg.vectorizable else decode_message_fallback(msg, data, dlc)
             ts = frames.timestamp_s[idx]
             ch = frames.channel[idx]
             src = (frames.arbitration_id[idx] & 0xFF).astype(np.uint8) if msg.j1939 else None
+            period = msg.cycle_time_ms / 1000.0 if msg.cycle_time_ms else None
             for sig in msg.signals:
-                val, present, raw = cols[sig.out_name]
-                if sig.j1939_na or sig.is_float:
-                    nn = int((present & np.isnan(val)).sum())
-                    if nn:
-                        na[sig.out_name] = nn
+                val, present, raw, n_na = cols[sig.out_name]
+                if n_na:
+                    na[sig.out_name] = n_na
                 if not sig.choices:
                     raw = None  # raw fields are kept only where a value table labels them
-                sel = present if not present.all() else slice(None)
-                signals[sig.out_name] = SignalSeries(sig.out_name, msg.name, ts[sel], val[sel], None if raw is None else raw[sel], ch[sel],
-                                                     None if src is None else src[sel], sig.choices, sig.unit,
-                                                     msg.cycle_time_ms / 1000.0 if msg.cycle_time_ms else None)
+                if present.flags.writeable and not present.all():
+                    val, raw = val[present], None if raw is None else raw[present]
+                    sts, sch, ssrc = ts[present], ch[present], None if src is None else src[present]
+                else:
+                    sts, sch, ssrc = ts, ch, src
+                signals[sig.out_name] = SignalSeries(sig.out_name, msg.name, sts, val, raw, sch, ssrc, sig.choices, sig.unit, period)
         unknown = midx < 0
         unk_ids, unk_counts = np.unique(frames.arbitration_id[unknown & ~frames.is_error & ~frames.is_remote], return_counts=True)
         stats = {

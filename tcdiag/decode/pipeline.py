@@ -167,16 +167,11 @@ class _ByteRange:
 
 
 def _read_range(path, lo, hi):
-    from ..capture.candump import _finish, _iter_buffers, parse_log_chunk
+    from ..capture.candump import _finish, parse_log_stream
 
     r = _ByteRange(path, lo, hi)
-    parts, line0 = [], 0
     try:
-        for c, words, final in _iter_buffers(r, 1 << 20):
-            fr, n = parse_log_chunk(c, line0, final, words=words)
-            line0 += n
-            if fr is not None:
-                parts.append(fr)
+        parts = parse_log_stream(r)
     finally:
         r.close()
     return _finish(parts, path, False)

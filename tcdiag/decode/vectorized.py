@@ -85,17 +85,20 @@ def extract_raw(words: _Words, sig: CSignal) -> np.ndarray:
 
 
 def physical(raw: np.ndarray, sig: CSignal) -> np.ndarray:
-    """Raw field -> physical value (float64), as cantools computes it."""
+    """Raw field -> physical value (float64), as cantools computes it (``raw * scale + offset``).
+
+    The result is a new array, scaled in place (the same two roundings as cantools, no temporaries).
+    """
     L = sig.length
     if sig.is_float:
         if L == 32:
             with np.errstate(invalid="ignore"):  # signalling NaN payloads
-                f = raw.astype(np.uint32).view(np.float32).astype(np.float64)
-            return f * sig.scale + sig.offset
-        if L == 64:
-            return raw.view(np.float64) * sig.scale + sig.offset
-        raise ValueError(f"float signal {sig.name} has length {L}")
-    if sig.signed:
+                v = raw.astype(np.uint32).view(np.float32).astype(np.float64)
+        elif L == 64:
+            v = raw.view(np.float64).copy()
+        else:
+            raise ValueError(f"float signal {sig.name} has length {L}")
+    elif sig.signed:
         if L == 64:
             v = raw.view(np.int64).astype(np.float64)
         else:
@@ -104,9 +107,11 @@ def physical(raw: np.ndarray, sig: CSignal) -> np.ndarray:
             v = v.astype(np.float64)
     else:
         v = raw.astype(np.float64)
-    if sig.scale == 1 and sig.offset == 0:
-        return v
-    return v * sig.scale + sig.offset
+    if sig.scale != 1:
+        v *= sig.scale
+    if sig.offset != 0:
+        v += sig.offset
+    return v
 
 
 def j1939_not_available(raw: np.ndarray, sig: CSignal) -> np.ndarray:
@@ -122,9 +127,10 @@ def j1939_not_available(raw: np.ndarray, sig: CSignal) -> np.ndarray:
 def decode_message(msg: CMessage, data: np.ndarray, dlc: np.ndarray) -> dict:
     """Decode every signal of one message for all its frames.
 
-    Returns ``{out_name: (values float64, present bool, raw uint64)}``. ``present`` is False where
-    the frame is too short for the signal or a multiplexed signal is not in this frame; J1939
-    error and not-available codes are present samples whose value is NaN.
+    Returns ``{out_name: (values float64, present bool, raw uint64, n_not_available)}``. ``present``
+    is False where the frame is too short for the signal or a multiplexed signal is not in this
+    frame (signals present in every frame share one read-only all-True array); J1939 error and
+    not-available codes, and NaN float payloads, are present samples whose value is NaN.
     """
     words = _Words(data)
     out = {}
@@ -132,18 +138,31 @@ def decode_message(msg: CMessage, data: np.ndarray, dlc: np.ndarray) -> dict:
     mux = [s for s in msg.signals if s.is_multiplexer]
     if mux:
         mux_raw = extract_raw(words, mux[0])
-    full = bool((dlc >= msg.length).all()) if dlc.size else True
+    n = dlc.size
+    full = bool((dlc >= msg.length).all()) if n else True
+    everywhere = np.ones(n, bool)
+    everywhere.flags.writeable = False
     for sig in msg.signals:
         raw = extract_raw(words, sig)
         val = physical(raw, sig)
         _, last = sig.byte_span
-        present = np.ones(dlc.size, bool) if (full and last < msg.length) else dlc > last
+        present = everywhere if (full and last < msg.length) else dlc > last
         if sig.mux_ids is not None and mux_raw is not None:
-            present &= np.isin(mux_raw, np.asarray(sig.mux_ids, dtype=np.uint64))
-        na = j1939_not_available(raw, sig) if sig.j1939_na else None
-        if na is not None and na.any():
-            val = np.where(na, np.nan, val)
-        out[sig.out_name] = (val, present, raw)
+            present = present & np.isin(mux_raw, np.asarray(sig.mux_ids, dtype=np.uint64))
+        n_na = 0
+        if sig.j1939_na:
+            na = j1939_not_available(raw, sig)
+            if present is not everywhere:
+                na &= present
+            n_na = int(np.count_nonzero(na))
+            if n_na:
+                val[na] = np.nan
+        elif sig.is_float:
+            nan = np.isnan(val)
+            if present is not everywhere:
+                nan &= present
+            n_na = int(np.count_nonzero(nan))
+        out[sig.out_name] = (val, present, raw, n_na)
     return out
 
 
@@ -152,7 +171,7 @@ def decode_message_fallback(msg: CMessage, data: np.ndarray, dlc: np.ndarray) ->
     warnings.warn(f"message {msg.name}: {msg.why_not}; decoding it frame by frame with cantools", stacklevel=2)
     m = msg.cantools_message
     n = data.shape[0]
-    cols = {s.out_name: (np.full(n, np.nan), np.zeros(n, bool), np.zeros(n, np.uint64)) for s in msg.signals}
+    cols = {s.out_name: [np.full(n, np.nan), np.zeros(n, bool), np.zeros(n, np.uint64), 0] for s in msg.signals}
     names = {s.name: s.out_name for s in msg.signals}
     for i in range(n):  # fallback path only: the vectorized path covers the DBCs tcdiag ships
         try:
@@ -161,10 +180,12 @@ def decode_message_fallback(msg: CMessage, data: np.ndarray, dlc: np.ndarray) ->
             continue
         for k, v in d.items():
             if k in names:
-                vals, present, _ = cols[names[k]]
+                vals, present, _, _ = cols[names[k]]
                 vals[i] = float(v)
                 present[i] = True
-    return cols
+    for c in cols.values():
+        c[3] = int(np.count_nonzero(c[1] & np.isnan(c[0])))
+    return {k: tuple(c) for k, c in cols.items()}
 
 
 def encode_message(msg: CMessage, values: dict, n: int, width: int = 8) -> np.ndarray:
