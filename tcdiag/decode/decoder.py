@@ -111,6 +111,7 @@ class DecodedCapture:
         k1 = np.floor(t1 * rate_hz + 1e-9)
         grid = np.arange(k0, k1 + 1) / rate_hz
         cols = {"timestamp_s": grid}
+        where_cache: dict = {}  # signals of one message share their timestamp array: search it once
         for n in names:
             s = self.signals[n]
             if s.timestamp_s.size == 0:
@@ -126,20 +127,30 @@ class DecodedCapture:
                 stale = max(3.0 * per, 2.0 * dt)
             else:
                 stale = staleness_s
-            i = np.searchsorted(s.timestamp_s, grid, side="right") - 1
-            ok = i >= 0
-            ii = np.maximum(i, 0)
-            ok &= (grid - s.timestamp_s[ii]) <= stale
-            held = np.where(ok, s.value[ii], np.nan)
-            if method == "linear" and not s.choices and s.timestamp_s.size > 1:
-                j = np.minimum(ii + 1, s.timestamp_s.size - 1)
-                ta, tb = s.timestamp_s[ii], s.timestamp_s[j]
-                span = tb - ta
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    f = np.where(span > 0, (grid - ta) / span, 0.0)
-                lin = s.value[ii] + f * (s.value[j] - s.value[ii])
-                use = ok & (span > 0) & (span <= stale) & (f >= 0) & (f <= 1)
-                held = np.where(use, lin, held)
+            key = (id(s.timestamp_s), stale)
+            if key not in where_cache:
+                i = np.searchsorted(s.timestamp_s, grid, side="right") - 1
+                ok = i >= 0
+                ii = np.maximum(i, 0)
+                ta = s.timestamp_s[ii]
+                ok &= (grid - ta) <= stale
+                lin = None
+                if method == "linear" and s.timestamp_s.size > 1:
+                    j = np.minimum(ii + 1, s.timestamp_s.size - 1)
+                    span = s.timestamp_s[j] - ta
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        f = (grid - ta) / span
+                    use = ok & (span > 0) & (span <= stale) & (f >= 0) & (f <= 1)
+                    f[~use] = 0.0
+                    lin = (j, f, use)
+                where_cache[key] = (ii, ~ok, lin, s.timestamp_s)  # the array is kept alive with its id
+            ii, stale_at, lin, _ = where_cache[key]
+            held = s.value[ii]
+            if lin is not None and not s.choices:
+                j, f, use = lin
+                interp = held + f * (s.value[j] - held)
+                held = np.where(use, interp, held)
+            held[stale_at] = np.nan
             cols[n] = held
         return pd.DataFrame(cols)
 

@@ -207,8 +207,39 @@ def _wide_worker(args):
     dec = _decoder_for(dbc_paths).decode(fr)
     w = dec.wide(rate_hz=rate_hz, method=method, t_start=t_lo, t_end=t_hi)
     skipped = {"total": sum(v for v in counts.values() if v > 0), "counts": {k: v for k, v in counts.items() if v > 0}}
-    # plain arrays travel back faster than a DataFrame
-    return {c: w[c].to_numpy() for c in w.columns}, n, skipped
+    return _ship(w), n, skipped
+
+
+def _ship(w):
+    """The worker's wide table for the parent: written to a file in /dev/shm (tmpfs: a memory copy,
+    no pickling through the pool's pipe), or as plain arrays where there is no /dev/shm."""
+    import os
+    import tempfile
+
+    cols = list(w.columns)
+    if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK):
+        fd, name = tempfile.mkstemp(prefix="tcdiag-wide-", dir="/dev/shm")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                for c in cols:
+                    f.write(memoryview(np.ascontiguousarray(w[c].to_numpy(dtype=np.float64))))
+        except OSError:
+            os.unlink(name)
+        else:
+            return {"file": name, "columns": cols, "rows": len(w)}
+    return {"arrays": {c: w[c].to_numpy() for c in cols}, "columns": cols, "rows": len(w)}
+
+
+def _unship(r) -> dict:
+    if "arrays" in r:
+        return r["arrays"]
+    import os
+
+    try:
+        block = np.fromfile(r["file"], dtype=np.float64).reshape(len(r["columns"]), r["rows"])
+    finally:
+        os.unlink(r["file"])
+    return dict(zip(r["columns"], block))
 
 
 _POOLS: dict = {}
@@ -269,11 +300,17 @@ def read_wide(path, dbc_paths=None, rate_hz: float = 10.0, method: str = "zoh", 
     res = list(ex.map(_wide_worker, jobs))
     import pandas as pd
 
+    try:
+        parts = [_unship(r[0]) for r in res]
+    finally:
+        for r in res:  # nothing left in /dev/shm, whatever happened above
+            if "file" in r[0] and Path(r[0]["file"]).exists():
+                Path(r[0]["file"]).unlink()
     cols: list = []
-    for r in res:
-        cols += [c for c in r[0] if c not in cols]
-    lens = [len(r[0]["timestamp_s"]) for r in res]
-    wide = pd.DataFrame({c: np.concatenate([r[0][c] if c in r[0] else np.full(k, np.nan) for r, k in zip(res, lens)])
+    for part in parts:
+        cols += [c for c in part if c not in cols]
+    lens = [len(part["timestamp_s"]) for part in parts]
+    wide = pd.DataFrame({c: np.concatenate([part[c] if c in part else np.full(k, np.nan) for part, k in zip(parts, lens)])
                          for c in cols})
     skipped = {"total": sum(r[2]["total"] for r in res), "counts": {}, "first_lines": {}}
     for r in res:
