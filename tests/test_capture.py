@@ -6,6 +6,8 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tcdiag.capture import detect_format, read_capture
 from tcdiag.capture.candump import read_candump_log, write_candump_log
@@ -234,3 +236,50 @@ def test_writer_round_trip_of_own_candump_writer(tmp_path):
     np.testing.assert_array_equal(back.data, fr.data)
     np.testing.assert_allclose(back.timestamp_s, fr.timestamp_s, atol=1e-6)
     assert Path(p).read_text().splitlines()[0].startswith("(1760000000.000000) can1 120#")
+
+
+_LINE_TEMPLATES = [
+    b"(1760000000.000345) can0 0CF00400#005C6430C4000000 R", b"(1760000000.001885) vcan12 0CF00203#3A342B0000B5E200",
+    b"(1760000000.004542) c 120#6262c119425fca68 T", b"(1760000000.004542) can1 12F#62", b"(1760000000.004542) can1 12F#",
+    b"(1760000000.004542) abcdefg 1FFFFFFF#0102030405060708", b"(0000000000.000001) can0 20000004#0000000000000000",
+    b"(1760000000.004542) can1 12F#R", b"(1760000000.004542) can1 12F##1AABB", b"(1.5) can0 123#11",
+    b"(1760000000.004542) can0 123#1122334455667788_9", b"(1760000000.004542) can0 123#1122 R\r",
+]
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.sampled_from(_LINE_TEMPLATES),
+                          st.lists(st.tuples(st.integers(0, 2), st.integers(0, 60), st.sampled_from(list(b"0123456789abcdefAFgG#.() R\r_:\x00\xff"))),
+                                   max_size=3)), min_size=1, max_size=30),
+       st.booleans())
+def test_word_parallel_parser_agrees_with_the_generic_one(tmp_path, lines, final_newline):
+    """The SWAR fast path takes the common lines; the generic parser (delimiter searches, byte
+    tables) can parse every line on its own. On mutated lines both must give the same frames and
+    the same skip report."""
+    import tcdiag.capture.candump as cd
+
+    text = []
+    for tmpl, edits in lines:
+        b = bytearray(tmpl)
+        for op, pos, ch in edits:
+            i = min(pos, len(b) - 1)
+            if op == 0 and b:
+                b[i] = ch
+            elif op == 1:
+                b.insert(min(pos, len(b)), ch)
+            elif b:
+                del b[i]
+        text.append(bytes(b))
+    path = tmp_path / "fuzz.log"
+    path.write_bytes(b"\n".join(text) + (b"\n" if final_newline else b""))
+    fast = read_candump_log(path)
+    real = cd._parse_fast
+    try:
+        cd._parse_fast = lambda pb, words, s, e: (np.zeros(s.size, bool), None)
+        generic = read_candump_log(path)
+    finally:
+        cd._parse_fast = real
+    assert fast.skipped.as_dict() == generic.skipped.as_dict()
+    assert fast.channels == generic.channels
+    for col in ("timestamp_s", "channel", "arbitration_id", "is_extended", "is_fd", "is_error", "is_remote", "dlc", "data"):
+        assert np.array_equal(getattr(fast, col), getattr(generic, col)), col

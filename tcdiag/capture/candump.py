@@ -89,21 +89,30 @@ def parse_log_chunk(b, first_line: int, final: bool, prefer_width: int = 8, padd
     starts = np.empty_like(ends)
     starts[0] = 0
     starts[1:] = ends[:-1] + 1
-    has_cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == CR)
-    ends = ends - has_cr
-    line_no = first_line + np.arange(n_lines) + 1
-    keep = ends > starts  # blank lines: ignored without counting
-    if truncated:
-        rep.add("truncated last line", line_no[-1:][keep[-1:]])
-        keep[-1] = False
-    s, e, ln = starts[keep], ends[keep], line_no[keep]
-    fast, fv = _parse_fast(padded, words, s, e)
-    parts = [(ln[fast], fv)] if fv is not None else []
-    slow = ~fast
-    if slow.any():
-        gv = _parse_generic(buf, s[slow], e[slow], ln[slow], rep, prefer_width)
-        if gv is not None:
-            parts.append((gv.pop("ln"), gv))
+    m = n_lines - 1 if truncated else n_lines
+    # the common line first, on raw line ends: CR line ends, blank and odd lines all fall through
+    fast, fv = _parse_fast(padded, words, starts[:m], ends[:m])
+    if fv is not None and fv["ts"].size == n_lines:
+        parts = [(first_line + 1, fv)]  # every line: numbered consecutively, no array needed
+    else:
+        line_no = first_line + np.arange(n_lines) + 1
+        parts = [(line_no[:m][fast], fv)] if fv is not None else []
+        slow = np.flatnonzero(~fast)
+        if truncated:
+            ls, le = int(starts[-1]), int(ends[-1])
+            le -= int(le > ls and buf[le - 1] == CR)
+            if le > ls:  # a blank one is no loss
+                rep.add("truncated last line", line_no[-1:])
+        if slow.size:
+            s, e, ln = starts[slow], ends[slow], line_no[slow]
+            e = e - ((e > s) & (buf[np.maximum(e - 1, 0)] == CR))
+            keep = e > s  # blank lines: ignored without counting
+            if not keep.all():
+                s, e, ln = s[keep], e[keep], ln[keep]
+            if s.size:
+                gv = _parse_generic(buf, s, e, ln, rep, prefer_width)
+                if gv is not None:
+                    parts.append((gv.pop("ln"), gv))
     if not parts:
         fr = build_frames(np.zeros(0), np.zeros(0), [], np.zeros(0), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, bool),
                           np.zeros(0, bool), np.zeros(0), np.zeros((0, prefer_width)), lines_read=n_lines)
@@ -113,7 +122,7 @@ def parse_log_chunk(b, first_line: int, final: bool, prefer_width: int = 8, padd
     if len(parts) == 1:
         ln_all, v = parts[0]
     else:
-        ln_all = np.concatenate([p[0] for p in parts])
+        ln_all = np.concatenate([np.arange(p[0], p[0] + p[1]["ts"].size) if np.isscalar(p[0]) else p[0] for p in parts])
         order = np.argsort(ln_all, kind="stable")
         ln_all = ln_all[order]
         width = max(p[1]["data"].shape[1] for p in parts)
@@ -245,6 +254,7 @@ def _parse_fast(pb, words, s, e):
     std = ((iw >> U(24)) & U(0xFF)) == U(HASH)
     ok &= std | (pb[p_id + 8] == HASH)
     id_len = 8 - 5 * std.view(np.int8).astype(np.int64)
+    ok &= pb[e - 1] != CR  # CR line ends: the generic parser strips them
     has_flag = pb[e - 2] == SP
     tok_end = e - 2 * has_flag.view(np.int8).astype(np.int64)
     d0 = p_id + id_len + 1
@@ -460,16 +470,25 @@ def parse_log_stream(fh, chunk_bytes: int = CHUNK_BYTES) -> list:
     return parts
 
 
+def _line_numbers(part: Frames) -> np.ndarray:
+    """A part's line numbers: kept as an array, or as the first of consecutive ones (an int)."""
+    ln = getattr(part, "_line_numbers", None)
+    if ln is None:
+        return np.zeros(len(part), np.int64)
+    if np.isscalar(ln):
+        return np.arange(ln, ln + len(part), dtype=np.int64)
+    return ln
+
+
 def _finish(parts, path, strict) -> Frames:
-    lns = [getattr(p, "_line_numbers", np.zeros(0, np.int64)) for p in parts]
     fr = Frames.concat(parts)
     fr.source = str(path)
-    ln = np.concatenate(lns) if lns else np.zeros(0, np.int64)
     if len(fr):
         prev_max = np.maximum.accumulate(fr.timestamp_s)
         back = np.zeros(len(fr), dtype=bool)
         back[1:] = fr.timestamp_s[1:] < prev_max[:-1]
         if back.any():
+            ln = np.concatenate([_line_numbers(p) for p in parts])
             fr.skipped.add("non-monotonic timestamp", ln[back])
             rep, lines = fr.skipped, fr.lines_read
             fr = fr.take(np.flatnonzero(~back))
