@@ -1,6 +1,7 @@
 """Capture readers: round trips through python-can's writers, candump variants, bad input."""
 
 import gzip
+import os
 from pathlib import Path
 
 import can
@@ -247,7 +248,8 @@ _LINE_TEMPLATES = [
 ]
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=int(os.environ.get("TCDIAG_FUZZ_EXAMPLES", "300")), deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.sampled_from(_LINE_TEMPLATES),
                           st.lists(st.tuples(st.integers(0, 2), st.integers(0, 60), st.sampled_from(list(b"0123456789abcdefAFgG#.() R\r_:\x00\xff"))),
                                    max_size=3)), min_size=1, max_size=30),

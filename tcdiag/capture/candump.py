@@ -254,7 +254,8 @@ def _parse_fast(pb, words, s, e):
     std = ((iw >> U(24)) & U(0xFF)) == U(HASH)
     ok &= std | (pb[p_id + 8] == HASH)
     id_len = 8 - 5 * std.view(np.int8).astype(np.int64)
-    ok &= pb[e - 1] != CR  # CR line ends: the generic parser strips them
+    tail = pb[e - 1]
+    ok &= (tail != CR) & (tail != SP)  # CR line ends (the generic parser strips them), trailing blanks
     has_flag = pb[e - 2] == SP
     tok_end = e - 2 * has_flag.view(np.int8).astype(np.int64)
     d0 = p_id + id_len + 1
@@ -348,7 +349,7 @@ def _parse_generic(buf, s, e, ln, rep, prefer_width):
     has_flag = s3 < e
     tok_end = np.where(has_flag, s3, e)
     ok = (buf[s] == LPAR) & (s1 < e) & (s2 < e) & (s4 >= e) & (s1 > s + 2) & (s2 > s1 + 1) & (tok_end > s2 + 2)
-    ok &= buf[np.maximum(s1 - 1, 0)] == RPAR
+    ok &= buf[np.clip(s1 - 1, 0, buf.size - 1)] == RPAR
     ok &= ~has_flag | (e == s3 + 2)  # the direction flag is one character
     bad = ~ok
     if bad.any():
