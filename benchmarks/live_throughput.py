@@ -6,7 +6,7 @@ A sender thread plays the fixture captures (their timestamps preserved, back to 
 bus at the requested frame rate, paced in 5 ms slices — by default straight into the receiving
 bus's queue with the copies VirtualBus.send would make prepared beforehand (``--feed send`` goes
 through VirtualBus.send, whose per-frame deepcopy then competes with the product for the interpreter); ``LiveCapture`` receives, records (candump -l),
-decodes and classifies in 25 ms batches. Printed: frames sent / received / recorded, the achieved
+decodes and classifies in 10 ms batches (the default). Printed: frames sent / received / recorded, the achieved
 rate, and the latency from a frame's arrival to the end of the batch that turned it into states
 (p50, p99). Targets: >= 20,000 frames/s (2.5x a saturated 1 Mbit/s bus) for 60 s, zero loss,
 p99 <= 50 ms. The baseline for the ratio is python-can's own ``can.Notifier`` + ``can.Printer``-free
@@ -102,7 +102,7 @@ def main() -> None:
 
     rx = can.Bus(interface="virtual", channel="bench", preserve_timestamps=True)
     tx = can.Bus(interface="virtual", channel="bench", preserve_timestamps=True)
-    lc = LiveCapture(bus=rx, record=tmp / "rec.log", out_dir=tmp / "out", batch_s=0.025)
+    lc = LiveCapture(bus=rx, record=tmp / "rec.log", out_dir=tmp / "out")  # the default 10 ms batches
     res = {}
     if a.feed == "queue":
         import copy

@@ -2,7 +2,7 @@
 
 A receive thread pulls frames from any python-can bus (``virtual``, ``socketcan``, ``udp_multicast``,
 ...) into a queue as plain tuples; the processing loop takes whatever has arrived every batch period
-(default 25 ms) and runs the same vectorized path as files: the batch becomes a :class:`Frames`
+(default 10 ms) and runs the same vectorized path as files: the batch becomes a :class:`Frames`
 table, is appended losslessly to a candump ``-l`` record, decoded, and the converter states of the
 grid points the batch completed are computed with the same wide-table and analysis functions as
 ``tcdiag analyze`` — so live states equal the file analysis of the recorded frames.
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .analysis.pipeline import ANALYSIS_SIGNALS, STATES, analyze_wide
+from .analysis.pipeline import ANALYSIS_SIGNALS, STATES, analyze_wide, states_frame
 from .capture.candump import write_candump_log
 from .capture.frames import Frames, build_frames
 from .decode.decoder import DecodedCapture, Decoder, SignalSeries
@@ -37,12 +37,12 @@ class LiveStats:
     kernel_drops: int = 0
     batches: int = 0
     states: int = 0
-    latencies_s: list = field(default_factory=list)
+    latencies_s: list = field(default_factory=list)  # one array per batch
     started: float = field(default_factory=time.time)
     last_error: str = ""
 
     def as_dict(self):
-        lat = np.asarray(self.latencies_s)
+        lat = np.concatenate(self.latencies_s) if self.latencies_s else np.zeros(0)
         return {"received": self.received, "recorded": self.recorded, "error_frames": self.error_frames,
                 "bus_errors": self.bus_errors, "reconnects": self.reconnects, "kernel_drops": self.kernel_drops,
                 "batches": self.batches, "states": self.states,
@@ -107,7 +107,7 @@ class LiveCapture:
         Rolling Parquet segments of states (``states-00000.parquet`` ...) and, at the end, ``live.json``.
     """
 
-    def __init__(self, bus_kwargs=None, bus=None, dbcs=None, record=None, out_dir=None, batch_s: float = 0.02,
+    def __init__(self, bus_kwargs=None, bus=None, dbcs=None, record=None, out_dir=None, batch_s: float = 0.01,
                  rate_hz: float = 20.0, segment_s: float = 10.0, vehicle=None, drive_model="physics",
                  overrun_model="physics", window_s: float = 2.0, reconnect=True):
         self.bus_kwargs = dict(bus_kwargs or {})
@@ -257,7 +257,7 @@ class LiveCapture:
             write_candump_log(fr, self._rec)
             self._rec.flush()
         self.stats.recorded += len(fr)
-        dec = self.decoder.decode(fr)
+        dec = self.decoder.decode(fr, signals=ANALYSIS_SIGNALS)  # states need these; the record keeps all
         t_last = float(fr.timestamp_s.max())
         # keep what the grid points not yet computed can still need: the window before the next one
         horizon = (self._next_grid if self._next_grid is not None else t_last) - self.window_s
@@ -274,30 +274,36 @@ class LiveCapture:
             self._next_grid = np.ceil(first * self.rate_hz - 1e-9) / self.rate_hz
         states = None
         if t_ready >= self._next_grid:
+            # arrays, not DataFrames, on the per-batch path: pandas' fixed costs are most of a small batch
             wide = buf.wide(rate_hz=self.rate_hz, method="linear", t_start=self._next_grid, t_end=t_ready,
-                            signals=ANALYSIS_SIGNALS)
-            if len(wide):
+                            signals=ANALYSIS_SIGNALS, as_frame=False)
+            if len(wide["timestamp_s"]):
                 an = analyze_wide(wide, vehicle=self.vehicle, drive_model=self.models[0], overrun_model=self.models[1],
-                                  ledger=False)
+                                  ledger=False, as_frame=False)
                 states = an.states
-                self._next_grid = float(wide.timestamp_s.iloc[-1]) + step
+                self._next_grid = float(wide["timestamp_s"][-1]) + step
                 self._emit(states)
         now = time.time()
-        self.stats.latencies_s.extend((now - fr._arrival).tolist())
+        self.stats.latencies_s.append(now - fr._arrival)
         self.stats.batches += 1
         return states
 
-    def _emit(self, st: pd.DataFrame):
+    def _emit(self, st: dict):
+        """Account a batch of states (a dict of arrays, see analysis.pipeline.states_frame)."""
         self.states_all.append(st)
-        self.stats.states += len(st)
+        n = len(st["timestamp_s"])
+        self.stats.states += n
         dt = 1.0 / self.rate_hz
-        for name, g in st.groupby("state", observed=True):
-            self.cumulative_wh[str(name)] += float(np.nansum(g.converter_loss_w) * dt / 3600.0)
-        self.engine_braking_wh += float(np.nansum(st.engine_braking_w) * dt / 3600.0)
-        last = st.iloc[-1]
-        self.latest = {"state": str(last.state), "speed_ratio": float(last.speed_ratio), "loss_kw": float(last.converter_loss_w) / 1000.0
-                       if np.isfinite(last.converter_loss_w) else float("nan"), "engine_rpm": float(last.engine_speed_rpm),
-                       "turbine_rpm": float(last.turbine_speed_rpm), "time_s": float(last.timestamp_s)}
+        code = st["state_code"].astype(np.intp)
+        wh = np.bincount(code, weights=np.nan_to_num(st["converter_loss_w"]), minlength=len(STATES)) * dt / 3600.0
+        for i, name in enumerate(STATES):
+            self.cumulative_wh[name] += float(wh[i])
+        self.engine_braking_wh += float(np.nansum(st["engine_braking_w"]) * dt / 3600.0)
+        loss = float(st["converter_loss_w"][-1])
+        self.latest = {"state": STATES[int(code[-1])], "speed_ratio": float(st["speed_ratio"][-1]),
+                       "loss_kw": loss / 1000.0 if np.isfinite(loss) else float("nan"),
+                       "engine_rpm": float(st["engine_speed_rpm"][-1]), "turbine_rpm": float(st["turbine_speed_rpm"][-1]),
+                       "time_s": float(st["timestamp_s"][-1])}
         if self.out_dir:
             self._segment.append(st)
             if self._segment_t0 is None:
@@ -320,7 +326,7 @@ class LiveCapture:
             if job is None:
                 return
             path, parts = job
-            seg = pd.concat(parts, ignore_index=True)
+            seg = _join_states(parts)
             seg.assign(state=seg.state.astype(str)).to_parquet(path, index=False)
 
     # -- running -------------------------------------------------------------------------
@@ -345,9 +351,15 @@ class LiveCapture:
         if self._rx_thread is None:
             self.start()
         t_end = None if duration is None else time.time() + duration
+        tick = time.monotonic()
         try:
             while not self._stop.is_set():
-                time.sleep(self.batch_s)
+                # a fixed cadence: the next batch is due batch_s after the last one was due, however
+                # long that one took (a late batch is taken at once, not a full period later)
+                tick = max(tick + self.batch_s, time.monotonic() - self.batch_s)
+                pause = tick - time.monotonic()
+                if pause > 0:
+                    time.sleep(pause)
                 self.process_batch(self._drain())
                 if on_tick:
                     on_tick(self)
@@ -396,7 +408,12 @@ class LiveCapture:
                 "record": str(self.record) if self.record else None}
 
     def states(self) -> pd.DataFrame:
-        return pd.concat(self.states_all, ignore_index=True) if self.states_all else pd.DataFrame()
+        """Every state computed so far, as the states table of ``tcdiag analyze``."""
+        return _join_states(self.states_all) if self.states_all else pd.DataFrame()
+
+
+def _join_states(parts: list) -> pd.DataFrame:
+    return states_frame({k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
 
 
 def replay(capture, bus=None, bus_kwargs=None, rate: float = 1.0, channel_map=None, max_frames=None, stop_event=None) -> int:

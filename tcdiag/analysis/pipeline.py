@@ -49,11 +49,20 @@ class Analysis:
 
 
 def _col(w, name: str):
-    if name in w.columns:
-        a = w[name].to_numpy(float)
+    """A column of a wide table (DataFrame or mapping of arrays) as float, None if absent or all NaN."""
+    if name in w:
+        a = np.asarray(w[name], dtype=float)
         if np.isfinite(a).any():
             return a
     return None
+
+
+def states_frame(cols: dict) -> pd.DataFrame:
+    """The states table from its columns (``state_code`` becomes the ``state`` category too)."""
+    code = np.asarray(cols["state_code"], dtype=np.int8)
+    out = {"timestamp_s": cols["timestamp_s"], "state": pd.Categorical.from_codes(code, STATES)}
+    out.update({k: v for k, v in cols.items() if k != "timestamp_s"})
+    return pd.DataFrame(out)
 
 
 ANALYSIS_SIGNALS = ("engine_speed_rpm", "trans_input_speed_rpm", "trans_output_speed_rpm", "motor_speed_rpm",
@@ -82,16 +91,22 @@ def infer_gear(w_out, w_e, mph, locked, veh: Vehicle):
     return g
 
 
-def analyze_wide(wide: pd.DataFrame, vehicle=None, drive_model="physics", overrun_model="physics",
-                 geometry="allison_tc210", no_flow_band=0.005, drop=(), ledger: bool = True) -> Analysis:
-    """Classify every sample and compute its loss. ``drop`` removes signals (to test the fallbacks);
-    ``ledger=False`` skips the trip ledger (the live path sums its own)."""
+def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physics",
+                 geometry="allison_tc210", no_flow_band=0.005, drop=(), ledger: bool = True,
+                 as_frame: bool = True) -> Analysis:
+    """Classify every sample and compute its loss.
+
+    ``wide`` is a DataFrame or a mapping of equal-length arrays; ``drop`` removes signals (to test
+    the fallbacks); ``ledger=False`` skips the trip ledger (the live path sums its own);
+    ``as_frame=False`` returns the states as a dict of arrays (see :func:`states_frame`), which
+    the live path uses to keep pandas off its per-batch work.
+    """
     veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
-    w = wide.drop(columns=[c for c in drop if c in wide.columns]) if drop else wide
-    n = len(w)
+    w = {c: wide[c] for c in wide if c not in drop} if drop else wide
+    t = np.asarray(w["timestamp_s"], dtype=float)
+    n = t.size
     notes: list = []
     caps: dict = {}
-    t = w["timestamp_s"].to_numpy(float)
     dt = np.empty(n)
     if n > 1:
         step = float(np.median(np.diff(t)))
@@ -231,16 +246,18 @@ def analyze_wide(wide: pd.DataFrame, vehicle=None, drive_model="physics", overru
     if bv is None or bi is None:
         notes.append("battery voltage or current (BATTERY_STATUS) missing: no battery energy or kWh per mile")
 
-    states = pd.DataFrame({
-        "timestamp_s": t, "state": pd.Categorical.from_codes(state, STATES), "state_code": state,
-        "speed_ratio": sr, "engine_speed_rpm": eng if eng is not None else np.nan,
-        "turbine_speed_rpm": w_t / RPM if w_t is not None else np.nan,
-        "gear": gear if gear is not None else np.nan, "vehicle_speed_kph": vkph if vkph is not None else np.nan,
+    nan = np.full(n, np.nan)
+    cols = {
+        "timestamp_s": t, "state_code": state,
+        "speed_ratio": sr, "engine_speed_rpm": eng if eng is not None else nan,
+        "turbine_speed_rpm": w_t / RPM if w_t is not None else nan,
+        "gear": gear if gear is not None else nan, "vehicle_speed_kph": vkph if vkph is not None else nan,
         "q_m3_s": Q, "impeller_torque_nm": tau_i, "turbine_torque_nm": tau_t, "converter_loss_w": loss,
         "engine_torque_nm": tau_e, "engine_braking_w": p_eb, "turbine_speed_from_engine_torque_rpm": wt_check,
-        "motor_torque_nm": tm if tm is not None else np.nan, "motor_speed_rpm": ms if ms is not None else np.nan,
+        "motor_torque_nm": tm if tm is not None else nan, "motor_speed_rpm": ms if ms is not None else nan,
         "motor_power_w": p_motor, "battery_power_w": p_batt, "shifting": shifting, "locked": locked_b,
-    })
+    }
+    states = states_frame(cols) if (as_frame or ledger) else cols
     ledger = trip_ledger(states, dt, mph) if ledger else {}
     ledger["method"] = {"turbine_speed": t_src, "gear": gear_src, "output_speed": out_src,
                         "drive_model": drive_model, "overrun_model": overrun_model, "geometry": geometry,

@@ -90,7 +90,7 @@ class DecodedCapture:
         })
 
     def wide(self, rate_hz: float = 10.0, staleness_s: float | None = None, signals=None,
-             t_start: float | None = None, t_end: float | None = None, method: str = "zoh") -> pd.DataFrame:
+             t_start: float | None = None, t_end: float | None = None, method: str = "zoh", as_frame: bool = True):
         """One column per signal on a fixed-rate grid, gaps kept as gaps.
 
         ``method="zoh"`` (zero-order hold): a grid point takes the latest sample at or before it,
@@ -99,11 +99,12 @@ class DecodedCapture:
         ``method="linear"``: signals without a value table are interpolated between the samples that
         bracket the grid point when those lie within the staleness limit of each other (signals
         sent by different ECUs then line up in time instead of lagging by up to a period); signals
-        with a value table are held as with zoh.
+        with a value table are held as with zoh. ``as_frame=False`` returns the columns as a dict
+        of arrays (no DataFrame).
         """
         names = [n for n in (signals or self.signals) if n in self.signals]
         if not names:
-            return pd.DataFrame({"timestamp_s": np.zeros(0)})
+            return pd.DataFrame({"timestamp_s": np.zeros(0)}) if as_frame else {"timestamp_s": np.zeros(0)}
         t0 = min(self.signals[n].timestamp_s[0] for n in names if self.signals[n].timestamp_s.size) if t_start is None else t_start
         t1 = max(self.signals[n].timestamp_s[-1] for n in names if self.signals[n].timestamp_s.size) if t_end is None else t_end
         dt = 1.0 / rate_hz
@@ -152,7 +153,7 @@ class DecodedCapture:
                 held = np.where(use, interp, held)
             held[stale_at] = np.nan
             cols[n] = held
-        return pd.DataFrame(cols)
+        return pd.DataFrame(cols) if as_frame else cols
 
 
 class Decoder:
@@ -227,7 +228,9 @@ class Decoder:
             out[unusable] = -1
         return out
 
-    def decode(self, frames: Frames) -> DecodedCapture:
+    def decode(self, frames: Frames, signals=None) -> DecodedCapture:
+        """Decode every frame of a known message; ``signals`` (names) limits which are extracted."""
+        wanted = None if signals is None else set(signals)
         midx = self.match(frames)
         signals = {}
         per_msg = {}
@@ -244,15 +247,19 @@ class Decoder:
             if idx.size == 0:
                 continue
             per_msg[msg.name] = int(idx.size)
+            if wanted is not None and not any(sig.out_name in wanted for sig in msg.signals):
+                continue
             data = d64[idx].view(np.uint8).reshape(idx.size, 8) if d64 is not None else frames.data[idx]
             dlc = frames.dlc[idx] if not all8 else np.broadcast_to(np.uint8(8), idx.shape)
             short += int(np.count_nonzero(dlc < msg.length)) if not all8 else 0
-            cols = decode_message(msg, data, dlc) if msg.vectorizable else decode_message_fallback(msg, data, dlc)
+            cols = decode_message(msg, data, dlc, wanted) if msg.vectorizable else decode_message_fallback(msg, data, dlc)
             ts = frames.timestamp_s[idx]
             ch = frames.channel[idx]
             src = (frames.arbitration_id[idx] & 0xFF).astype(np.uint8) if msg.j1939 else None
             period = msg.cycle_time_ms / 1000.0 if msg.cycle_time_ms else None
             for sig in msg.signals:
+                if sig.out_name not in cols:
+                    continue
                 val, present, raw, n_na = cols[sig.out_name]
                 if n_na:
                     na[sig.out_name] = n_na

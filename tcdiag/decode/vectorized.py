@@ -124,13 +124,14 @@ def j1939_not_available(raw: np.ndarray, sig: CSignal) -> np.ndarray:
     return raw >= lim
 
 
-def decode_message(msg: CMessage, data: np.ndarray, dlc: np.ndarray) -> dict:
+def decode_message(msg: CMessage, data: np.ndarray, dlc: np.ndarray, only=None) -> dict:
     """Decode every signal of one message for all its frames.
 
     Returns ``{out_name: (values float64, present bool, raw uint64, n_not_available)}``. ``present``
     is False where the frame is too short for the signal or a multiplexed signal is not in this
     frame (signals present in every frame share one read-only all-True array); J1939 error and
     not-available codes, and NaN float payloads, are present samples whose value is NaN.
+    ``only`` (a set of names) limits the signals decoded.
     """
     words = _Words(data)
     out = {}
@@ -143,6 +144,8 @@ def decode_message(msg: CMessage, data: np.ndarray, dlc: np.ndarray) -> dict:
     everywhere = np.ones(n, bool)
     everywhere.flags.writeable = False
     for sig in msg.signals:
+        if only is not None and sig.out_name not in only:
+            continue
         raw = extract_raw(words, sig)
         val = physical(raw, sig)
         _, last = sig.byte_span
