@@ -172,6 +172,11 @@ echo done > {R}/finished
     peer = read_capture(results / "candump.log")
     rec = read_capture(results / "live.log")
     stats = json.loads((results / "live.json").read_text())["stats"]
+    art = Path(__file__).resolve().parents[1] / "test-artifacts"
+    art.mkdir(exist_ok=True)
+    (art / "vcan_vm_live.json").write_text(json.dumps(stats, indent=2))  # the VM run's latency, for the record
+    print(f"\nvcan0 in the VM (TCG): {stats['received']} frames, latency p50 {stats['latency_p50_ms']:.0f} ms, "
+          f"p99 {stats['latency_p99_ms']:.0f} ms")
     drops = int((results / "rx_dropped").read_text().strip() or 0) + int(stats["kernel_drops"])
     # a frame live did not record is only acceptable when the kernel reported dropping it
     assert len(rec) + drops >= n, (len(rec), drops, stats)
