@@ -61,7 +61,6 @@ def run_tcdiag(path: str) -> dict:
     """Child process: our path end to end, serial and on two cores, best of 3, with peak memory."""
     from tcdiag.capture import read_capture
     from tcdiag.decode import Decoder
-    from tcdiag.decode.pipeline import _POOLS, read_wide
 
     dec = Decoder()
     rss0 = _rss_now()

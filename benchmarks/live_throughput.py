@@ -21,7 +21,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "candumps"
 

@@ -138,7 +138,7 @@ def converter_curves(
 
       tcdiag converter curves --geometry my_converter.toml --speed 1000 --speed 1800 -o out/
     """
-    from .converter.report import coefficients_markdown, coefficient_comparison, write_curves
+    from .converter.report import coefficient_comparison, write_curves
 
     try:
         summary = write_curves(out_dir, geometry, speeds_rpm=tuple(speeds))

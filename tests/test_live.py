@@ -9,7 +9,6 @@ from pathlib import Path
 import can
 import numpy as np
 import pandas as pd
-import pytest
 
 from tcdiag.analysis.pipeline import analyze_capture
 from tcdiag.capture import read_capture

@@ -157,18 +157,15 @@ def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physi
     if tis is not None:
         w_t = tis * RPM
         t_src = "ETC1 input shaft speed"
-        derived = np.zeros(n, bool)
     elif w_out is not None and gear is not None:
         g = np.clip(np.nan_to_num(gear, nan=0).astype(int), 0, len(ratios))
         r_g = np.where(g > 0, ratios[np.maximum(g, 1) - 1], np.nan)
         w_t = w_out * r_g
         t_src = f"output speed × ratio of the {'logged' if gear_src and gear_src.startswith('ETC2') else 'inferred'} gear"
         notes.append("transmission input speed (ETC1) missing: turbine speed = output speed × gear ratio")
-        derived = np.ones(n, bool)
     else:
         w_t = None
         t_src = None
-        derived = np.zeros(n, bool)
     caps["impeller_speed"] = "EEC1 engine speed" if w_e is not None else None
     caps["turbine_speed"] = t_src
     caps["output_speed"] = out_src

@@ -6,7 +6,6 @@ import datetime as _dt
 import json
 from pathlib import Path
 
-import numpy as np
 
 from ..capture.candump import write_candump_log
 from .model import simulate
