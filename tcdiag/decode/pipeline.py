@@ -231,14 +231,10 @@ def _ship(w):
 
 
 def _unship(r) -> dict:
+    """The parent's side of :func:`_ship` (the caller removes the file)."""
     if "arrays" in r:
         return r["arrays"]
-    import os
-
-    try:
-        block = np.fromfile(r["file"], dtype=np.float64).reshape(len(r["columns"]), r["rows"])
-    finally:
-        os.unlink(r["file"])
+    block = np.fromfile(r["file"], dtype=np.float64).reshape(len(r["columns"]), r["rows"])
     return dict(zip(r["columns"], block))
 
 
@@ -297,15 +293,19 @@ def read_wide(path, dbc_paths=None, rate_hz: float = 10.0, method: str = "zoh", 
         t_hi = ts[k] - 1e-9 if k < workers - 1 else None
         jobs.append((str(path), dbc_paths, (lo, hi), back, fwd, t_lo, t_hi, rate_hz, method))
     ex = _pool(workers)
-    res = list(ex.map(_wide_worker, jobs))
+    futures = [ex.submit(_wide_worker, j) for j in jobs]
+    try:
+        res = [f.result() for f in futures]
+        parts = [_unship(r[0]) for r in res]
+    finally:  # nothing left in /dev/shm, even when one worker failed after another had shipped
+        from concurrent.futures import wait
+
+        wait(futures)
+        for f in futures:
+            if not f.cancelled() and f.exception() is None and "file" in f.result()[0]:
+                Path(f.result()[0]["file"]).unlink(missing_ok=True)
     import pandas as pd
 
-    try:
-        parts = [_unship(r[0]) for r in res]
-    finally:
-        for r in res:  # nothing left in /dev/shm, whatever happened above
-            if "file" in r[0] and Path(r[0]["file"]).exists():
-                Path(r[0]["file"]).unlink()
     cols: list = []
     for part in parts:
         cols += [c for c in part if c not in cols]
