@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from . import __version__
+from .defaults import DEFAULT_GEOMETRY, DEFAULT_VEHICLE
 from .errors import TcdiagError
 
 app = typer.Typer(
@@ -74,7 +75,7 @@ def converter_solve(
     ti: Optional[str] = typer.Option(None, "--ti", help="impeller torque, N·m"),
     tt: Optional[str] = typer.Option(None, "--tt", help="turbine torque, N·m"),
     model: str = typer.Option("physics", "--model", help="physics | curvefit | seed-curvefit | advisor-lookup"),
-    geometry: str = typer.Option("allison_tc210", "--geometry", "-g", help="preset name or TOML file"),
+    geometry: str = typer.Option(DEFAULT_GEOMETRY, "--geometry", "-g", help="preset name or TOML file"),
     no_idle_floor: bool = typer.Option(False, "--no-idle-floor", help="known-turbine: let the impeller fall below idle"),
     as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
 ):
@@ -125,7 +126,7 @@ def converter_solve(
 @converter_app.command("curves")
 def converter_curves(
     out_dir: Path = typer.Option(Path("converter-curves"), "-o", "--out", help="output folder"),
-    geometry: str = typer.Option("allison_tc210", "--geometry", "-g", help="preset name or TOML file"),
+    geometry: str = typer.Option(DEFAULT_GEOMETRY, "--geometry", "-g", help="preset name or TOML file"),
     speeds: List[float] = typer.Option([800.0, 1200.0, 1600.0, 2000.0], "--speed", help="impeller speeds (rpm); repeat"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
 ):
@@ -284,11 +285,11 @@ def analyze(
     capture: Path = typer.Argument(..., help="capture file (any supported format)"),
     out_dir: Path = typer.Option(Path("analysis"), "-o", "--out", help="output folder"),
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
-    vehicle: str = typer.Option("ic_bus_phev", "--vehicle", help="vehicle preset or TOML (gear ratios, final drive, reference torque)"),
+    vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML (gear ratios, final drive, reference torque)"),
     model: str = typer.Option("physics", "--model", help="converter model for all regimes: physics, curvefit, seed-curvefit, advisor-lookup"),
     drive_model: Optional[str] = typer.Option(None, "--drive-model", help="override the model for regimes 1-2"),
     overrun_model: Optional[str] = typer.Option(None, "--overrun-model", help="override the model for regime 3"),
-    geometry: str = typer.Option("allison_tc210", "--geometry", "-g", help="converter geometry preset or TOML"),
+    geometry: str = typer.Option(DEFAULT_GEOMETRY, "--geometry", "-g", help="converter geometry preset or TOML"),
     rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz"),
     fmt: Optional[str] = typer.Option(None, "--format", help="force the capture format"),
     png: bool = typer.Option(False, "--png", help="also write PNG figures (needs a static renderer: pip install kaleido)"),
@@ -343,7 +344,7 @@ def simulate(
     effect: List[str] = typer.Option([], "--effect", "-e", help="effect to switch on, e.g. engine_braking or payload_mass:kg=3000; repeat"),
     compare_effect: Optional[str] = typer.Option(None, "--compare", help="run the baseline and the baseline plus this effect, both formulations"),
     formulation: str = typer.Option("physical", "--formulation", help="physical (engine-converter balance) or seed (ADVISOR known-turbine)"),
-    vehicle: str = typer.Option("ic_bus_phev", "--vehicle", help="vehicle preset or TOML file"),
+    vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML file"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write trace.parquet and ledger.json here"),
     as_json: bool = typer.Option(False, "--json", help="print the ledger(s) as JSON"),
 ):
@@ -421,7 +422,7 @@ def _print_compare(res: dict) -> None:
         row("converter loss (Wh)", "converter_loss_wh", "{:,.0f}", "converter_loss_wh")
         row("  of which in overrun (Wh)", "converter_loss_overrun_wh", "{:,.0f}")
         row("  of which at stops (Wh)", "converter_loss_at_stops_wh", "{:,.0f}")
-        row("share of electric energy (%)", "converter_loss_share_of_electric_pct", "{:.1f}", "share_of_electric_pct")
+        row("share of electric energy (%)", "converter_loss_share_of_battery_pct", "{:.1f}", "share_of_battery_pct")
         row("engine braking (Wh)", "engine_braking_wh", "{:,.0f}")
         row("electric energy (kWh)", "electric_kwh", "{:.2f}", "battery_kwh")
         row("kWh per mile", "kwh_per_mile", "{:.2f}")
@@ -438,7 +439,7 @@ def synth(
     out_path: Path = typer.Option(..., "-o", "--out", help="capture to write (candump -l; .gz compresses)"),
     effect: List[str] = typer.Option([], "--effect", "-e", help="effect to switch on; repeat"),
     formulation: str = typer.Option("physical", "--formulation", help="physical or seed"),
-    vehicle: str = typer.Option("ic_bus_phev", "--vehicle", help="vehicle preset or TOML"),
+    vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML"),
     seed: int = typer.Option(0, "--seed", help="random seed (jitter, noise, drops)"),
     jitter_ms: float = typer.Option(0.3, "--jitter-ms", help="send-time jitter (standard deviation)"),
     drop_rate: float = typer.Option(0.0005, "--drop-rate", help="probability a frame is lost"),

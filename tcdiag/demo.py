@@ -13,11 +13,8 @@ from pathlib import Path
 
 
 def sample_capture() -> Path:
-    name = "wvu_suburban_overrun_braking.log.xz"
-    here = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / name
-    if here.exists():
-        return here
-    return Path(str(resources.files("tcdiag.data").joinpath("samples", name)))
+    """The bundled sample capture (shipped in the wheel as package data, beside its truth JSON)."""
+    return Path(str(resources.files("tcdiag.data").joinpath("samples", "wvu_suburban_overrun_braking.log.xz")))
 
 
 def run_demo(out_dir, console=None):

@@ -11,11 +11,10 @@ import pytest
 from tcdiag.analysis.pipeline import ST, analyze_capture
 from tcdiag.analysis.report import run_analyze
 from tcdiag.vehicle.model import simulate
+from conftest import needs_peer, needs_shared
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "candumps"
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real"
-TRUTH_MAP = {0: ST["no-flow"], 1: ST["regime-1"], 2: ST["regime-2"], 3: ST["regime-3"], 4: ST["locked"],
-             5: ST["regime-1"], 6: ST["neutral"]}  # the sim's "stalled at a stop" is regime 1 at SR 0
 CAPTURES = ["wvu_suburban_overrun_braking", "wvu_suburban_baseline", "udds_hdv_overrun_braking", "udds_hdv_baseline"]
 _CACHE = {}
 
@@ -31,7 +30,7 @@ def _truth(name):
 def _accuracy(a, t, sim):
     """State agreement at the simulation's own step times (the 20 Hz grid holds every one of them)."""
     tt = sim.trace.time_s.to_numpy() + t["start_epoch_s"]
-    ts = np.vectorize(TRUTH_MAP.get)(sim.trace.converter_state.to_numpy())
+    ts = sim.trace.converter_state.to_numpy()
     s = a.states
     x = s.timestamp_s.to_numpy()
     k = np.clip(np.searchsorted(tt, x - 1e-4), 0, tt.size - 1)
@@ -72,7 +71,7 @@ def test_missing_signals_are_worked_around(name):
     assert _accuracy(a2, t, sim) >= acc_full - 0.02
 
 
-@pytest.mark.skipif(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
+@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
 def test_real_truck_capture_gives_a_clear_report(tmp_path):
     # the bundled J1939 DBC matches the truck by PGN: engine speed, vehicle speed, no converter signals
     a, paths = run_analyze(REAL / "j1939_truck_1.log", tmp_path)
@@ -93,7 +92,7 @@ def _chromium():
     return None
 
 
-@pytest.mark.skipif(_chromium() is None, reason="no chromium on this machine (.ci/run installs Debian's chromium)")
+@needs_peer(_chromium() is None, reason="no chromium on this machine (.ci/run installs Debian's chromium)")
 def test_report_renders_in_headless_chromium(tmp_path):
     a, paths = run_analyze(FIX / "udds_hdv_overrun_braking.log.xz", tmp_path)
     report = Path(paths["report"]).resolve()

@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 
 from tcdiag.cli import app
 from tcdiag.decode.pipeline import file_sha256
+from conftest import needs_shared
 
 HERE = Path(__file__).resolve().parent
 REAL = HERE.parents[1] / "shared" / "real"
@@ -21,7 +22,7 @@ def run(*args):
     return r
 
 
-@pytest.mark.skipif(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
+@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
 def test_info_json_counts_frames():
     r = run("info", REAL / "j1939_truck_1.log", "--dbc", REAL / "j1939_demo.dbc", "--json")
     assert r.exit_code == 0, r.output

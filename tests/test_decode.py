@@ -15,12 +15,13 @@ from tcdiag.capture.frames import build_frames
 from tcdiag.decode import Decoder, bundled_dbc_paths, j1939_pgn, load_dbcs
 from tcdiag.decode.vectorized import encode_message
 from tcdiag.errors import DBCError
+from conftest import needs_shared as _needs_shared
 
 HERE = Path(__file__).resolve().parent
 EDGE = HERE / "data" / "edge_cases.dbc"
 SHARED = HERE.parents[1] / "shared"
 REAL = SHARED / "real"
-needs_shared = pytest.mark.skipif(not (REAL / "j1939_truck_1.log").exists(), reason=f"shared data not found at {REAL}")
+needs_shared = _needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"shared data not found at {REAL}")
 
 
 def _frames_for(msg, payloads, dlc=None, ids=None):

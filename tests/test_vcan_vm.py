@@ -21,6 +21,7 @@ import pytest
 
 from tcdiag.capture import read_capture
 from tcdiag.capture.candump import write_candump_log
+from conftest import needs_peer
 
 REPO = Path(__file__).resolve().parents[1]
 FIX = REPO / "fixtures" / "candumps" / "udds_hdv_overrun_braking.log.xz"
@@ -128,7 +129,7 @@ poweroff -f
     return img
 
 
-@pytest.mark.skipif(bool(_missing()), reason=f"needs {', '.join(_missing())}")
+@needs_peer(bool(_missing()), reason=f"needs {', '.join(_missing())}")
 def test_live_on_a_real_vcan_in_a_vm(tmp_path):
     k, ver = _kernel()
     results = tmp_path / "results"

@@ -82,14 +82,14 @@ def test_physics_converter_costs_the_motor_more_in_overrun():
     base = simulate("wvu_suburban").ledger
     phys = simulate("wvu_suburban", effects=["converter_overrun"]).ledger
     both = simulate("wvu_suburban", effects=["converter_overrun", "engine_braking"]).ledger
-    assert phys["by_state"]["regime-3"]["converter_slip_wh"] > 3 * base["by_state"]["regime-3"]["converter_slip_wh"]
+    assert phys["by_state"]["regime-3"]["converter_loss_wh"] > 3 * base["by_state"]["regime-3"]["converter_loss_wh"]
     assert phys["electric_kwh"] > base["electric_kwh"]
     assert both["electric_kwh"] > phys["electric_kwh"]
     # realism, not targets: near 1.0 kWh/mi with the lookup, rising toward the 1.5 seen in service
     assert 0.8 < base["kwh_per_mile"] < 1.3
     assert both["kwh_per_mile"] > base["kwh_per_mile"] + 0.2
     # engine braking and slip are separate sinks
-    assert both["sinks"]["engine_braking_wh"] > 0 and both["sinks"]["converter_slip_wh"] > 0
+    assert both["sinks"]["engine_braking_wh"] > 0 and both["sinks"]["converter_loss_wh"] > 0
 
 
 def test_every_effect_changes_the_run():

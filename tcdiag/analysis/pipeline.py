@@ -26,26 +26,53 @@ Input is the decoded wide table (one column per canonical signal on a fixed grid
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
 
-from ..converter import get_model
+from ..converter import DEFAULT_GEOMETRY, get_model
+from ..converter.states import NO_FLOW_BAND, STATE_NAMES, ConverterState, classify
+from ..units import KM_PER_MILE, MPH, RPM
 from ..vehicle.params import Vehicle, load_vehicle
 
-RPM = math.pi / 30.0
-STATES = ("unknown", "regime-1", "regime-2", "regime-3", "locked", "no-flow", "neutral", "shifting")
+S = ConverterState
+STATES = STATE_NAMES  # the categories of the ``state`` column, by code
 ST = {n: i for i, n in enumerate(STATES)}
+STOP_KPH = 0.2  # below this logged road speed (or turbine below 1 % of the impeller) the bus is at rest
+
+
+@dataclass(frozen=True)
+class AnalysisOptions:
+    """How a capture is analyzed: the vehicle, the converter models, what to leave out.
+
+    ``drive_model`` is used in regimes 1–2 and at stall, ``overrun_model`` in regime 3 (names of
+    :data:`tcdiag.converter.MODEL_NAMES`); ``no_flow_band`` is the half-width of the no-flow band
+    around SR = 1; ``drop`` removes signals (to exercise the fallbacks).
+    """
+
+    vehicle: Vehicle | str | None = None
+    drive_model: str = "physics"
+    overrun_model: str = "physics"
+    geometry: str = DEFAULT_GEOMETRY
+    no_flow_band: float = NO_FLOW_BAND
+    drop: tuple = ()
+
+    def with_(self, **kw) -> "AnalysisOptions":
+        return replace(self, **kw)
 
 
 @dataclass
 class Analysis:
+    """What an analysis returns: per-sample ``states`` (DataFrame, or dict of arrays on the live
+    path), the trip ``ledger`` (see :func:`trip_ledger`), ``notes`` on what was missing and how it
+    was worked around, and ``capabilities``: which source each computed quantity came from."""
+
     states: pd.DataFrame
     ledger: dict
-    notes: list = field(default_factory=list)  # what was missing and how it was worked around
-    capabilities: dict = field(default_factory=dict)  # what could and could not be computed
+    notes: list = field(default_factory=list)
+    capabilities: dict = field(default_factory=dict)
+    figures: dict = field(default_factory=dict)
 
 
 def _col(w, name: str):
@@ -79,7 +106,10 @@ def _schmitt_gear(mph, veh: Vehicle):
 
 
 def infer_gear(w_out, w_e, mph, locked, veh: Vehicle):
-    """Gear from the shift schedule, corrected by the speeds where lockup pins it (see module doc)."""
+    """Gear from the shift schedule, corrected by the speeds where lockup pins it (see module doc).
+
+    ``w_out``, ``w_e``: output shaft and engine speeds (rad/s); ``mph``: road speed; ``locked``:
+    lockup engaged (0/1). Returns the gear number per sample (float, 1-based)."""
     g = _schmitt_gear(mph, veh)
     ratios = np.asarray(veh.driveline.gear_ratios)
     if w_e is not None and w_out is not None and locked is not None:
@@ -91,37 +121,28 @@ def infer_gear(w_out, w_e, mph, locked, veh: Vehicle):
     return g
 
 
-def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physics",
-                 geometry="allison_tc210", no_flow_band=0.005, drop=(), ledger: bool = True,
-                 as_frame: bool = True) -> Analysis:
-    """Classify every sample and compute its loss.
+@dataclass
+class _Speeds:
+    """The speeds one analysis rests on (rad/s; mph for the road), with where each came from."""
 
-    ``wide`` is a DataFrame or a mapping of equal-length arrays; ``drop`` removes signals (to test
-    the fallbacks); ``ledger=False`` skips the trip ledger (the live path sums its own);
-    ``as_frame=False`` returns the states as a dict of arrays (see :func:`states_frame`), which
-    the live path uses to keep pandas off its per-batch work.
-    """
-    veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
-    w = {c: wide[c] for c in wide if c not in drop} if drop else wide
-    t = np.asarray(w["timestamp_s"], dtype=float)
-    n = t.size
-    notes: list = []
-    caps: dict = {}
-    dt = np.empty(n)
-    if n > 1:
-        step = float(np.median(np.diff(t)))
-        dt[:] = step
-    else:
-        dt[:] = 0.0
-    ref = veh.engine.reference_torque_nm
+    w_e: np.ndarray | None
+    w_out: np.ndarray | None
+    w_t: np.ndarray | None
+    mph: np.ndarray | None
+    gear: np.ndarray | None
+    locked: np.ndarray
+    shifting: np.ndarray
+    sources: dict
+
+
+def _speeds(w, veh: Vehicle, n: int, notes: list) -> _Speeds:
+    """Step 1: impeller, output and turbine speeds, road speed and gear, with the fallbacks."""
     d = veh.driveline
     ratios = np.asarray(d.gear_ratios)
-
     eng = _col(w, "engine_speed_rpm")
     w_e = eng * RPM if eng is not None else None
     vkph = _col(w, "vehicle_speed_kph")
-    mph = vkph / 1.609344 if vkph is not None else None
-    # output shaft speed
+    mph = vkph / KM_PER_MILE if vkph is not None else None
     if _col(w, "trans_output_speed_rpm") is not None:
         w_out = _col(w, "trans_output_speed_rpm") * RPM
         out_src = "ETC1 output shaft speed"
@@ -132,16 +153,16 @@ def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physi
     else:
         # not from the vehicle speed: that would rest on the tire radius, the final drive and the shift
         # schedule of the preset all at once, and on another vehicle give confident nonsense
-        w_out = None
-        out_src = None
+        w_out, out_src = None, None
     if mph is None and w_out is not None:
-        mph = w_out / d.final_drive * veh.body.wheel_radius_m / 0.44704
+        mph = w_out / d.final_drive * veh.body.wheel_radius_m / MPH
         notes.append("vehicle speed (CCVS1) missing: taken from the output shaft speed")
     locked = _col(w, "tc_lockup_engaged")
     if locked is None:
         notes.append("lockup state (ETC1) missing: no sample is classified locked")
     locked_b = (np.nan_to_num(locked, nan=0.0) > 0.5) if locked is not None else np.zeros(n, bool)
-    shifting = np.nan_to_num(_col(w, "shift_in_process"), nan=0.0) > 0.5 if _col(w, "shift_in_process") is not None else np.zeros(n, bool)
+    sh = _col(w, "shift_in_process")
+    shifting = np.nan_to_num(sh, nan=0.0) > 0.5 if sh is not None else np.zeros(n, bool)
     gear = _col(w, "gear_current")
     gear_src = "ETC2 current gear"
     if gear is None:
@@ -152,11 +173,9 @@ def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physi
                          "corrected by the engine/output speed ratio wherever lockup is engaged")
         else:
             gear_src = None
-    # turbine speed
     tis = _col(w, "trans_input_speed_rpm")
     if tis is not None:
-        w_t = tis * RPM
-        t_src = "ETC1 input shaft speed"
+        w_t, t_src = tis * RPM, "ETC1 input shaft speed"
     elif w_out is not None and gear is not None:
         g = np.clip(np.nan_to_num(gear, nan=0).astype(int), 0, len(ratios))
         r_g = np.where(g > 0, ratios[np.maximum(g, 1) - 1], np.nan)
@@ -164,76 +183,134 @@ def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physi
         t_src = f"output speed × ratio of the {'logged' if gear_src and gear_src.startswith('ETC2') else 'inferred'} gear"
         notes.append("transmission input speed (ETC1) missing: turbine speed = output speed × gear ratio")
     else:
-        w_t = None
-        t_src = None
-    caps["impeller_speed"] = "EEC1 engine speed" if w_e is not None else None
-    caps["turbine_speed"] = t_src
-    caps["output_speed"] = out_src
-    caps["gear"] = gear_src
-    caps["engine_torque"] = "EEC1 actual percent torque" if _col(w, "engine_torque_pct") is not None else None
-    caps["motor"] = "MOTOR_STATUS" if _col(w, "motor_torque_nm") is not None else None
-    caps["battery"] = "BATTERY_STATUS" if _col(w, "battery_current_a") is not None else None
+        w_t, t_src = None, None
+    src = {"impeller_speed": "EEC1 engine speed" if w_e is not None else None, "turbine_speed": t_src,
+           "output_speed": out_src, "gear": gear_src}
+    return _Speeds(w_e, w_out, w_t, mph, gear, locked_b, shifting, src)
 
-    state = np.full(n, ST["unknown"], dtype=np.int8)
-    Q = np.full(n, np.nan)
-    tau_i = np.full(n, np.nan)
-    tau_t = np.full(n, np.nan)
-    loss = np.full(n, np.nan)
-    sr = np.full(n, np.nan)
-    drv = get_model(drive_model, geometry)
-    ovr = get_model(overrun_model, geometry)
-    cp = drv.coupling_point
-    if w_e is not None and w_t is not None:
-        ok = np.isfinite(w_e) & np.isfinite(w_t)
-        wi_ = np.where(ok, np.maximum(w_e, 0.0), 0.0)
-        wt_ = np.where(ok, np.maximum(w_t, 0.0), 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sr = np.where(wi_ > 0, wt_ / wi_, np.where(wt_ > 0, np.inf, np.nan))
-        st = np.where(sr > 1 + no_flow_band, ST["regime-3"],
-                      np.where(sr < cp, ST["regime-1"], np.where(sr < 1 - no_flow_band, ST["regime-2"], ST["no-flow"])))
-        st = np.where((wi_ == 0) & (wt_ == 0), ST["no-flow"], st)
-        st = np.where(locked_b, ST["locked"], st)
-        if gear is not None:
-            st = np.where(np.nan_to_num(gear, nan=1) == 0, ST["neutral"], st)
-        # during a shift the ratio changes; the regime keeps being computed from the derived turbine
-        # speed (ETC2 changes the gear at the shift), and the `shifting` column flags those samples
-        st = np.where(ok, st, ST["unknown"])
-        state = st.astype(np.int8)
-        # torques and loss from the converter model, per regime
-        for sel, model in (((state == ST["regime-1"]) | (state == ST["regime-2"]), drv), (state == ST["regime-3"], ovr)):
-            j = np.flatnonzero(sel)
-            if j.size:
-                op = model.known_speeds(wi_[j], wt_[j])
-                Q[j], tau_i[j], tau_t[j], loss[j] = op.Q, op.tau_i, op.tau_t, op.loss
-        nf = (state == ST["no-flow"]) | (state == ST["locked"]) | (state == ST["neutral"])
-        loss[nf] = 0.0
-        Q[nf] = 0.0
-        tau_i[state == ST["no-flow"]] = 0.0
-        tau_t[state == ST["no-flow"]] = 0.0
-    else:
+
+def _classify_and_evaluate(sp: _Speeds, opt: AnalysisOptions, n: int, notes: list) -> dict:
+    """Step 2: every sample's state (:func:`tcdiag.converter.states.classify`) and, from the
+    converter models' known-speeds mode, its flow, torques and loss."""
+    out = {k: np.full(n, np.nan) for k in ("sr", "Q", "tau_i", "tau_t", "loss")}
+    out["state"] = np.full(n, S.UNKNOWN, dtype=np.int8)
+    drv = get_model(opt.drive_model, opt.geometry)
+    ovr = get_model(opt.overrun_model, opt.geometry)
+    out["drive"] = drv
+    if sp.w_e is None or sp.w_t is None:
         notes.append("engine speed or turbine speed unavailable: no converter state or loss can be computed")
+        return out
+    ok = np.isfinite(sp.w_e) & np.isfinite(sp.w_t)
+    wi_ = np.where(ok, np.maximum(sp.w_e, 0.0), 0.0)
+    wt_ = np.where(ok, np.maximum(sp.w_t, 0.0), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out["sr"] = np.where(wi_ > 0, wt_ / wi_, np.where(wt_ > 0, np.inf, np.nan))
+    neutral = (np.nan_to_num(sp.gear, nan=1) == 0) if sp.gear is not None else None
+    # at rest in gear: the turbine is held while the engine idles (stall-at-stop); the road speed says
+    # so where logged, else a turbine below 1 % of the impeller speed
+    if sp.mph is not None:
+        held = (np.nan_to_num(sp.mph, nan=0.0) * KM_PER_MILE < STOP_KPH) & (wi_ > 0)
+    else:
+        held = (wt_ < 0.01 * wi_) & (wi_ > 0)
+    state = classify(wi_, wt_, drv.coupling_point, locked=sp.locked, neutral=neutral, stopped=held & ~sp.locked,
+                     no_flow_band=opt.no_flow_band, valid=ok)
+    # during a shift the ratio changes; the regime keeps being computed from the derived turbine
+    # speed (ETC2 changes the gear at the shift), and the `shifting` column flags those samples
+    out["state"] = state
+    for sel, model in (np.isin(state, (S.REGIME_1, S.REGIME_2, S.STALL_AT_STOP)), drv), (state == S.REGIME_3, ovr):
+        j = np.flatnonzero(sel)
+        if j.size:
+            op = model.known_speeds(wi_[j], wt_[j])
+            out["Q"][j], out["tau_i"][j], out["tau_t"][j], out["loss"][j] = op.Q, op.tau_i, op.tau_t, op.loss
+    nf = np.isin(state, (S.NO_FLOW, S.LOCKED, S.NEUTRAL))
+    out["loss"][nf] = 0.0
+    out["Q"][nf] = 0.0
+    out["tau_i"][state == S.NO_FLOW] = 0.0
+    out["tau_t"][state == S.NO_FLOW] = 0.0
+    return out
 
-    # engine torque, cross-check, engine braking
+
+def engine_net_torque(w, veh: Vehicle, notes: list):
+    """Net (brake) engine torque from J1939, N·m, or None.
+
+    EEC1's "actual engine percent torque" (SPN 513) is *indicated* torque, 0–125 % of the reference
+    torque, never negative; EEC3's "nominal friction percent torque" (SPN 514) is the friction and
+    pumping the engine overcomes. Net torque = (SPN 513 − SPN 514) × reference torque (SPN 544, the
+    vehicle preset's ``reference_torque_nm``). Without SPN 514 the preset's friction line stands in."""
+    ref = veh.engine.reference_torque_nm
     etq = _col(w, "engine_torque_pct")
-    tau_e_log = etq * ref / 100.0 if etq is not None else None
+    if etq is None:
+        return None, None
+    fric = _col(w, "engine_friction_torque_pct")
+    if fric is not None:
+        return (etq - np.nan_to_num(fric, nan=0.0)) * ref / 100.0, "EEC1 indicated − EEC3 friction (SPN 513 − 514)"
+    eng = _col(w, "engine_speed_rpm")
+    e = veh.engine
+    f_nm = (e.friction_a_nm + e.friction_b_nm_per_rpm * np.nan_to_num(eng, nan=0.0)) if eng is not None else 0.0
+    notes.append("nominal friction torque (EEC3 SPN 514) missing: net engine torque = indicated torque − the preset's friction line")
+    return etq * ref / 100.0 - f_nm, "EEC1 indicated − preset friction"
+
+
+def _engine_braking(w, sp: _Speeds, ev: dict, veh: Vehicle, n: int, notes: list):
+    """Step 3: engine torque and engine braking −τ_e·ω_i (W, ≥ 0), and the known-impeller cross-check.
+
+    Unlocked, τ_e is the converter's impeller torque; locked, the net engine torque from J1939
+    (:func:`engine_net_torque`), or with no EEC1 at all minus the friction (EEC3) while the
+    accelerator is released."""
+    ref = veh.engine.reference_torque_nm
+    tau_e_log, src = engine_net_torque(w, veh, notes)
     fric = _col(w, "engine_friction_torque_pct")
     tau_f = fric * ref / 100.0 if fric is not None else None
     acc = _col(w, "accelerator_pedal_pct")
-    tau_e = tau_i.copy()
-    if locked_b.any():
+    tau_e = ev["tau_i"].copy()
+    lk = sp.locked
+    if lk.any():
         if tau_e_log is not None:
-            tau_e[locked_b] = tau_e_log[locked_b]
+            tau_e[lk] = tau_e_log[lk]
         elif tau_f is not None:
             released = np.nan_to_num(acc, nan=0.0) <= 0.0 if acc is not None else np.ones(n, bool)
-            tau_e[locked_b] = np.where(released[locked_b], -tau_f[locked_b], np.nan)
+            tau_e[lk] = np.where(released[lk], -tau_f[lk], np.nan)
             notes.append("engine torque (EEC1) missing: locked engine braking from the friction torque (EEC3) while the accelerator is released")
-    p_eb = np.where(np.isfinite(tau_e) & (w_e is not None), np.maximum(-np.nan_to_num(tau_e) * (w_e if w_e is not None else 0.0), 0.0), 0.0)
+    if sp.w_e is not None:
+        p_eb = np.where(np.isfinite(tau_e), np.maximum(-np.nan_to_num(tau_e) * np.nan_to_num(sp.w_e), 0.0), 0.0)
+    else:
+        p_eb = np.zeros(n)
     wt_check = np.full(n, np.nan)
-    if tau_e_log is not None and w_e is not None:
-        sel = np.flatnonzero((state == ST["regime-1"]) & (tau_e_log > 20.0))
+    if tau_e_log is not None and sp.w_e is not None:
+        sel = np.flatnonzero((ev["state"] == S.REGIME_1) & (tau_e_log > 20.0))
         if sel.size:
-            op = drv.known_impeller(tau_e_log[sel], w_e[sel])
+            op = ev["drive"].known_impeller(tau_e_log[sel], sp.w_e[sel])
             wt_check[sel] = op.omega_t / RPM
+    return tau_e, p_eb, wt_check, src
+
+
+def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physics",
+                 geometry=DEFAULT_GEOMETRY, no_flow_band=NO_FLOW_BAND, drop=(), ledger: bool = True,
+                 as_frame: bool = True, options: AnalysisOptions | None = None) -> Analysis:
+    """Classify every sample and compute its loss.
+
+    ``wide`` is a DataFrame or a mapping of equal-length arrays of canonical signals (physical
+    units: rpm, N·m, km/h, V, A, %) with ``timestamp_s``. ``options`` (an :class:`AnalysisOptions`)
+    replaces the loose keyword arguments when given. ``ledger=False`` skips the trip ledger (the
+    live path sums its own); ``as_frame=False`` returns the states as a dict of arrays (see
+    :func:`states_frame`), which the live path uses to keep pandas off its per-batch work.
+    """
+    opt = options or AnalysisOptions(vehicle=vehicle, drive_model=drive_model, overrun_model=overrun_model,
+                                     geometry=geometry, no_flow_band=no_flow_band, drop=tuple(drop))
+    veh = opt.vehicle if isinstance(opt.vehicle, Vehicle) else load_vehicle(opt.vehicle)
+    w = {c: wide[c] for c in wide if c not in opt.drop} if opt.drop else wide
+    t = np.asarray(w["timestamp_s"], dtype=float)
+    n = t.size
+    notes: list = []
+    dt = np.full(n, float(np.median(np.diff(t))) if n > 1 else 0.0)
+
+    sp = _speeds(w, veh, n, notes)
+    ev = _classify_and_evaluate(sp, opt, n, notes)
+    tau_e, p_eb, wt_check, tq_src = _engine_braking(w, sp, ev, veh, n, notes)
+    caps = dict(sp.sources)
+    caps["engine_torque"] = tq_src
+    caps["motor"] = "MOTOR_STATUS" if _col(w, "motor_torque_nm") is not None else None
+    caps["battery"] = "BATTERY_STATUS" if _col(w, "battery_current_a") is not None else None
     # motor, battery
     tm = _col(w, "motor_torque_nm")
     ms = _col(w, "motor_speed_rpm")
@@ -244,22 +321,25 @@ def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physi
         notes.append("battery voltage or current (BATTERY_STATUS) missing: no battery energy or kWh per mile")
 
     nan = np.full(n, np.nan)
+    eng = _col(w, "engine_speed_rpm")
+    vkph = _col(w, "vehicle_speed_kph")
     cols = {
-        "timestamp_s": t, "state_code": state,
-        "speed_ratio": sr, "engine_speed_rpm": eng if eng is not None else nan,
-        "turbine_speed_rpm": w_t / RPM if w_t is not None else nan,
-        "gear": gear if gear is not None else nan, "vehicle_speed_kph": vkph if vkph is not None else nan,
-        "q_m3_s": Q, "impeller_torque_nm": tau_i, "turbine_torque_nm": tau_t, "converter_loss_w": loss,
+        "timestamp_s": t, "state_code": ev["state"],
+        "speed_ratio": ev["sr"], "engine_speed_rpm": eng if eng is not None else nan,
+        "turbine_speed_rpm": sp.w_t / RPM if sp.w_t is not None else nan,
+        "gear": sp.gear if sp.gear is not None else nan, "vehicle_speed_kph": vkph if vkph is not None else nan,
+        "q_m3_s": ev["Q"], "impeller_torque_nm": ev["tau_i"], "turbine_torque_nm": ev["tau_t"], "converter_loss_w": ev["loss"],
         "engine_torque_nm": tau_e, "engine_braking_w": p_eb, "turbine_speed_from_engine_torque_rpm": wt_check,
         "motor_torque_nm": tm if tm is not None else nan, "motor_speed_rpm": ms if ms is not None else nan,
-        "motor_power_w": p_motor, "battery_power_w": p_batt, "shifting": shifting, "locked": locked_b,
+        "motor_power_w": p_motor, "battery_power_w": p_batt, "shifting": sp.shifting, "locked": sp.locked,
     }
     states = states_frame(cols) if (as_frame or ledger) else cols
-    ledger = trip_ledger(states, dt, mph) if ledger else {}
-    ledger["method"] = {"turbine_speed": t_src, "gear": gear_src, "output_speed": out_src,
-                        "drive_model": drive_model, "overrun_model": overrun_model, "geometry": geometry,
-                        "vehicle": veh.name, "no_flow_band": no_flow_band}
-    return Analysis(states, ledger, notes, caps)
+    led = trip_ledger(states, dt, sp.mph) if ledger else {}
+    led["method"] = {"turbine_speed": sp.sources["turbine_speed"], "gear": sp.sources["gear"],
+                     "output_speed": sp.sources["output_speed"], "engine_torque": tq_src,
+                     "drive_model": opt.drive_model, "overrun_model": opt.overrun_model, "geometry": opt.geometry,
+                     "vehicle": veh.name, "no_flow_band": opt.no_flow_band}
+    return Analysis(states, led, notes, caps)
 
 
 def _bursts(t, loss, v, threshold_w=2000.0, gap_s=1.0, top=5):
@@ -321,7 +401,7 @@ def trip_ledger(states: pd.DataFrame, dt, mph) -> dict:
 
 
 def analyze_capture(path, dbc_paths=None, vehicle=None, rate_hz: float = 20.0, drive_model="physics",
-                    overrun_model="physics", geometry="allison_tc210", fmt=None, strict=False, drop=(),
+                    overrun_model="physics", geometry=DEFAULT_GEOMETRY, fmt=None, strict=False, drop=(),
                     source_filter=None):
     """Read, decode and analyze a capture. Returns (Analysis, frames, decoded)."""
     from ..decode import decode_capture

@@ -12,6 +12,19 @@ import pyarrow.parquet as pq
 from .. import __version__
 from ..vehicle.params import load_vehicle
 from .pipeline import analyze_capture
+from ..defaults import DEFAULT_GEOMETRY
+
+
+def model_curves(model_name: str, geometry: str = DEFAULT_GEOMETRY) -> dict:
+    """TR and K-factor (rpm/√N·m) against SR 0–2.5 of one converter model on one geometry."""
+    import numpy as np
+
+    from ..converter import get_model
+
+    m = get_model(model_name, geometry)
+    sr = np.linspace(0, 2.5, 500)
+    op = m.known_speeds(np.full(sr.size, 150.0), 150.0 * sr)
+    return {"sr": sr, "tr": op.tr, "k_rpm": op.k_factor * 30 / np.pi}
 
 
 def _fmt(x, unit="", digits=1):
@@ -39,7 +52,8 @@ def write_outputs(out_dir, capture, analysis, vehicle, png: bool = False) -> dic
     if st.motor_torque_nm.notna().any():
         figs["motor_map"] = P.motor_map(st, vehicle)
     if st.speed_ratio.notna().any():
-        figs["operating_points"] = P.operating_points(st, analysis.ledger["method"]["drive_model"])
+        m = analysis.ledger["method"]
+        figs["operating_points"] = P.operating_points(st, model_curves(m["drive_model"], m["geometry"]), m["drive_model"])
     if st.converter_loss_w.notna().any():
         figs["cumulative_loss"] = P.cumulative_loss(st)
         bursts = analysis.ledger.get("loss_bursts") or []
@@ -131,7 +145,7 @@ converter model: drive <code>{html.escape(L['method']['drive_model'])}</code>, o
 
 
 def run_analyze(capture, out_dir, dbc=None, vehicle=None, rate_hz=20.0, drive_model="physics", overrun_model="physics",
-                geometry="allison_tc210", fmt=None, strict=False, drop=(), png=False):
+                geometry=DEFAULT_GEOMETRY, fmt=None, strict=False, drop=(), png=False):
     veh = load_vehicle(vehicle)
     a, frames, decoded = analyze_capture(capture, dbc, vehicle=veh, rate_hz=rate_hz, drive_model=drive_model,
                                          overrun_model=overrun_model, geometry=geometry, fmt=fmt, strict=strict, drop=drop)

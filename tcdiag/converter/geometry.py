@@ -11,6 +11,8 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
+
+from ..defaults import DEFAULT_GEOMETRY
 from pathlib import Path
 
 from ..errors import GeometryError
@@ -205,7 +207,7 @@ def _preset(name: str) -> Geometry:
 def load_geometry(name_or_path: str | Path | None = None) -> Geometry:
     """A preset by name (default ``allison_tc210``) or a TOML file by path."""
     if name_or_path is None:
-        name_or_path = "allison_tc210"
+        name_or_path = DEFAULT_GEOMETRY
     if isinstance(name_or_path, Geometry):
         return name_or_path
     s = str(name_or_path)
@@ -218,4 +220,5 @@ def load_geometry(name_or_path: str | Path | None = None) -> Geometry:
 
 
 def default_geometry() -> Geometry:
-    return load_geometry("allison_tc210")
+    """The default converter geometry (:data:`DEFAULT_GEOMETRY`)."""
+    return load_geometry(DEFAULT_GEOMETRY)

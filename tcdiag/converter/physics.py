@@ -25,12 +25,15 @@ import numpy as np
 from . import fundamental as F
 from .geometry import Geometry, default_geometry
 
-NO_FLOW = 0
-REGIME_1 = 1
-REGIME_2 = 2
-REGIME_3 = 3
-LOCKED = 4
-REGIME_NAMES = {0: "no-flow", 1: "regime-1", 2: "regime-2", 3: "regime-3", 4: "locked"}
+from .states import STATE_NAMES, ConverterState
+from .states import classify as classify_states
+
+NO_FLOW = int(ConverterState.NO_FLOW)
+REGIME_1 = int(ConverterState.REGIME_1)
+REGIME_2 = int(ConverterState.REGIME_2)
+REGIME_3 = int(ConverterState.REGIME_3)
+LOCKED = int(ConverterState.LOCKED)
+REGIME_NAMES = {c: STATE_NAMES[c] for c in (NO_FLOW, REGIME_1, REGIME_2, REGIME_3, LOCKED)}
 
 
 @dataclass(frozen=True)
@@ -200,15 +203,9 @@ class ConverterPhysics:
         return _pos_root(c.A, B, C)
 
     def classify(self, wi, wt):
-        """Regime code from the speeds alone (1: SR < cp, 2: cp ≤ SR ≤ 1, 3: SR > 1, 0: both zero)."""
-        wi = np.asarray(wi, dtype=float)
-        wt = np.asarray(wt, dtype=float)
-        over = (wt > wi).view(np.int8)
-        below = (wt < self.coupling_point * wi).view(np.int8)
-        reg = over + np.int8(2)
-        reg -= below
-        reg[(wi == 0) & (wt == 0)] = NO_FLOW
-        return reg
+        """Regime code from the speeds alone (1: SR < cp, 2: cp ≤ SR ≤ 1, 3: SR > 1, 0: both zero);
+        :func:`tcdiag.converter.states.classify` with no no-flow band."""
+        return classify_states(wi, wt, self.coupling_point, no_flow_band=0.0)
 
     CHUNK = 1 << 15  # samples per block: temporaries stay in cache and are reused by the allocator
 

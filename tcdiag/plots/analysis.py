@@ -80,17 +80,17 @@ def motor_map(states, vehicle) -> go.Figure:
     return fig
 
 
-def operating_points(states, model_name="physics", geometry="allison_tc210") -> go.Figure:
-    """Logged operating points over the converter's TR/SR and K/SR curves."""
-    from ..converter import get_model
+def operating_points(states, curves: dict, model_name: str = "") -> go.Figure:
+    """Logged operating points over the converter's TR/SR and K/SR curves.
 
-    m = get_model(model_name, geometry)
-    sr = np.linspace(0, 2.5, 500)
-    op = m.known_speeds(np.full(sr.size, 150.0), 150.0 * sr)
+    ``curves``: ``sr``, ``tr`` and ``k_rpm`` (K-factor in rpm/√N·m) arrays of the converter model
+    and geometry that produced the points (:func:`tcdiag.analysis.report.model_curves`): plots take
+    data, they do not build models."""
+    sr, tr_c, k_c = curves["sr"], curves["tr"], curves["k_rpm"]
     s = _decimate(states[np.isfinite(states.speed_ratio) & (states.speed_ratio < 2.5)])
     fig = make_subplots(rows=1, cols=2, subplot_titles=("torque ratio vs speed ratio", "K-factor vs speed ratio"))
-    fig.add_trace(go.Scatter(x=sr, y=op.tr, mode="lines", name=f"{model_name} TR", line=dict(color="#333")), row=1, col=1)
-    fig.add_trace(go.Scatter(x=sr, y=op.k_factor * 30 / np.pi, mode="lines", name=f"{model_name} K", line=dict(color="#333")), row=1, col=2)
+    fig.add_trace(go.Scatter(x=sr, y=tr_c, mode="lines", name=f"{model_name} TR", line=dict(color="#333")), row=1, col=1)
+    fig.add_trace(go.Scatter(x=sr, y=k_c, mode="lines", name=f"{model_name} K", line=dict(color="#333")), row=1, col=2)
     with np.errstate(divide="ignore", invalid="ignore"):
         tr = s.turbine_torque_nm / s.impeller_torque_nm
         k = np.where(s.impeller_torque_nm > 0, s.engine_speed_rpm / np.sqrt(np.abs(s.impeller_torque_nm)), np.nan)

@@ -7,13 +7,13 @@ from .model import simulate
 SEED = {
     "cycle": "wvu_suburban",
     "converter_loss_wh": {"lookup": 36.0, "model": 683.0},
-    "share_of_electric_pct": {"lookup": 0.3, "model": 6.2},
+    "share_of_battery_pct": {"lookup": 0.3, "model": 6.2},
     "battery_kwh": {"lookup": 11.0, "model": 11.4},
     "mpg": {"lookup": 9.1, "model": 8.8},
     "kwh_per_mile": {"expected": 1.0, "in_service": 1.5},
 }
 
-KEYS = ("converter_loss_wh", "converter_loss_share_of_electric_pct", "electric_kwh", "kwh_per_mile", "mpg")
+KEYS = ("converter_loss_wh", "converter_loss_share_of_battery_pct", "electric_kwh", "kwh_per_mile", "mpg")
 
 
 def summary(ledger: dict) -> dict:
@@ -21,8 +21,8 @@ def summary(ledger: dict) -> dict:
     out = {k: ledger[k] for k in KEYS}
     out.update(
         engine_braking_wh=s["engine_braking_wh"],
-        converter_loss_overrun_wh=ledger["by_state"]["regime-3"]["converter_slip_wh"],
-        converter_loss_at_stops_wh=ledger["by_state"]["stall-at-stop"]["converter_slip_wh"],
+        converter_loss_overrun_wh=ledger["by_state"]["regime-3"]["converter_loss_wh"],
+        converter_loss_at_stops_wh=ledger["by_state"]["stall-at-stop"]["converter_loss_wh"],
         converter_loss_while_motor_drives_wh=ledger["converter_loss_while_motor_drives_wh"],
         engine_braking_while_motor_drives_wh=ledger["engine_braking_while_motor_drives_wh"],
         overrun_time_s=ledger["by_state"]["regime-3"]["time_s"],

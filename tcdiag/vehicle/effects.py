@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 from ..errors import TcdiagError
 from .params import Vehicle
+from ..defaults import DEFAULT_GEOMETRY
 
 
 @dataclass(frozen=True)
@@ -33,7 +34,7 @@ class RunConfig:
     engine_braking: bool = False
     retarder_spin_nm: float = 0.0
     formulation: str = "physical"  # or "seed": ADVISOR-style known-turbine with the idle floor
-    geometry: str = "allison_tc210"
+    geometry: str = DEFAULT_GEOMETRY
     effects: tuple = field(default=())
 
     def with_(self, **kw) -> "RunConfig":

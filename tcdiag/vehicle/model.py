@@ -30,14 +30,12 @@ import numpy as np
 import pandas as pd
 
 from ..converter import get_model
+from ..converter.states import STATE_NAMES, classify
+from ..defaults import DEFAULT_GEOMETRY
 from ..samples import load_cycle
+from ..units import G, L_PER_GAL, MILE_M, MPH, RAD_S_TO_RPM, RPM
 from .effects import RunConfig, apply_effects
 from .params import Vehicle, load_vehicle
-
-G = 9.80665
-MPH = 0.44704
-RPM = math.pi / 30.0
-STATE_NAMES = {0: "no-flow", 1: "regime-1", 2: "regime-2", 3: "regime-3", 4: "locked", 5: "stall-at-stop", 6: "neutral"}
 
 
 @dataclass
@@ -304,19 +302,18 @@ class BusModel:
         p_chem = ocv * I
         p_r = I * I * R
         v_term = ocv - I * R
-        # converter state
-        op_reg = np.where(wi > 0, w_t / np.maximum(wi, 1e-12), 0.0)
-        state = np.where(op_reg > 1, 3, np.where(op_reg < self.drive.coupling_point, 1, 2))
-        state = np.where(np.abs(ti) + np.abs(tt) == 0, 0, state)  # engine fuelled to turbine speed: no flow
-        state = np.where(locked, 4, state)
-        state = np.where(stopped, np.where(d.idle_in_gear_at_stop, 5, 6), state).astype(np.int8)
+        # converter state: the one classification, exact speeds (no band); the engine fuelled to
+        # turbine speed carries no torque (no flow)
+        state = classify(wi, w_t, self.drive.coupling_point, locked=locked, no_flow=np.abs(ti) + np.abs(tt) == 0,
+                         stopped=stopped if d.idle_in_gear_at_stop else None,
+                         neutral=stopped if not d.idle_in_gear_at_stop else None, no_flow_band=0.0)
         return dict(
             t=t, dt=dt, v=v, a=a, mph=mph, gear=gear, ratio=ratio, shifting=shifting, locked=locked, w_w=w_w, w_out=w_out,
             w_t=w_t, w_m=w_m, wi=wi, ti=ti, tt=tt, tau_m=tau_m, T_out=T_out, T_w_req=T_w_req, T_brake_w=T_brake_w,
             shortfall_w=shortfall_w, engine_on=engine_on, state=state, fr=fr, I=I, soc=soc, ocv=ocv, v_term=v_term,
             p_road=p_road, p_inertia=p_inertia, p_brake=p_brake, p_fd=p_fd, p_gear=p_gear, p_ret=p_ret, p_slip=p_slip,
             p_e=p_e, p_fuel=p_fuel, p_eb=p_eb, p_eng_loss=p_eng_loss, p_mech=p_mech, p_mloss=p_mloss, p_elec=p_elec,
-            p_acc=p_acc, p_chem=p_chem, p_r=p_r, f_aero=f_aero, f_roll=f_roll,
+            p_acc=p_acc, p_chem=p_chem, p_r=p_r, f_aero=f_aero, f_roll=f_roll, p_term=p_term,
         )
 
 
@@ -386,7 +383,7 @@ def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4):
     return r, v_cur
 
 
-def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, geometry="allison_tc210") -> SimResult:
+def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, geometry=DEFAULT_GEOMETRY) -> SimResult:
     """Run the bus on a drive cycle.
 
     Parameters
@@ -420,7 +417,7 @@ def _wh(p, dt):
 def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
     dt = r["dt"]
     veh = cfg.vehicle
-    miles = float(np.sum(r["v"] * dt) / 1609.344)
+    miles = float(np.sum(r["v"] * dt) / MILE_M)
     sinks = {
         "aero_wh": _wh(r["f_aero"] * r["v"], dt),
         "rolling_wh": _wh(r["f_roll"] * r["v"], dt),
@@ -430,7 +427,7 @@ def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
         "final_drive_losses_wh": _wh(r["p_fd"], dt),
         "transmission_gear_losses_wh": _wh(r["p_gear"], dt),
         "retarder_spin_wh": _wh(r["p_ret"], dt),
-        "converter_slip_wh": _wh(r["p_slip"], dt),
+        "converter_loss_wh": _wh(r["p_slip"], dt),
         "engine_braking_wh": _wh(r["p_eb"], dt),
         "engine_losses_wh": _wh(r["p_eng_loss"], dt),
         "motor_inverter_losses_wh": _wh(r["p_mloss"], dt),
@@ -441,13 +438,13 @@ def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
     total_src = sum(sources.values())
     total_sink = sum(sinks.values())
     fuel_kg = sources["fuel_wh"] * 3600.0 / veh.engine.fuel_lhv_j_kg
-    gal = fuel_kg / veh.engine.fuel_density_kg_l / 3.785411784
+    gal = fuel_kg / veh.engine.fuel_density_kg_l / L_PER_GAL
     elec_kwh = sources["battery_chemical_wh"] / 1000.0
     st = r["state"]
     by_state = {}
-    for code, nm in STATE_NAMES.items():
+    for code, nm in enumerate(STATE_NAMES):
         msk = st == code
-        by_state[nm] = {"time_s": float(np.sum(dt[msk])), "converter_slip_wh": _wh(np.where(msk, r["p_slip"], 0.0), dt),
+        by_state[nm] = {"time_s": float(np.sum(dt[msk])), "converter_loss_wh": _wh(np.where(msk, r["p_slip"], 0.0), dt),
                         "engine_braking_wh": _wh(np.where(msk, r["p_eb"], 0.0), dt)}
     motor_drive = (r["tau_m"] > 0) & ~r["engine_on"]
     err = (v_act - v_trace) / MPH
@@ -461,8 +458,10 @@ def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
         "closure_error_pct": 100.0 * (total_sink - total_src) / max(abs(total_src), 1e-9),
         "fuel_gal": gal, "mpg": miles / gal if gal > 0 else None,
         "electric_kwh": elec_kwh, "kwh_per_mile": elec_kwh / miles if miles > 0 else None,
-        "converter_loss_wh": sinks["converter_slip_wh"],
-        "converter_loss_share_of_electric_pct": 100.0 * sinks["converter_slip_wh"] / max(sources["battery_chemical_wh"], 1e-9),
+        "converter_loss_wh": sinks["converter_loss_wh"],
+        "converter_loss_share_of_battery_pct": 100.0 * sinks["converter_loss_wh"] / max(sources["battery_chemical_wh"], 1e-9),
+        "battery_energy_wh": _wh(r["p_term"], dt),
+        "engine_braking_wh": sinks["engine_braking_wh"],
         "converter_loss_while_motor_drives_wh": _wh(np.where(motor_drive, r["p_slip"], 0.0), dt),
         "engine_braking_while_motor_drives_wh": _wh(np.where(motor_drive, r["p_eb"], 0.0), dt),
         "motor_traction_wh": drive_wh,
@@ -478,7 +477,7 @@ def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
 def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
     e = veh.engine
     ref = e.reference_torque_nm
-    w = 30.0 / math.pi
+    w = RAD_S_TO_RPM
     p_el = r["p_elec"]
     # accelerator: the engine's fuelling fraction while it is commanded, 0 when it idles or is dragged
     tmax = _engine_tmax(veh, r["wi"])
@@ -508,8 +507,11 @@ def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
         "tc_lockup_engaged": r["locked"].astype(float),
         "shift_in_process": r["shifting"].astype(float),
         "driveline_engaged": np.ones(r["t"].size),
-        "engine_torque_pct": np.clip(100.0 * r["ti"] / ref, -125, 125),
-        "engine_demand_torque_pct": np.clip(100.0 * np.maximum(r["ti"], 0) / ref, -125, 125),
+        # J1939 SPN 513 (EEC1 actual engine percent torque) is indicated torque, 0-125 % of the reference
+        # torque: brake torque plus friction; a fuel-cut engine sends 0, never a negative value. SPN 512
+        # (driver's demand) likewise; SPN 514 (EEC3 nominal friction) carries the friction
+        "engine_torque_pct": np.clip(100.0 * (r["ti"] + r["fr"]) / ref, 0, 125),
+        "engine_demand_torque_pct": np.clip(100.0 * (r["ti"] + r["fr"]) / ref, 0, 125),
         "engine_friction_torque_pct": np.clip(100.0 * r["fr"] / ref, -125, 125),
         "accelerator_pedal_pct": acc_pedal,
         "brake_switch": (r["T_brake_w"] < -1.0).astype(float),
@@ -521,5 +523,6 @@ def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
         "converter_loss_w": r["p_slip"],
         "engine_braking_w": r["p_eb"],
         "battery_power_w": r["p_chem"],
+        "battery_terminal_power_w": r["p_term"],
         "fuel_power_w": r["p_fuel"],
     })
