@@ -19,12 +19,16 @@ SIMULATED = (
 )
 
 
+# one bus per configuration: the two cycles of a configuration are two trips of that bus (gap diagnose)
+BUS_OF_LABEL = {"baseline": "bus-100", "overrun_braking": "bus-101"}
+
+
 def make_simulated(out: Path, cycle: str, label: str, effects, seed: int) -> Path:
     from .vehicle.synthcap import synth_capture
 
     p = out / f"{cycle}_{label}.log.xz"
     synth_capture(cycle, p, effects=effects, seed=seed, jitter_ms=0.0, drop_rate=0.0005,
-                  bus=f"bus-{seed:03d}", district="fixture-district", date="2025-10-09")
+                  bus=BUS_OF_LABEL[label], district="fixture-district", date="2025-10-09")
     return p
 
 

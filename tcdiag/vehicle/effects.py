@@ -119,3 +119,60 @@ def apply_effects(cfg: RunConfig, effects) -> RunConfig:
             raise EffectError(f"effect {name}: {ex}") from None
         names.append(name if not params else f"{name}:" + ",".join(f"{k}={v:g}" for k, v in params.items()))
     return cfg.with_(effects=tuple(names))
+
+
+@dataclass(frozen=True)
+class EffectSpec:
+    """What the gap diagnosis needs to know of an effect: its parameter, where to search for it, and
+    the band of values an ordinary bus reaches without the effect (its *null band*).
+
+    ``param``: the keyword of the effect function (None for a pure switch); ``lo``/``hi``: the
+    search bounds, in the parameter's unit; ``grid``: the values simulated to map the response
+    (the fit interpolates between them and refines at its optimum); ``null(vehicle)``: the
+    parameter value that equals the preset; ``band(vehicle)``: (low, high) values within which the
+    effect is indistinguishable from unit-to-unit variation (a few % of mass, rolling resistance,
+    drag): a fitted value inside it is not a diagnosis. ``realistic``: the range `gap validate`
+    draws hidden values from. ``signature``: where the effect shows, for the report.
+    """
+
+    name: str
+    param: str | None
+    unit: str = ""
+    lo: float = 0.0
+    hi: float = 0.0
+    grid: tuple = ()
+    null: object = None
+    band: object = None
+    realistic: tuple = ()
+    signature: str = ""
+
+
+def _rel_band(get, rel):
+    return lambda v: (get(v) * (1 - rel), get(v) * (1 + rel))
+
+
+SPECS = {
+    "converter_overrun": EffectSpec("converter_overrun", None, signature="motor drag in overrun (regime 3) at low gears"),
+    "engine_braking": EffectSpec("engine_braking", "retarder_spin_nm", "N·m", 0.0, 40.0, (0.0, 20.0, 40.0),
+                                 null=lambda v: 0.0, band=None, realistic=(5.0, 30.0),
+                                 signature="motor drag while locked and in overrun, engine speed above idle when coasting"),
+    "accessory_load": EffectSpec("accessory_load", "kw", "kW", 0.0, 10.0, (0.0, 5.0, 10.0),
+                                 null=lambda v: v.control.accessory_kw, band=lambda v: (v.control.accessory_kw - 0.6, v.control.accessory_kw + 0.6),
+                                 realistic=(1.5, 6.0), signature="battery power without motor power, at stops above all"),
+    "regen_limit": EffectSpec("regen_limit", "kw", "kW", 10.0, 70.0, (10.0, 30.0, 50.0, 70.0),
+                              null=lambda v: v.control.regen_max_kw, band=lambda v: (v.control.regen_max_kw * 0.88, 1e9),
+                              realistic=(15.0, 40.0), signature="regeneration clipped while braking"),
+    "rolling_resistance": EffectSpec("rolling_resistance", "crr", "", 0.005, 0.018, (0.005, 0.0115, 0.018),
+                                     null=lambda v: v.body.crr, band=_rel_band(lambda v: v.body.crr, 0.12),
+                                     realistic=(0.0105, 0.015), signature="motor torque while moving, at every speed"),
+    "payload_mass": EffectSpec("payload_mass", "kg", "kg", -2000.0, 6000.0, (-2000.0, 2000.0, 6000.0),
+                               null=lambda v: 0.0, band=lambda v: (-0.08 * v.body.mass_kg, 0.08 * v.body.mass_kg),
+                               realistic=(1800.0, 4500.0), signature="motor torque while accelerating and braking"),
+    "battery_resistance": EffectSpec("battery_resistance", "factor", "×", 0.5, 4.0, (0.5, 2.0, 4.0),
+                                     null=lambda v: 1.0, band=lambda v: (0.8, 1.25), realistic=(1.6, 3.0),
+                                     signature="battery voltage sag under current"),
+    "final_drive": EffectSpec("final_drive", "ratio", "", 3.6, 6.6, (3.6, 4.6, 5.6, 6.6),
+                              null=lambda v: v.driveline.final_drive, band=_rel_band(lambda v: v.driveline.final_drive, 0.03),
+                              realistic=(4.1, 5.9), signature="motor speed over vehicle speed"),
+}
+"""The gap diagnosis's view of :data:`EFFECTS`: one spec per effect (add both when adding an effect)."""

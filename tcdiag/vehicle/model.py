@@ -152,7 +152,7 @@ class BusModel:
         """Impeller speed where the overrunning converter's torque equals the fuel-cut engine's friction."""
         lo = np.full(wt.size, self.idle)
         hi = wt.copy()
-        for _ in range(48):  # vectorized bisection: f(ω_i) = τ_i + friction rises with ω_i
+        for _ in range(32):  # vectorized bisection: f(ω_i) = τ_i + friction rises with ω_i (2^-32 of the bracket)
             mid = 0.5 * (lo + hi)
             op = self.over.known_speeds(mid, wt)
             f = np.nan_to_num(op.tau_i) + _friction(self.veh, mid)
@@ -168,7 +168,7 @@ class BusModel:
         e = self.veh.engine
         lo = np.full(wt.size, self.idle)
         hi = np.full(wt.size, e.max_torque_rpm[-1] * RPM)
-        for _ in range(48):
+        for _ in range(32):
             mid = 0.5 * (lo + hi)
             op = self.drive.known_speeds(mid, np.minimum(wt, mid))
             f = np.nan_to_num(op.tau_i) - _engine_tmax(self.veh, mid)
@@ -192,7 +192,10 @@ class BusModel:
         return wi, ti, tt
 
     # -- one pass over a speed trace ---------------------------------------------------------
-    def run_pass(self, t_nodes, v_nodes):
+    def run_pass(self, t_nodes, v_nodes, gear_log=None, locked_log=None):
+        """One vectorized pass over a speed trace (nodes t, v in s and m/s); the steps are the
+        intervals between nodes. ``gear_log`` / ``locked_log`` (per step): the gear and lockup a
+        capture logged, followed instead of the preset's shift and lockup schedule."""
         veh, cfg = self.veh, self.cfg
         b, d, m, bat, c = veh.body, veh.driveline, veh.motor, veh.battery, veh.control
         dt = np.diff(t_nodes)
@@ -203,7 +206,12 @@ class BusModel:
         mph = v / MPH
         moving = v > 0.05
         stopped = ~moving
-        gear = gear_schedule(mph, veh)
+        if gear_log is not None:
+            g = np.asarray(gear_log, float)
+            ok = np.isfinite(g) & (g >= 1)
+            gear = np.where(ok, np.clip(np.nan_to_num(g, nan=1.0), 1, len(d.gear_ratios)), gear_schedule(mph, veh)).astype(np.int64)
+        else:
+            gear = gear_schedule(mph, veh)
         gear[stopped] = 1
         change = np.zeros(n, bool)
         change[1:] = gear[1:] != gear[:-1]
@@ -214,6 +222,9 @@ class BusModel:
         w_t = w_out * ratio
         w_m = w_out * m.reduction
         locked = (gear >= d.lockup_min_gear) & (mph > d.lockup_min_mph) & ~shifting
+        if locked_log is not None:
+            lk = np.asarray(locked_log, float)
+            locked = np.where(np.isfinite(lk), lk > 0.5, locked) & moving
         # demand at the wheel
         theta = math.atan(b.grade_pct / 100.0)
         f_roll = np.where(moving, b.mass_kg * G * b.crr * math.cos(theta), 0.0)
@@ -337,7 +348,7 @@ def _capability(model: BusModel, v_grid, locked_state: bool):
     return np.array(out)
 
 
-def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4):
+def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4, gear_log=None, locked_log=None):
     """Follow the trace where the powertrain can; where it cannot, accelerate at its limit and catch up.
 
     Vectorized passes; between them the speed is integrated forward with the acceleration capped by
@@ -348,7 +359,7 @@ def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4):
     b = veh.body
     m_eff = b.mass_kg * b.inertia_factor
     dt = np.diff(t_nodes)
-    r = model.run_pass(t_nodes, v_trace)
+    r = model.run_pass(t_nodes, v_trace, gear_log, locked_log)
     short = r["shortfall_w"] > 1e-6
     ever = short.copy()
     if not short.any():
@@ -373,7 +384,7 @@ def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4):
             vn = min(v_trace[k + 1], max(0.0, vn + a_max * dt[k]))
             v_new[k + 1] = vn
         v_cur = v_new
-        r = model.run_pass(t_nodes, v_cur)
+        r = model.run_pass(t_nodes, v_cur, gear_log, locked_log)
         short = r["shortfall_w"] > 1e-6
         ever |= short
         if not short.any():
@@ -408,6 +419,32 @@ def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, ge
     ledger = _ledger(r, v_trace, v_act, cfg, name)
     trace = _trace(r, veh, v_trace)
     return SimResult(trace, ledger, cfg)
+
+
+def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None, formulation="physical",
+                   geometry=DEFAULT_GEOMETRY, config: RunConfig | None = None, name: str = "logged trace") -> SimResult:
+    """Run the bus on a logged speed trace at the trace's own resolution (no resampling).
+
+    Parameters
+    ----------
+    t_s, v_m_s : array_like
+        Node times (s, increasing) and road speeds (m/s); the steps are the intervals between
+        nodes, so the result has ``len(t_s) - 1`` rows at the interval midpoints.
+    gear, locked : array_like, optional
+        The logged gear (1-based; NaN or 0 where unknown) and lockup state (0/1) per *step*:
+        followed instead of the preset's shift and lockup schedule, so that a calibration differing
+        from the preset's does not pose as a physical effect.
+    config : RunConfig, optional
+        A prepared run configuration (vehicle and effects already applied); overrides the rest.
+    """
+    if config is None:
+        veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
+        config = apply_effects(RunConfig(vehicle=veh, formulation=formulation, geometry=geometry), effects)
+    t_nodes = np.asarray(t_s, float)
+    v_trace = np.maximum(np.nan_to_num(np.asarray(v_m_s, float), nan=0.0), 0.0)
+    model = BusModel(config)
+    r, v_act = _track(model, t_nodes, v_trace, gear_log=gear, locked_log=locked)
+    return SimResult(_trace(r, config.vehicle, v_trace), _ledger(r, v_trace, v_act, config, name), config)
 
 
 def _wh(p, dt):

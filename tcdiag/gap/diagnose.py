@@ -1,0 +1,786 @@
+"""The sim-to-real gap diagnosis: where the model and the bus disagree, which effect explains it.
+
+Method (docs/gap.md):
+
+1. **Same inputs.** Each trip's logged road speed drives the backward-facing model on the capture's
+   own grid; where the capture logs the gear (ETC2) and the lockup (ETC1) the model follows them, so
+   that a shift calibration other than the preset's does not pose as a physical effect. The
+   controller's torque split is *not* followed: in this driveline the motor torque is the main
+   carrier of every mechanical effect, and imposing the logged one would hide them. The model's
+   pack starts at the logged SOC.
+2. **Residuals.** Logged minus simulated, per step, of every quantity both sides have (battery
+   power, voltage, current, SOC; motor torque, speed, power; motor/vehicle speed ratio; engine
+   speed), averaged over 1-s observations. The objective J is the sum of squares of five of them,
+   each divided by a scale of ordinary disagreement (:data:`OBJECTIVE`); the battery voltage
+   residual has its per-trip offset and drift removed (pack OCV calibration is not an effect).
+3. **Response maps, not brute force.** Each candidate effect is simulated at a few values of its
+   parameter (:data:`tcdiag.vehicle.effects.SPECS`); the residual of every observation is
+   interpolated linearly between them, so the fit is a search over a fine grid of cheap
+   evaluations; one more simulation at the optimum refines the map. Pairs use superposition of
+   the single-effect changes (coordinate descent), verified by a real simulation of the pair.
+4. **Held out.** Parameters are fitted on training trips and scored on the held-out ones
+   (leave-one-trip-out; with one trip, four contiguous time folds). The held-out improvement is
+   tested by a bootstrap over 60-s blocks; the parameter's interval by a bootstrap of the fit.
+5. **Accepted** only when the held-out improvement's 5th percentile is above zero, it removes at
+   least :data:`MIN_SHRINK` of the held-out J, and the fitted parameter lies outside the effect's
+   null band (the values unit-to-unit variation reaches) for at least 90 % of the bootstrap fits.
+   Forward selection adds a second effect on the same terms against the first one's remainder.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from ..converter.states import STATE_NAMES
+from ..errors import TcdiagError
+from ..units import J_PER_WH
+from ..vehicle.effects import EFFECTS, SPECS, RunConfig, apply_effects
+from ..vehicle.params import Vehicle, load_vehicle
+from .trips import CHANNELS, Trip, TripError, load_trip
+
+ALL_CHANNELS = tuple(CHANNELS)
+OBJECTIVE = {"battery_power_w": 1500.0, "battery_voltage_v": 1.5, "motor_torque_nm": 15.0, "engine_speed_rpm": 40.0,
+             "motor_speed_ratio": 0.005}  # scales; the ratio's is relative to its median
+OBS_S = 1.0     # observation length (s): residuals are averaged over it
+BLOCK_S = 60.0  # bootstrap / time-fold block (s)
+MIN_SHRINK = 0.25
+BOOT = 400
+FINE = 81
+METRICS = {"battery_energy": "battery_power_w", "motor_energy": "motor_power_w", "motor_power": "motor_power_w",
+           "battery_power": "battery_power_w"}
+
+
+class GapError(TcdiagError, ValueError):
+    """The diagnosis cannot run as asked (the message says why)."""
+
+
+@dataclass
+class GapResult:
+    """``summary``: gap.json as a dict; ``residuals``: per-observation DataFrame (trip, time, bins,
+    logged, simulated before and after); ``traces``: per trip the logged and simulated series the
+    report draws."""
+
+    summary: dict
+    residuals: pd.DataFrame
+    traces: dict = field(default_factory=dict)
+
+
+# -- simulation tasks (run in worker processes forked after the trips are loaded) -------------------
+
+_CTX: dict = {}
+
+
+def _trip_vehicle(veh: Vehicle, trip: Trip) -> Vehicle:
+    soc = trip.logged.get("battery_soc_pct")
+    if soc is not None and np.isfinite(soc).any():
+        s0 = float(soc[np.flatnonzero(np.isfinite(soc))[0]]) / 100.0
+        veh = veh.replace("battery", soc_initial=min(max(s0, 0.02), 1.0))
+    return veh
+
+
+def _effect_args(items) -> list:
+    out = []
+    for name, value in items:
+        spec = SPECS[name]
+        out.append(name if spec.param is None or value is None else f"{name}:{spec.param}={value:.10g}")
+    return out
+
+
+def sim_channels(trip: Trip, veh: Vehicle, items, formulation="physical") -> dict:
+    """Simulate one trip with effects ``items`` [(name, value)]; the simulated channels per step."""
+    from ..vehicle.model import simulate_trace
+
+    cfg = apply_effects(RunConfig(vehicle=_trip_vehicle(veh, trip), formulation=formulation), _effect_args(items))
+    r = simulate_trace(trip.t, trip.v, gear=trip.gear, locked=trip.locked, config=cfg, name=trip.name)
+    tr = r.trace
+    ms = tr.motor_speed_rpm.to_numpy()
+    vk = 0.5 * (trip.v[1:] + trip.v[:-1]) * 3.6
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(vk > 10.0, ms / vk, np.nan)
+    return {
+        "battery_power_w": tr.battery_terminal_power_w.to_numpy(), "battery_voltage_v": tr.battery_voltage_v.to_numpy(),
+        "battery_current_a": tr.battery_current_a.to_numpy(), "battery_soc_pct": tr.battery_soc_pct.to_numpy(),
+        "motor_torque_nm": tr.motor_torque_nm.to_numpy(), "motor_speed_rpm": ms,
+        "motor_power_w": tr.motor_torque_nm.to_numpy() * ms * np.pi / 30.0, "motor_speed_ratio": ratio,
+        "engine_speed_rpm": tr.engine_speed_rpm.to_numpy(), "state": tr.converter_state.to_numpy(),
+    }
+
+
+def _obs_index(trip: Trip):
+    """Observation id of every step (1-s groups) and the observation count."""
+    tm = 0.5 * (trip.t[1:] + trip.t[:-1])
+    ob = np.floor(tm / OBS_S).astype(np.int64)
+    ob -= ob[0]
+    return ob, int(ob[-1]) + 1
+
+
+def _obs_mean(x, ob, n):
+    ok = np.isfinite(x)
+    s = np.bincount(ob[ok], weights=x[ok], minlength=n)
+    c = np.bincount(ob[ok], minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+
+
+def residual_obs(trip: Trip, sim: dict) -> np.ndarray:
+    """Logged − simulated, averaged per observation: (n_obs, len(ALL_CHANNELS)), NaN where absent."""
+    ob, n = _obs_index(trip)
+    out = np.full((n, len(ALL_CHANNELS)), np.nan)
+    for j, c in enumerate(ALL_CHANNELS):
+        if c in trip.logged:
+            out[:, j] = _obs_mean(trip.logged[c] - sim[c], ob, n)
+    # the pack's OCV calibration is not an effect: the voltage residual's offset and drift go
+    j = ALL_CHANNELS.index("battery_voltage_v")
+    y = out[:, j]
+    ok = np.isfinite(y)
+    if ok.sum() > 10:
+        x = np.arange(n, dtype=float)
+        A = np.stack([np.ones(ok.sum()), x[ok]], axis=1)
+        coef, *_ = np.linalg.lstsq(A, y[ok], rcond=None)
+        out[:, j] = y - (coef[0] + coef[1] * x)
+    return out
+
+
+def _task(args):
+    ti, items = args
+    trip, veh, form = _CTX["trips"][ti], _CTX["vehicle"], _CTX["formulation"]
+    try:
+        sim = sim_channels(trip, veh, items, form)
+    except Exception as e:  # a trip the model cannot run: reported, the others go on
+        return ti, items, None, f"{type(e).__name__}: {e}"
+    return ti, items, (residual_obs(trip, sim), sim), None
+
+
+def _run_tasks(tasks, workers):
+    if workers <= 1 or len(tasks) < 4:
+        return [_task(t) for t in tasks]
+    ctx = mp.get_context("fork")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+        return list(ex.map(_task, tasks, chunksize=max(1, len(tasks) // (4 * workers))))
+
+
+# -- the statistics -------------------------------------------------------------------------------
+
+@dataclass
+class _Data:
+    trips: list
+    n_obs: list             # per trip
+    trip_of: np.ndarray     # per observation
+    block_of: np.ndarray    # per observation: global 60-s block id
+    block_trip: np.ndarray  # per block
+    weights: np.ndarray     # per observation × channel: 1/scale (0 off the objective)
+    base: np.ndarray        # residual of the baseline (n_obs_total, channels)
+
+
+def _weights(trips, n_obs):
+    rows = []
+    for tr, n in zip(trips, n_obs):
+        w = np.zeros(len(ALL_CHANNELS))
+        for c, sc in OBJECTIVE.items():
+            if c in tr.logged:
+                if c == "motor_speed_ratio":
+                    med = np.nanmedian(tr.logged[c]) if np.isfinite(tr.logged[c]).any() else np.nan
+                    sc = sc * med if np.isfinite(med) and med > 0 else np.nan
+                if np.isfinite(sc):
+                    w[ALL_CHANNELS.index(c)] = 1.0 / sc
+        rows.append(np.broadcast_to(w, (n, w.size)))
+    return np.concatenate(rows)
+
+
+def _J_blocks(R, d: _Data):
+    """J of each block for residual matrices R (..., n_obs, channels) -> (..., n_blocks)."""
+    z = np.nan_to_num(R * d.weights) ** 2
+    per_obs = z.sum(axis=-1)
+    nb = d.block_trip.size
+    if per_obs.ndim == 1:
+        return np.bincount(d.block_of, weights=per_obs, minlength=nb)
+    out = np.zeros(per_obs.shape[:-1] + (nb,))
+    for i in range(per_obs.shape[0]):
+        out[i] = np.bincount(d.block_of, weights=per_obs[i], minlength=nb)
+    return out
+
+
+@dataclass
+class _Map:
+    """The response map of one effect: residuals at simulated values, interpolated on a fine grid."""
+
+    name: str
+    values: np.ndarray   # simulated parameter values (sorted); [nan] for a switch
+    R: np.ndarray        # (len(values), n_obs, channels)
+    fine: np.ndarray     # fine parameter grid
+    Jb: np.ndarray       # (len(fine), n_blocks)
+
+    def at(self, p):
+        """Interpolated residual matrix at parameter p."""
+        if self.values.size == 1:
+            return self.R[0]
+        k = int(np.clip(np.searchsorted(self.values, p) - 1, 0, self.values.size - 2))
+        a, b = self.values[k], self.values[k + 1]
+        w = float(np.clip((p - a) / (b - a), 0.0, 1.0))
+        return (1 - w) * self.R[k] + w * self.R[k + 1]
+
+
+def _build_map(name, values, R, d: _Data) -> _Map:
+    spec = SPECS[name]
+    order = np.argsort(values)
+    values, R = np.asarray(values, float)[order], R[order]
+    if spec.param is None:
+        fine = np.array([np.nan])
+        Jb = _J_blocks(R, d)
+    else:
+        fine = np.unique(np.concatenate([np.linspace(spec.lo, spec.hi, FINE), values]))
+        m = _Map(name, values, R, fine, None)
+        Jb = np.stack([_J_blocks(m.at(p), d) for p in fine])
+    return _Map(name, values, R, fine, Jb)
+
+
+def _folds(d: _Data, holdout, trips):
+    nb = d.block_trip.size
+    ntrip = len(trips)
+    if isinstance(holdout, (list, tuple)) and holdout:
+        names = {str(h) for h in holdout}
+        test_trips = [i for i, t in enumerate(trips) if t.path in names or t.name in names or any(t.path.endswith(h) for h in names)]
+        if not test_trips or len(test_trips) == ntrip:
+            raise GapError(f"--holdout {', '.join(names)}: must name some but not all of the trips")
+        test = np.isin(d.block_trip, test_trips)
+        return [(~test, test)], "held-out files"
+    mode = holdout or "auto"
+    if mode == "auto":
+        mode = "leave-one-out" if ntrip >= 2 else "blocks"
+    if mode == "leave-one-out":
+        if ntrip < 2:
+            raise GapError("leave-one-out needs at least two trips")
+        return [(d.block_trip != i, d.block_trip == i) for i in range(ntrip)], "leave-one-trip-out"
+    if mode == "blocks":
+        k = 4
+        fold = np.zeros(nb, int)
+        for i in range(ntrip):
+            idx = np.flatnonzero(d.block_trip == i)
+            fold[idx] = np.minimum((np.arange(idx.size) * k) // max(idx.size, 1), k - 1)
+        return [(fold != f, fold == f) for f in range(k)], "four contiguous time folds"
+    raise GapError(f"--holdout {mode!r}: choose auto, leave-one-out, blocks or trip files")
+
+
+def _fit_idx(Jb, train):
+    return int(np.argmin(Jb[:, train].sum(axis=1)))
+
+
+def _heldout(maps_Jb, J0b, folds):
+    """Per-block held-out improvement with fold-specific fits; the fine-grid index per fold."""
+    d_b = np.zeros(J0b.size)
+    after_b = np.zeros(J0b.size)
+    idx = []
+    for train, test in folds:
+        k = _fit_idx(maps_Jb, train)
+        idx.append(k)
+        after_b[test] = maps_Jb[k, test]
+        d_b[test] = J0b[test] - maps_Jb[k, test]
+    return d_b, after_b, idx
+
+
+def _boot_counts(nb, rng, B=BOOT, blocks=None):
+    sel = np.arange(nb) if blocks is None else np.flatnonzero(blocks)
+    C = np.zeros((B, nb))
+    picks = rng.integers(0, sel.size, size=(B, sel.size))
+    for i in range(B):
+        np.add.at(C[i], sel[picks[i]], 1.0)
+    return C
+
+
+def _score_single(m: _Map, d: _Data, J0b, folds, rng, veh):
+    spec = SPECS[m.name]
+    nb = J0b.size
+    d_b, after_b, fold_idx = _heldout(m.Jb, J0b, folds)
+    test_all = np.zeros(nb, bool)
+    for _, te in folds:
+        test_all |= te
+    before = J0b[test_all].sum()
+    shrink = float(d_b[test_all].sum() / before) if before > 0 else 0.0
+    C = _boot_counts(nb, rng, blocks=test_all)
+    boot_d = C @ d_b
+    p05 = float(np.percentile(boot_d, 5))
+    k_all = _fit_idx(m.Jb, np.ones(nb, bool))
+    train_shrink = float(1 - m.Jb[k_all].sum() / J0b.sum()) if J0b.sum() > 0 else 0.0
+    row = {"effect": m.name, "params": {}, "param_interval": {}, "train_shrink": train_shrink, "heldout_shrink": shrink,
+           "heldout_improvement_p05": p05, "signature": spec.signature}
+    in_band_frac = 0.0
+    if spec.param is not None:
+        p = float(m.fine[k_all])
+        Cb = _boot_counts(nb, rng, B=200)
+        pb = m.fine[np.argmin(Cb @ m.Jb.T, axis=1)]
+        lo, hi = np.percentile(pb, [5, 95])
+        row["params"] = {spec.param: p}
+        row["param_interval"] = {spec.param: [float(lo), float(hi)]}
+        row["param_unit"] = spec.unit
+        row["fold_params"] = [float(m.fine[k]) for k in fold_idx]
+        if spec.band is not None:
+            blo, bhi = spec.band(veh)
+            inside = (pb >= blo) & (pb <= bhi)
+            in_band_frac = float(inside.mean()) if (blo <= p <= bhi) is False else 1.0
+            row["null_band"] = [float(blo), float(bhi) if bhi < 1e8 else None]
+            row["param_outside_null_band"] = bool(not (blo <= p <= bhi))
+    row["accepted"] = bool(p05 > 0 and shrink >= MIN_SHRINK and in_band_frac <= 0.1)
+    return row, d_b, after_b, fold_idx
+
+
+def _pair_Jb(m1: _Map, m2: _Map, k1: int, d: _Data, R0):
+    """J blocks of the superposed pair over m2's fine grid with m1 fixed at fine index k1."""
+    base1 = m1.at(m1.fine[k1]) - R0
+    return np.stack([_J_blocks(m2.at(p) + base1, d) for p in m2.fine])
+
+
+def _fit_pair(m1, m2, d, R0, train, rounds=2):
+    k1 = _fit_idx(m1.Jb, train)
+    k2 = 0
+    for _ in range(rounds):
+        J2 = _pair_Jb(m1, m2, k1, d, R0)
+        k2 = _fit_idx(J2, train)
+        J1 = _pair_Jb(m2, m1, k2, d, R0)
+        k1 = _fit_idx(J1, train)
+    J2 = _pair_Jb(m1, m2, k1, d, R0)
+    return k1, k2, J2[k2]
+
+
+# -- the diagnosis ---------------------------------------------------------------------------------
+
+def _check_one_bus(trips):
+    buses = sorted({t.bus for t in trips if t.bus})
+    if len(buses) > 1:
+        by = {b: [t.name for t in trips if t.bus == b] for b in buses}
+        raise GapError("trips of different buses in one diagnosis (use `tcdiag fleet` for a fleet): "
+                       + "; ".join(f"{b}: {', '.join(v)}" for b, v in by.items()))
+
+
+def _candidates(effects):
+    if effects in (None, "all", ("all",), ["all"]):
+        return list(EFFECTS)
+    names = effects.split(",") if isinstance(effects, str) else list(effects)
+    names = [n.strip() for n in names if n.strip()]
+    bad = [n for n in names if n not in EFFECTS]
+    if bad:
+        raise GapError(f"unknown effect(s) {', '.join(bad)}; choose from {', '.join(EFFECTS)} or all")
+    return names
+
+
+def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery_energy", dbc_paths=None,
+             workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None) -> GapResult:
+    """Diagnose the gap between the model and the logged trips of one bus.
+
+    ``trips``: capture paths or :class:`Trip` objects; ``effects``: "all" or names; ``holdout``:
+    "auto", "leave-one-out", "blocks" or a list of trip files to hold out; ``metric``: the headline
+    quantity (battery_energy, motor_energy); ``workers``: simulation processes (default: cores).
+    """
+    veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
+    if metric not in METRICS:
+        raise GapError(f"--metric {metric!r}: choose from {', '.join(METRICS)}")
+    notes = []
+    loaded, failed = [], []
+    for tp in trips:
+        if isinstance(tp, Trip):
+            loaded.append(tp)
+            continue
+        loaded.append(load_trip(tp, dbc_paths, vehicle=veh))  # TripError names the missing signal
+    if not loaded:
+        raise GapError("no trips given")
+    _check_one_bus(loaded)
+    if len(loaded) == 1:
+        notes.append("one trip only: parameters are fitted and scored on contiguous time folds of it (no trip held out)")
+    cands = _candidates(effects)
+    workers = workers if workers is not None else min(2, os.cpu_count() or 1)
+    rng = np.random.default_rng(seed)
+    _CTX.update(trips=loaded, vehicle=veh, formulation="physical")
+
+    # baseline and the response maps: all simulations at once
+    tasks = [(i, ()) for i in range(len(loaded))]
+    for name in cands:
+        spec = SPECS[name]
+        for v in (spec.grid if spec.param else (None,)):
+            tasks += [(i, ((name, v),)) for i in range(len(loaded))]
+    res = _run_tasks(tasks, workers)
+    if progress:
+        progress(f"{len(tasks)} simulations")
+    bad_trips = sorted({ti for ti, _, out, err in res if out is None})
+    for ti in bad_trips:
+        err = next(e for t, _, o, e in res if t == ti and o is None)
+        failed.append({"trip": loaded[ti].name, "error": err})
+        notes.append(f"{loaded[ti].name} could not be simulated and is left out: {err}")
+    keep = [i for i in range(len(loaded)) if i not in bad_trips]
+    if not keep:
+        raise GapError("no trip could be simulated: " + "; ".join(f["error"] for f in failed))
+    remap = {old: new for new, old in enumerate(keep)}
+    trips_k = [loaded[i] for i in keep]
+    _CTX["trips"] = trips_k
+    out = {(remap[ti], items): o for ti, items, o, _ in res if ti in remap}
+
+    n_obs = [out[(i, ())][0].shape[0] for i in range(len(trips_k))]
+    trip_of = np.concatenate([np.full(n, i) for i, n in enumerate(n_obs)])
+    blk, btrip, off = [], [], 0
+    for i, n in enumerate(n_obs):
+        b = np.arange(n) // int(BLOCK_S / OBS_S)
+        blk.append(b + off)
+        btrip += [i] * (int(b[-1]) + 1)
+        off += int(b[-1]) + 1
+    d = _Data(trips_k, n_obs, trip_of, np.concatenate(blk), np.array(btrip), _weights(trips_k, n_obs), None)
+
+    def stack(items):
+        return np.concatenate([out[(i, items)][0] for i in range(len(trips_k))])
+
+    R0 = stack(())
+    d.base = R0
+    J0b = _J_blocks(R0, d)
+    folds, fold_kind = _folds(d, holdout, trips_k)
+
+    maps = {}
+    for name in cands:
+        spec = SPECS[name]
+        vals = list(spec.grid) if spec.param else [np.nan]
+        Rs = np.stack([stack(((name, None if spec.param is None else v),)) for v in (spec.grid if spec.param else (None,))])
+        maps[name] = _build_map(name, vals, Rs, d)
+    # refine each parameterized map with one simulation at its fitted optimum
+    refine = []
+    for name, m in maps.items():
+        if SPECS[name].param is None:
+            continue
+        p = float(m.fine[_fit_idx(m.Jb, np.ones(J0b.size, bool))])
+        if np.min(np.abs(m.values - p)) > 1e-9 * max(1.0, abs(p)):
+            refine += [(i, ((name, p),)) for i in range(len(trips_k))]
+    if refine:
+        for ti, items, o, err in _run_tasks(refine, workers):
+            if o is not None:
+                out[(ti, items)] = o
+        for name, m in list(maps.items()):
+            extra = sorted({items[0][1] for (ti, items) in out if items and items[0][0] == name and len(items) == 1
+                            and not np.isnan(items[0][1] if items[0][1] is not None else np.nan)} - set(m.values.tolist()))
+            if extra and all((i, ((name, extra[0]),)) in out for i in range(len(trips_k))):
+                vals = np.concatenate([m.values, extra[:1]])
+                Rs = np.concatenate([m.R, stack(((name, extra[0]),))[None]])
+                maps[name] = _build_map(name, vals, Rs, d)
+
+    ranking, dbs = [], {}
+    for name, m in maps.items():
+        row, d_b, after_b, fidx = _score_single(m, d, J0b, folds, rng, veh)
+        ranking.append(row)
+        dbs[name] = (d_b, after_b, fidx)
+    ranking.sort(key=lambda r: -r["heldout_shrink"])
+    accepted = [r for r in ranking if r["accepted"]]
+    chosen = [accepted[0]["effect"]] if accepted else []
+
+    pair_rows = []
+    test_all = np.zeros(J0b.size, bool)
+    for _, te in folds:
+        test_all |= te
+    if pairs and len(maps) > 1:
+        all_blocks = np.ones(J0b.size, bool)
+        names = list(maps)
+        for a in range(len(names)):
+            for b in range(a + 1, len(names)):
+                m1, m2 = maps[names[a]], maps[names[b]]
+                k1, k2, Jp = _fit_pair(m1, m2, d, R0, all_blocks, rounds=1)
+                row = {"effect": f"{names[a]}+{names[b]}", "effects": [names[a], names[b]],
+                       "params": {**({SPECS[names[a]].param: float(m1.fine[k1])} if SPECS[names[a]].param else {}),
+                                  **({SPECS[names[b]].param: float(m2.fine[k2])} if SPECS[names[b]].param else {})},
+                       "train_shrink": float(1 - Jp.sum() / J0b.sum()) if J0b.sum() > 0 else 0.0}
+                pair_rows.append(row)
+        pair_rows.sort(key=lambda r: -r["train_shrink"])
+    second = None
+    if chosen:
+        first = chosen[0]
+        m1 = maps[first]
+        d1_b, after1_b, _ = dbs[first]
+        best = None
+        for name, m2 in maps.items():
+            if name == first:
+                continue
+            spec2 = SPECS[name]
+            after_b = np.zeros(J0b.size)
+            k2s = []
+            for train, test in folds:
+                k1, k2, Jp = _fit_pair(m1, m2, d, R0, train)
+                after_b[test] = Jp[test]
+                k2s.append(k2)
+            gain_b = after1_b - after_b
+            rem = after1_b[test_all].sum()
+            gshr = float(gain_b[test_all].sum() / rem) if rem > 0 else 0.0
+            C = _boot_counts(J0b.size, rng, blocks=test_all)
+            p05 = float(np.percentile(C @ gain_b, 5))
+            k1a, k2a, Jpa = _fit_pair(m1, m2, d, R0, np.ones(J0b.size, bool))
+            ok_band = True
+            p2 = float(m2.fine[k2a]) if spec2.param else None
+            if spec2.param and spec2.band is not None:
+                blo, bhi = spec2.band(veh)
+                ok_band = not (blo <= p2 <= bhi)
+            cand = {"effect": name, "with": first, "remainder_shrink": gshr, "p05": p05, "accepted": bool(p05 > 0 and gshr >= MIN_SHRINK and ok_band),
+                    "k1": k1a, "k2": k2a, "after_b": after_b, "fold_k2": k2s}
+            if cand["accepted"] and (best is None or gshr > best["remainder_shrink"]):
+                best = cand
+        if best is not None:
+            second = best
+            chosen.append(best["effect"])
+
+    # the final model: accepted effects at their fitted values (all trips), simulated for real
+    final_items = []
+    for name in chosen:
+        m, spec = maps[name], SPECS[name]
+        if spec.param is None:
+            final_items.append((name, None))
+        else:
+            if second is not None and name == second["effect"]:
+                k = second["k2"]
+            elif second is not None and name == second["with"]:
+                k = second["k1"]
+            else:
+                k = _fit_idx(m.Jb, np.ones(J0b.size, bool))
+            final_items.append((name, float(m.fine[k])))
+    final_items = tuple(final_items)
+    if final_items:
+        for ti, items, o, err in _run_tasks([(i, final_items) for i in range(len(trips_k))], workers):
+            if o is not None:
+                out[(ti, items)] = o
+        R1 = stack(final_items) if all((i, final_items) in out for i in range(len(trips_k))) else R0
+    else:
+        R1 = R0
+    J1b = _J_blocks(R1, d)
+    # held-out "after": the single's fold fits, or the pair's
+    if second is not None:
+        after_b = second["after_b"]
+    elif chosen:
+        after_b = dbs[chosen[0]][1]
+    else:
+        after_b = J0b.copy()
+    heldout_shrink_total = float(1 - after_b[test_all].sum() / J0b[test_all].sum()) if J0b[test_all].sum() > 0 else 0.0
+    if second is not None:  # a pair's real simulation, scored on all trips, is the check of superposition
+        real_shrink = float(1 - J1b.sum() / J0b.sum()) if J0b.sum() > 0 else 0.0
+        notes.append(f"pair {chosen[0]}+{chosen[1]}: superposition predicted a J shrink of "
+                     f"{1 - second['after_b'].sum() / J0b.sum():.2f} (held out), the real simulation of the pair gives {real_shrink:.2f} (all trips)")
+
+    summary = _summary(trips_k, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
+                       heldout_shrink_total, fold_kind, notes, failed, veh, cands, second)
+    resid = _residual_table(trips_k, d, R0, R1)
+    traces = {}
+    for i, tr in enumerate(trips_k):
+        traces[tr.name] = {"t": tr.t, "logged": tr.logged, "before": out[(i, ())][1],
+                           "after": out[(i, final_items)][1] if final_items and (i, final_items) in out else None}
+    _CTX.clear()
+    return GapResult(summary, resid, traces)
+
+
+# -- where the gap lies ----------------------------------------------------------------------------
+
+def _obs_bins(trip: Trip):
+    ob, n = _obs_index(trip)
+    mid_kph = 0.5 * (trip.v[1:] + trip.v[:-1]) * 3.6
+    a = _obs_mean(trip.accel, ob, n)
+    v = _obs_mean(mid_kph, ob, n)
+    # the state, gear at each observation's first step
+    first = np.searchsorted(ob, np.arange(n))
+    st = trip.state[np.minimum(first, trip.state.size - 1)]
+    phase = np.where(v < 0.2, "stopped", np.where(a > 0.1, "accelerating", np.where(a < -0.3, "braking",
+                                                                                   np.where(a < -0.05, "coasting", "cruising"))))
+    edges = np.array([0.2, 20.0, 40.0, 60.0])
+    band = np.array(["stopped", "0-20 km/h", "20-40 km/h", "40-60 km/h", "60+ km/h"])[np.searchsorted(edges, v, side="right")]
+    bins = {"vehicle_phase": phase, "converter_state": np.array(STATE_NAMES)[st], "speed_band": band}
+    if trip.gear is not None:
+        g = _obs_mean(trip.gear, ob, n)
+        bins["gear"] = np.where(np.isfinite(g), np.char.add("gear ", np.round(np.nan_to_num(g)).astype(int).astype(str)), "unknown")
+    mt = trip.logged.get("motor_torque_nm")
+    if mt is not None:
+        m = _obs_mean(mt, ob, n)
+        bins["motor"] = np.where(m > 5, "driving", np.where(m < -5, "regenerating", "idle"))
+    cur = trip.logged.get("battery_current_a")
+    if cur is not None:
+        c = _obs_mean(cur, ob, n)
+        cb = np.array(["< -50 A", "-50-0 A", "0-50 A", "50-150 A", "> 150 A"])[np.searchsorted(np.array([-50.0, 0.0, 50.0, 150.0]), np.nan_to_num(c))]
+        bins["battery_current"] = cb
+    return bins
+
+
+def _where(trips, d: _Data, R, Jb_obs):
+    rows = []
+    allbins = [_obs_bins(t) for t in trips]
+    keys = sorted(set().union(*[b.keys() for b in allbins]))
+    tot = Jb_obs.sum()
+    j_bp = ALL_CHANNELS.index("battery_power_w")
+    e_obs = np.nan_to_num(R[:, j_bp]) * OBS_S / J_PER_WH
+    for k in keys:
+        lab = np.concatenate([b.get(k, np.full(n, "unknown")) for b, n in zip(allbins, d.n_obs)])
+        for v in np.unique(lab):
+            m = lab == v
+            rows.append({"by": k, "bin": str(v), "share_of_gap": float(Jb_obs[m].sum() / tot) if tot > 0 else 0.0,
+                         "share_of_time": float(m.mean()), "residual_wh": float(e_obs[m].sum())})
+    rows.sort(key=lambda r: -(r["share_of_gap"] - r["share_of_time"]))
+    return rows, allbins
+
+
+def _per_obs_J(R, d):
+    return (np.nan_to_num(R * d.weights) ** 2).sum(axis=1)
+
+
+def _segments(trips, d, R, top=5, win_s=30.0):
+    j_bp = ALL_CHANNELS.index("battery_power_w")
+    segs = []
+    off = 0
+    J = _per_obs_J(R, d)
+    for i, (tr, n) in enumerate(zip(trips, d.n_obs)):
+        e = np.nan_to_num(R[off:off + n, j_bp]) * OBS_S / J_PER_WH
+        jj = J[off:off + n]
+        off += n
+        w = int(win_s / OBS_S)
+        if n < w:
+            continue
+        cs = np.concatenate([[0.0], np.cumsum(jj)])
+        roll = cs[w:] - cs[:-w]
+        ce = np.concatenate([[0.0], np.cumsum(e)])
+        taken = np.zeros(n, bool)
+        for k in np.argsort(-roll)[: 50]:
+            if taken[k:k + w].any():
+                continue
+            taken[k:k + w] = True
+            segs.append({"trip": tr.name, "start_s": float(k * OBS_S), "end_s": float((k + w) * OBS_S),
+                         "residual_wh": float(ce[k + w] - ce[k]), "share_of_gap": float(roll[k] / max(J.sum(), 1e-12))})
+            if sum(1 for s in segs if s["trip"] == tr.name) >= top:
+                break
+    segs.sort(key=lambda s: -s["share_of_gap"])
+    return segs[:top]
+
+
+def _energy(R, d, ch, mask=None):
+    j = ALL_CHANNELS.index(ch)
+    e = np.nan_to_num(R[:, j]) * OBS_S / J_PER_WH
+    return float(e.sum() if mask is None else e[mask].sum())
+
+
+def _logged_energy(trips, ch):
+    out = 0.0
+    for t in trips:
+        x = t.logged.get(ch)
+        if x is not None:
+            out += float(np.nansum(x * t.dt) / J_PER_WH)
+    return out
+
+
+def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
+             heldout_shrink_total, fold_kind, notes, failed, veh, cands, second):
+    ch = METRICS[metric]
+    have = sorted({c for t in trips for c in t.logged})
+    if not any(ch in t.logged for t in trips):
+        notes.append(f"metric {metric}: {ch} is not logged; the gap is reported in the objective only")
+    logged_e = _logged_energy(trips, ch)
+    miles = sum(t.miles for t in trips)
+    test_obs = test_all[d.block_of]
+    before = _energy(R0, d, ch, test_obs)
+    # held-out after, in energy: the fold fits' interpolated residuals are not kept per observation;
+    # the real final simulation (fitted on all trips) stands in, over the held-out observations
+    after = _energy(R1, d, ch, test_obs)
+    J0_obs, J1_obs = _per_obs_J(R0, d), _per_obs_J(R1, d)
+    where, _ = _where(trips, d, R0, J0_obs)
+    where_after, _ = _where(trips, d, R1, J1_obs) if final_items else (None, None)
+    shrink_e = float(1 - abs(after) / abs(before)) if abs(before) > 1e-9 else 0.0
+    per_trip = []
+    off = 0
+    for i, (t, n) in enumerate(zip(trips, d.n_obs)):
+        sl = slice(off, off + n)
+        le = _logged_energy([t], ch)
+        b = float(np.nansum(np.nan_to_num(R0[sl, ALL_CHANNELS.index(ch)])) * OBS_S / J_PER_WH)
+        a = float(np.nansum(np.nan_to_num(R1[sl, ALL_CHANNELS.index(ch)])) * OBS_S / J_PER_WH)
+        mi = t.miles
+        per_trip.append({"trip": t.name, "miles": mi, "logged_wh": le, "before_wh": b, "after_wh": a,
+                         "kwh_per_mile_logged": le / 1000 / mi if mi > 0 else None,
+                         "kwh_per_mile_sim_before": (le - b) / 1000 / mi if mi > 0 else None,
+                         "kwh_per_mile_sim_after": (le - a) / 1000 / mi if mi > 0 else None,
+                         "objective_before": float(J0_obs[sl].sum()), "objective_after": float(J1_obs[sl].sum()),
+                         "notes": t.notes})
+        off += n
+    J0_per_obs = float(J0b.sum() / max(sum(d.n_obs), 1))
+    gap_pct = 100 * before / logged_e if logged_e else None
+    if chosen:
+        effects = list(chosen)
+    elif gap_pct is not None and abs(gap_pct) > 5.0 and J0_per_obs > 4.0:
+        effects = ["unexplained"]
+    else:
+        effects = ["none"]
+    unexplained = bool(effects == ["unexplained"] or (chosen and heldout_shrink_total < 0.5))
+    if unexplained and chosen:
+        notes.append(f"the accepted effects remove only {100 * heldout_shrink_total:.0f} % of the held-out objective: "
+                     "most of the gap is unexplained by the library; see where_after for where the remainder lies")
+    fitted = {}
+    for name, v in final_items:
+        spec = SPECS[name]
+        r = next(x for x in ranking if x["effect"] == name)
+        fitted[name] = {"param": spec.param, "value": v, "unit": spec.unit,
+                        "interval": r["param_interval"].get(spec.param) if spec.param else None}
+    return {
+        "effects": effects,
+        "answer": _answer(effects, fitted, heldout_shrink_total, where),
+        "ranking": [{k: v for k, v in r.items()} for r in ranking],
+        "pairs": pair_rows[:10],
+        "fitted": fitted,
+        "gap": {"metric": metric if ch in have else "objective", "channel": ch, "before": before, "after": after,
+                "shrink": shrink_e, "before_pct": gap_pct, "after_pct": 100 * after / logged_e if logged_e else None,
+                "logged_wh": logged_e, "miles": miles,
+                "kwh_per_mile_logged": logged_e / 1000 / miles if miles > 0 else None,
+                "kwh_per_mile_sim_before": (logged_e - before) / 1000 / miles if miles > 0 else None,
+                "kwh_per_mile_sim_after": (logged_e - after) / 1000 / miles if miles > 0 else None,
+                "objective_before": float(J0b[test_all].sum()), "objective_after_heldout": float(after_b[test_all].sum()),
+                "objective_shrink_heldout": heldout_shrink_total, "objective_per_obs_before": J0_per_obs},
+        "where": where[:12],
+        "where_after": where_after[:8] if where_after else None,
+        "segments": _segments(trips, d, R0),
+        "unexplained": unexplained,
+        "trips": per_trip,
+        "failed_trips": failed,
+        "channels_compared": have,
+        "objective_channels": {c: s for c, s in OBJECTIVE.items() if c in have},
+        "holdout": fold_kind,
+        "candidates": cands,
+        "vehicle": veh.name,
+        "notes": notes,
+    }
+
+
+def _answer(effects, fitted, shrink, where):
+    if effects == ["none"]:
+        return "no effect of the library explains a gap beyond the noise floor: none"
+    if effects == ["unexplained"]:
+        top = where[0] if where else None
+        return ("the gap is unexplained by the library" + (f"; it lies above all in {top['by']} = {top['bin']} "
+                                                          f"({100 * top['share_of_gap']:.0f} % of the gap in {100 * top['share_of_time']:.0f} % of the time)" if top else ""))
+    parts = []
+    for e in effects:
+        f = fitted.get(e, {})
+        if f.get("param"):
+            parts.append(f"{e} ({f['param']} = {f['value']:.4g}{(' ' + f['unit']) if f['unit'] else ''})")
+        else:
+            parts.append(e)
+    return f"{' + '.join(parts)}: the held-out gap shrinks by {100 * shrink:.0f} %"
+
+
+def _residual_table(trips, d, R0, R1):
+    cols = {"trip": np.concatenate([np.full(n, t.name) for t, n in zip(trips, d.n_obs)]),
+            "time_s": np.concatenate([np.arange(n) * OBS_S for n in d.n_obs])}
+    allbins = [_obs_bins(t) for t in trips]
+    for k in ("vehicle_phase", "converter_state", "speed_band", "gear", "motor", "battery_current"):
+        cols[k] = np.concatenate([b.get(k, np.full(n, "unknown")) for b, n in zip(allbins, d.n_obs)])
+    logged = []
+    for t, n in zip(trips, d.n_obs):
+        ob, nn = _obs_index(t)
+        logged.append(np.stack([_obs_mean(t.logged[c], ob, nn) if c in t.logged else np.full(nn, np.nan) for c in ALL_CHANNELS], axis=1))
+    L = np.concatenate(logged)
+    for j, c in enumerate(ALL_CHANNELS):
+        cols[f"{c}_logged"] = L[:, j]
+        cols[f"{c}_sim_before"] = L[:, j] - R0[:, j]
+        cols[f"{c}_sim_after"] = L[:, j] - R1[:, j]
+    cols["objective_before"] = _per_obs_J(R0, d)
+    cols["objective_after"] = _per_obs_J(R1, d)
+    df = pd.DataFrame(cols)
+    for k in ("trip", "vehicle_phase", "converter_state", "speed_band", "gear", "motor", "battery_current"):
+        df[k] = df[k].astype("category")
+    return df
+
+
+__all__ = ["diagnose", "GapResult", "GapError", "TripError", "OBJECTIVE"]

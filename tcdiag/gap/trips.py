@@ -1,0 +1,162 @@
+"""Trips for the gap diagnosis: a capture decoded onto its own time grid, with what both sides log.
+
+A trip is a capture of one bus. Its grid is the logged vehicle speed's own period (CCVS1: 100 ms),
+so the simulation runs at the capture's resolution; the logged channels are interpolated onto that
+grid (linear, within each signal's staleness limit) and compared at the midpoints of the grid's
+intervals, where the backward-facing model reports each step.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TcdiagError
+from ..units import KM_PER_MILE, KPH, RPM
+
+
+class TripError(TcdiagError, ValueError):
+    """A trip cannot be used for the gap diagnosis (the message names what is missing)."""
+
+
+# logged quantities the diagnosis compares with the simulation, and the signals each needs
+CHANNELS = {
+    "battery_power_w": ("battery_voltage_v", "battery_current_a"),
+    "battery_voltage_v": ("battery_voltage_v",),
+    "battery_current_a": ("battery_current_a",),
+    "battery_soc_pct": ("battery_soc_pct",),
+    "motor_torque_nm": ("motor_torque_nm",),
+    "motor_speed_rpm": ("motor_speed_rpm",),
+    "motor_power_w": ("motor_torque_nm", "motor_speed_rpm"),
+    "motor_speed_ratio": ("motor_speed_rpm", "vehicle_speed_kph"),
+    "engine_speed_rpm": ("engine_speed_rpm",),
+}
+SIGNALS = sorted({s for v in CHANNELS.values() for s in v} | {"vehicle_speed_kph", "gear_current", "tc_lockup_engaged",
+                                                                 "trans_input_speed_rpm", "trans_output_speed_rpm",
+                                                                 "shift_in_process", "engine_torque_pct",
+                                                                 "engine_friction_torque_pct", "accelerator_pedal_pct"})
+RATIO_MIN_KPH = 10.0  # the motor/vehicle speed ratio only where the bus moves
+
+
+@dataclass
+class Trip:
+    """One capture on its own grid. ``t`` are node times (s from the trip start), ``v`` road speed
+    (m/s) at the nodes; ``logged`` holds each available channel at the step midpoints (n − 1);
+    ``gear``/``locked`` per step (NaN where not logged); ``state`` the analysis's converter state
+    of each step from the logged speeds; ``t0`` the capture's first timestamp (epoch s)."""
+
+    name: str
+    path: str
+    t: np.ndarray
+    v: np.ndarray
+    logged: dict
+    gear: np.ndarray | None
+    locked: np.ndarray | None
+    state: np.ndarray
+    accel: np.ndarray
+    t0: float
+    bus: str | None = None
+    notes: list = field(default_factory=list)
+
+    @property
+    def n_steps(self) -> int:
+        return self.t.size - 1
+
+    @property
+    def dt(self) -> np.ndarray:
+        return np.diff(self.t)
+
+    @property
+    def miles(self) -> float:
+        vm = 0.5 * (self.v[1:] + self.v[:-1])
+        return float(np.sum(vm * self.dt) / 1609.344)
+
+
+def _mid(a):
+    return 0.5 * (a[1:] + a[:-1])
+
+
+def _bus_of(path: Path) -> str | None:
+    """The bus id a capture's sidecar (``NAME.truth.json`` or ``NAME.meta.json``) names, if any."""
+    stem = path.name.split(".")[0]
+    for suffix in (".meta.json", ".truth.json"):
+        p = path.with_name(stem + suffix)
+        if p.exists():
+            try:
+                return json.loads(p.read_text()).get("bus")
+            except (OSError, ValueError):
+                return None
+    return None
+
+
+def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -> Trip:
+    """Decode a capture into a :class:`Trip` (raises :class:`TripError` naming a missing signal)."""
+    from ..analysis.pipeline import analyze_wide
+    from ..decode import decode_capture
+
+    p = Path(path)
+    _, dec, _ = decode_capture(p, dbc_paths)
+    vs = dec.signals.get("vehicle_speed_kph")
+    if vs is None or not np.isfinite(vs.value).any():
+        raise TripError(f"{p}: no logged vehicle speed (CCVS1 vehicle_speed_kph, SPN 84): the simulation cannot be driven")
+    have = {c for c, need in CHANNELS.items() if all(s in dec.signals and np.isfinite(dec.signals[s].value).any() for s in need)}
+    if not have - {"battery_soc_pct"}:
+        raise TripError(f"{p}: nothing to compare: none of battery voltage/current, motor torque/speed or engine speed is logged")
+    if grid_s is None:
+        ts = vs.timestamp_s
+        grid_s = float(np.median(np.diff(ts))) if ts.size > 2 else 0.1
+        grid_s = min(max(round(grid_s, 3), 0.02), 1.0)
+    w = dec.wide(rate_hz=1.0 / grid_s, signals=[s for s in SIGNALS if s in dec.signals], method="linear", as_frame=False)
+    tt = np.asarray(w["timestamp_s"], float)
+    if tt.size < 20:
+        raise TripError(f"{p}: only {tt.size} samples of logged speed: too short to compare")
+    notes = []
+    vk = np.asarray(w["vehicle_speed_kph"], float)
+    bad = ~np.isfinite(vk)
+    if bad.any():
+        idx = np.where(~bad, np.arange(vk.size), 0)
+        np.maximum.accumulate(idx, out=idx)
+        vk = vk[idx]
+        vk[~np.isfinite(vk)] = 0.0
+        notes.append(f"{int(bad.sum())} samples without vehicle speed held over from the last value")
+    v = np.maximum(vk, 0.0) * KPH
+
+    def col(name):
+        a = w.get(name)
+        return None if a is None else np.asarray(a, float)
+
+    logged = {}
+    if "battery_power_w" in have:
+        logged["battery_power_w"] = _mid(col("battery_voltage_v") * col("battery_current_a"))
+    for c in ("battery_voltage_v", "battery_current_a", "battery_soc_pct", "motor_torque_nm", "motor_speed_rpm", "engine_speed_rpm"):
+        if c in have:
+            logged[c] = _mid(col(c))
+    if "motor_power_w" in have:
+        logged["motor_power_w"] = _mid(col("motor_torque_nm") * col("motor_speed_rpm") * RPM)
+    if "motor_speed_ratio" in have:
+        vmid = _mid(vk)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            logged["motor_speed_ratio"] = np.where(vmid > RATIO_MIN_KPH, _mid(col("motor_speed_rpm")) / vmid, np.nan)
+    g = col("gear_current")
+    lk = col("tc_lockup_engaged")
+    gear = g[:-1] if g is not None else None
+    locked = lk[:-1] if lk is not None else None
+    if gear is None:
+        notes.append("gear (ETC2) not logged: the simulation shifts by the preset's schedule")
+    if locked is None:
+        notes.append("lockup (ETC1) not logged: the simulation locks by the preset's schedule")
+    an = analyze_wide(w, vehicle=vehicle, ledger=False, as_frame=False)
+    st = np.asarray(an.states["state_code"], np.int8)[:-1]
+    accel = np.diff(v) / np.diff(tt)
+    return Trip(name=p.name, path=str(p), t=tt - tt[0], v=v, logged=logged, gear=gear, locked=locked, state=st,
+                accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes)
+
+
+def speed_bands_kph():
+    return (0.2, 20.0, 40.0, 60.0, 1e9), ("0-20 km/h", "20-40 km/h", "40-60 km/h", "60+ km/h")
+
+
+__all__ = ["Trip", "TripError", "load_trip", "CHANNELS", "KM_PER_MILE"]
