@@ -50,6 +50,7 @@ OBJECTIVE = {"battery_power_w": 1500.0, "battery_voltage_v": 1.5, "motor_torque_
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
+UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
 FINE = 81
 METRICS = {"battery_energy": "battery_power_w", "motor_energy": "motor_power_w", "motor_power": "motor_power_w",
@@ -523,6 +524,28 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
             second = best
             chosen.append(best["effect"])
 
+    # a pair is refined on real simulations: each effect's response mapped with the other one on at
+    # its fitted value (superposition misses their interaction, e.g. overrun converter and braking)
+    refined = {}
+    if second is not None:
+        e1, e2 = second["with"], second["effect"]
+        v1 = float(maps[e1].fine[second["k1"]]) if SPECS[e1].param else None
+        v2 = float(maps[e2].fine[second["k2"]]) if SPECS[e2].param else None
+        for target, other, vo in ((e2, e1, v1), (e1, e2, v2)):
+            spec = SPECS[target]
+            if spec.param is None:
+                continue
+            vals = sorted(set(spec.grid) | {refined.get(target, v1 if target == e1 else v2)})
+            tasks = [(i, ((other, refined.get(other, vo)), (target, v))) for v in vals for i in range(len(trips_k))]
+            got = {(ti, items): o for ti, items, o, err in _run_tasks(tasks, workers) if o is not None}
+            if len(got) < len(tasks):
+                continue
+            Rs = np.stack([np.concatenate([got[(i, ((other, refined.get(other, vo)), (target, v)))][0] for i in range(len(trips_k))]) for v in vals])
+            cm = _build_map(target, vals, Rs, d)
+            refined[target] = float(cm.fine[_fit_idx(cm.Jb, np.ones(J0b.size, bool))])
+        if refined:
+            notes.append("pair refined on real simulations of each effect with the other on: " + ", ".join(f"{k} = {v:.4g}" for k, v in refined.items()))
+
     # the final model: accepted effects at their fitted values (all trips), simulated for real
     final_items = []
     for name in chosen:
@@ -536,7 +559,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                 k = second["k1"]
             else:
                 k = _fit_idx(m.Jb, np.ones(J0b.size, bool))
-            final_items.append((name, float(m.fine[k])))
+            final_items.append((name, refined.get(name, float(m.fine[k]))))
     final_items = tuple(final_items)
     if final_items:
         for ti, items, o, err in _run_tasks([(i, final_items) for i in range(len(trips_k))], workers):
@@ -700,7 +723,7 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     gap_pct = 100 * before / logged_e if logged_e else None
     if chosen:
         effects = list(chosen)
-    elif gap_pct is not None and abs(gap_pct) > 5.0 and J0_per_obs > 4.0:
+    elif gap_pct is not None and abs(gap_pct) > UNEXPLAINED_PCT:
         effects = ["unexplained"]
     else:
         effects = ["none"]

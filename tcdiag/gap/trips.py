@@ -38,6 +38,7 @@ SIGNALS = sorted({s for v in CHANNELS.values() for s in v} | {"vehicle_speed_kph
                                                                  "trans_input_speed_rpm", "trans_output_speed_rpm",
                                                                  "shift_in_process", "engine_torque_pct",
                                                                  "engine_friction_torque_pct", "accelerator_pedal_pct"})
+SMOOTH_S = 0.3  # moving-average window on the logged speed (s)
 RATIO_MIN_KPH = 10.0  # the motor/vehicle speed ratio only where the bus moves
 
 
@@ -122,6 +123,15 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         vk = vk[idx]
         vk[~np.isfinite(vk)] = 0.0
         notes.append(f"{int(bad.sum())} samples without vehicle speed held over from the last value")
+    # the logged speed is differentiated by the backward model: sensor noise and 1/256 km/h steps
+    # would become acceleration noise (0.05 km/h at 10 Hz is ±0.2 m/s², ±25 kW of inertial power);
+    # a centred 0.5-s moving average removes it and keeps real accelerations (tests: docs/gap.md)
+    k = max(int(round(SMOOTH_S / grid_s)) | 1, 1)
+    if k > 1 and vk.size > k:
+        pad = k // 2
+        ext = np.concatenate([np.full(pad, vk[0]), vk, np.full(pad, vk[-1])])
+        vs_ = np.convolve(ext, np.ones(k) / k, mode="valid")
+        vk = np.where(vk <= 0.0, 0.0, vs_)  # a stop stays a stop
     v = np.maximum(vk, 0.0) * KPH
 
     def col(name):

@@ -1,0 +1,204 @@
+"""`tcdiag gap validate`: the blind check of the gap diagnosis on withheld cases it makes itself.
+
+Each case is one bus with two trips on two different drive cycles, synthesized through the DBCs as
+candump captures and diagnosed from the files alone. The case hides:
+
+* an effect: none (a clean control), one of the library's, or two; each parameter drawn within its
+  realistic range (:data:`tcdiag.vehicle.effects.SPECS`) and away from the null band;
+* a unit of its own: mass, rolling resistance and drag a few % off the preset (σ 3 %, 4 %, 4 %),
+  motor losses ±10 %, so no bus matches the preset the diagnosis assumes;
+* sensor noise (scaled by ``noise``), send-time jitter and dropped frames.
+
+The diagnosis is told nothing. The summary gives the confusion matrix, top-1 accuracy on single
+effects, both-found on pairs, the false-positive rate on clean controls, the median held-out shrink
+with the true effect and the parameter errors.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..vehicle.effects import EFFECTS, SPECS
+from ..vehicle.params import load_vehicle
+
+CYCLES = ("wvu_suburban", "udds_hdv", "wvu_city", "cbd_bus", "new_york_bus", "bus_route")
+BASE_NOISE = {"engine_speed_rpm": 1.0, "trans_input_speed_rpm": 1.0, "motor_torque_nm": 2.0, "motor_speed_rpm": 1.0,
+              "battery_current_a": 0.5, "battery_voltage_v": 0.2, "vehicle_speed_kph": 0.05}
+PAIRS = (("converter_overrun", "engine_braking"), ("accessory_load", "payload_mass"), ("battery_resistance", "regen_limit"),
+         ("accessory_load", "engine_braking"), ("rolling_resistance", "battery_resistance"), ("final_drive", "accessory_load"),
+         ("payload_mass", "regen_limit"), ("engine_braking", "battery_resistance"))
+
+
+def _draw_param(rng, name, veh):
+    spec = SPECS[name]
+    if spec.param is None:
+        return None
+    lo, hi = spec.realistic
+    for _ in range(100):
+        p = float(rng.uniform(lo, hi))
+        if spec.band is None:
+            return p
+        blo, bhi = spec.band(veh)
+        c = 0.5 * (blo + min(bhi, 2 * blo)) if bhi > 1e8 else 0.5 * (blo + bhi)
+        half = (bhi - blo) / 2 if bhi < 1e8 else 0.0
+        if bhi > 1e8:
+            if p < blo * 0.85:
+                return p
+        elif abs(p - c) > 1.5 * half:
+            return p
+    return p
+
+
+def _unit(rng, veh):
+    """A bus of its own: body and motor a few percent off the preset."""
+    b, m = veh.body, veh.motor
+    f = lambda s: float(np.clip(1 + rng.normal(0, s), 1 - 2.5 * s, 1 + 2.5 * s))  # noqa: E731
+    var = {"mass": f(0.03), "crr": f(0.04), "cda": f(0.04), "motor_loss": f(0.10)}
+    v = veh.replace("body", mass_kg=b.mass_kg * var["mass"], crr=b.crr * var["crr"], cda_m2=b.cda_m2 * var["cda"])
+    v = v.replace("motor", loss_fixed_w=m.loss_fixed_w * var["motor_loss"], loss_copper_w_per_nm2=m.loss_copper_w_per_nm2 * var["motor_loss"],
+                  loss_iron_w_per_rad_s=m.loss_iron_w_per_rad_s * var["motor_loss"])
+    return v, var
+
+
+def make_case(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kind: str | None = None, vehicle=None) -> dict:
+    """Synthesize one withheld case (two trips of one bus) into ``out_dir``; its truth as a dict."""
+    from ..vehicle.synthcap import synth_capture
+
+    preset = load_vehicle(vehicle)
+    veh, var = _unit(rng, preset)
+    if kind is None:
+        kind = rng.choice(["none", "single", "single", "single", "pair"])
+    if kind == "none":
+        hidden = []
+    elif kind == "single":
+        hidden = [str(rng.choice(list(EFFECTS)))]
+    else:
+        hidden = list(PAIRS[int(rng.integers(len(PAIRS)))])
+    params = {e: _draw_param(rng, e, preset) for e in hidden}
+    effects = [e if params[e] is None else f"{e}:{SPECS[e].param}={params[e]:.6g}" for e in hidden]
+    cyc = list(rng.choice(list(cycles), size=2, replace=len(cycles) < 2))
+    trips = []
+    nz = {s: v * noise for s, v in BASE_NOISE.items()}
+    for j, c in enumerate(cyc):
+        p = out_dir / f"case{k:03d}_trip{j}_{c}.log"
+        synth_capture(c, p, effects=effects, vehicle=veh, seed=int(rng.integers(1 << 30)), jitter_ms=0.3,
+                      drop_rate=0.001 * max(noise, 0.0), noise=nz, bus=f"case-{k:03d}", district="validate")
+        trips.append(str(p))
+    return {"case": k, "kind": kind, "effects": hidden, "params": params, "unit": var, "cycles": cyc, "trips": trips}
+
+
+def _label(effects):
+    return "+".join(sorted(effects)) if effects else "none"
+
+
+def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, out_dir=None, vehicle=None,
+             workers=None, progress=None, keep_files: bool = False) -> dict:
+    """Run ``cases`` withheld cases and score the diagnosis on them (see module doc)."""
+    from .diagnose import diagnose
+
+    rng = np.random.default_rng(seed)
+    # the mix: a clean control, the single effects in turn, then pairs; shuffled by seed
+    kinds = []
+    for k in range(cases):
+        kinds.append(["none", "single", "single", "pair", "single"][k % 5])
+    singles = list(EFFECTS)
+    rng.shuffle(singles)
+    results = []
+    tmp = tempfile.TemporaryDirectory(prefix="tcdiag-validate-")
+    base = Path(out_dir) / "cases" if (out_dir and keep_files) else Path(tmp.name)
+    base.mkdir(parents=True, exist_ok=True)
+    si = 0
+    for k in range(cases):
+        crng = np.random.default_rng(rng.integers(1 << 32))
+        kind = kinds[k]
+        case = make_case(k, crng, base, cycles=cycles, noise=noise, kind="none" if kind == "none" else ("pair" if kind == "pair" else "single"),
+                         vehicle=vehicle)
+        if kind == "single":  # every effect in turn, so a small run covers the library
+            name = singles[si % len(singles)]
+            si += 1
+            if case["effects"] != [name]:
+                for p in case["trips"]:
+                    Path(p).unlink(missing_ok=True)
+                    Path(p).with_name(Path(p).name.split(".")[0] + ".truth.json").unlink(missing_ok=True)
+                case = _make_single(k, crng, base, name, cycles, noise, vehicle)
+        g = diagnose(case["trips"], vehicle=vehicle, workers=workers)
+        s = g.summary
+        answer = [e for e in s["effects"] if e not in ("none", "unexplained")]
+        true_row = next((r for r in s["ranking"] if case["effects"] and r["effect"] == case["effects"][0]), None)
+        perr = {}
+        for e, f in s["fitted"].items():
+            if e in case["params"] and case["params"][e] is not None and f["value"] is not None:
+                perr[e] = abs(f["value"] - case["params"][e]) / abs(case["params"][e])
+        res = {**{k2: v for k2, v in case.items() if k2 != "trips"}, "answer": s["effects"], "top1": s["ranking"][0]["effect"],
+               "truth_label": _label(case["effects"]), "answer_label": _label(answer) if answer else s["effects"][0],
+               "true_effect_heldout_shrink": (true_row["heldout_shrink"] if true_row else None),
+               "objective_shrink": s["gap"]["objective_shrink_heldout"], "energy_gap_before_pct": s["gap"]["before_pct"],
+               "energy_gap_after_pct": s["gap"]["after_pct"], "param_rel_error": perr,
+               "top_where": (s["where"][0]["by"] + "=" + s["where"][0]["bin"]) if s["where"] else None}
+        results.append(res)
+        if progress:
+            progress(k + 1, cases, res)
+        if not keep_files:
+            for p in case["trips"]:
+                Path(p).unlink(missing_ok=True)
+                Path(p).with_name(Path(p).name.split(".")[0] + ".truth.json").unlink(missing_ok=True)
+    tmp.cleanup()
+    return score(results)
+
+
+def _make_single(k, rng, base, name, cycles, noise, vehicle):
+    from ..vehicle.synthcap import synth_capture
+
+    preset = load_vehicle(vehicle)
+    veh, var = _unit(rng, preset)
+    p = _draw_param(rng, name, preset)
+    eff = [name if p is None else f"{name}:{SPECS[name].param}={p:.6g}"]
+    cyc = list(rng.choice(list(cycles), size=2, replace=len(cycles) < 2))
+    nz = {s: v * noise for s, v in BASE_NOISE.items()}
+    trips = []
+    for j, c in enumerate(cyc):
+        path = base / f"case{k:03d}_trip{j}_{c}.log"
+        synth_capture(c, path, effects=eff, vehicle=veh, seed=int(rng.integers(1 << 30)), jitter_ms=0.3,
+                      drop_rate=0.001 * max(noise, 0.0), noise=nz, bus=f"case-{k:03d}", district="validate")
+        trips.append(str(path))
+    return {"case": k, "kind": "single", "effects": [name], "params": {name: p}, "unit": var, "cycles": cyc, "trips": trips}
+
+
+def score(results: list) -> dict:
+    """The validation table from the cases' results."""
+    singles = [r for r in results if r["kind"] == "single"]
+    pairs = [r for r in results if r["kind"] == "pair"]
+    clean = [r for r in results if r["kind"] == "none"]
+    labels = sorted({r["truth_label"] for r in results} | {r["answer_label"] for r in results})
+    conf = {t: {a: 0 for a in labels} for t in sorted({r["truth_label"] for r in results})}
+    for r in results:
+        conf[r["truth_label"]][r["answer_label"]] += 1
+    shr = [r["true_effect_heldout_shrink"] for r in singles if r["true_effect_heldout_shrink"] is not None]
+    perr = [v for r in results for e, v in r["param_rel_error"].items() if e in r["effects"]]
+    frac = lambda xs: (float(np.mean(xs)) if xs else None)  # noqa: E731
+    return {
+        "cases": len(results),
+        "single_top1": frac([r["top1"] == r["effects"][0] for r in singles]),
+        "single_exact": frac([r["answer"] == r["effects"] for r in singles]),
+        "pair_both_found": frac([set(r["effects"]) <= set(r["answer"]) for r in pairs]),
+        "clean_none": frac([r["answer"] == ["none"] for r in clean]),
+        "false_positive_rate": frac([r["answer"] not in (["none"],) for r in clean]),
+        "median_heldout_shrink_true_effect": float(np.median(shr)) if shr else None,
+        "median_param_rel_error": float(np.median(perr)) if perr else None,
+        "param_within_15pct": frac([v <= 0.15 for v in perr]),
+        "n_single": len(singles), "n_pair": len(pairs), "n_clean": len(clean),
+        "confusion": conf,
+        "results": results,
+    }
+
+
+def write_validation(summary: dict, out_dir) -> str:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    p = out / "validation.json"
+    p.write_text(json.dumps(summary, indent=2, default=float))
+    return str(p)
