@@ -1,0 +1,112 @@
+"""The gap diagnosis, checked where it could be wrong.
+
+The fixtures were made by the vehicle model with effects the diagnosis is not told (their truth JSON
+holds them); `gap validate` makes buses of their own (mass, rolling resistance, drag and motor losses
+off the preset), hidden effects with random parameters, noise and drops, and scores the answers.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tcdiag.capture import read_capture
+from tcdiag.capture.candump import write_candump_log
+from tcdiag.gap.diagnose import GapError, diagnose
+from tcdiag.gap.trips import TripError
+from tcdiag.gap.validate import validate
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "candumps"
+OB = [FIX / "wvu_suburban_overrun_braking.log.xz", FIX / "udds_hdv_overrun_braking.log.xz"]
+BASE = [FIX / "wvu_suburban_baseline.log.xz", FIX / "udds_hdv_baseline.log.xz"]
+
+
+@pytest.fixture(scope="module")
+def ob():
+    return diagnose([str(p) for p in OB])
+
+
+def test_overrun_and_braking_named_and_the_gap_shrinks(ob):
+    s = ob.summary
+    truth = json.loads(OB[0].with_name("wvu_suburban_overrun_braking.truth.json").read_text())
+    assert sorted(truth["effects"]) == ["converter_overrun", "engine_braking"]  # default retarder spin 15 N·m
+    from tcdiag.vehicle.effects import EFFECTS, RunConfig
+    from tcdiag.vehicle.params import load_vehicle
+
+    assert EFFECTS["engine_braking"](RunConfig(vehicle=load_vehicle())).retarder_spin_nm == 15.0
+    assert sorted(s["effects"]) == ["converter_overrun", "engine_braking"]
+    assert s["ranking"][0]["effect"] == "engine_braking"
+    assert s["fitted"]["engine_braking"]["value"] == pytest.approx(15.0, rel=0.15)
+    g = s["gap"]
+    assert g["before_pct"] > 15  # the baseline (lookup converter, idle floor) misses a fifth of the energy
+    assert abs(g["after"]) < 0.2 * abs(g["before"])
+    assert g["objective_shrink_heldout"] >= 0.8
+    # the signature: the gap lies where the engine is dragged, locked coasting and overrun
+    top = [(w["by"], w["bin"]) for w in s["where"][:3]]
+    assert ("converter_state", "locked") in top
+    assert s["holdout"] == "leave-one-trip-out"
+    # the residuals table: per observation, both trips, logged and simulated before/after
+    r = ob.residuals
+    assert set(r.trip.unique()) == {p.name for p in OB}
+    e_before = np.nansum(r.battery_power_w_logged - r.battery_power_w_sim_before) / 3600
+    assert e_before == pytest.approx(g["before"], rel=1e-6)
+
+
+def test_clean_bus_gets_no_diagnosis():
+    g = diagnose([str(p) for p in BASE])
+    s = g.summary
+    assert s["effects"] == ["none"], s["ranking"][:3]
+    # the sim runs at the capture's own 10 Hz grid: no resampling residual
+    assert abs(s["gap"]["before_pct"]) < 1.0
+
+
+def test_one_trip_uses_time_folds_and_says_so():
+    s = diagnose([str(OB[1])], effects="engine_braking,accessory_load,converter_overrun").summary
+    assert s["holdout"] == "four contiguous time folds"
+    assert any("one trip only" in n for n in s["notes"])
+    assert s["effects"][0] == "engine_braking"
+
+
+def test_bad_trips_are_named(tmp_path):
+    fr = read_capture(OB[1])
+    # only the hybrid bus (can1): no CCVS1 vehicle speed
+    keep = np.flatnonzero(fr.channel == fr.channels.index("can1"))[:20000]
+    p = tmp_path / "no_speed.log"
+    write_candump_log(fr.take(keep), p)
+    with pytest.raises(TripError, match="vehicle speed"):
+        diagnose([str(p)])
+    # two buses in one call
+    import shutil
+
+    for name, bus in (("a", "bus-1"), ("b", "bus-2")):
+        shutil.copy(OB[1], tmp_path / f"{name}.log.xz")
+        (tmp_path / f"{name}.truth.json").write_text(json.dumps({"bus": bus}))
+    with pytest.raises(GapError, match="different buses.*bus-1.*bus-2"):
+        diagnose([str(tmp_path / "a.log.xz"), str(tmp_path / "b.log.xz")])
+    with pytest.raises(GapError, match="unknown effect"):
+        diagnose([str(OB[1])], effects="no_such_effect")
+
+
+def test_blind_validation_small():
+    """CI's small `gap validate`: a clean control, single effects and a pair on withheld buses."""
+    s = validate(cases=5, seed=3)
+    assert s["n_clean"] == 1 and s["n_single"] == 3 and s["n_pair"] == 1
+    assert s["clean_none"] == 1.0, s["results"][0]
+    assert s["single_top1"] == 1.0, [(r["effects"], r["answer"]) for r in s["results"]]
+    assert s["pair_both_found"] == 1.0
+    assert s["median_heldout_shrink_true_effect"] >= 0.8
+    assert s["median_param_rel_error"] <= 0.15
+
+
+def test_cli_gap_diagnose_writes_everything(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "tcdiag.cli", "gap", "diagnose", *map(str, OB), "-o", str(tmp_path), "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert sorted(s["effects"]) == ["converter_overrun", "engine_braking"]
+    assert (tmp_path / "gap.json").exists() and (tmp_path / "residuals.parquet").exists()
+    html = (tmp_path / "report.html").read_text()
+    assert "engine_braking" in html and "plot-waterfall" in html and "plot-where" in html
