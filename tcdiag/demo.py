@@ -52,7 +52,20 @@ def run_demo(out_dir, console=None):
         con.print(f"  against the simulation's truth: converter loss {T['converter_loss_wh']:,.0f} Wh, "
                   f"engine braking {T['sinks']['engine_braking_wh']:,.0f} Wh")
     con.print(f"  wrote {paths['report']}")
+    # the seed's story: the sample diagnosed against the baseline model (ADVISOR's lookup converter,
+    # the engine pinned at idle): where the gap lies, which effect the model leaves out, how far it shrinks
+    from .gap.diagnose import diagnose
+    from .gap.report import write_gap
+
+    g = diagnose([cap])
+    gp = write_gap(out / "gap", g)
+    G = g.summary
+    w = G["where"][0] if G["where"] else None
+    con.print(f"  gap: the baseline model misses {G['gap']['before_pct']:.1f} % of the battery energy"
+              + (f", {100 * w['share_of_gap']:.0f} % of it in {w['by'].replace('_', ' ')} = {w['bin']} ({100 * w['share_of_time']:.0f} % of the time)" if w else ""))
+    con.print(f"  [bold]gap answer: {G['answer']}[/] (remaining gap {G['gap']['after_pct']:+.1f} %)")
+    con.print(f"  wrote {gp['report']}")
     cs = write_curves(out / "converter")
     con.print(f"  converter (TC-210): coupling point SR {cs['coupling_point']:.3f}, stall torque ratio {cs['stall_torque_ratio']:.3f}")
     con.print(f"  wrote {out / 'converter' / 'curves.html'} and the coefficient tables")
-    return {"info": info, "decode": summ, "converter": cs, "analysis": paths}
+    return {"info": info, "decode": summ, "converter": cs, "analysis": paths, "gap": gp}
