@@ -7,9 +7,30 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-import cantools
-
 from ..errors import DBCError
+
+
+def _import_cantools():
+    """cantools, without the 0.35 s of asammdf that python-can's MF4 module pulls in through
+    cantools' tester. tcdiag reads MF4 through asammdf directly (capture.pycan.read_mf4), never
+    through python-can's MF4 reader, so asammdf is hidden only while cantools is imported and
+    stays importable afterwards."""
+    import sys
+
+    if "cantools" in sys.modules:
+        return sys.modules["cantools"]
+    hide = "asammdf" not in sys.modules
+    if hide:
+        sys.modules["asammdf"] = None  # import asammdf -> ImportError: python-can marks MF4 unavailable
+    try:
+        import cantools
+    finally:
+        if hide and sys.modules.get("asammdf", 0) is None:
+            del sys.modules["asammdf"]
+    return cantools
+
+
+cantools = _import_cantools()
 
 BUNDLED = ("j1939_bus.dbc", "enova_hybrid.dbc")
 

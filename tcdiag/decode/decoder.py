@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 
 from ..capture.frames import Frames
@@ -104,7 +103,11 @@ class DecodedCapture:
         """
         names = [n for n in (signals or self.signals) if n in self.signals]
         if not names:
-            return pd.DataFrame({"timestamp_s": np.zeros(0)}) if as_frame else {"timestamp_s": np.zeros(0)}
+            if not as_frame:
+                return {"timestamp_s": np.zeros(0)}
+            import pandas as pd
+
+            return pd.DataFrame({"timestamp_s": np.zeros(0)})
         t0 = min(self.signals[n].timestamp_s[0] for n in names if self.signals[n].timestamp_s.size) if t_start is None else t_start
         t1 = max(self.signals[n].timestamp_s[-1] for n in names if self.signals[n].timestamp_s.size) if t_end is None else t_end
         dt = 1.0 / rate_hz
@@ -153,7 +156,11 @@ class DecodedCapture:
                 held = np.where(use, interp, held)
             held[stale_at] = np.nan
             cols[n] = held
-        return pd.DataFrame(cols) if as_frame else cols
+        if not as_frame:
+            return cols
+        import pandas as pd  # lazily: `tcdiag info` and the decode path never need it
+
+        return pd.DataFrame(cols)
 
 
 class Decoder:
