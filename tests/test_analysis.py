@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tcdiag.analysis.pipeline import ST, analyze_capture
+from tcdiag.analysis.pipeline import analyze_capture
 from tcdiag.analysis.report import run_analyze
 from tcdiag.vehicle.model import simulate
 from conftest import needs_peer, needs_shared

@@ -87,7 +87,7 @@ def test_continuity_at_coupling_point_and_sr_one():
     wi = 150.0
     cp = CV.coupling_point
     eps = 1e-9
-    lo, hi = CV.known_speeds([wi, wi], [wi * (cp - eps), wi * (cp + eps)]).as_dict(), None
+    lo = CV.known_speeds([wi, wi], [wi * (cp - eps), wi * (cp + eps)]).as_dict()
     assert lo["regime"][0] == 1 and lo["regime"][1] == 2
     for key in ("Q", "tau_i", "tau_t", "loss"):
         assert abs(lo[key][0] - lo[key][1]) < 1e-5 * max(1.0, abs(lo[key][0]))

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from tcdiag.capture import read_capture
 from tcdiag.capture.candump import write_candump_log
@@ -105,7 +104,6 @@ def _initramfs(tmp: Path, ver: str, results: Path, mp: str) -> Path:
         out = root / "lib" / "modules" / (m.name.split(".ko")[0] + ".ko")
         out.write_bytes(data)
         loads.append(out.name)
-    guest = results / "guest.sh"
     init = f"""#!/bin/busybox sh
 /bin/busybox --install -s /bin
 mount -t proc proc /proc

@@ -490,61 +490,65 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                 pair_rows.append(row)
         pair_rows.sort(key=lambda r: -r["train_shrink"])
     second = None
+    refined = {}
     if chosen:
+        # forward selection on real simulations: every other effect mapped with the first one on at
+        # its fitted value (superposition misses interactions such as the overrun converter's with
+        # engine braking, whose balance the converter sets)
         first = chosen[0]
         m1 = maps[first]
-        d1_b, after1_b, _ = dbs[first]
-        best = None
-        for name, m2 in maps.items():
-            if name == first:
-                continue
+        v1 = float(m1.fine[_fit_idx(m1.Jb, np.ones(J0b.size, bool))]) if SPECS[first].param else None
+        _, after1_b, _ = dbs[first]
+        others = [n for n in maps if n != first]
+        tasks = []
+        for name in others:
             spec2 = SPECS[name]
+            for v in (spec2.grid if spec2.param else (None,)):
+                tasks += [(i, ((first, v1), (name, v))) for i in range(len(trips_k))]
+        got = {(ti, items): o for ti, items, o, err in _run_tasks(tasks, workers) if o is not None}
+        best = None
+        for name in others:
+            spec2 = SPECS[name]
+            vals = list(spec2.grid) if spec2.param else [None]
+            if not all((i, ((first, v1), (name, v))) in got for v in vals for i in range(len(trips_k))):
+                continue
+            Rs = np.stack([np.concatenate([got[(i, ((first, v1), (name, v)))][0] for i in range(len(trips_k))]) for v in vals])
+            cm = _build_map(name, [np.nan if v is None else v for v in vals], Rs, d)
             after_b = np.zeros(J0b.size)
-            k2s = []
             for train, test in folds:
-                k1, k2, Jp = _fit_pair(m1, m2, d, R0, train)
-                after_b[test] = Jp[test]
-                k2s.append(k2)
+                after_b[test] = cm.Jb[_fit_idx(cm.Jb, train), test]
             gain_b = after1_b - after_b
             rem = after1_b[test_all].sum()
             gshr = float(gain_b[test_all].sum() / rem) if rem > 0 else 0.0
             C = _boot_counts(J0b.size, rng, blocks=test_all)
             p05 = float(np.percentile(C @ gain_b, 5))
-            k1a, k2a, Jpa = _fit_pair(m1, m2, d, R0, np.ones(J0b.size, bool))
+            ka = _fit_idx(cm.Jb, np.ones(J0b.size, bool))
+            p2 = float(cm.fine[ka]) if spec2.param else None
             ok_band = True
-            p2 = float(m2.fine[k2a]) if spec2.param else None
             if spec2.param and spec2.band is not None:
                 blo, bhi = spec2.band(veh)
                 ok_band = not (blo <= p2 <= bhi)
-            cand = {"effect": name, "with": first, "remainder_shrink": gshr, "p05": p05, "accepted": bool(p05 > 0 and gshr >= MIN_SHRINK and ok_band),
-                    "k1": k1a, "k2": k2a, "after_b": after_b, "fold_k2": k2s}
+            cand = {"effect": name, "with": first, "remainder_shrink": gshr, "p05": p05,
+                    "accepted": bool(p05 > 0 and gshr >= MIN_SHRINK and ok_band), "v1": v1, "v2": p2, "after_b": after_b}
             if cand["accepted"] and (best is None or gshr > best["remainder_shrink"]):
                 best = cand
         if best is not None:
             second = best
             chosen.append(best["effect"])
-
-    # a pair is refined on real simulations: each effect's response mapped with the other one on at
-    # its fitted value (superposition misses their interaction, e.g. overrun converter and braking)
-    refined = {}
-    if second is not None:
-        e1, e2 = second["with"], second["effect"]
-        v1 = float(maps[e1].fine[second["k1"]]) if SPECS[e1].param else None
-        v2 = float(maps[e2].fine[second["k2"]]) if SPECS[e2].param else None
-        for target, other, vo in ((e2, e1, v1), (e1, e2, v2)):
-            spec = SPECS[target]
-            if spec.param is None:
-                continue
-            vals = sorted(set(spec.grid) | {refined.get(target, v1 if target == e1 else v2)})
-            tasks = [(i, ((other, refined.get(other, vo)), (target, v))) for v in vals for i in range(len(trips_k))]
-            got = {(ti, items): o for ti, items, o, err in _run_tasks(tasks, workers) if o is not None}
-            if len(got) < len(tasks):
-                continue
-            Rs = np.stack([np.concatenate([got[(i, ((other, refined.get(other, vo)), (target, v)))][0] for i in range(len(trips_k))]) for v in vals])
-            cm = _build_map(target, vals, Rs, d)
-            refined[target] = float(cm.fine[_fit_idx(cm.Jb, np.ones(J0b.size, bool))])
-        if refined:
-            notes.append("pair refined on real simulations of each effect with the other on: " + ", ".join(f"{k} = {v:.4g}" for k, v in refined.items()))
+            refined[best["effect"]] = best["v2"]
+            refined[first] = v1
+            # and the first effect refitted with the second on
+            spec = SPECS[first]
+            if spec.param is not None:
+                vals = sorted(set(spec.grid) | {v1})
+                tasks = [(i, ((best["effect"], best["v2"]), (first, v))) for v in vals for i in range(len(trips_k))]
+                got = {(ti, items): o for ti, items, o, err in _run_tasks(tasks, workers) if o is not None}
+                if len(got) == len(tasks):
+                    Rs = np.stack([np.concatenate([got[(i, ((best["effect"], best["v2"]), (first, v)))][0] for i in range(len(trips_k))]) for v in vals])
+                    cm = _build_map(first, vals, Rs, d)
+                    refined[first] = float(cm.fine[_fit_idx(cm.Jb, np.ones(J0b.size, bool))])
+            notes.append("pair fitted on real simulations of each effect with the other on: "
+                         + ", ".join(f"{k} = {v:.4g}" for k, v in refined.items() if v is not None))
 
     # the final model: accepted effects at their fitted values (all trips), simulated for real
     final_items = []
@@ -553,13 +557,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         if spec.param is None:
             final_items.append((name, None))
         else:
-            if second is not None and name == second["effect"]:
-                k = second["k2"]
-            elif second is not None and name == second["with"]:
-                k = second["k1"]
-            else:
-                k = _fit_idx(m.Jb, np.ones(J0b.size, bool))
-            final_items.append((name, refined.get(name, float(m.fine[k]))))
+            final_items.append((name, refined.get(name, float(m.fine[_fit_idx(m.Jb, np.ones(J0b.size, bool))]))))
     final_items = tuple(final_items)
     if final_items:
         for ti, items, o, err in _run_tasks([(i, final_items) for i in range(len(trips_k))], workers):
@@ -579,8 +577,8 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     heldout_shrink_total = float(1 - after_b[test_all].sum() / J0b[test_all].sum()) if J0b[test_all].sum() > 0 else 0.0
     if second is not None:  # a pair's real simulation, scored on all trips, is the check of superposition
         real_shrink = float(1 - J1b.sum() / J0b.sum()) if J0b.sum() > 0 else 0.0
-        notes.append(f"pair {chosen[0]}+{chosen[1]}: superposition predicted a J shrink of "
-                     f"{1 - second['after_b'].sum() / J0b.sum():.2f} (held out), the real simulation of the pair gives {real_shrink:.2f} (all trips)")
+        notes.append(f"pair {chosen[0]}+{chosen[1]}: held-out J shrink {1 - second['after_b'][test_all].sum() / J0b[test_all].sum():.2f}, "
+                     f"the final simulation of the pair {real_shrink:.2f} (all trips)")
 
     summary = _summary(trips_k, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
                        heldout_shrink_total, fold_kind, notes, failed, veh, cands, second)

@@ -337,7 +337,6 @@ def _capability(model: BusModel, v_grid, locked_state: bool):
     w_m = w_out * m.reduction
     with np.errstate(divide="ignore", invalid="ignore"):
         t_cap = np.where(w_m > 1e-6, np.minimum(m.max_torque_nm, m.continuous_kw * 1e3 / w_m), m.max_torque_nm)
-    mph = v_grid / MPH
     out = []
     for gi, ratio in enumerate(d.gear_ratios):
         w_t = w_out * ratio
