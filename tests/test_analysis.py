@@ -120,3 +120,21 @@ def test_report_renders_in_headless_chromium(tmp_path):
     out = Path(__file__).resolve().parents[1] / "test-artifacts"
     out.mkdir(exist_ok=True)
     shutil.copy(shot, out / "report.png")
+
+
+def test_eec1_is_indicated_torque_and_engine_braking_still_found():
+    """J1939 SPN 513 is indicated torque (0-125 %, never negative): the synth sends it as a real ECU
+    does, and the analysis recovers the engine braking from SPN 513 - SPN 514 (EEC3 friction)."""
+    from tcdiag.decode import decode_capture
+
+    name = "wvu_suburban_overrun_braking"
+    _, dec, _ = decode_capture(FIX / f"{name}.log.xz")
+    etq = dec.signals["engine_torque_pct"].value
+    assert np.nanmin(etq) >= 0.0 and np.nanmax(etq) <= 125.0
+    t, sim = _truth(name)
+    conv = t["ledger"]["converter"]
+    a, _, _ = analyze_capture(FIX / f"{name}.log.xz", drive_model=conv["drive"], overrun_model=conv["overrun"])
+    locked_truth = t["ledger"]["by_state"]["locked"]["engine_braking_wh"]
+    assert locked_truth > 500  # most engine braking is taken while locked
+    assert a.ledger["by_state"]["locked"]["engine_braking_wh"] == pytest.approx(locked_truth, rel=0.10)
+    assert a.ledger["method"]["engine_torque"].startswith("EEC1 indicated")
