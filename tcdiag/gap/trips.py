@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TcdiagError
-from ..units import KM_PER_MILE, KPH, RPM
+from ..units import KPH, RPM
 
 
 class TripError(TcdiagError, ValueError):
@@ -165,8 +165,4 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
                 accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes)
 
 
-def speed_bands_kph():
-    return (0.2, 20.0, 40.0, 60.0, 1e9), ("0-20 km/h", "20-40 km/h", "40-60 km/h", "60+ km/h")
-
-
-__all__ = ["Trip", "TripError", "load_trip", "CHANNELS", "KM_PER_MILE"]
+__all__ = ["Trip", "TripError", "load_trip", "CHANNELS"]

@@ -64,7 +64,8 @@ def _unit(rng, veh):
     return v, var
 
 
-def make_case(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kind: str | None = None, vehicle=None) -> dict:
+def make_case(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kind: str | None = None, vehicle=None,
+              effect: str | None = None) -> dict:
     """Synthesize one withheld case (two trips of one bus) into ``out_dir``; its truth as a dict."""
     from ..vehicle.synthcap import synth_capture
 
@@ -75,7 +76,7 @@ def make_case(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kin
     if kind == "none":
         hidden = []
     elif kind == "single":
-        hidden = [str(rng.choice(list(EFFECTS)))]
+        hidden = [effect or str(rng.choice(list(EFFECTS)))]
     else:
         hidden = list(PAIRS[int(rng.integers(len(PAIRS)))])
     params = {e: _draw_param(rng, e, preset) for e in hidden}
@@ -115,16 +116,11 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
     for k in range(cases):
         crng = np.random.default_rng(rng.integers(1 << 32))
         kind = kinds[k]
-        case = make_case(k, crng, base, cycles=cycles, noise=noise, kind="none" if kind == "none" else ("pair" if kind == "pair" else "single"),
-                         vehicle=vehicle)
+        name = None
         if kind == "single":  # every effect in turn, so a small run covers the library
             name = singles[si % len(singles)]
             si += 1
-            if case["effects"] != [name]:
-                for p in case["trips"]:
-                    Path(p).unlink(missing_ok=True)
-                    Path(p).with_name(Path(p).name.split(".")[0] + ".truth.json").unlink(missing_ok=True)
-                case = _make_single(k, crng, base, name, cycles, noise, vehicle)
+        case = make_case(k, crng, base, cycles=cycles, noise=noise, kind=kind, vehicle=vehicle, effect=name)
         g = diagnose(case["trips"], vehicle=vehicle, workers=workers)
         s = g.summary
         answer = [e for e in s["effects"] if e not in ("none", "unexplained")]
@@ -148,24 +144,6 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
                 Path(p).with_name(Path(p).name.split(".")[0] + ".truth.json").unlink(missing_ok=True)
     tmp.cleanup()
     return score(results)
-
-
-def _make_single(k, rng, base, name, cycles, noise, vehicle):
-    from ..vehicle.synthcap import synth_capture
-
-    preset = load_vehicle(vehicle)
-    veh, var = _unit(rng, preset)
-    p = _draw_param(rng, name, preset)
-    eff = [name if p is None else f"{name}:{SPECS[name].param}={p:.6g}"]
-    cyc = list(rng.choice(list(cycles), size=2, replace=len(cycles) < 2))
-    nz = {s: v * noise for s, v in BASE_NOISE.items()}
-    trips = []
-    for j, c in enumerate(cyc):
-        path = base / f"case{k:03d}_trip{j}_{c}.log"
-        synth_capture(c, path, effects=eff, vehicle=veh, seed=int(rng.integers(1 << 30)), jitter_ms=0.3,
-                      drop_rate=0.001 * max(noise, 0.0), noise=nz, bus=f"case-{k:03d}", district="validate")
-        trips.append(str(path))
-    return {"case": k, "kind": "single", "effects": [name], "params": {name: p}, "unit": var, "cycles": cyc, "trips": trips}
 
 
 def score(results: list) -> dict:
