@@ -13,8 +13,11 @@ start, imports, reading, decoding and every output file included:
   linearly to the file: its cost per frame is constant).
 
 Printed: seconds, frames/s and the ratio to the baseline. Goals (issue 14): decode ≥ 15× the
-baseline at 4M frames and ≥ 8× at 1M; analyze of one hour ≤ 3 s. The page cache is dropped before
-each timed command where the machine allows it (root, /proc/sys/vm/drop_caches), else noted.
+baseline at 4M frames and ≥ 8× at 1M; analyze of one hour ≤ 3 s. Each command is timed as the
+median of three runs with the capture and the installed packages in the page cache (as the baseline
+runs, and as a capture just copied off a logger is), and once more after dropping the page cache
+where the machine allows it (root, /proc/sys/vm/drop_caches): then the interpreter, the libraries
+and the capture all come from disk.
 """
 
 from __future__ import annotations
@@ -40,14 +43,20 @@ def drop_caches() -> bool:
         return False
 
 
-def timed(cmd) -> float:
-    cold = drop_caches()
+def _run(cmd) -> float:
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     dt = time.perf_counter() - t
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{r.stderr[-2000:]}")
-    return dt, cold
+    return dt
+
+
+def timed(cmd, repeats: int = 3):
+    """(median of ``repeats`` warm runs, one run after dropping the page cache or None)."""
+    cold = _run(cmd) if drop_caches() else None
+    warm = sorted(_run(cmd) for _ in range(repeats))
+    return warm[len(warm) // 2], cold
 
 
 def main() -> None:
@@ -65,13 +74,15 @@ def main() -> None:
             mb = cap.stat().st_size / 1e6
             base = run_baseline(str(cap), min(n, 400_000))
             base_s = n / base["frames_per_s"]
-            d_s, cold = timed([exe, "decode", str(cap), "-o", str(Path(tmp) / "dec")])
-            a_s, _ = timed([exe, "analyze", str(cap), "-o", str(Path(tmp) / "an")])
-            print(f"{minutes:g} min capture: {n:,} frames, {mb:.0f} MB ({'page cache dropped' if cold else 'page cache NOT dropped (not root)'})")
+            d_s, d_cold = timed([exe, "decode", str(cap), "-o", str(Path(tmp) / "dec")])
+            a_s, a_cold = timed([exe, "analyze", str(cap), "-o", str(Path(tmp) / "an")])
+            print(f"{minutes:g} min capture: {n:,} frames, {mb:.0f} MB")
             print(f"  baseline python-can LogReader + cantools per frame: {base['frames_per_s']:,.0f} frames/s -> {base_s:.1f} s for the file")
-            print(f"  tcdiag decode (process): {d_s:.2f} s = {n / d_s / 1e6:.2f} M frames/s = {base_s / d_s:.1f}x the baseline")
-            print(f"  tcdiag analyze (process): {a_s:.2f} s = {n / a_s / 1e6:.2f} M frames/s = {base_s / a_s:.1f}x the baseline")
-
+            for name, w, c in (("decode", d_s, d_cold), ("analyze", a_s, a_cold)):
+                cold_txt = (f"; page cache dropped first: {c:.2f} s = {base_s / c:.1f}x" if c is not None
+                            else "; page cache not dropped (not root)")
+                print(f"  tcdiag {name} (process, median of 3): {w:.2f} s = {n / w / 1e6:.2f} M frames/s = "
+                      f"{base_s / w:.1f}x the baseline{cold_txt}")
 
 if __name__ == "__main__":
     main()

@@ -77,7 +77,7 @@ def _decode_job(spec: dict) -> dict:
     try:
         kw = spec["kw"]
         frames, decoded, dbcs = decode_capture(spec["capture"], kw.get("dbc"), fmt=kw.get("fmt"), strict=kw.get("strict", False),
-                                               signal_map=kw.get("signal_map"))
+                                               signal_map=kw.get("signal_map"), for_writing=True)
         rd = RunDir(spec["out"], spec["force"], spec["command"])
         with rd as tmp:
             summary = write_decoded(tmp, spec["capture"], frames, decoded, dbcs, rate_hz=kw.get("rate_hz", 10.0),

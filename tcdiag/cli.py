@@ -226,7 +226,7 @@ def decode(
     try:
         with console.status(f"decoding {capture} ..."):
             frames, decoded, dbcs = decode_capture(capture, dbc or None, fmt=fmt, strict=strict, source_filter=_source_filter(source),
-                                                   signal_map=signal_map)
+                                                   signal_map=signal_map, for_writing=True)
             rd = RunDir(out_dir, force, "tcdiag decode " + " ".join(sys.argv[2:]))
             with rd as tmp:
                 summary = write_decoded(tmp, capture, frames, decoded, dbcs, rate_hz=rate, staleness_s=staleness, write_frames=frames_out)
@@ -1005,6 +1005,12 @@ def main():
     except KeyboardInterrupt:
         console.print("[yellow]interrupted[/]")
         sys.exit(130)
+    finally:
+        # the command has finished (its outputs moved in, or its error said): an interrupt during the
+        # interpreter's exit (joining threads, closing the worker pool) can no longer change the result
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 if __name__ == "__main__":  # pragma: no cover

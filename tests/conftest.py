@@ -12,6 +12,13 @@ import pytest
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
+# compiled DBCs are cached between processes (tcdiag.decode.dbc.cache_dir): the tests start from an
+# empty cache of their own, never the developer's
+if "TCDIAG_CACHE_DIR" not in os.environ:
+    import tempfile
+
+    os.environ["TCDIAG_CACHE_DIR"] = tempfile.mkdtemp(prefix="tcdiag-test-cache-")
+
 
 def under_ci() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")

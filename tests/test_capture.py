@@ -295,3 +295,76 @@ def test_word_parallel_parser_agrees_with_the_generic_one(tmp_path, lines, final
     assert fast.channels == generic.channels
     for col in ("timestamp_s", "channel", "arbitration_id", "is_extended", "is_fd", "is_error", "is_remote", "dlc", "data"):
         assert np.array_equal(getattr(fast, col), getattr(generic, col)), col
+
+
+def test_split_reader_equals_one_process(tmp_path):
+    """A big plain log read by 2 and 3 processes gives the one-process result exactly: every frame
+    column, the skip report with its line numbers, the clock repair with its line numbers. Bad
+    lines, an out-of-order block and a clock step sit next to the cut points, where an offset error
+    between the ranges would show."""
+    import lzma
+
+    from tcdiag.capture import candump
+
+    src = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "wvu_suburban_overrun_braking.log.xz"
+    lines = lzma.decompress(src.read_bytes()).split(b"\n")[:-1]
+    n = len(lines)
+    for cut in (n // 3, n // 2, 2 * n // 3):  # around the cuts of 2 and 3 ranges
+        lines[cut - 1] = b"(garbage line"
+        lines[cut + 2] = lines[cut + 2].replace(b"#", b"#ZZ", 1)  # non-hex data
+        lines[cut - 5], lines[cut - 4] = lines[cut - 4], lines[cut - 5]  # two lines out of order
+    # a bad timestamp and a clock step back of an hour, both in the second half
+    t_bad = 3 * n // 5
+    lines[t_bad] = b"(1999999999.000000)" + lines[t_bad][19:]
+    step = 4 * n // 5
+    lines[step:] = [b"(%.6f)" % (float(x[1:18]) - 3600.0) + x[19:] for x in lines[step:]]
+    p = tmp_path / "big.log"
+    p.write_bytes(b"\n".join(lines) + b"\n")
+    assert candump._split_workers(p, 3) == 3 and candump._split_workers(p, 1) == 1
+    shm = Path("/dev/shm")
+    before = set(shm.glob("tcdiag-*")) if shm.is_dir() else set()
+    one = read_candump_log(p, workers=1)
+    assert one.skipped.total == 6 and one.clock["retimed"] == 1 and one.clock["segments"] == 2
+    for w in (2, 3):
+        many = read_candump_log(p, workers=w)
+        for c in ("timestamp_s", "channel", "arbitration_id", "is_extended", "is_fd", "is_error", "is_remote", "dlc", "data"):
+            np.testing.assert_array_equal(getattr(many, c), getattr(one, c), err_msg=f"{c} with {w} workers")
+        assert many.channels == one.channels and many.lines_read == one.lines_read == n
+        assert many.skipped.as_dict() == one.skipped.as_dict()
+        assert many.clock == one.clock
+    assert (set(shm.glob("tcdiag-*")) if shm.is_dir() else set()) <= before  # every shipped range taken back
+
+
+def _failing_last_range(path, lo, hi, chunk):
+    from tcdiag.capture import candump
+
+    if hi == os.path.getsize(path):
+        raise OSError("disk went away")
+    return candump._real_range_worker(path, lo, hi, chunk)
+
+
+def test_split_reader_leaves_nothing_when_a_range_fails(tmp_path, monkeypatch):
+    """A child's range that fails raises in the caller (no partial result), and the ranges that did
+    come back leave no /dev/shm file behind."""
+    from tcdiag import _procs
+    from tcdiag.capture import candump
+
+    p = tmp_path / "big.log"
+    row = b"(1635188455.020850) can0 18F00E00#821639C4FFFFFFFF\n"
+    p.write_bytes(row * (candump.SPLIT_MIN_BYTES // len(row) * 2 + 10))
+    shm = Path("/dev/shm")
+    before = set(shm.glob("tcdiag-*")) if shm.is_dir() else set()
+    monkeypatch.setattr(candump, "_real_range_worker", candump._range_worker, raising=False)
+    monkeypatch.setattr(candump, "_range_worker", _failing_last_range)
+    for ex in _procs._POOLS.values():  # fresh children: forked with the patched module
+        ex.shutdown()
+    _procs._POOLS.clear()
+    try:
+        with pytest.raises(OSError, match="disk went away"):
+            candump.read_candump_log(p, workers=3)
+    finally:
+        for ex in _procs._POOLS.values():
+            ex.shutdown()
+        _procs._POOLS.clear()
+    after = set(shm.glob("tcdiag-*")) if shm.is_dir() else set()
+    assert after <= before

@@ -331,3 +331,41 @@ def test_bundled_value_tables_are_raw_values_as_dbc_defines_them():
         for s in msg.signals:
             for raw in (s.choices or {}):
                 assert 0 <= raw < (1 << s.length), (msg.name, s.name, raw)
+
+
+def test_compiled_dbcs_cached_between_processes(tmp_path):
+    """A second process loads the compiled DBCs from the cache without importing cantools, and the
+    set equals a fresh compile field by field; a corrupt cache file and an edited DBC are compiled
+    again; cantools' own messages are still there on demand."""
+    import os
+    import pickle
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TCDIAG_CACHE_DIR=str(tmp_path / "cache"))
+    prog = ("import sys, pickle; from tcdiag.decode.dbc import load_dbcs; d = load_dbcs(sys.argv[1:] or None); "
+            "sys.stdout.buffer.write(pickle.dumps((d, 'cantools' in sys.modules)))")
+
+    def load(*paths):
+        r = subprocess.run([sys.executable, "-c", prog, *map(str, paths)], env=env, capture_output=True, check=True)
+        return pickle.loads(r.stdout)
+
+    fresh, imported = load()
+    assert imported and len(list((tmp_path / "cache").glob("dbc-*.pickle"))) == 1
+    cached, imported = load()
+    assert not imported
+    assert [m.__getstate__() for m in cached.messages] == [m.__getstate__() for m in fresh.messages]
+    assert (cached.files, cached.warnings, cached.mapping) == (fresh.files, fresh.warnings, fresh.mapping)
+    eec1 = cached.by_name("EEC1").cantools_message
+    assert eec1 is not None and eec1.frame_id == fresh.by_name("EEC1").frame_id
+    next((tmp_path / "cache").glob("dbc-*.pickle")).write_bytes(b"not a pickle")
+    again, imported = load()
+    assert imported and [m.__getstate__() for m in again.messages] == [m.__getstate__() for m in fresh.messages]
+    edited = tmp_path / "j1939_bus.dbc"
+    text = bundled_dbc_paths()[0].read_text().replace("engine_speed_rpm : 24|16@1+ (0.125,0)", "engine_speed_rpm : 24|16@1+ (0.25,0)")
+    assert text != bundled_dbc_paths()[0].read_text()
+    edited.write_text(text)
+    d, imported = load(edited)
+    assert imported and next(s for s in d.by_name("EEC1").signals if s.name == "engine_speed_rpm").scale == 0.25
+    d, imported = load(edited)
+    assert not imported and next(s for s in d.by_name("EEC1").signals if s.name == "engine_speed_rpm").scale == 0.25

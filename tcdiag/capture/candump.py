@@ -538,18 +538,114 @@ def open_maybe_gzip(path: Path):
     return open(path, "rb")
 
 
-def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = CHUNK_BYTES) -> Frames:
+SPLIT_MIN_BYTES = 16 << 20  # below this a second process costs more than it saves
+
+
+def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = CHUNK_BYTES,
+                     workers: int | None = None) -> Frames:
     """Read a ``candump -l`` log (plain, gzip, xz or bzip2) into a :class:`Frames` table.
 
     The file streams through one reused buffer chunk by chunk, so memory follows the frames it
-    yields, not the file. (Threads gained nothing measurable: numpy's many small operations are
-    GIL-bound; for both cores see :func:`tcdiag.decode.pipeline.read_wide`.)
+    yields, not the file. An uncompressed log of at least :data:`SPLIT_MIN_BYTES` is split at line
+    boundaries across ``workers`` processes (this one parses the first range; the frames, line
+    numbers and skip reports are joined in file order before the clock repair, so the result is the
+    one process's exactly). ``workers=None``: one per core (up to 8) in the ``tcdiag`` command's own
+    process, 1 (no child processes) in a library caller's. Threads were measured and gain 20 %:
+    numpy's many small operations hold the GIL between them.
     """
     path = Path(path)
+    n = _split_workers(path, workers)
+    if n > 1:
+        return _finish(_parse_split(path, n, chunk_bytes), path, strict)
     with open_tolerant(path) as fh:
         parts = parse_log_stream(fh, chunk_bytes)
     fr = _finish(parts, path, strict, ended_early=fh.ended_early)
     return fr
+
+
+def _split_workers(path: Path, workers: int | None) -> int:
+    """How many processes read this log: 1 unless it is plain, big enough and cores are there."""
+    import os
+
+    from .._tuning import FAST_CLI
+
+    if workers is None:
+        workers = min(os.cpu_count() or 1, 8) if FAST_CLI else 1
+    if workers <= 1:
+        return 1
+    try:
+        size = path.stat().st_size
+    except OSError:
+        return 1
+    if size < SPLIT_MIN_BYTES or _codec(path) is not None:
+        return 1
+    return max(1, min(workers, size // (SPLIT_MIN_BYTES // 2)))
+
+
+def _range_worker(path, lo: int, hi: int, chunk_bytes: int) -> dict:
+    """A child process's range of the log: its frames shipped back (see tcdiag._procs.ship)."""
+    from .._procs import ship
+
+    r = _ByteRange(path, lo, hi)
+    try:
+        parts = parse_log_stream(r, chunk_bytes)
+    finally:
+        r.close()
+    parts = [p for p in parts if p is not None] or [Frames.empty()]
+    width = max(p.width for p in parts)
+    names: list = []
+    for p in parts:
+        names += [c for c in p.channels if c not in names]
+    ln = [_line_numbers(p) for p in parts]
+    n = sum(x.size for x in ln)
+    consecutive = n == 0 or bool(ln[-1][-1] - ln[0][0] == n - 1)  # increasing: true only for 1..n in a row
+    cols = ("timestamp_s", "arbitration_id", "is_extended", "is_fd", "is_error", "is_remote", "dlc")
+    arrays = {c: [getattr(p, c) for p in parts] for c in cols}
+    arrays["channel"] = [np.array([names.index(c) for c in p.channels] + [-1], np.int16)[p.channel] for p in parts]
+    arrays["data"] = [p.data if p.width == width else np.pad(p.data, ((0, 0), (0, width - p.width))) for p in parts]
+    if not consecutive:
+        arrays["line"] = ln
+    skipped = SkipReport()
+    for p in parts:
+        skipped.merge(p.skipped)
+    return {"arrays": ship(arrays), "channels": names, "lines_read": sum(p.lines_read for p in parts),
+            "first_line": int(ln[0][0]) if n else 1, "skipped": (dict(skipped.counts), dict(skipped.first_lines))}
+
+
+def _parse_split(path: Path, n: int, chunk_bytes: int) -> list:
+    """Parts of the whole log in file order, ranges 1..n-1 parsed by child processes meanwhile."""
+    from .._procs import discard, fork_pool, unship
+
+    size = path.stat().st_size
+    cuts = [0] + [newline_after(path, size * k // n) for k in range(1, n)] + [size]
+    futures = [fork_pool(n - 1).submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes) for k in range(1, n)]
+    try:
+        r = _ByteRange(path, cuts[0], cuts[1])
+        try:
+            parts = parse_log_stream(r, chunk_bytes)
+        finally:
+            r.close()
+        offset = sum(p.lines_read for p in parts)
+        for f in futures:
+            res = f.result()
+            a = unship(res["arrays"])
+            part = Frames(a["timestamp_s"], a["channel"], res["channels"], a["arbitration_id"], a["is_extended"], a["is_fd"],
+                          a["is_error"], a["is_remote"], a["dlc"], a["data"], lines_read=res["lines_read"])
+            part._line_numbers = a["line"] + offset if "line" in a else res["first_line"] + offset
+            counts, first = res["skipped"]
+            part.skipped.counts = counts
+            part.skipped.first_lines = {k: [x + offset for x in v] for k, v in first.items()}
+            parts.append(part)
+            offset += res["lines_read"]
+    except BaseException:
+        for f in futures:  # no /dev/shm file left behind, whatever failed
+            f.cancel()
+            try:
+                discard(f.result()["arrays"])
+            except BaseException:
+                pass
+        raise
+    return parts
 
 
 def parse_log_stream(fh, chunk_bytes: int = CHUNK_BYTES) -> list:

@@ -68,6 +68,10 @@ def repair(t: np.ndarray):
     n = t.size
     if n < 2 or not np.isfinite(t).all():
         return t, np.arange(n), rep
+    d = np.diff(t)
+    if d.min() >= 0 and d.max() <= JUMP_S:  # the usual clock: in order, no jump (one pass, nothing to do)
+        rep["n_gaps"] = 0
+        return t, np.arange(n), rep
     t, bad = _fix_outliers(t)
     if bad.size:
         rep["retimed"] = int(bad.size)

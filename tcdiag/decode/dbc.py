@@ -22,7 +22,7 @@ def _import_cantools():
 
     from .._tuning import FAST_CLI
 
-    if "cantools" in sys.modules:
+    if sys.modules.get("cantools") is not None:
         return sys.modules["cantools"]
     hide = FAST_CLI and "asammdf" not in sys.modules and "can" not in sys.modules
     if hide:
@@ -33,9 +33,6 @@ def _import_cantools():
         if hide and sys.modules.get("asammdf", 0) is None:
             del sys.modules["asammdf"]
     return cantools
-
-
-cantools = _import_cantools()
 
 BUNDLED = ("j1939_bus.dbc", "enova_hybrid.dbc")
 
@@ -97,9 +94,22 @@ class CMessage:
     signals: list
     cycle_time_ms: int | None
     db_name: str
-    cantools_message: object = field(repr=False, default=None)
+    _cantools: object = field(repr=False, default=None)  # parsed on first use (a cached set has none)
     vectorizable: bool = True
     why_not: str = ""
+    _dbc_text: str = field(repr=False, default="")  # the DBC's text, to parse the message from when asked
+
+    @property
+    def cantools_message(self):
+        """cantools' own Message (for the per-frame fallback and tests); parsed on first use."""
+        if self._cantools is None and self._dbc_text:
+            self._cantools = _parse_dbc(self._dbc_text).get_message_by_name(self.name)
+        return self._cantools
+
+    def __getstate__(self):  # the compiled form only: cantools objects are parsed again on demand
+        d = dict(self.__dict__)
+        d["_cantools"] = None
+        return d
 
     @property
     def source_address(self) -> int | None:
@@ -113,9 +123,14 @@ class DBCSet:
     signal was found (``mapping``)."""
     messages: list
     files: list  # [(name, sha256)]
-    databases: list = field(default_factory=list, repr=False)
+    texts: list = field(default_factory=list, repr=False)  # each DBC's text, for cantools on demand
     warnings: list = field(default_factory=list)  # what in the DBCs can never decode, said once at load
     mapping: dict = field(default_factory=dict)  # canonical name -> how it was found ("name", "SPN 190 (EEC1.EngineSpeed)", ...)
+
+    @property
+    def databases(self) -> list:
+        """cantools' Database of each DBC (parsed on first use)."""
+        return [_parse_dbc(t) for t in self.texts]
 
     def by_name(self, name: str) -> CMessage:
         """The message called ``name`` (KeyError if none)."""
@@ -129,7 +144,17 @@ class DBCSet:
         return [s.name for m in self.messages for s in m.signals]
 
 
-def _compile_message(m, db_name: str) -> CMessage:
+_PARSED: dict = {}
+
+
+def _parse_dbc(text: str):
+    """cantools' Database of a DBC text (kept per process)."""
+    if text not in _PARSED:
+        _PARSED[text] = _import_cantools().database.load_string(text, database_format="dbc", strict=False)
+    return _PARSED[text]
+
+
+def _compile_message(m, db_name: str, text: str = "") -> CMessage:
     j1939 = m.is_extended_frame and (getattr(m, "protocol", None) == "j1939")
     sigs = []
     vec, why = True, ""
@@ -158,7 +183,8 @@ def _compile_message(m, db_name: str) -> CMessage:
         ))
     return CMessage(name=m.name, frame_id=m.frame_id, is_extended=m.is_extended_frame, j1939=j1939,
                     pgn=j1939_pgn(m.frame_id) if j1939 else None, length=m.length, signals=sigs,
-                    cycle_time_ms=m.cycle_time, db_name=db_name, cantools_message=m, vectorizable=vec, why_not=why)
+                    cycle_time_ms=m.cycle_time, db_name=db_name, _cantools=m, vectorizable=vec, why_not=why,
+                    _dbc_text=text)
 
 
 _CACHE: dict = {}
@@ -195,8 +221,7 @@ def canonical_names() -> dict:
     """Canonical signal name -> its J1939 SPN (None for the hybrid bus), from the bundled DBCs."""
     if not _CANON:
         for p in bundled_dbc_paths():
-            db = cantools.database.load_string(Path(p).read_text(), database_format="dbc", strict=False)
-            for m in db.messages:
+            for m in _parse_dbc(Path(p).read_text()).messages:
                 for sg in m.signals:
                     a = (sg.dbc.attributes if sg.dbc else {}).get("SPN")
                     _CANON[sg.name] = int(a.value) if a is not None else None
@@ -283,27 +308,80 @@ def load_dbcs(paths=None, signal_map=None) -> DBCSet:
     key = tuple((str(p), hashlib.sha256(raw).hexdigest()) for p, raw in raws) + (repr(sorted((sm or {}).items())),)
     if key in _CACHE:
         return _CACHE[key]
-    dbs_ = _load_dbcs(raws, sm, str(signal_map) if signal_map else "signal map")
+    dbs_ = _disk_cached(raws, sm, str(signal_map) if signal_map else "signal map")
     if len(_CACHE) > 8:
         _CACHE.clear()
     _CACHE[key] = dbs_
     return dbs_
 
 
+CACHE_FORMAT = 1  # bump when CMessage/CSignal/DBCSet change shape
+
+
+def cache_dir() -> Path | None:
+    """Where compiled DBCs are kept between processes: $TCDIAG_CACHE_DIR, else
+    $XDG_CACHE_HOME/tcdiag (~/.cache/tcdiag); TCDIAG_CACHE_DIR=off disables it."""
+    import os
+
+    d = os.environ.get("TCDIAG_CACHE_DIR")
+    if d:
+        return None if d.lower() in ("off", "0", "none") else Path(d)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "tcdiag"
+
+
+def _disk_cached(raws, sm, sm_source) -> DBCSet:
+    """The compiled DBC set from the cache when these exact files (names and bytes), this signal map
+    and this tcdiag version were compiled before; else compiled with cantools and stored. A process
+    that finds it skips importing cantools and parsing (0.1 s of every command). Any cache problem
+    (unwritable, corrupt, stale) falls back to compiling."""
+    import os
+    import pickle
+    import warnings as _w
+
+    from .. import __version__
+
+    h = hashlib.sha256(f"{CACHE_FORMAT}|{__version__}|{sm_source if sm else ''}|{sorted((sm or {}).items())!r}".encode())
+    for p, raw in raws:
+        h.update(p.name.encode() + b"\0" + hashlib.sha256(raw).digest())
+    d = cache_dir()
+    f = d / f"dbc-{h.hexdigest()[:32]}.pickle" if d else None
+    if f is not None and f.is_file():
+        try:
+            dbs_ = pickle.loads(f.read_bytes())
+            if isinstance(dbs_, DBCSet):
+                for w in dbs_.warnings:  # said as a fresh load says them
+                    _w.warn(w, stacklevel=4)
+                return dbs_
+        except Exception:  # a corrupt or foreign cache file: compile again
+            pass
+    dbs_ = _load_dbcs(raws, sm, sm_source)
+    if f is not None:
+        try:
+            f.parent.mkdir(parents=True, exist_ok=True)
+            tmp = f.with_name(f".{f.name}.{os.getpid()}")
+            tmp.write_bytes(pickle.dumps(dbs_, protocol=pickle.HIGHEST_PROTOCOL))
+            os.replace(tmp, f)
+        except OSError:
+            pass
+    return dbs_
+
+
 def _load_dbcs(raws, signal_map=None, sm_source="signal map") -> DBCSet:
-    msgs, files, dbs, warns = [], [], [], []
+    msgs, files, texts, warns = [], [], [], []
     seen_exact: dict = {}
     seen_pgn: dict = {}
     seen_signal: dict = {}
     for p, raw in raws:
+        text = raw.decode("utf-8", errors="replace")
         try:
-            db = cantools.database.load_string(raw.decode("utf-8", errors="replace"), database_format="dbc", strict=False)
+            db = _parse_dbc(text)
         except Exception as e:
             raise DBCError(f"{p}: cannot load as DBC: {e}") from None
-        dbs.append(db)
+        texts.append(text)
         files.append((p.name, hashlib.sha256(raw).hexdigest()))
         for m in db.messages:
-            cm = _compile_message(m, p.name)
+            cm = _compile_message(m, p.name, text)
             if cm.j1939:
                 # one PGN may be defined once per source address (J1939: the same parameter group
                 # from two ECUs); the same PGN from the same source twice is a conflict
@@ -336,4 +414,4 @@ def _load_dbcs(raws, signal_map=None, sm_source="signal map") -> DBCSet:
 
     for w in warns:
         _w.warn(w, stacklevel=3)
-    return DBCSet(msgs, files, dbs, warns, mapping)
+    return DBCSet(msgs, files, texts, warns, mapping)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import json
 from pathlib import Path
 
@@ -16,13 +17,44 @@ from .dbc import load_dbcs
 from .decoder import DecodedCapture, Decoder
 
 
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 of a file's bytes (hex), as written into every output's metadata."""
+def _sha256(path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+_HASHING: dict = {}  # (path, size, mtime) -> Future of the hash started by hash_in_background
+
+
+def _stat_key(path):
+    st = os.stat(path)
+    return (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+
+
+def hash_in_background(path) -> None:
+    """Start hashing a file on a thread (hashlib releases the GIL), for :func:`file_sha256` to
+    collect: a 200 MB capture costs 0.19 s of hashing, hidden behind the decode that follows."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    try:
+        key = _stat_key(path)
+    except OSError:
+        return
+    if key not in _HASHING:
+        ex = ThreadPoolExecutor(1)
+        _HASHING[key] = ex.submit(_sha256, path)
+        ex.shutdown(wait=False)
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes (hex), as written into every output's metadata."""
+    try:
+        fut = _HASHING.pop(_stat_key(path), None)
+    except OSError:
+        fut = None
+    return fut.result() if fut is not None else _sha256(path)
 
 
 def _meta(path, dbcs, extra=None) -> dict:
@@ -37,17 +69,25 @@ def _meta(path, dbcs, extra=None) -> dict:
     return m
 
 
+SIGNALS_PARQUET = dict(compression="lz4", use_dictionary=["signal", "message", "channel", "label"],
+                       column_encoding={"timestamp_s": "BYTE_STREAM_SPLIT", "value": "BYTE_STREAM_SPLIT"},
+                       write_statistics=["timestamp_s", "signal"])
+
+
 def _with_meta(table: pa.Table, meta: dict) -> pa.Table:
     md = dict(table.schema.metadata or {})
     md.update({f"tcdiag.{k}".encode(): str(v).encode() for k, v in meta.items()})
     return table.replace_schema_metadata(md)
 
 
-def decode_capture(path, dbc_paths=None, fmt=None, strict=False, source_filter=None, signal_map=None):
+def decode_capture(path, dbc_paths=None, fmt=None, strict=False, source_filter=None, signal_map=None, for_writing=False):
     """Read and decode a capture. Returns (frames, decoded, dbcs). ``signal_map``: a TOML path or dict
-    (canonical name -> DBC signal); J1939 signals reach their canonical names by SPN without one."""
+    (canonical name -> DBC signal); J1939 signals reach their canonical names by SPN without one.
+    ``for_writing``: the capture's hash for :func:`write_decoded` is computed while the frames decode."""
     dbcs = load_dbcs(dbc_paths, signal_map)
     frames = read_capture(path, fmt=fmt, strict=strict)
+    if for_writing:
+        hash_in_background(path)
     decoded = Decoder(dbcs, source_filter=source_filter).decode(frames)
     return frames, decoded, dbcs
 
@@ -62,20 +102,27 @@ def write_decoded(out_dir, path, frames: Frames, decoded: DecodedCapture, dbcs, 
     meta = _meta(path, dbcs, {"skipped": frames.skipped.as_dict(), "stats": decoded.stats})
     paths = {}
     lt = _with_meta(decoded.long_table(), meta)
-    # encodings chosen by measurement on a 1M-frame capture (1.29M samples): dictionary pages only for
-    # the repeated strings, statistics only where a reader filters (time, signal): 87 ms and 4.3 MB,
-    # against 167 ms and 4.7 MB for pyarrow's defaults; zstd beats lz4/snappy on size (4.3 vs 7 MB)
-    # at the same speed within 15 ms
-    pq.write_table(lt, out / "signals.parquet", compression="zstd", use_dictionary=["signal", "message", "channel", "label"],
-                   write_statistics=["timestamp_s", "signal"])
-    paths["signals"] = str(out / "signals.parquet")
-    wide = decoded.wide(rate_hz=rate_hz, staleness_s=staleness_s, as_frame=False)
-    from .._arrow import num
+    # encodings chosen by measurement (4M-frame capture, 5.17M samples; benchmarks/parquet_encodings.py):
+    # dictionary pages for the repeated strings, byte-stream-split for the two float columns (their
+    # bytes grouped by position compress well and fast), lz4, statistics only where a reader filters
+    # (time, signal): 0.25 s and 13.7 MB, against 0.48 s / 17.2 MB for zstd without the split and
+    # 0.37 s / 13.0 MB for zstd with it; reading it back is 0.09 s against 0.17-0.87 s.
+    # The long table is written on a second thread while the wide table is built (Arrow's writer
+    # releases the GIL).
+    from concurrent.futures import ThreadPoolExecutor
 
-    wt = pa.Table.from_arrays([num(np.asarray(v, float)) for v in wide.values()], names=list(wide))
-    wt = _with_meta(wt, dict(meta, rate_hz=str(rate_hz), staleness_s="auto" if staleness_s is None else str(staleness_s)))
-    pq.write_table(wt, out / "wide.parquet", compression="zstd", use_dictionary=False, write_statistics=["timestamp_s"])
-    paths["wide"] = str(out / "wide.parquet")
+    paths["signals"] = str(out / "signals.parquet")
+    with ThreadPoolExecutor(1) as ex:
+        job = ex.submit(pq.write_table, lt, out / "signals.parquet", **SIGNALS_PARQUET)
+        wide = decoded.wide(rate_hz=rate_hz, staleness_s=staleness_s, as_frame=False)
+        from .._arrow import num
+
+        wt = pa.Table.from_arrays([num(np.asarray(v, float)) for v in wide.values()], names=list(wide))
+        wt = _with_meta(wt, dict(meta, rate_hz=str(rate_hz), staleness_s="auto" if staleness_s is None else str(staleness_s)))
+        pq.write_table(wt, out / "wide.parquet", compression="lz4", use_dictionary=False, write_statistics=["timestamp_s"],
+                       column_encoding={c: "BYTE_STREAM_SPLIT" for c in wt.column_names})
+        paths["wide"] = str(out / "wide.parquet")
+        job.result()
     if write_frames:
         ft = _with_meta(frames.to_arrow(), meta)
         pq.write_table(ft, out / "frames.parquet", compression="zstd")
