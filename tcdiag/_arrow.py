@@ -38,5 +38,9 @@ def strs(items) -> pa.Array:
 
 
 def dictionary(codes, values, mask=None) -> pa.DictionaryArray:
-    """Dictionary-encoded strings: int32 ``codes`` into the list ``values``."""
-    return pa.DictionaryArray.from_arrays(num(np.asarray(codes, np.int32), mask), strs(values))
+    """Dictionary-encoded strings: signed integer ``codes`` (int8/16/32 kept as they are, others as
+    int32) into the list ``values``."""
+    codes = np.asarray(codes)
+    if codes.dtype not in (np.int8, np.int16, np.int32):
+        codes = codes.astype(np.int32)
+    return pa.DictionaryArray.from_arrays(num(codes, mask), strs(values))

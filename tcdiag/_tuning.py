@@ -31,6 +31,7 @@ def tune_malloc() -> bool:
     _done = True
     if os.environ.get("TCDIAG_NO_MALLOPT") or not sys.platform.startswith("linux"):
         return False
+    _no_hugepages()
     try:
         libc = ctypes.CDLL("libc.so.6")
         ok = libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) == 1
@@ -38,3 +39,20 @@ def tune_malloc() -> bool:
         return bool(ok)
     except (OSError, AttributeError):
         return False
+
+
+def _no_hugepages() -> None:
+    """numpy asks for transparent huge pages on its big arrays (madvise). The arrays of a decode live
+    briefly and each fresh one is faulted in and zeroed 2 MB at a time (with compaction where memory
+    is fragmented): on the 2-core VM, `tcdiag decode` of 4M frames spent 0.47-0.60 s in the kernel
+    with them and 0.34-0.36 s without, 1.47-1.52 s against 1.49-1.71 s in all (NUMPY_MADVISE_HUGEPAGE=0
+    vs 1, three runs each). Off in tcdiag's own processes, unless the user set the variable."""
+    if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
+        return
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # numpy 1.x
+        from numpy.core import multiarray
+    setter = getattr(multiarray, "_set_madvise_hugepage", None)
+    if setter is not None:
+        setter(False)

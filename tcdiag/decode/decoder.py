@@ -51,17 +51,20 @@ class DecodedCapture:
         ts = np.concatenate([self.signals[n].timestamp_s for n in names])
         val = np.concatenate([self.signals[n].value for n in names])
         counts = np.array([self.signals[n].timestamp_s.size for n in names])
-        sig_codes = np.repeat(np.arange(len(names), dtype=np.int32), counts)
+        # dictionary codes as narrow as they fit (a 4M-frame hour is 5M rows: int16 halves these columns)
+        code_t = np.int16 if len(names) < 32768 else np.int32
+        sig_codes = np.repeat(np.arange(len(names), dtype=code_t), counts)
         msgs = sorted({self.signals[n].message for n in names})
-        msg_codes = np.repeat(np.array([msgs.index(self.signals[n].message) for n in names], dtype=np.int32), counts)
-        chan = np.concatenate([self.signals[n].channel for n in names]).astype(np.int32)
+        msg_codes = np.repeat(np.array([msgs.index(self.signals[n].message) for n in names], dtype=code_t), counts)
+        chan = np.concatenate([self.signals[n].channel for n in names]).astype(np.int16, copy=False)
         src = np.concatenate([self.signals[n].source if self.signals[n].source is not None
                               else np.full(self.signals[n].timestamp_s.size, 255, np.uint8) for n in names])
         src_valid = np.concatenate([np.full(self.signals[n].timestamp_s.size, self.signals[n].source is not None) for n in names])
         # labels for signals with value tables
         labels: list = []
         label_index: dict = {}
-        label_codes = np.full(ts.size, -1, dtype=np.int32)
+        n_labels = sum(len(self.signals[n].choices or ()) for n in names)
+        label_codes = np.full(ts.size, -1, dtype=np.int16 if n_labels < 32768 else np.int32)
         pos = 0
         for n in names:
             s = self.signals[n]

@@ -69,7 +69,7 @@ def _meta(path, dbcs, extra=None) -> dict:
     return m
 
 
-SIGNALS_PARQUET = dict(compression="lz4", use_dictionary=["signal", "message", "channel", "label"],
+SIGNALS_PARQUET = dict(compression="zstd", use_dictionary=["signal", "message", "channel", "label"],
                        column_encoding={"timestamp_s": "BYTE_STREAM_SPLIT", "value": "BYTE_STREAM_SPLIT"},
                        write_statistics=["timestamp_s", "signal"])
 
@@ -102,11 +102,11 @@ def write_decoded(out_dir, path, frames: Frames, decoded: DecodedCapture, dbcs, 
     meta = _meta(path, dbcs, {"skipped": frames.skipped.as_dict(), "stats": decoded.stats})
     paths = {}
     lt = _with_meta(decoded.long_table(), meta)
-    # encodings chosen by measurement (4M-frame capture, 5.17M samples; benchmarks/parquet_encodings.py):
-    # dictionary pages for the repeated strings, byte-stream-split for the two float columns (their
-    # bytes grouped by position compress well and fast), lz4, statistics only where a reader filters
-    # (time, signal): 0.25 s and 13.7 MB, against 0.48 s / 17.2 MB for zstd without the split and
-    # 0.37 s / 13.0 MB for zstd with it; reading it back is 0.09 s against 0.17-0.87 s.
+    # encodings chosen by measurement (benchmarks/parquet_encodings.py: 4M-frame capture, 5.17M samples,
+    # two runs): dictionary pages for the repeated strings, byte-stream-split for the two float columns
+    # (their bytes grouped by position compress well and fast), zstd, statistics only where a reader
+    # filters (time, signal): 0.27 s and 13.0 MB, against 0.47-0.51 s / 33 MB for pyarrow's defaults,
+    # 0.36-0.51 s / 17.2 MB for zstd without the split and 0.32 s / 13.7 MB for lz4 with it.
     # The long table is written on a second thread while the wide table is built (Arrow's writer
     # releases the GIL).
     from concurrent.futures import ThreadPoolExecutor
@@ -119,7 +119,7 @@ def write_decoded(out_dir, path, frames: Frames, decoded: DecodedCapture, dbcs, 
 
         wt = pa.Table.from_arrays([num(np.asarray(v, float)) for v in wide.values()], names=list(wide))
         wt = _with_meta(wt, dict(meta, rate_hz=str(rate_hz), staleness_s="auto" if staleness_s is None else str(staleness_s)))
-        pq.write_table(wt, out / "wide.parquet", compression="lz4", use_dictionary=False, write_statistics=["timestamp_s"],
+        pq.write_table(wt, out / "wide.parquet", compression="zstd", use_dictionary=False, write_statistics=["timestamp_s"],
                        column_encoding={c: "BYTE_STREAM_SPLIT" for c in wt.column_names})
         paths["wide"] = str(out / "wide.parquet")
         job.result()
