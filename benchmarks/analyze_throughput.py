@@ -40,7 +40,7 @@ def background(t0: float, seconds: float, fps: float, seed: int = 5):
 def build_capture(path: Path, minutes: float, background_fps: float = 750.0) -> int:
     from tcdiag.capture.candump import write_candump_log
     from tcdiag.vehicle.model import simulate
-    from tcdiag.vehicle.synth import frames_from_trace
+    from tcdiag.synth.frames import frames_from_trace
 
     names = ["wvu_suburban", "udds_hdv", "wvu_city", "bus_route", "cbd_bus", "new_york_bus"]
     traces, t_off, k = [], 0.0, 0
@@ -83,7 +83,7 @@ def main() -> None:
     print(f"built {n:,} frames ({cap.stat().st_size / 1e6:.0f} MB, {a.minutes:.0f} min) in {time.perf_counter() - t0:.0f} s")
 
     from tcdiag.analysis.pipeline import analyze_wide
-    from tcdiag.analysis.report import write_outputs
+    from tcdiag.jobs.analyze import write_outputs
     from tcdiag.capture import read_capture
     from tcdiag.decode import Decoder
     from tcdiag.vehicle.params import load_vehicle

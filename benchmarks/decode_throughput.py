@@ -90,7 +90,8 @@ def run_tcdiag(path: str) -> dict:
 
 def run_parallel(path: str) -> dict:
     """Child process of its own: the two-core path (read_wide), memory of parent and workers summed."""
-    from tcdiag.decode.pipeline import _POOLS, read_wide
+    from tcdiag._procs import _POOLS
+    from tcdiag.decode.pipeline import read_wide
 
     rss0 = _rss_now()
     par = []

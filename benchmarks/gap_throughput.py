@@ -36,7 +36,7 @@ def main():
     from tcdiag.gap import diagnose as D
     from tcdiag.gap.trips import load_trip
     from tcdiag.vehicle.model import simulate_trace
-    from tcdiag.vehicle.synthcap import synth_capture
+    from tcdiag.synth.capture import synth_capture
 
     with tempfile.TemporaryDirectory() as tmp:
         paths = []

@@ -6,7 +6,7 @@ Builds the capture of analyze_throughput.py (60 min ≈ 4M frames, 5.2M decoded 
 it once, then writes its long table with each candidate setting (best of three) and reads it back.
 The baseline is pyarrow's defaults for ``pq.write_table`` (snappy, dictionary on every column,
 statistics everywhere), in the same process. Printed: seconds, MB, read seconds and the write-time
-ratio to the baseline. The setting tcdiag uses is ``tcdiag.decode.pipeline.SIGNALS_PARQUET``.
+ratio to the baseline. The setting tcdiag uses is ``tcdiag.jobs.decode.SIGNALS_PARQUET``.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def main() -> None:
     from analyze_throughput import build_capture
 
     from tcdiag.decode import decode_capture
-    from tcdiag.decode.pipeline import SIGNALS_PARQUET
+    from tcdiag.jobs.decode import SIGNALS_PARQUET
 
     settings = {
         "baseline: pyarrow defaults": {},

@@ -24,9 +24,17 @@ def fork_pool(workers: int):
     from concurrent.futures import ProcessPoolExecutor
 
     if workers not in _POOLS:
-        _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"))
+        _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_child_init)
         atexit.register(_POOLS[workers].shutdown)
     return _POOLS[workers]
+
+
+def _child_init() -> None:
+    """A worker leaves Ctrl-C to its parent (the terminal sends it to the whole process group): the
+    parent stops, collects or discards what the workers ship, and says "interrupted" once."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def ship(arrays: dict) -> dict:

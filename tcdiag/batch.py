@@ -48,7 +48,7 @@ def names(paths: list[Path]) -> list[str]:
 
 def _analyze_job(spec: dict) -> dict:
     from ._tuning import tune_malloc
-    from .analysis.report import run_analyze
+    from .jobs.analyze import run_analyze
 
     tune_malloc()
     from .outdir import RunDir
@@ -68,7 +68,7 @@ def _analyze_job(spec: dict) -> dict:
 
 def _decode_job(spec: dict) -> dict:
     from ._tuning import tune_malloc
-    from .decode import decode_capture, write_decoded
+    from .jobs.decode import decode_for_writing, write_decoded
 
     tune_malloc()
     from .outdir import RunDir
@@ -76,8 +76,8 @@ def _decode_job(spec: dict) -> dict:
     base = {"capture": spec["capture"], "out": spec["out"]}
     try:
         kw = spec["kw"]
-        frames, decoded, dbcs = decode_capture(spec["capture"], kw.get("dbc"), fmt=kw.get("fmt"), strict=kw.get("strict", False),
-                                               signal_map=kw.get("signal_map"), for_writing=True)
+        frames, decoded, dbcs = decode_for_writing(spec["capture"], kw.get("dbc"), fmt=kw.get("fmt"), strict=kw.get("strict", False),
+                                                   signal_map=kw.get("signal_map"))
         rd = RunDir(spec["out"], spec["force"], spec["command"])
         with rd as tmp:
             summary = write_decoded(tmp, spec["capture"], frames, decoded, dbcs, rate_hz=kw.get("rate_hz", 10.0),

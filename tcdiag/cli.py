@@ -101,7 +101,7 @@ def converter_solve(
 
       tcdiag converter solve --mode known-impeller --ti 300 --wi 1800rpm --model curvefit
     """
-    from .converter.report import solve_point
+    from .converter.tables import solve_point
 
     knowns = {}
     if wi is not None:
@@ -151,7 +151,8 @@ def converter_curves(
 
       tcdiag converter curves --geometry my_converter.toml --speed 1000 --speed 1800 -o out/
     """
-    from .converter.report import coefficient_comparison, write_curves
+    from .converter.tables import coefficient_comparison
+    from .jobs.converter import write_curves
 
     try:
         summary = write_curves(out_dir, geometry, speeds_rpm=tuple(speeds))
@@ -212,7 +213,7 @@ def decode(
 
       tcdiag decode loggers/day1/ -o decoded/      (every capture under the folder, one process or a pool)
     """
-    from .decode import decode_capture, write_decoded
+    from .jobs.decode import decode_for_writing, write_decoded
     from .outdir import RunDir
 
     if len(captures) > 1 or captures[0].is_dir():
@@ -225,8 +226,8 @@ def decode(
     capture = captures[0]
     try:
         with console.status(f"decoding {capture} ..."):
-            frames, decoded, dbcs = decode_capture(capture, dbc or None, fmt=fmt, strict=strict, source_filter=_source_filter(source),
-                                                   signal_map=signal_map, for_writing=True)
+            frames, decoded, dbcs = decode_for_writing(capture, dbc or None, fmt=fmt, strict=strict, source_filter=_source_filter(source),
+                                                       signal_map=signal_map)
             rd = RunDir(out_dir, force, "tcdiag decode " + " ".join(sys.argv[2:]))
             with rd as tmp:
                 summary = write_decoded(tmp, capture, frames, decoded, dbcs, rate_hz=rate, staleness_s=staleness, write_frames=frames_out)
@@ -269,7 +270,7 @@ def info(
 
       tcdiag info truck.log --dbc j1939_demo.dbc --json
     """
-    from .decode import capture_info
+    from .jobs.decode import capture_info
 
     try:
         i = capture_info(capture, dbc or None, fmt=fmt, strict=strict, signal_map=signal_map)
@@ -404,7 +405,7 @@ def analyze(
 
       tcdiag analyze day/*.log -o out/          (several: out/<capture>/ each, out/batch.json)
     """
-    from .analysis.report import run_analyze
+    from .jobs.analyze import run_analyze
     from .outdir import RunDir
 
     if len(captures) > 1 or captures[0].is_dir():
@@ -574,7 +575,7 @@ def synth(
 
       tcdiag synth --cycle udds_hdv --effect converter_overrun --effect engine_braking --seed 7 -o udds.log
     """
-    from .vehicle.synthcap import synth_capture
+    from .synth.capture import synth_capture
 
     try:
         res = synth_capture(cycle, out_path, effects=effect, formulation=formulation, vehicle=vehicle, seed=seed,
@@ -715,7 +716,7 @@ def gap_diagnose(
                          dbc_paths=dbc or None, workers=workers)
             paths = None
             if out_dir is not None:
-                from .gap.report import write_gap
+                from .jobs.gap import write_gap
 
                 paths = write_gap(out_dir, g)
     except (TcdiagError, FileNotFoundError) as e:

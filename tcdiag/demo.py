@@ -22,8 +22,8 @@ def run_demo(out_dir, console=None):
     into ``out_dir``."""
     from rich.console import Console
 
-    from .converter.report import write_curves
-    from .decode import capture_info, decode_capture, write_decoded
+    from .jobs.converter import write_curves
+    from .jobs.decode import capture_info, decode_for_writing, write_decoded
 
     con = console or Console()
     out = Path(out_dir)
@@ -34,12 +34,12 @@ def run_demo(out_dir, console=None):
     (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
     con.print(f"  {info['frames']} frames, {info['duration_s']:.1f} s, channels {', '.join(info['channels'])}, "
               f"{len(info['unknown_ids'])} unknown ids, {info['skipped']['total']} skipped lines")
-    frames, decoded, dbcs = decode_capture(cap)
+    frames, decoded, dbcs = decode_for_writing(cap)
     summ = write_decoded(out / "decoded", cap, frames, decoded, dbcs, write_frames=True)
     con.print(f"  decoded {len(decoded.signals)} signals: {summ['rows_long']} samples, wide table {summ['rows_wide']} rows at 10 Hz")
     for k, v in summ["files"].items():
         con.print(f"  wrote {v}")
-    from .analysis.report import run_analyze
+    from .jobs.analyze import run_analyze
 
     # the fixture's bus has ADVISOR's lookup converter in drive and the physics one in overrun
     # (its truth JSON says so); the analysis uses the same, as it would the real bus's converter
@@ -57,7 +57,7 @@ def run_demo(out_dir, console=None):
     # the seed's story: the sample diagnosed against the baseline model (ADVISOR's lookup converter,
     # the engine pinned at idle): where the gap lies, which effect the model leaves out, how far it shrinks
     from .gap.diagnose import diagnose
-    from .gap.report import write_gap
+    from .jobs.gap import write_gap
 
     g = diagnose([cap])
     gp = write_gap(out / "gap", g)

@@ -25,7 +25,7 @@ BUS_OF_LABEL = {"baseline": "bus-100", "overrun_braking": "bus-101"}
 
 def make_simulated(out: Path, cycle: str, label: str, effects, seed: int) -> Path:
     """Write one simulated fixture capture (and its truth JSON) into ``out``."""
-    from .vehicle.synthcap import synth_capture
+    from .synth.capture import synth_capture
 
     p = out / f"{cycle}_{label}.log.xz"
     synth_capture(cycle, p, effects=effects, seed=seed, jitter_ms=0.0, drop_rate=0.0005,

@@ -25,7 +25,7 @@ import pandas as pd
 from .analysis.pipeline import ANALYSIS_SIGNALS, STATES, analyze_wide, states_frame
 from .capture.candump import write_candump_log
 from .capture.frames import Frames, build_frames
-from .decode.decoder import DecodedCapture, Decoder, SignalSeries
+from .decode.decoder import Decoder, SignalWindow
 from .vehicle.params import load_vehicle
 
 
@@ -142,7 +142,7 @@ class LiveCapture:
         self._t_first = None
         self._stop = threading.Event()
         self._rx_thread = None
-        self._buffer: dict = {}  # signal -> SignalSeries of the recent window
+        self._window = SignalWindow()  # the recent samples of every signal
         self._next_grid = None
         self._segment: list = []
         self._segment_idx = 0
@@ -232,7 +232,9 @@ class LiveCapture:
             pass
         return items
 
-    def _to_frames(self, items) -> Frames:
+    def _to_frames(self, items):
+        """A batch of received (arrival, timestamp, channel, id, ext, fd, err, rtr, data) tuples ->
+        (Frames, arrival times in s)."""
         n = len(items)
         arrival, ts, ch, ids, ext, fd, err, rtr, data = zip(*items)
         for c in ch:
@@ -245,29 +247,14 @@ class LiveCapture:
         dlc = np.fromiter((len(d) for d in data), np.uint8, n)
         fr = build_frames(np.asarray(ts, float), np.fromiter((lut[c] for c in ch), np.int16, n), list(self._channel_names),
                           np.asarray(ids, np.uint32), ext, fd, err, rtr, dlc, payload)
-        fr._arrival = np.asarray(arrival, float)
-        return fr
-
-    def _append_signals(self, dec: DecodedCapture, horizon: float):
-        for name, s in dec.signals.items():
-            old = self._buffer.get(name)
-            if old is None:
-                self._buffer[name] = s
-                continue
-            keep = old.timestamp_s >= horizon
-            self._buffer[name] = SignalSeries(
-                name, s.message, np.concatenate([old.timestamp_s[keep], s.timestamp_s]), np.concatenate([old.value[keep], s.value]),
-                None if (old.raw is None or s.raw is None) else np.concatenate([old.raw[keep], s.raw]),
-                np.concatenate([old.channel[keep], s.channel]),
-                None if (old.source is None or s.source is None) else np.concatenate([old.source[keep], s.source]),
-                s.choices, s.unit, s.period_s)
+        return fr, np.asarray(arrival, float)
 
     def process_batch(self, items, final=False):
         """Record, decode and classify one batch of received frames; returns the new states (dict of
         arrays) or None."""
         if not items:
             return None
-        fr = self._to_frames(items)
+        fr, arrival = self._to_frames(items)
         self.stats.received += len(fr)
         self.stats.error_frames += int(fr.is_error.sum())
         if self._rec:
@@ -278,16 +265,16 @@ class LiveCapture:
         t_last = float(fr.timestamp_s.max())
         # keep what the grid points not yet computed can still need: the window before the next one
         horizon = (self._next_grid if self._next_grid is not None else t_last) - self.window_s
-        self._append_signals(dec, horizon)
-        buf = DecodedCapture(self._buffer, list(self._channel_names))
+        self._window.add(dec, horizon)
+        buf = self._window.capture(self._channel_names)
         # grid points whose bracketing samples have all arrived: up to the oldest "latest sample"
         # among the signals still sending (linear interpolation needs the sample after the point;
         # waiting for it by a nominal period lost that sample when a frame came late). A signal
         # silent for over a second is a gap, not a reason to wait.
-        if final or not self._buffer:
+        if final or not self._window:
             t_ready = t_last
         else:
-            lasts = [float(s.timestamp_s[-1]) for s in self._buffer.values() if s.timestamp_s.size]
+            lasts = [float(s.timestamp_s[-1]) for s in self._window.signals.values() if s.timestamp_s.size]
             alive = [x for x in lasts if x >= t_last - 1.0]
             t_ready = min(alive) if alive else t_last
         step = 1.0 / self.rate_hz
@@ -295,11 +282,11 @@ class LiveCapture:
             # start the grid once every signal the bus sends has been seen (0.5 s: the slowest needed
             # signals come every 250 ms), at the first time all of them have a sample: a grid point
             # before that would lack a neighbour the file analysis has, and could differ from it
-            seen = [s.timestamp_s[0] for s in self._buffer.values() if s.timestamp_s.size]
+            seen = [s.timestamp_s[0] for s in self._window.signals.values() if s.timestamp_s.size]
             t0 = self._t_first if self._t_first is not None else float(fr.timestamp_s.min())
             self._t_first = t0
             if not final and t_last - t0 < 0.5:
-                self._account(fr, final)
+                self._account(fr, arrival, final)
                 return None
             first = max(seen) if seen else t_last
             self._next_grid = np.ceil(first * self.rate_hz - 1e-9) / self.rate_hz
@@ -314,18 +301,18 @@ class LiveCapture:
                 states = an.states
                 self._next_grid = float(wide["timestamp_s"][-1]) + step
                 self._emit(states)
-        self._account(fr, final)
+        self._account(fr, arrival, final)
         return states
 
-    def _account(self, fr: Frames, final: bool) -> None:
+    def _account(self, fr: Frames, arrival: np.ndarray, final: bool) -> None:
         """Count a processed batch and the latency of every frame its states now include: from the
         frame's bus timestamp (when the bus clock is wall time: kernel receive times, a live logger)
         or else its arrival, to now (the grid has passed its timestamp)."""
         now = time.time()
         if not self.stats.latency_basis:
-            wall = bool(np.median(np.abs(fr._arrival - fr.timestamp_s)) < 5.0)
+            wall = bool(np.median(np.abs(arrival - fr.timestamp_s)) < 5.0)
             self.stats.latency_basis = "bus timestamp" if wall else "arrival"
-        base = fr.timestamp_s if self.stats.latency_basis == "bus timestamp" else fr._arrival
+        base = fr.timestamp_s if self.stats.latency_basis == "bus timestamp" else arrival
         self._pend_ts = np.concatenate([self._pend_ts, fr.timestamp_s])
         self._pend_base = np.concatenate([self._pend_base, base])
         if final:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tcdiag.analysis.pipeline import analyze_capture
-from tcdiag.analysis.report import run_analyze
+from tcdiag.jobs.analyze import run_analyze
 from tcdiag.vehicle.model import simulate
 from conftest import needs_peer, needs_shared
 
@@ -196,7 +196,7 @@ def test_accuracy_where_the_analysis_could_be_wrong(tmp_path):
     gear and input speed (gear inferred from the preset's schedule, which is wrong for this bus)
     88-92 %, engine braking -15 %; the model choice moves the loss by about +20-35 %."""
     from tcdiag.vehicle.params import load_vehicle
-    from tcdiag.vehicle.synthcap import synth_capture
+    from tcdiag.synth.capture import synth_capture
 
     v = load_vehicle(None)
     d = v.driveline

@@ -33,7 +33,7 @@ def test_simulation_and_analysis_share_one_ledger(tmp_path):
     """The simulation's and the analysis's ledgers in one type: their difference, entry by entry, is
     the analysis's error on a synthetic capture (small), and every shared entry is filled on both."""
     from tcdiag.ledger import SCALARS, EnergyLedger
-    from tcdiag.vehicle.synthcap import synth_capture
+    from tcdiag.synth.capture import synth_capture
 
     res = synth_capture("cbd_bus", tmp_path / "c.log", effects=["converter_overrun", "engine_braking"], seed=2)
     sim = res["result"].energy

@@ -176,11 +176,16 @@ def test_bad_clock_keeps_every_frame_and_the_analysis(tmp_path, lines, case):
 
 
 def test_interrupt_leaves_the_earlier_outputs(tmp_path):
+    import lzma
+
     out = tmp_path / "out"
-    big = FIX / "wvu_suburban_overrun_braking.log.xz"
-    assert run("analyze", big, "-o", out).returncode == 0
+    assert run("analyze", BASE, "-o", out).returncode == 0
     before = (out / "tcdiag-run.json").read_text()
     files = sorted(p.name for p in out.iterdir())
+    # a capture long enough (5 x 607k frames, the clock stepping back between copies) that the
+    # interrupt lands while the run works, however fast the machine
+    big = tmp_path / "long.log"
+    big.write_bytes(lzma.decompress((FIX / "wvu_suburban_overrun_braking.log.xz").read_bytes()) * 5)
     p = subprocess.Popen(TCDIAG + ["analyze", str(big), "-o", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.5)
     p.send_signal(signal.SIGINT)

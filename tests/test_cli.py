@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tcdiag.cli import app
-from tcdiag.decode.pipeline import file_sha256
+from tcdiag.jobs.decode import file_sha256
 from conftest import needs_shared
 
 HERE = Path(__file__).resolve().parent

@@ -81,7 +81,7 @@ def test_regenerated_fits_reach_seed_r2():
 
 
 def test_coefficient_table_has_both_sides():
-    from tcdiag.converter.report import coefficient_comparison
+    from tcdiag.converter.tables import coefficient_comparison
 
     df = coefficient_comparison()
     assert {"regenerated_a", "published_a", "regenerated_r2", "published_r2"} <= set(df.columns)

@@ -12,7 +12,7 @@ from tcdiag.errors import TcdiagError
 from tcdiag.vehicle.effects import EFFECTS, parse_effect
 from tcdiag.vehicle.model import simulate
 from tcdiag.vehicle.params import VehicleConfigError, load_vehicle
-from tcdiag.vehicle.synthcap import synth_capture
+from tcdiag.synth.capture import synth_capture
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "candumps"
 ALL = ["converter_overrun", "engine_braking", "accessory_load", "regen_limit", "rolling_resistance",

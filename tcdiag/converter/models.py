@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import IndeterminateModeError
 from . import curvefit as CF
 from . import inverse
-from .geometry import Geometry, load_geometry
+from .geometry import DEFAULT_GEOMETRY, Geometry, load_geometry
 from .lookup import AdvisorLookup
 from .physics import OperatingPoints, physics_for
 
@@ -165,3 +165,11 @@ def solve(mode: str, model: str = "physics", geometry=None, *, omega_i=None, ome
     if mode == "known-turbine":
         return m.known_turbine(tau_t, omega_t, idle_floor=idle_floor, locked=locked)
     return m.known_impeller(tau_i, omega_i, locked=locked)
+
+
+def model_curves(model_name: str, geometry: str = DEFAULT_GEOMETRY) -> dict:
+    """TR and K-factor (rpm/√N·m) against SR 0–2.5 of one converter model on one geometry."""
+    m = get_model(model_name, geometry)
+    sr = np.linspace(0, 2.5, 500)
+    op = m.known_speeds(np.full(sr.size, 150.0), 150.0 * sr)
+    return {"sr": sr, "tr": op.tr, "k_rpm": op.k_factor * 30 / np.pi}

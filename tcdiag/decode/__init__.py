@@ -2,10 +2,10 @@
 
 from .dbc import DBCSet, bundled_dbc_paths, j1939_pgn, load_dbcs
 from .decoder import DecodedCapture, Decoder, SignalSeries
-from .pipeline import capture_info, decode_capture, write_decoded
+from .pipeline import decode_capture
 
 __all__ = ["DBCSet", "bundled_dbc_paths", "j1939_pgn", "load_dbcs", "DecodedCapture", "Decoder", "SignalSeries",
-           "capture_info", "decode_capture", "write_decoded"]
+           "decode_capture"]
 
 
 # ``tcdiag.decode`` is both this package and the notebook call ``tcdiag.decode(path)``: importing the

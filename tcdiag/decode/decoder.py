@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pyarrow as pa
@@ -26,6 +26,41 @@ class SignalSeries:
     choices: dict | None
     unit: str = ""
     period_s: float | None = None  # the message's DBC cycle time, when it has one
+
+    _ARRAYS = ("timestamp_s", "value", "raw", "channel", "source")
+
+    def since(self, t: float) -> "SignalSeries":
+        """The samples at or after time ``t`` (s)."""
+        keep = self.timestamp_s >= t
+        return replace(self, **{k: None if getattr(self, k) is None else getattr(self, k)[keep] for k in self._ARRAYS})
+
+    def then(self, later: "SignalSeries") -> "SignalSeries":
+        """These samples followed by ``later``'s (its metadata; an optional array present only if
+        both have it)."""
+        a = {k: None if getattr(self, k) is None or getattr(later, k) is None
+             else np.concatenate([getattr(self, k), getattr(later, k)]) for k in self._ARRAYS}
+        return replace(later, **a)
+
+
+class SignalWindow:
+    """The recent samples of every signal, for a capture decoded batch by batch as it arrives (live):
+    each batch's decode is appended, and what lies before a horizon (s) is let go."""
+
+    def __init__(self):
+        self.signals: dict = {}
+
+    def add(self, dec: "DecodedCapture", horizon: float) -> None:
+        """Append a batch's decoded signals, dropping samples older than ``horizon``."""
+        for name, s in dec.signals.items():
+            old = self.signals.get(name)
+            self.signals[name] = s if old is None else old.since(horizon).then(s)
+
+    def capture(self, channels: list) -> "DecodedCapture":
+        """The window as a :class:`DecodedCapture` (for ``wide()``)."""
+        return DecodedCapture(self.signals, list(channels))
+
+    def __bool__(self) -> bool:
+        return bool(self.signals)
 
 
 @dataclass

@@ -36,7 +36,7 @@ FLEET = (
 
 
 def _synth_task(spec: dict) -> dict:
-    from ..vehicle.synthcap import synth_capture
+    from ..synth.capture import synth_capture
 
     r = synth_capture(spec["cycle"], spec["path"], effects=spec["effects"], vehicle=spec["vehicle"], seed=spec["seed"],
                       jitter_ms=0.3, drop_rate=0.001, noise=spec["noise"], bus=spec["bus"], district=spec["district"],

@@ -132,7 +132,7 @@ def ingest_task(spec: dict) -> dict:
     """Decode and analyze one capture; write its states part, then its trips row. A summary back."""
     from .._tuning import tune_malloc
     from ..analysis.pipeline import analyze_capture
-    from ..analysis.report import states_table
+    from ..jobs.analyze import states_table
     from ..errors import CaptureFormatError, DBCError
 
     tune_malloc()

@@ -67,7 +67,7 @@ def _unit(rng, veh):
 def make_case(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kind: str | None = None, vehicle=None,
               effect: str | None = None) -> dict:
     """Synthesize one withheld case (two trips of one bus) into ``out_dir``; its truth as a dict."""
-    from ..vehicle.synthcap import synth_capture
+    from ..synth.capture import synth_capture
 
     preset = load_vehicle(vehicle)
     veh, var = _unit(rng, preset)

@@ -84,7 +84,7 @@ def operating_points(states, curves: dict, model_name: str = "") -> go.Figure:
     """Logged operating points over the converter's TR/SR and K/SR curves.
 
     ``curves``: ``sr``, ``tr`` and ``k_rpm`` (K-factor in rpm/√N·m) arrays of the converter model
-    and geometry that produced the points (:func:`tcdiag.analysis.report.model_curves`): plots take
+    and geometry that produced the points (:func:`tcdiag.converter.models.model_curves`): plots take
     data, they do not build models."""
     sr, tr_c, k_c = curves["sr"], curves["tr"], curves["k_rpm"]
     s = _decimate(states[np.isfinite(states.speed_ratio) & (states.speed_ratio < 2.5)])

@@ -332,15 +332,15 @@ class BusModel:
         v_term = ocv - I * R
         return I, soc, ocv, v_term, p_chem, p_r
 
-    def _pass(self, t_nodes, v_nodes, gear_log=None, locked_log=None, soc_guess=None):
-        """One pass: kinematics, demand, motor envelope, converter and the split of the demand
-        between motor and engine, powers, battery."""
+    def _converter_and_split(self, n, stopped, locked, ratio, w_t, v, moving, T_out_target, T_ret, cap_out, regen_out,
+                             soc_guess=None):
+        """The converter with the engine idling or dragged, and the split of the output-shaft demand
+        between motor and engine: where the motor cannot (or the ADVISOR strategy says the engine
+        runs) the engine drives through the converter, up to its torque curve. Returns impeller
+        speed wi (rad/s), impeller and turbine torque ti, tt (N·m), the converter's torque at the
+        output shaft, the motor's, the total output torque (N·m) and where the engine drives."""
         veh, cfg = self.veh, self.cfg
-        d, m, bat, c = veh.driveline, veh.motor, veh.battery, veh.control
-        dt, v, a, t, n, mph, moving, stopped, gear, shifting, ratio, w_w, w_out, w_t, w_m, locked = self._kinematics(t_nodes, v_nodes, gear_log, locked_log)
-        f_roll, f_aero, f_grade, f_in, T_w_req, T_out_target, T_ret = self._demand(v, a, moving)
-        cap_out, regen_out = self._motor_envelope(w_m, mph)
-        # converter with the engine idling / dragged, and the motor's share
+        d, bat, c = veh.driveline, veh.battery, veh.control
         if cfg.formulation == "seed":
             wi = np.full(n, self.idle)
             ti = np.zeros(n)
@@ -384,6 +384,18 @@ class BusModel:
             T_m_out[j] = np.minimum(cap_out[j], T_out_target[j] - (T_conv_out[j] - T_ret[j]))
         T_m_out = np.clip(T_m_out, -regen_out, cap_out)
         T_out = T_m_out + T_conv_out - T_ret
+        return wi, ti, tt, T_conv_out, T_m_out, T_out, engine_on
+
+    def _pass(self, t_nodes, v_nodes, gear_log=None, locked_log=None, soc_guess=None):
+        """One pass: kinematics, demand, motor envelope, converter and the split of the demand
+        between motor and engine, powers, battery."""
+        veh = self.veh
+        d, m, c = veh.driveline, veh.motor, veh.control
+        dt, v, a, t, n, mph, moving, stopped, gear, shifting, ratio, w_w, w_out, w_t, w_m, locked = self._kinematics(t_nodes, v_nodes, gear_log, locked_log)
+        f_roll, f_aero, f_grade, f_in, T_w_req, T_out_target, T_ret = self._demand(v, a, moving)
+        cap_out, regen_out = self._motor_envelope(w_m, mph)
+        wi, ti, tt, T_conv_out, T_m_out, T_out, engine_on = self._converter_and_split(
+            n, stopped, locked, ratio, w_t, v, moving, T_out_target, T_ret, cap_out, regen_out, soc_guess)
         T_drv_w = _fd_out_to_wheel(T_out, d.final_drive, d.final_drive_efficiency)
         T_brake_w = T_w_req - T_drv_w  # ≤ 0: friction brakes; > 0: shortfall
         shortfall_w = np.maximum(T_brake_w, 0.0)

@@ -10,21 +10,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
-from ..vehicle.params import load_vehicle
-from .pipeline import analyze_capture
+from ..analysis.pipeline import analyze_capture
 from ..defaults import DEFAULT_GEOMETRY
-
-
-def model_curves(model_name: str, geometry: str = DEFAULT_GEOMETRY) -> dict:
-    """TR and K-factor (rpm/√N·m) against SR 0–2.5 of one converter model on one geometry."""
-    import numpy as np
-
-    from ..converter import get_model
-
-    m = get_model(model_name, geometry)
-    sr = np.linspace(0, 2.5, 500)
-    op = m.known_speeds(np.full(sr.size, 150.0), 150.0 * sr)
-    return {"sr": sr, "tr": op.tr, "k_rpm": op.k_factor * 30 / np.pi}
+from ..converter.models import model_curves
+from ..vehicle.params import load_vehicle
 
 
 def _fmt(x, unit="", digits=1):

@@ -8,8 +8,8 @@ from pathlib import Path
 
 
 from ..capture.candump import write_candump_log
-from .model import simulate
-from .synth import frames_from_trace
+from ..vehicle.model import simulate
+from .frames import frames_from_trace
 
 NOISE = {"engine_speed_rpm": 1.0, "trans_input_speed_rpm": 1.0, "motor_torque_nm": 2.0, "battery_current_a": 0.5}
 
