@@ -1,0 +1,70 @@
+"""The layering docs/architecture.md states, checked on the source: a test that fails when a domain
+package starts importing a layer above it."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PKG = Path(__file__).resolve().parents[1] / "tcdiag"
+DOMAIN = ["capture", "decode", "converter", "vehicle", "analysis", "gap", "synth", "plots"]
+ABOVE = {"jobs", "cli", "fleet", "live", "batch", "demo", "outdir"}
+# what each domain package may import of tcdiag's other packages (the arrows of the picture)
+ALLOWED = {
+    "capture": set(),
+    "decode": {"capture"},
+    "converter": set(),
+    "vehicle": {"converter"},
+    "analysis": {"converter", "vehicle", "decode", "capture"},
+    "plots": set(),
+    "synth": {"vehicle", "decode", "capture"},
+    "gap": {"analysis", "vehicle", "converter", "decode", "capture", "synth", "plots"},
+}
+SHARED = {"errors", "units", "defaults", "ledger", "_arrow", "_tuning", "_procs", "samples", "fixtures", "__init__"}
+
+
+def _imports(path: Path) -> set:
+    """tcdiag's own modules a file imports: the first component under tcdiag."""
+    tree = ast.parse(path.read_text())
+    rel = path.relative_to(PKG).with_suffix("")
+    here = list(rel.parts[:-1])
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = here[: len(here) - (node.level - 1)] if node.level > 1 else here
+                parts = base + (node.module.split(".") if node.module else [])
+                if not parts:  # "from .. import x": the names are tcdiag modules
+                    out |= {a.name for a in node.names}
+                    continue
+                out.add(parts[0])
+            elif node.module and node.module.split(".")[0] == "tcdiag":
+                parts = node.module.split(".")
+                out.add(parts[1] if len(parts) > 1 else "__init__")
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] == "tcdiag":
+                    out.add(a.name.split(".")[1] if "." in a.name else "__init__")
+    return out
+
+
+@pytest.mark.parametrize("pkg", DOMAIN)
+def test_domain_packages_import_only_below_them(pkg):
+    bad = {}
+    for f in sorted((PKG / pkg).rglob("*.py")):
+        got = _imports(f) - {pkg} - SHARED - {"__version__"}
+        up = got & ABOVE
+        sideways = got - ALLOWED[pkg] - ABOVE
+        if up or sideways:
+            bad[str(f.relative_to(PKG))] = sorted(up | sideways)
+    assert not bad, f"{pkg} imports what the layering forbids: {bad}"
+
+
+def test_the_checker_sees_a_forbidden_import(tmp_path):
+    """The checker itself can fail: a relative import of the jobs layer is seen."""
+    f = PKG / "decode" / "_probe_tmp.py"
+    f.write_text("from ..jobs.decode import write_decoded\nfrom ..capture import read_capture\n")
+    try:
+        assert _imports(f) == {"jobs", "capture"}
+    finally:
+        f.unlink()
