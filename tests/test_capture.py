@@ -368,3 +368,30 @@ def test_split_reader_leaves_nothing_when_a_range_fails(tmp_path, monkeypatch):
         _procs._POOLS.clear()
     after = set(shm.glob("tcdiag-*")) if shm.is_dir() else set()
     assert after <= before
+
+
+def _split_count_here(path):
+    from tcdiag import _tuning
+    from tcdiag.capture import candump
+
+    _tuning.FAST_CLI = True  # as inherited by a worker forked from the command's process
+    return candump._split_workers(Path(path), None)
+
+
+def test_split_only_in_the_commands_main_process(tmp_path, monkeypatch):
+    """The command's main process splits a big log; a pool or Dask worker (a child process, maybe
+    daemonic, which may not fork) reads it alone, and a library caller does too."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tcdiag import _tuning
+    from tcdiag.capture import candump
+
+    p = tmp_path / "big.log"
+    row = b"(1635188455.020850) can0 18F00E00#821639C4FFFFFFFF\n"
+    p.write_bytes(row * (candump.SPLIT_MIN_BYTES // len(row) * 2 + 10))
+    assert candump._split_workers(p, None) == 1  # a library caller (FAST_CLI not set)
+    monkeypatch.setattr(_tuning, "FAST_CLI", True)
+    assert candump._split_workers(p, None) == min(os.cpu_count() or 1, 8, 4)
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as ex:
+        assert ex.submit(_split_count_here, str(p)).result() == 1

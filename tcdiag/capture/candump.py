@@ -550,7 +550,7 @@ def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = 
     boundaries across ``workers`` processes (this one parses the first range; the frames, line
     numbers and skip reports are joined in file order before the clock repair, so the result is the
     one process's exactly). ``workers=None``: one per core (up to 8) in the ``tcdiag`` command's own
-    process, 1 (no child processes) in a library caller's. Threads were measured and gain 20 %:
+    main process; 1 (no child processes) in a library caller's and in any worker process. Threads were measured and gain 20 %:
     numpy's many small operations hold the GIL between them.
     """
     path = Path(path)
@@ -570,7 +570,11 @@ def _split_workers(path: Path, workers: int | None) -> int:
     from .._tuning import FAST_CLI
 
     if workers is None:
-        workers = min(os.cpu_count() or 1, 8) if FAST_CLI else 1
+        # the command's own main process only: a worker of a pool, batch or Dask cluster (a child
+        # process, often daemonic: it may not fork) already has its share of the cores
+        import multiprocessing as mp
+
+        workers = min(os.cpu_count() or 1, 8) if FAST_CLI and mp.parent_process() is None else 1
     if workers <= 1:
         return 1
     try:
