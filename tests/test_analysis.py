@@ -162,6 +162,16 @@ def test_report_renders_in_headless_chromium(tmp_path):
         assert "js-plotly-plot" in sub or "plot-container" in sub, k
         assert 'class="trace' in sub or "scatterlayer" in sub, k
         assert re.search(r'<path[^>]+d="M[\d.\-]+,[\d.\-]+', sub), f"{k}: no drawn path"
+    # each figure's own page (its fragment written once, shared with the report) renders by itself
+    for k in divs:
+        page = Path(paths[k]).resolve()
+        d = subprocess.run(base + ["--enable-logging=stderr", "--v=0", "--dump-dom", page.as_uri()],
+                           capture_output=True, text=True, timeout=180)
+        assert d.returncode == 0, d.stderr[-2000:]
+        bad = [ln for ln in d.stderr.splitlines() if "CONSOLE" in ln and any(w in ln.lower() for w in ("error", "uncaught", "warning", "exception"))]
+        assert not bad, (k, bad)
+        sub = _subtree(d.stdout, f"plot-{k}")
+        assert re.search(r'<path[^>]+d="M[\d.\-]+,[\d.\-]+', sub), f"{k}.html: no drawn path"
     shot = tmp_path / "report.png"
     r = subprocess.run(base + ["--window-size=1200,2400", f"--screenshot={shot}", report.as_uri()],
                        capture_output=True, text=True, timeout=180)

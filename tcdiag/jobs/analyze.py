@@ -55,9 +55,16 @@ def write_outputs(out_dir, capture, analysis, vehicle, png: bool = False) -> dic
         bursts = analysis.ledger.get("loss_bursts") or []
         figs["loss_burst"] = P.loss_burst(st, bursts[0] if bursts else None)
     paths = {"states": str(out / "states.parquet"), "ledger": str(out / "ledger.json")}
+    # each figure is serialized once: its div goes into its own page and into the report
+    divs = figure_divs(figs)
+    js = None
     for k, f in figs.items():
         p = out / f"{k}.html"
-        f.write_html(p, include_plotlyjs=True)
+        if js is None:
+            from plotly.offline import get_plotlyjs
+
+            js = get_plotlyjs()
+        p.write_text(figure_page(divs[k], js), encoding="utf-8")
         paths[k] = str(p)
         if png:
             try:
@@ -66,13 +73,28 @@ def write_outputs(out_dir, capture, analysis, vehicle, png: bool = False) -> dic
             except Exception as e:  # no static renderer installed
                 analysis.notes.append(f"PNG of {k} not written: {type(e).__name__}: {e}".split("\n")[0])
     rp = out / "report.html"
-    rp.write_text(render_report(capture, analysis, figs))
+    rp.write_text(render_report(capture, analysis, figs, divs), encoding="utf-8")
     paths["report"] = str(rp)
     return paths
 
 
-def render_report(capture, analysis, figs) -> str:
-    """The self-contained report.html of one analysis (plotly inline) as a string."""
+def figure_divs(figs: dict) -> dict:
+    """Each figure as plotly's HTML fragment (its div and the script that draws it; no plotly.js),
+    with the div id ``plot-<name>``."""
+    return {k: f.to_html(full_html=False, include_plotlyjs=False, div_id=f"plot-{k}") for k, f in figs.items()}
+
+
+def figure_page(div: str, plotly_js: str) -> str:
+    """A standalone page of one figure: plotly.js inline, then the figure's fragment (the page
+    plotly's own ``write_html(include_plotlyjs=True)`` writes, without serializing the figure again)."""
+    return ('<!doctype html>\n<html>\n<head>\n    <meta charset="utf-8" />\n    <style>html, body {height: 100%;}</style>\n'
+            "</head>\n<body>\n    <script>window.PlotlyConfig = {MathJaxConfig: 'local'};</script>\n"
+            f"    <script>{plotly_js}</script>\n{div}\n</body>\n</html>\n")
+
+
+def render_report(capture, analysis, figs, divs: dict | None = None) -> str:
+    """The self-contained report.html of one analysis (plotly inline) as a string; ``divs``: the
+    figures' fragments from :func:`figure_divs` when the caller has them already."""
     L = analysis.ledger
     rows = [
         ("duration", _fmt(L["duration_s"], "s", 0)), ("distance", _fmt(L["distance_mi"], "mi", 2)),
@@ -104,12 +126,14 @@ def render_report(capture, analysis, figs) -> str:
     if not analysis.capabilities.get("motor"):
         cannot.append("the motor map")
     cannot_html = "".join(f"<li>{html.escape(c)}</li>" for c in cannot) or "<li>nothing: every part of the analysis ran</li>"
+    divs = divs if divs is not None else figure_divs(figs)
     fig_html = []
-    first = True
-    for k, f in figs.items():
-        fig_html.append(f'<section class="fig" id="fig-{k}">' + f.to_html(full_html=False, include_plotlyjs=("inline" if first else False),
-                                                                            div_id=f"plot-{k}") + "</section>")
-        first = False
+    if divs:
+        from plotly.offline import get_plotlyjs
+
+        fig_html.append(f'<script charset="utf-8" type="text/javascript">{get_plotlyjs()}</script>')
+    for k in figs:
+        fig_html.append(f'<section class="fig" id="fig-{k}">' + divs[k] + "</section>")
     cap = L.get("capture", {})
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>tcdiag report — {html.escape(Path(str(capture)).name)}</title>
