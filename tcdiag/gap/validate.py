@@ -5,8 +5,11 @@ candump captures and diagnosed from the files alone. The case hides:
 
 * an effect: none (a clean control), one of the library's, or two; each parameter drawn within its
   realistic range (:data:`tcdiag.vehicle.effects.SPECS`) and away from the null band;
-* a unit of its own: mass, rolling resistance and drag a few % off the preset (σ 3 %, 4 %, 4 %),
-  motor losses ±10 %, so no bus matches the preset the diagnosis assumes;
+* a unit of its own (:func:`_unit`): mass, rolling resistance and drag a few % off the preset
+  (σ 3 %, 4 %, 4 %), each motor loss term on its own (σ 10-15 %), engine friction (σ 8 %) and idle
+  (σ 15 rpm), pack resistance (σ 6 %), OCV (σ 3 V) and capacity (σ 5 %), regeneration limit (σ 4 %)
+  and cut-off speed (±0.5 mph), an electric base load (0-0.3 kW), gear and axle efficiencies
+  (σ 0.5 point): no bus matches the preset the diagnosis assumes;
 * sensor noise (scaled by ``noise``), send-time jitter and dropped frames.
 
 The diagnosis is told nothing. The summary gives the confusion matrix, top-1 accuracy on single
@@ -54,13 +57,35 @@ def _draw_param(rng, name, veh):
 
 
 def _unit(rng, veh):
-    """A bus of its own: body and motor a few percent off the preset."""
-    b, m = veh.body, veh.motor
-    f = lambda s: float(np.clip(1 + rng.normal(0, s), 1 - 2.5 * s, 1 + 2.5 * s))  # noqa: E731
-    var = {"mass": f(0.03), "crr": f(0.04), "cda": f(0.04), "motor_loss": f(0.10)}
+    """A bus of its own, as no two buses of a fleet are alike and none is the preset: body, motor
+    losses (each loss term on its own), engine friction and idle, pack resistance, open-circuit
+    voltage and capacity, regeneration calibration, an electric base load and driveline efficiencies
+    off the preset, every one within what unit-to-unit variation and calibration reach (inside the
+    null bands of the effects that share its signature: the diagnosis must not call these effects)."""
+    b, m, e, bat, c, d = veh.body, veh.motor, veh.engine, veh.battery, veh.control, veh.driveline
+
+    def f(s):  # a factor 1 + N(0, s), clipped at 2.5 s
+        return float(np.clip(1 + rng.normal(0, s), 1 - 2.5 * s, 1 + 2.5 * s))
+
+    var = {"mass": f(0.03), "crr": f(0.04), "cda": f(0.04), "motor_loss_fixed": f(0.10), "motor_loss_copper": f(0.15),
+           "motor_loss_iron": f(0.15), "engine_friction_a": f(0.08), "engine_friction_b": f(0.08),
+           "idle_rpm_offset": float(np.clip(rng.normal(0, 15.0), -37.5, 37.5)), "battery_resistance": f(0.06),
+           "ocv_offset_v": float(np.clip(rng.normal(0, 3.0), -7.5, 7.5)), "capacity": f(0.05), "regen_max": f(0.04),
+           "regen_min_mph_offset": float(rng.uniform(-0.5, 0.5)), "accessory_kw": float(rng.uniform(0.0, 0.3)),
+           "gear_efficiency_offset": float(np.clip(rng.normal(0, 0.005), -0.0125, 0.0125)),
+           "final_drive_efficiency_offset": float(np.clip(rng.normal(0, 0.005), -0.0125, 0.0125))}
     v = veh.replace("body", mass_kg=b.mass_kg * var["mass"], crr=b.crr * var["crr"], cda_m2=b.cda_m2 * var["cda"])
-    v = v.replace("motor", loss_fixed_w=m.loss_fixed_w * var["motor_loss"], loss_copper_w_per_nm2=m.loss_copper_w_per_nm2 * var["motor_loss"],
-                  loss_iron_w_per_rad_s=m.loss_iron_w_per_rad_s * var["motor_loss"])
+    v = v.replace("motor", loss_fixed_w=m.loss_fixed_w * var["motor_loss_fixed"],
+                  loss_copper_w_per_nm2=m.loss_copper_w_per_nm2 * var["motor_loss_copper"],
+                  loss_iron_w_per_rad_s=m.loss_iron_w_per_rad_s * var["motor_loss_iron"])
+    v = v.replace("engine", friction_a_nm=e.friction_a_nm * var["engine_friction_a"],
+                  friction_b_nm_per_rpm=e.friction_b_nm_per_rpm * var["engine_friction_b"], idle_rpm=e.idle_rpm + var["idle_rpm_offset"])
+    v = v.replace("battery", resistance_ohm=bat.resistance_ohm * var["battery_resistance"], ocv_empty_v=bat.ocv_empty_v + var["ocv_offset_v"],
+                  ocv_full_v=bat.ocv_full_v + var["ocv_offset_v"], capacity_kwh=bat.capacity_kwh * var["capacity"])
+    v = v.replace("control", regen_max_kw=c.regen_max_kw * var["regen_max"], regen_min_mph=max(c.regen_min_mph + var["regen_min_mph_offset"], 0.0),
+                  accessory_kw=c.accessory_kw + var["accessory_kw"])
+    v = v.replace("driveline", gear_efficiency=d.gear_efficiency + var["gear_efficiency_offset"],
+                  final_drive_efficiency=d.final_drive_efficiency + var["final_drive_efficiency_offset"])
     return v, var
 
 
