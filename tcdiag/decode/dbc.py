@@ -326,7 +326,12 @@ def cache_dir() -> Path | None:
     d = os.environ.get("TCDIAG_CACHE_DIR")
     if d:
         return None if d.lower() in ("off", "0", "none") else Path(d)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    base = os.environ.get("XDG_CACHE_HOME")
+    if not base:
+        try:
+            base = str(Path.home() / ".cache")
+        except (RuntimeError, KeyError):  # no home directory to be found: no cache
+            return None
     return Path(base) / "tcdiag"
 
 
