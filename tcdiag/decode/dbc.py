@@ -315,7 +315,7 @@ def load_dbcs(paths=None, signal_map=None) -> DBCSet:
     return dbs_
 
 
-CACHE_FORMAT = 1  # bump when CMessage/CSignal/DBCSet change shape
+CACHE_FORMAT = 1  # the key also hashes this file's source, so a change here invalidates old entries
 
 
 def cache_dir() -> Path | None:
@@ -347,6 +347,10 @@ def _disk_cached(raws, sm, sm_source) -> DBCSet:
     from .. import __version__
 
     h = hashlib.sha256(f"{CACHE_FORMAT}|{__version__}|{sm_source if sm else ''}|{sorted((sm or {}).items())!r}".encode())
+    try:  # the compiler's own source: an edited tcdiag (same version number) never reads an old entry
+        h.update(Path(__file__).read_bytes())
+    except OSError:
+        pass
     for p, raw in raws:
         h.update(p.name.encode() + b"\0" + hashlib.sha256(raw).digest())
     d = cache_dir()
