@@ -347,10 +347,13 @@ def _disk_cached(raws, sm, sm_source) -> DBCSet:
     from .. import __version__
 
     h = hashlib.sha256(f"{CACHE_FORMAT}|{__version__}|{sm_source if sm else ''}|{sorted((sm or {}).items())!r}".encode())
-    try:  # the compiler's own source: an edited tcdiag (same version number) never reads an old entry
-        h.update(Path(__file__).read_bytes())
-    except OSError:
-        pass
+    # the compiler's own source and the bundled DBCs the canonical names come from: an edited tcdiag
+    # (same version number) never reads an old entry
+    for src in [Path(__file__), *bundled_dbc_paths()]:
+        try:
+            h.update(src.read_bytes())
+        except OSError:
+            pass
     for p, raw in raws:
         h.update(p.name.encode() + b"\0" + hashlib.sha256(raw).digest())
     d = cache_dir()
