@@ -44,9 +44,15 @@ def _fail(e: Exception) -> None:
     raise typer.Exit(2)
 
 
-def _interrupted(out_dir=None) -> None:
-    console.print("[yellow]interrupted[/]" + (f": nothing of this run was written to {out_dir}; what an earlier run left "
-                                              "there is unchanged" if out_dir is not None else ""))
+_SAID = {"interrupted": False}
+
+
+def _interrupted(out_dir=None, what: str | None = None) -> None:
+    """Say in one line what an interrupt (Ctrl-C) left, and exit with status 130."""
+    if what is None and out_dir is not None:
+        what = f"nothing of this run was written to {out_dir}; what an earlier run left there is unchanged"
+    console.print("[yellow]interrupted[/]" + (f": {what}" if what else ""))
+    _SAID["interrupted"] = True
     raise typer.Exit(130)
 
 
@@ -878,6 +884,9 @@ def fleet_ingest(
                        settings=settings, progress=_RichProgress(prog))
     except (TcdiagError, FileNotFoundError, OSError) as e:
         _fail(e)
+    except KeyboardInterrupt:
+        _interrupted(what=f"{store} keeps every capture finished so far (each written whole or not at all); "
+                          "the same command again goes on from there")
     if as_json:
         out.print_json(json.dumps(s, default=float))
         return
@@ -1006,6 +1015,11 @@ def main():
     except KeyboardInterrupt:
         console.print("[yellow]interrupted[/]")
         sys.exit(130)
+    except SystemExit as e:
+        # typer turns an interrupt inside a command into exit status 130 without a word: say it once
+        if e.code == 130 and not _SAID["interrupted"]:
+            console.print("[yellow]interrupted[/]")
+        raise
     finally:
         # the command has finished (its outputs moved in, or its error said): an interrupt during the
         # interpreter's exit (joining threads, closing the worker pool) can no longer change the result

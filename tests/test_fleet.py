@@ -198,7 +198,7 @@ def _wait_parts(store: Path, n: int, proc, timeout=120):
     return False
 
 
-@pytest.mark.parametrize("victim", ["worker", "client"])
+@pytest.mark.parametrize("victim", ["worker", "client", "ctrl-c"])
 def test_killed_run_resumes_to_the_same_store(fleet, tmp_path, victim):
     src = _small_tree(fleet, tmp_path / "src")
     ref = tmp_path / "ref"
@@ -216,6 +216,12 @@ def test_killed_run_resumes_to_the_same_store(fleet, tmp_path, victim):
         s = json.loads(outp)
         # the tasks of the broken pool were resubmitted: the run itself completed, nothing failed
         assert s["done"] == 9 and s["failed"] == 0
+    elif victim == "ctrl-c":  # a terminal's Ctrl-C: SIGINT to the whole process group, workers too
+        os.killpg(p.pid, signal.SIGINT)
+        outp, err = p.communicate(timeout=120)
+        assert p.returncode == 130, err
+        assert err.strip().count("\n") == 0 and "interrupted" in err and "goes on from there" in err, err
+        assert "Traceback" not in err
     else:
         os.killpg(p.pid, signal.SIGKILL)
         p.communicate(timeout=60)
