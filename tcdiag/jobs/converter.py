@@ -22,32 +22,26 @@ def write_curves(out_dir: str | Path, geometry=None, speeds_rpm=(800.0, 1200.0, 
     geom = load_geometry(geometry)
     curves = characteristic_curves(geom, speeds_rpm=speeds_rpm)
     paths = {}
-    p = out / "curves.csv"
-    curves.to_csv(p, index=False)
-    paths["curves_csv"] = p
+
+    def csv(df, name, key):
+        paths[key] = out / name
+        df.to_csv(paths[key], index=False)
+
+    def html(fig, name, key):
+        paths[key] = out / name
+        fig.write_html(paths[key], include_plotlyjs=True)
+
+    csv(curves, "curves.csv", "curves_csv")
     coef = coefficient_comparison(geom)
-    p = out / "coefficients.csv"
-    coef.to_csv(p, index=False)
-    paths["coefficients_csv"] = p
+    csv(coef, "coefficients.csv", "coefficients_csv")
     errs = {}
     for fast in ("curvefit", "seed-curvefit"):
         e = fast_vs_exact(geom, fast=fast)
-        p = out / f"fast_vs_exact_{fast}.csv"
-        e.to_csv(p, index=False)
-        paths[f"errors_{fast}_csv"] = p
-        b = error_bands(e)
-        p = out / f"error_bands_{fast}.csv"
-        b.to_csv(p, index=False)
-        paths[f"error_bands_{fast}_csv"] = p
+        csv(e, f"fast_vs_exact_{fast}.csv", f"errors_{fast}_csv")
+        csv(error_bands(e), f"error_bands_{fast}.csv", f"error_bands_{fast}_csv")
         errs[fast] = e
-    fig = curves_figure(curves, geom.name)
-    p = out / "curves.html"
-    fig.write_html(p, include_plotlyjs=True)
-    paths["curves_html"] = p
-    fig = error_figure(errs)
-    p = out / "fast_vs_exact.html"
-    fig.write_html(p, include_plotlyjs=True)
-    paths["errors_html"] = p
+    html(curves_figure(curves, geom.name), "curves.html", "curves_html")
+    html(error_figure(errs), "fast_vs_exact.html", "errors_html")
     p = out / "coefficients.md"
     p.write_text(coefficients_markdown(coef))
     paths["coefficients_md"] = p
