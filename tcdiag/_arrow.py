@@ -44,3 +44,30 @@ def dictionary(codes, values, mask=None) -> pa.DictionaryArray:
     if codes.dtype not in (np.int8, np.int16, np.int32):
         codes = codes.astype(np.int32)
     return pa.DictionaryArray.from_arrays(num(codes, mask), strs(values))
+
+
+def chunked_dictionary(chunks, dictionary: pa.Array, index_type=pa.int16()) -> pa.ChunkedArray:
+    """A chunked dictionary column over one shared ``dictionary`` (the Parquet writer then keeps
+    one dictionary per column chunk instead of falling back to plain values). ``chunks``: pairs
+    (codes, null_mask) — codes any integer array in range, mask None/False for no nulls — or
+    (length, None) for a chunk of nulls. Built from buffers: the codes are ours and in range, so
+    no validation pass."""
+    t = pa.dictionary(index_type, dictionary.type)
+    npt = np.dtype(index_type.to_pandas_dtype())
+    out = []
+    for codes, mask in chunks:
+        if np.isscalar(codes):
+            k = int(codes)
+            out.append(pa.DictionaryArray.from_buffers(t, k, [pa.py_buffer(np.zeros((k + 7) // 8, np.uint8)),
+                                                              pa.py_buffer(np.zeros(k, npt))], dictionary, null_count=k))
+            continue
+        codes = np.ascontiguousarray(codes, dtype=npt)
+        valid, nulls = None, 0
+        if mask is not None and mask is not False:
+            mask = np.asarray(mask, bool)
+            nulls = int(mask.sum())
+            if nulls:
+                codes = np.where(mask, 0, codes).astype(npt, copy=False)
+                valid = pa.py_buffer(np.packbits(~mask, bitorder="little"))
+        out.append(pa.DictionaryArray.from_buffers(t, codes.size, [valid, pa.py_buffer(codes)], dictionary, null_count=nulls))
+    return pa.chunked_array(out, type=t)

@@ -369,3 +369,36 @@ def test_compiled_dbcs_cached_between_processes(tmp_path):
     assert imported and next(s for s in d.by_name("EEC1").signals if s.name == "engine_speed_rpm").scale == 0.25
     d, imported = load(edited)
     assert not imported and next(s for s in d.by_name("EEC1").signals if s.name == "engine_speed_rpm").scale == 0.25
+
+
+def test_signals_parquet_rows_are_each_signals_samples(tmp_path):
+    """The long table (built column by column over the signals' own arrays) read back from
+    signals.parquet equals the per-signal samples joined row by row with pandas: values, times,
+    names, value-table labels (missing where a raw value has none), channels and J1939 sources
+    (missing on the 11-bit hybrid bus)."""
+    import pyarrow.parquet as pq
+
+    from tcdiag.decode.pipeline import decode_capture
+    from tcdiag.jobs.decode import write_decoded
+
+    cap = Path(__file__).resolve().parents[1] / "tcdiag" / "data" / "samples" / "wvu_suburban_overrun_braking.log.xz"
+    frames, dec, dbcs = decode_capture(cap)
+    write_decoded(tmp_path, cap, frames, dec, dbcs)
+    got = pq.read_table(tmp_path / "signals.parquet").to_pandas()
+    parts = []
+    for name, s in dec.signals.items():
+        lab = [s.choices.get(int(r)) for r in s.raw] if s.choices else [None] * s.value.size
+        parts.append(pd.DataFrame({
+            "timestamp_s": s.timestamp_s, "signal": name, "value": s.value, "label": lab, "message": s.message,
+            "channel": [dec.channels[c] for c in s.channel],
+            "source": pd.array(s.source if s.source is not None else [None] * s.value.size, dtype="UInt8")}))
+    want = pd.concat(parts, ignore_index=True)
+    assert len(got) == len(want) > 10_000
+    assert got.source.isna().any() and got.source.notna().any() and got.label.notna().any()
+    for c in ("signal", "label", "message", "channel"):
+        assert (got[c].astype(object).where(got[c].notna(), None).tolist() == want[c].tolist()), c
+    assert np.array_equal(got.timestamp_s.to_numpy(), want.timestamp_s.to_numpy())
+    assert np.array_equal(got.value.to_numpy(), want.value.to_numpy(), equal_nan=True)
+    assert (pd.array(got.source, dtype="UInt8") == want.source).fillna(True).all()
+    assert (got.source.isna().to_numpy() == want.source.isna().to_numpy()).all()
+    assert pq.read_schema(tmp_path / "signals.parquet").field("signal").nullable is False

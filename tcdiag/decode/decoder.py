@@ -63,6 +63,21 @@ class SignalWindow:
         return bool(self.signals)
 
 
+def long_schema(code_type=pa.int16()) -> pa.Schema:
+    """The long table's columns (``code_type``: the signal and message dictionaries' index type;
+    labels are int32-coded: value tables can name many states). Never-null columns are declared
+    so: Parquet then writes no definition levels for them (0.05 s less for a 5M-row hour)."""
+    d, d32 = pa.dictionary(code_type, pa.string()), pa.dictionary(pa.int32(), pa.string())
+    return pa.schema([
+        pa.field("timestamp_s", pa.float64(), nullable=False), pa.field("signal", d, nullable=False),
+        pa.field("value", pa.float64()), pa.field("label", d32), pa.field("message", d, nullable=False),
+        pa.field("channel", pa.dictionary(pa.int16(), pa.string()), nullable=False), pa.field("source", pa.uint8()),
+    ])
+
+
+LONG_SCHEMA = long_schema()
+
+
 @dataclass
 class DecodedCapture:
     """The decoded signals of a capture by name, with decode statistics; ``long_table()`` and
@@ -76,62 +91,59 @@ class DecodedCapture:
         return list(self.signals)
 
     def long_table(self) -> pa.Table:
-        """Tidy long form: timestamp_s, signal, value, label, message, channel, source."""
+        """Tidy long form: timestamp_s, signal, value, label, message, channel, source (see
+        :data:`LONG_SCHEMA`); rows by signal, then time.
+
+        Each column is chunked by signal over the signals' own arrays (no copy of the samples: a
+        4M-frame hour is 5M rows, and joining them cost 0.07-0.1 s before the writer read them once).
+        """
         names = list(self.signals)
+        from .._arrow import chunked_dictionary, num, strs
+
+        def col(chunks, typ):
+            return pa.chunked_array(chunks, type=typ) if chunks else pa.chunked_array([], type=typ)
+
+        ct, cnp = (pa.int16(), np.int16) if len(names) < 32768 else (pa.int32(), np.int32)
+        schema = long_schema(ct)
         if not names:
-            return pa.table({"timestamp_s": pa.array([], pa.float64()), "signal": pa.array([], pa.string()),
-                             "value": pa.array([], pa.float64()), "label": pa.array([], pa.string()),
-                             "message": pa.array([], pa.string()), "channel": pa.array([], pa.string()),
-                             "source": pa.array([], pa.uint8())})
-        ts = np.concatenate([self.signals[n].timestamp_s for n in names])
-        val = np.concatenate([self.signals[n].value for n in names])
-        counts = np.array([self.signals[n].timestamp_s.size for n in names])
-        # dictionary codes as narrow as they fit (a 4M-frame hour is 5M rows: int16 halves these columns)
-        code_t = np.int16 if len(names) < 32768 else np.int32
-        sig_codes = np.repeat(np.arange(len(names), dtype=code_t), counts)
-        msgs = sorted({self.signals[n].message for n in names})
-        msg_codes = np.repeat(np.array([msgs.index(self.signals[n].message) for n in names], dtype=code_t), counts)
-        chan = np.concatenate([self.signals[n].channel for n in names]).astype(np.int16, copy=False)
-        src = np.concatenate([self.signals[n].source if self.signals[n].source is not None
-                              else np.full(self.signals[n].timestamp_s.size, 255, np.uint8) for n in names])
-        src_valid = np.concatenate([np.full(self.signals[n].timestamp_s.size, self.signals[n].source is not None) for n in names])
-        # labels for signals with value tables
+            return pa.Table.from_arrays([col([], f.type) for f in schema], schema=schema)
+        sigs = [self.signals[n] for n in names]
+        counts = [s.timestamp_s.size for s in sigs]
+        msgs = sorted({s.message for s in sigs})
+        # labels of value tables: one dictionary for the column, codes per signal from its raw fields
         labels: list = []
         label_index: dict = {}
-        n_labels = sum(len(self.signals[n].choices or ()) for n in names)
-        label_codes = np.full(ts.size, -1, dtype=np.int16 if n_labels < 32768 else np.int32)
-        pos = 0
-        for n in names:
-            s = self.signals[n]
-            k = s.timestamp_s.size
-            if s.choices:
-                keys = np.array(sorted(s.choices), dtype=np.int64)
-                codes_of = []
-                for x in keys:  # per value-table entry, not per sample
-                    lab = s.choices[int(x)]
-                    if lab not in label_index:
-                        label_index[lab] = len(labels)
-                        labels.append(lab)
-                    codes_of.append(label_index[lab])
-                codes_of = np.asarray(codes_of, dtype=np.int32)
-                r = s.raw.astype(np.int64)
-                j = np.searchsorted(keys, r)
-                jj = np.minimum(j, keys.size - 1)
-                hit = keys[jj] == r
-                label_codes[pos:pos + k] = np.where(hit, codes_of[jj], -1)
-            pos += k
-        from .._arrow import dictionary, num
-
+        label_codes = []
+        for s, k in zip(sigs, counts):
+            if not s.choices:
+                label_codes.append(None)
+                continue
+            keys = np.array(sorted(s.choices), dtype=np.int64)
+            codes_of = []
+            for x in keys:  # per value-table entry, not per sample
+                lab = s.choices[int(x)]
+                if lab not in label_index:
+                    label_index[lab] = len(labels)
+                    labels.append(lab)
+                codes_of.append(label_index[lab])
+            codes_of = np.asarray(codes_of, dtype=np.int32)
+            r = s.raw.astype(np.int64)
+            j = np.searchsorted(keys, r)
+            jj = np.minimum(j, keys.size - 1)
+            label_codes.append(np.where(keys[jj] == r, codes_of[jj], -1).astype(np.int32))
+        chan = [np.asarray(s.channel).astype(np.int16, copy=False) for s in sigs]
+        src = [num(s.source) if s.source is not None else pa.nulls(k, pa.uint8()) for s, k in zip(sigs, counts)]
+        lab = chunked_dictionary([(c, c < 0) if c is not None else (k, None) for c, k in zip(label_codes, counts)], strs(labels), pa.int32())
         # arrays from buffers, not pa.array: that one imports pandas (0.25 s of a `tcdiag decode` process)
         return pa.Table.from_arrays([
-            num(ts),
-            dictionary(sig_codes, names),
-            num(val, np.isnan(val)),
-            dictionary(label_codes, labels, label_codes < 0),
-            dictionary(msg_codes, msgs),
-            dictionary(chan, self.channels),
-            num(src, ~src_valid),
-        ], names=["timestamp_s", "signal", "value", "label", "message", "channel", "source"])
+            col([num(s.timestamp_s) for s in sigs], pa.float64()),
+            chunked_dictionary([(np.full(k, i, cnp), False) for i, k in enumerate(counts)], strs(names), ct),
+            col([num(s.value, np.isnan(s.value)) for s in sigs], pa.float64()),
+            lab,
+            chunked_dictionary([(np.full(k, msgs.index(s.message), cnp), False) for s, k in zip(sigs, counts)], strs(msgs), ct),
+            chunked_dictionary([(c, False) for c in chan], strs(self.channels)),
+            col(src, pa.uint8()),
+        ], schema=schema)
 
     def wide(self, rate_hz: float = 10.0, staleness_s: float | None = None, signals=None,
              t_start: float | None = None, t_end: float | None = None, method: str = "zoh", as_frame: bool = True):
