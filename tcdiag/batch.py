@@ -68,7 +68,7 @@ def _analyze_job(spec: dict) -> dict:
 
 def _decode_job(spec: dict) -> dict:
     from ._tuning import tune_malloc
-    from .jobs.decode import decode_for_writing, write_decoded
+    from .jobs.decode import decode_to
 
     tune_malloc()
     from .outdir import RunDir
@@ -76,12 +76,12 @@ def _decode_job(spec: dict) -> dict:
     base = {"capture": spec["capture"], "out": spec["out"]}
     try:
         kw = spec["kw"]
-        frames, decoded, dbcs = decode_for_writing(spec["capture"], kw.get("dbc"), fmt=kw.get("fmt"), strict=kw.get("strict", False),
-                                                   signal_map=kw.get("signal_map"))
         rd = RunDir(spec["out"], spec["force"], spec["command"])
         with rd as tmp:
-            summary = write_decoded(tmp, spec["capture"], frames, decoded, dbcs, rate_hz=kw.get("rate_hz", 10.0),
-                                    staleness_s=kw.get("staleness_s"), write_frames=kw.get("write_frames", False))
+            frames, decoded, dbcs, summary = decode_to(tmp, spec["capture"], kw.get("dbc"), fmt=kw.get("fmt"),
+                                                       strict=kw.get("strict", False), signal_map=kw.get("signal_map"),
+                                                       rate_hz=kw.get("rate_hz", 10.0), staleness_s=kw.get("staleness_s"),
+                                                       write_frames=kw.get("write_frames", False))
         return dict(base, ok=True, frames=len(frames), signals=len(decoded.signals), skipped=frames.skipped.total,
                     files={k: rd.final(v) for k, v in summary["files"].items()})
     except Exception as e:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import sys
 import time
@@ -219,7 +220,7 @@ def decode(
 
       tcdiag decode loggers/day1/ -o decoded/      (every capture under the folder, one process or a pool)
     """
-    from .jobs.decode import decode_for_writing, write_decoded
+    from .jobs.decode import decode_to
     from .outdir import RunDir
 
     if len(captures) > 1 or captures[0].is_dir():
@@ -232,11 +233,11 @@ def decode(
     capture = captures[0]
     try:
         with console.status(f"decoding {capture} ..."):
-            frames, decoded, dbcs = decode_for_writing(capture, dbc or None, fmt=fmt, strict=strict, source_filter=_source_filter(source),
-                                                       signal_map=signal_map)
             rd = RunDir(out_dir, force, "tcdiag decode " + " ".join(sys.argv[2:]))
             with rd as tmp:
-                summary = write_decoded(tmp, capture, frames, decoded, dbcs, rate_hz=rate, staleness_s=staleness, write_frames=frames_out)
+                frames, decoded, dbcs, summary = decode_to(tmp, capture, dbc or None, fmt=fmt, strict=strict,
+                                                           source_filter=_source_filter(source), signal_map=signal_map,
+                                                           rate_hz=rate, staleness_s=staleness, write_frames=frames_out)
             summary["files"] = {k: rd.final(v) for k, v in summary["files"].items()}
     except TcdiagError as e:
         _fail(e)
@@ -1028,5 +1029,45 @@ def main():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+_EXIT = {"code": 0}
+
+
+def run():
+    """The ``tcdiag`` console script: :func:`main`, then the process ends without the interpreter's
+    teardown. After the threads are joined and every atexit handler has run (the worker pool shut
+    down), stdout and stderr are flushed and the process leaves with the command's status: freeing
+    a decode's gigabyte of arrays object by object and clearing every module cost 0.04-0.06 s of
+    each 4M-frame run. Every output is complete by then: files are closed and moved in by the
+    command itself (tcdiag.outdir.RunDir)."""
+    import atexit
+
+    atexit.register(_leave)  # registered first: runs last
+    try:
+        main()
+    except SystemExit as e:
+        _EXIT["code"] = e.code
+        raise
+    except KeyboardInterrupt:
+        _EXIT["code"] = 130
+        raise
+    except BaseException:  # the interpreter prints the traceback before the atexit handlers run
+        _EXIT["code"] = 1
+        raise
+
+
+def _leave() -> None:
+    code = _EXIT["code"]
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except Exception:
+        return  # a closed or broken stream: let the interpreter finish as usual
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):
+        return  # sys.exit("message"): the interpreter prints it
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    run()

@@ -23,7 +23,7 @@ def run_demo(out_dir, console=None):
     from rich.console import Console
 
     from .jobs.converter import write_curves
-    from .jobs.decode import capture_info, decode_for_writing, write_decoded
+    from .jobs.decode import capture_info, decode_to
 
     con = console or Console()
     out = Path(out_dir)
@@ -34,8 +34,7 @@ def run_demo(out_dir, console=None):
     (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
     con.print(f"  {info['frames']} frames, {info['duration_s']:.1f} s, channels {', '.join(info['channels'])}, "
               f"{len(info['unknown_ids'])} unknown ids, {info['skipped']['total']} skipped lines")
-    frames, decoded, dbcs = decode_for_writing(cap)
-    summ = write_decoded(out / "decoded", cap, frames, decoded, dbcs, write_frames=True)
+    frames, decoded, dbcs, summ = decode_to(out / "decoded", cap, write_frames=True)
     con.print(f"  decoded {len(decoded.signals)} signals: {summ['rows_long']} samples, wide table {summ['rows_wide']} rows at 10 Hz")
     for k, v in summ["files"].items():
         con.print(f"  wrote {v}")

@@ -54,6 +54,7 @@ class RunDir:
             if others:
                 raise OutputDirError(f"-o {o}: the folder has files no tcdiag run wrote ({', '.join(sorted(others)[:4])}"
                                      f"{', ...' if len(others) > 4 else ''}); choose an empty or new folder, or pass --force")
+        self._created = not o.exists()
         o.mkdir(parents=True, exist_ok=True)
         for old in o.glob(".tcdiag-tmp-*"):  # what an earlier killed run left
             shutil.rmtree(old, ignore_errors=True)
@@ -72,6 +73,11 @@ class RunDir:
     def __exit__(self, et, ev, tb):
         if et is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
+            if self._created:  # a run that failed leaves no folder it made
+                try:
+                    self.out.rmdir()
+                except OSError:
+                    pass
             return False
         prev = {}
         mp = self.out / MANIFEST

@@ -1,5 +1,6 @@
 """Vectorized decoding against cantools frame by frame, and against the real truck reference."""
 
+import json
 import math
 from pathlib import Path
 
@@ -402,3 +403,68 @@ def test_signals_parquet_rows_are_each_signals_samples(tmp_path):
     assert (pd.array(got.source, dtype="UInt8") == want.source).fillna(True).all()
     assert (got.source.isna().to_numpy() == want.source.isna().to_numpy()).all()
     assert pq.read_schema(tmp_path / "signals.parquet").field("signal").nullable is False
+
+
+SAMPLE = Path(__file__).resolve().parents[1] / "tcdiag" / "data" / "samples" / "wvu_suburban_overrun_braking.log.xz"
+
+
+@pytest.mark.parametrize("flush_rows", [None, 700])
+def test_signals_written_during_the_decode_equal_one_write(tmp_path, monkeypatch, flush_rows):
+    """`tcdiag decode` writes signals.parquet while it decodes (row groups on a thread, the schema
+    and metadata at the end): the file reads back as the one written in one go from the finished
+    decode — the same schema with its metadata, the same rows — also cut into many row groups."""
+    import hashlib
+
+    import pyarrow.parquet as pq
+
+    import tcdiag.jobs.decode as jd
+
+    if flush_rows:
+        monkeypatch.setattr(jd, "FLUSH_ROWS", flush_rows)
+    frames, dec, dbcs, summary = jd.decode_to(tmp_path / "streamed", SAMPLE)
+    jd.write_decoded(tmp_path / "one", SAMPLE, frames, dec, dbcs)
+    a = pq.read_table(tmp_path / "streamed" / "signals.parquet")
+    b = pq.read_table(tmp_path / "one" / "signals.parquet")
+    assert a.schema.equals(b.schema, check_metadata=True)
+    assert summary["rows_long"] == a.num_rows == b.num_rows > 10_000
+    pd.testing.assert_frame_equal(a.to_pandas(), b.to_pandas(), check_categorical=False)
+    groups = pq.ParquetFile(tmp_path / "streamed" / "signals.parquet").metadata.num_row_groups
+    assert groups >= (8 if flush_rows else 1)  # one per message when the flush size is small
+    md = a.schema.metadata
+    assert md[b"tcdiag.capture_sha256"].decode() == hashlib.sha256(SAMPLE.read_bytes()).hexdigest()
+    assert json.loads(md[b"tcdiag.stats"])["frames"] == len(frames)
+    # what other readers see: the footer's key-value pairs carry the same entries
+    kv = pq.read_metadata(tmp_path / "streamed" / "signals.parquet").metadata
+    assert {k: v for k, v in kv.items() if k.startswith(b"tcdiag.")} == {k: v for k, v in md.items()}
+
+
+def test_a_decode_that_fails_leaves_no_partial_output(tmp_path, monkeypatch):
+    """A decode that fails midway (after row groups went to the writer) leaves neither a partial
+    signals.parquet nor the folder it would have created, nor a writer thread."""
+    import threading
+
+    import tcdiag.decode.decoder as dd
+    import tcdiag.jobs.decode as jd
+    from tcdiag.outdir import RunDir
+
+    monkeypatch.setattr(jd, "FLUSH_ROWS", 100)
+    real, calls = dd.decode_message, []
+
+    def failing(*a, **k):
+        calls.append(1)
+        if len(calls) == 6:
+            raise RuntimeError("decoder broke on message 6")
+        return real(*a, **k)
+
+    monkeypatch.setattr(dd, "decode_message", failing)
+    out = tmp_path / "new" / "out"
+    with pytest.raises(RuntimeError, match="message 6"):
+        with RunDir(out) as tmp:
+            jd.decode_to(tmp, SAMPLE)
+    assert len(calls) == 6
+    assert not out.exists() and (tmp_path / "new").exists()
+    calls.clear()
+    with pytest.raises(RuntimeError, match="message 6"):
+        jd.decode_to(tmp_path / "direct", SAMPLE)  # the writer itself removes its partial file
+    assert (tmp_path / "direct").is_dir() and not list((tmp_path / "direct").iterdir())
+    assert not [t for t in threading.enumerate() if t.name.startswith("signals.parquet")]

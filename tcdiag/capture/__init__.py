@@ -58,14 +58,22 @@ def detect_format(path: str | Path) -> str:
     )
 
 
-def read_capture(path: str | Path, fmt: str | None = None, strict: bool = False) -> Frames:
-    """Read any supported capture into a :class:`Frames` table."""
+def read_capture(path: str | Path, fmt: str | None = None, strict: bool = False, on_read=None) -> Frames:
+    """Read any supported capture into a :class:`Frames` table. ``on_read()``, when given, is
+    called as soon as this process has read its share of the file's bytes, before the frames are
+    joined and their clock checked (the decode job starts hashing the file there, on a core the
+    reader no longer needs)."""
     if fmt and Path(path).is_dir():
         detect_format(path)  # the folder error
     fmt = fmt or detect_format(path)
     if fmt not in FORMATS:
         raise CaptureFormatError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
-    return FORMATS[fmt](path, strict=strict)
+    if fmt == "candump-log":
+        return FORMATS[fmt](path, strict=strict, on_read=on_read)
+    fr = FORMATS[fmt](path, strict=strict)
+    if on_read is not None:
+        on_read()
+    return fr
 
 
 __all__ = ["Frames", "SkipReport", "read_capture", "detect_format", "FORMATS"]

@@ -542,7 +542,7 @@ SPLIT_MIN_BYTES = 16 << 20  # below this a second process costs more than it sav
 
 
 def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = CHUNK_BYTES,
-                     workers: int | None = None) -> Frames:
+                     workers: int | None = None, on_read=None) -> Frames:
     """Read a ``candump -l`` log (plain, gzip, xz or bzip2) into a :class:`Frames` table.
 
     The file streams through one reused buffer chunk by chunk, so memory follows the frames it
@@ -551,14 +551,17 @@ def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = 
     numbers and skip reports are joined in file order before the clock repair, so the result is the
     one process's exactly). ``workers=None``: one per core (up to 8) in the ``tcdiag`` command's own
     main process; 1 (no child processes) in a library caller's and in any worker process. Threads were measured and gain 20 %:
-    numpy's many small operations hold the GIL between them.
+    numpy's many small operations hold the GIL between them. ``on_read()`` is called once this
+    process has parsed its share (see :func:`tcdiag.capture.read_capture`).
     """
     path = Path(path)
     n = _split_workers(path, workers)
     if n > 1:
-        return _finish(_parse_split(path, n, chunk_bytes), path, strict)
+        return _finish(_parse_split(path, n, chunk_bytes, on_read), path, strict)
     with open_tolerant(path) as fh:
         parts = parse_log_stream(fh, chunk_bytes)
+    if on_read is not None:
+        on_read()
     fr = _finish(parts, path, strict, ended_early=fh.ended_early)
     return fr
 
@@ -616,7 +619,7 @@ def _range_worker(path, lo: int, hi: int, chunk_bytes: int) -> dict:
             "first_line": int(ln[0][0]) if n else 1, "skipped": (dict(skipped.counts), dict(skipped.first_lines))}
 
 
-def _parse_split(path: Path, n: int, chunk_bytes: int) -> list:
+def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     """Parts of the whole log in file order, ranges 1..n-1 parsed by child processes meanwhile."""
     from .._procs import discard, fork_pool, unship
 
@@ -629,6 +632,8 @@ def _parse_split(path: Path, n: int, chunk_bytes: int) -> list:
             parts = parse_log_stream(r, chunk_bytes)
         finally:
             r.close()
+        if on_read is not None:
+            on_read()
         offset = sum(p.lines_read for p in parts)
         for f in futures:
             res = f.result()

@@ -78,6 +78,63 @@ def long_schema(code_type=pa.int16()) -> pa.Schema:
 LONG_SCHEMA = long_schema()
 
 
+def long_table(sigs: list, channels: list, code_type=None) -> pa.Table:
+    """The long table of these signals (rows by signal, then time) on ``channels`` (the names their
+    channel codes index). ``code_type``: the signal/message dictionaries' index type (default int16,
+    int32 from 32768 signals).
+
+    Each column is chunked by signal over the signals' own arrays (no copy of the samples: a
+    4M-frame hour is 5M rows, and joining them cost 0.07-0.1 s before the writer read them once).
+    """
+    from .._arrow import chunked_dictionary, num, strs
+
+    def col(chunks, typ):
+        return pa.chunked_array(chunks, type=typ) if chunks else pa.chunked_array([], type=typ)
+
+    names = [s.name for s in sigs]
+    ct = code_type or (pa.int16() if len(names) < 32768 else pa.int32())
+    cnp = np.dtype(ct.to_pandas_dtype())
+    schema = long_schema(ct)
+    if not names:
+        return pa.Table.from_arrays([col([], f.type) for f in schema], schema=schema)
+    counts = [s.timestamp_s.size for s in sigs]
+    msgs = sorted({s.message for s in sigs})
+    # labels of value tables: one dictionary for the column, codes per signal from its raw fields
+    labels: list = []
+    label_index: dict = {}
+    label_codes = []
+    for s, k in zip(sigs, counts):
+        if not s.choices:
+            label_codes.append(None)
+            continue
+        keys = np.array(sorted(s.choices), dtype=np.int64)
+        codes_of = []
+        for x in keys:  # per value-table entry, not per sample
+            lab = s.choices[int(x)]
+            if lab not in label_index:
+                label_index[lab] = len(labels)
+                labels.append(lab)
+            codes_of.append(label_index[lab])
+        codes_of = np.asarray(codes_of, dtype=np.int32)
+        r = s.raw.astype(np.int64)
+        j = np.searchsorted(keys, r)
+        jj = np.minimum(j, keys.size - 1)
+        label_codes.append(np.where(keys[jj] == r, codes_of[jj], -1).astype(np.int32))
+    chan = [np.asarray(s.channel).astype(np.int16, copy=False) for s in sigs]
+    src = [num(s.source) if s.source is not None else pa.nulls(k, pa.uint8()) for s, k in zip(sigs, counts)]
+    lab = chunked_dictionary([(c, c < 0) if c is not None else (k, None) for c, k in zip(label_codes, counts)], strs(labels), pa.int32())
+    # arrays from buffers, not pa.array: that one imports pandas (0.25 s of a `tcdiag decode` process)
+    return pa.Table.from_arrays([
+        col([num(s.timestamp_s) for s in sigs], pa.float64()),
+        chunked_dictionary([(np.full(k, i, cnp), False) for i, k in enumerate(counts)], strs(names), ct),
+        col([num(s.value, np.isnan(s.value)) for s in sigs], pa.float64()),
+        lab,
+        chunked_dictionary([(np.full(k, msgs.index(s.message), cnp), False) for s, k in zip(sigs, counts)], strs(msgs), ct),
+        chunked_dictionary([(c, False) for c in chan], strs(channels)),
+        col(src, pa.uint8()),
+    ], schema=schema)
+
+
 @dataclass
 class DecodedCapture:
     """The decoded signals of a capture by name, with decode statistics; ``long_table()`` and
@@ -92,58 +149,8 @@ class DecodedCapture:
 
     def long_table(self) -> pa.Table:
         """Tidy long form: timestamp_s, signal, value, label, message, channel, source (see
-        :data:`LONG_SCHEMA`); rows by signal, then time.
-
-        Each column is chunked by signal over the signals' own arrays (no copy of the samples: a
-        4M-frame hour is 5M rows, and joining them cost 0.07-0.1 s before the writer read them once).
-        """
-        names = list(self.signals)
-        from .._arrow import chunked_dictionary, num, strs
-
-        def col(chunks, typ):
-            return pa.chunked_array(chunks, type=typ) if chunks else pa.chunked_array([], type=typ)
-
-        ct, cnp = (pa.int16(), np.int16) if len(names) < 32768 else (pa.int32(), np.int32)
-        schema = long_schema(ct)
-        if not names:
-            return pa.Table.from_arrays([col([], f.type) for f in schema], schema=schema)
-        sigs = [self.signals[n] for n in names]
-        counts = [s.timestamp_s.size for s in sigs]
-        msgs = sorted({s.message for s in sigs})
-        # labels of value tables: one dictionary for the column, codes per signal from its raw fields
-        labels: list = []
-        label_index: dict = {}
-        label_codes = []
-        for s, k in zip(sigs, counts):
-            if not s.choices:
-                label_codes.append(None)
-                continue
-            keys = np.array(sorted(s.choices), dtype=np.int64)
-            codes_of = []
-            for x in keys:  # per value-table entry, not per sample
-                lab = s.choices[int(x)]
-                if lab not in label_index:
-                    label_index[lab] = len(labels)
-                    labels.append(lab)
-                codes_of.append(label_index[lab])
-            codes_of = np.asarray(codes_of, dtype=np.int32)
-            r = s.raw.astype(np.int64)
-            j = np.searchsorted(keys, r)
-            jj = np.minimum(j, keys.size - 1)
-            label_codes.append(np.where(keys[jj] == r, codes_of[jj], -1).astype(np.int32))
-        chan = [np.asarray(s.channel).astype(np.int16, copy=False) for s in sigs]
-        src = [num(s.source) if s.source is not None else pa.nulls(k, pa.uint8()) for s, k in zip(sigs, counts)]
-        lab = chunked_dictionary([(c, c < 0) if c is not None else (k, None) for c, k in zip(label_codes, counts)], strs(labels), pa.int32())
-        # arrays from buffers, not pa.array: that one imports pandas (0.25 s of a `tcdiag decode` process)
-        return pa.Table.from_arrays([
-            col([num(s.timestamp_s) for s in sigs], pa.float64()),
-            chunked_dictionary([(np.full(k, i, cnp), False) for i, k in enumerate(counts)], strs(names), ct),
-            col([num(s.value, np.isnan(s.value)) for s in sigs], pa.float64()),
-            lab,
-            chunked_dictionary([(np.full(k, msgs.index(s.message), cnp), False) for s, k in zip(sigs, counts)], strs(msgs), ct),
-            chunked_dictionary([(c, False) for c in chan], strs(self.channels)),
-            col(src, pa.uint8()),
-        ], schema=schema)
+        :func:`long_schema`); rows by signal, then time. See :func:`long_table`."""
+        return long_table(list(self.signals.values()), self.channels)
 
     def wide(self, rate_hz: float = 10.0, staleness_s: float | None = None, signals=None,
              t_start: float | None = None, t_end: float | None = None, method: str = "zoh", as_frame: bool = True):
@@ -314,8 +321,11 @@ class Decoder:
             out[unusable] = -1
         return out
 
-    def decode(self, frames: Frames, signals=None) -> DecodedCapture:
-        """Decode every frame of a known message; ``signals`` (names) limits which are extracted."""
+    def decode(self, frames: Frames, signals=None, sink=None) -> DecodedCapture:
+        """Decode every frame of a known message; ``signals`` (names) limits which are extracted.
+        ``sink``, when given, is called with each message's new SignalSeries (a list, in the order
+        the result holds them) as soon as they are decoded: the decode job writes them out
+        meanwhile."""
         wanted = None if signals is None else set(signals)
         midx = self.match(frames)
         signals = {}
@@ -347,6 +357,7 @@ class Decoder:
             ch = frames.channel[idx]
             src = (frames.arbitration_id[idx] & 0xFF).astype(np.uint8) if msg.j1939 else None
             period = msg.cycle_time_ms / 1000.0 if msg.cycle_time_ms else None
+            new = []
             for sig in msg.signals:
                 if sig.out_name not in cols:
                     continue
@@ -361,6 +372,9 @@ class Decoder:
                 else:
                     sts, sch, ssrc = ts, ch, src
                 signals[sig.out_name] = SignalSeries(sig.out_name, msg.name, sts, val, raw, sch, ssrc, sig.choices, sig.unit, period)
+                new.append(signals[sig.out_name])
+            if sink is not None and new:
+                sink(new)
         unknown = midx < 0
         unk_ids, unk_counts = np.unique(frames.arbitration_id[unknown & ~frames.is_error & ~frames.is_remote], return_counts=True)
         stats = {

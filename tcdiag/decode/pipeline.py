@@ -12,15 +12,11 @@ from .dbc import load_dbcs
 from .decoder import Decoder
 
 
-def decode_capture(path, dbc_paths=None, fmt=None, strict=False, source_filter=None, signal_map=None, on_read=None):
+def decode_capture(path, dbc_paths=None, fmt=None, strict=False, source_filter=None, signal_map=None):
     """Read and decode a capture. Returns (frames, decoded, dbcs). ``signal_map``: a TOML path or dict
-    (canonical name -> DBC signal); J1939 signals reach their canonical names by SPN without one.
-    ``on_read(path)``, when given, is called between reading and decoding (the decode job starts the
-    capture's hash there, to run beside the decode)."""
+    (canonical name -> DBC signal); J1939 signals reach their canonical names by SPN without one."""
     dbcs = load_dbcs(dbc_paths, signal_map)
     frames = read_capture(path, fmt=fmt, strict=strict)
-    if on_read is not None:
-        on_read(path)
     decoded = Decoder(dbcs, source_filter=source_filter).decode(frames)
     return frames, decoded, dbcs
 

@@ -16,14 +16,22 @@ from .. import __version__
 from ..capture import Frames, detect_format, read_capture
 from ..decode.dbc import load_dbcs
 from ..decode.decoder import DecodedCapture, Decoder
-from ..decode.pipeline import decode_capture
 
 
 def _sha256(path) -> str:
+    """The file hashed in one ``update`` over a memory map: hashlib releases the GIL for the whole
+    file (read block by block, a hashing thread had to take the GIL back after every block, and
+    waited behind the decode's numpy work each time)."""
+    import mmap
+
     h = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+        try:
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+                h.update(m)
+        except (ValueError, OSError):  # empty file, or not mappable (a pipe, some network file systems)
+            for block in iter(lambda: f.read(16 << 20), b""):
+                h.update(block)
     return h.hexdigest()
 
 
@@ -76,40 +84,132 @@ SIGNALS_PARQUET = dict(compression="zstd", use_dictionary=["signal", "message", 
                        write_statistics=["timestamp_s", "signal"])
 
 
+def _meta_keys(meta: dict) -> dict:
+    return {f"tcdiag.{k}".encode(): str(v).encode() for k, v in meta.items()}
+
+
 def _with_meta(table: pa.Table, meta: dict) -> pa.Table:
     md = dict(table.schema.metadata or {})
-    md.update({f"tcdiag.{k}".encode(): str(v).encode() for k, v in meta.items()})
+    md.update(_meta_keys(meta))
     return table.replace_schema_metadata(md)
 
 
-def decode_for_writing(path, dbc_paths=None, **kw):
-    """:func:`tcdiag.decode.pipeline.decode_capture` with the capture's hash (for the outputs'
-    metadata) computed on a thread while the frames decode."""
-    return decode_capture(path, dbc_paths, on_read=hash_in_background, **kw)
+ROW_GROUP_ROWS = 1 << 20  # pyarrow's default row group size, kept
+FLUSH_ROWS = 1 << 17  # signals handed to the encoding thread once this many rows wait: it starts early, ends soon after the decode
+
+
+class SignalsWriter:
+    """signals.parquet written while the decode runs: the decoder hands over each message's signals
+    (``writer(series)``), row groups of about :data:`ROW_GROUP_ROWS` rows are encoded on a thread
+    (Arrow's writer releases the GIL), and :meth:`close` adds the metadata.
+
+    The metadata is known only at the end (decode statistics), so the file's Arrow schema (the
+    ``ARROW:schema`` footer entry from which pyarrow rebuilds dictionary columns and schema
+    metadata) is written at close, not at open: readers see the same schema and metadata as a file
+    written in one go. A 4M-frame hour: the decode and the encoding overlap (0.23 + 0.19 s one
+    after the other, 0.25 s together, in-process).
+    """
+
+    def __init__(self, path, channels, code_type=None):
+        from concurrent.futures import ThreadPoolExecutor
+
+        from ..decode.decoder import long_schema
+
+        self.path = Path(path)
+        self.channels = list(channels)
+        self.code_type = code_type or pa.int16()
+        self.schema = long_schema(self.code_type)
+        self.rows = 0
+        self._pending: list = []
+        self._pending_rows = 0
+        self._ex = ThreadPoolExecutor(1, thread_name_prefix="signals.parquet")
+        self._jobs: list = []
+        self._pw = None
+
+    def __call__(self, series) -> None:
+        self._pending += series
+        self._pending_rows += sum(s.timestamp_s.size for s in series)
+        if self._pending_rows >= FLUSH_ROWS:
+            self._flush()
+
+    def _flush(self) -> None:
+        # the table is built here, in the decoding thread (a few ms of small numpy and Arrow calls
+        # that need the GIL); the thread only encodes, without the GIL
+        if self._pending:
+            from ..decode.decoder import long_table
+
+            t = long_table(self._pending, self.channels, self.code_type)
+            self._jobs.append(self._ex.submit(self._write, t))
+            self.rows += self._pending_rows
+            self._pending, self._pending_rows = [], 0
+
+    def _open(self):
+        if self._pw is None:
+            self._pw = pq.ParquetWriter(self.path, self.schema, store_schema=False, **SIGNALS_PARQUET)
+        return self._pw
+
+    def _write(self, table) -> None:
+        self._open().write_table(table, row_group_size=ROW_GROUP_ROWS)
+
+    def close(self, meta: dict):
+        """Write what is left and the metadata; returns a future (the caller goes on meanwhile)."""
+        self._flush()
+        return self._ex.submit(self._close, meta)
+
+    def _close(self, meta: dict) -> int:
+        import base64
+
+        for j in self._jobs:
+            j.result()  # an encoding error surfaces here
+        kv = _meta_keys(meta)
+        schema = self.schema.with_metadata(kv)
+        kv[b"ARROW:schema"] = base64.b64encode(schema.serialize().to_pybytes())
+        pw = self._open()
+        pw.add_key_value_metadata(kv)
+        pw.close()
+        self._ex.shutdown(wait=False)
+        return self.rows
+
+    def abort(self) -> None:
+        """Stop after a failed decode: queued row groups dropped, the partial file removed."""
+        for j in self._jobs:
+            j.cancel()
+        self._ex.shutdown(wait=True)
+        if self._pw is not None:
+            try:
+                self._pw.close()
+            except Exception:
+                pass
+        self.path.unlink(missing_ok=True)
 
 
 def write_decoded(out_dir, path, frames: Frames, decoded: DecodedCapture, dbcs, rate_hz=10.0, staleness_s=None,
-                  write_frames=False) -> dict:
+                  write_frames=False, signals_writer: SignalsWriter | None = None) -> dict:
     """Write signals.parquet (long), wide.parquet (fixed rate) and, with ``write_frames``,
     frames.parquet into ``out_dir``, each with provenance metadata; returns a summary with the
-    paths."""
+    paths. ``signals_writer``: the :class:`SignalsWriter` the decode fed (signals.parquet is then
+    only closed with its metadata)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     meta = _meta(path, dbcs, {"skipped": frames.skipped.as_dict(), "stats": decoded.stats})
     paths = {}
-    lt = _with_meta(decoded.long_table(), meta)
     # encodings chosen by measurement (benchmarks/parquet_encodings.py: 4M-frame capture, 5.17M samples,
     # two runs): dictionary pages for the repeated strings, byte-stream-split for the two float columns
     # (their bytes grouped by position compress well and fast), zstd, statistics only where a reader
     # filters (time, signal): 0.27 s and 13.0 MB, against 0.47-0.51 s / 33 MB for pyarrow's defaults,
-    # 0.36-0.51 s / 17.2 MB for zstd without the split and 0.32 s / 13.7 MB for lz4 with it.
-    # The long table is written on a second thread while the wide table is built (Arrow's writer
-    # releases the GIL).
+    # 0.36-0.51 s / 17.2 MB for zstd without the split and 0.32 s / 13.7 MB for lz4 with it; then
+    # 0.19-0.20 s with the columns chunked by signal (no join) and never-null ones declared so.
+    # Without a SignalsWriter the long table is written on a second thread while the wide table is
+    # built (Arrow's writer releases the GIL).
     from concurrent.futures import ThreadPoolExecutor
 
     paths["signals"] = str(out / "signals.parquet")
     with ThreadPoolExecutor(1) as ex:
-        job = ex.submit(pq.write_table, lt, out / "signals.parquet", **SIGNALS_PARQUET)
+        if signals_writer is not None:
+            job = signals_writer.close(meta)
+        else:
+            lt = _with_meta(decoded.long_table(), meta)
+            job = ex.submit(lambda: pq.write_table(lt, out / "signals.parquet", **SIGNALS_PARQUET) or lt.num_rows)
         wide = decoded.wide(rate_hz=rate_hz, staleness_s=staleness_s, as_frame=False)
         from .._arrow import num
 
@@ -118,12 +218,33 @@ def write_decoded(out_dir, path, frames: Frames, decoded: DecodedCapture, dbcs, 
         pq.write_table(wt, out / "wide.parquet", compression="zstd", use_dictionary=False, write_statistics=["timestamp_s"],
                        column_encoding={c: "BYTE_STREAM_SPLIT" for c in wt.column_names})
         paths["wide"] = str(out / "wide.parquet")
-        job.result()
+        rows_long = job.result()
     if write_frames:
         ft = _with_meta(frames.to_arrow(), meta)
         pq.write_table(ft, out / "frames.parquet", compression="zstd")
         paths["frames"] = str(out / "frames.parquet")
-    return {"files": paths, "rows_long": lt.num_rows, "rows_wide": wt.num_rows, "signals": decoded.names()}
+    return {"files": paths, "rows_long": rows_long, "rows_wide": wt.num_rows, "signals": decoded.names()}
+
+
+def decode_to(out_dir, path, dbc_paths=None, fmt=None, strict=False, source_filter=None, signal_map=None, rate_hz=10.0,
+              staleness_s=None, write_frames=False):
+    """Read and decode a capture and write its outputs into ``out_dir`` (what `tcdiag decode`
+    does): signals.parquet is written while the decode runs, the capture's hash computed beside
+    them. Returns (frames, decoded, dbcs, summary) as :func:`write_decoded`'s summary."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dbcs = load_dbcs(dbc_paths, signal_map)
+    frames = read_capture(path, fmt=fmt, strict=strict, on_read=lambda: hash_in_background(path))
+    n_sig = sum(len(m.signals) for m in dbcs.messages)
+    w = SignalsWriter(out / "signals.parquet", frames.channels, pa.int16() if n_sig < 32768 else pa.int32())
+    try:
+        decoded = Decoder(dbcs, source_filter=source_filter).decode(frames, sink=w)
+    except BaseException:
+        w.abort()
+        raise
+    summary = write_decoded(out, path, frames, decoded, dbcs, rate_hz=rate_hz, staleness_s=staleness_s,
+                            write_frames=write_frames, signals_writer=w)
+    return frames, decoded, dbcs, summary
 
 
 def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) -> dict:
