@@ -539,6 +539,7 @@ def open_maybe_gzip(path: Path):
 
 
 SPLIT_MIN_BYTES = 16 << 20  # below this a second process costs more than it saves
+MAIN_SHARE = 1.25  # the reading process's range against a worker's (1.0): see _parse_split
 
 
 def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = CHUNK_BYTES,
@@ -624,7 +625,12 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     from .._procs import discard, fork_pool, unship
 
     size = path.stat().st_size
-    cuts = [0] + [newline_after(path, size * k // n) for k in range(1, n)] + [size]
+    # this process's range is the larger: a forked worker was measured 10-30 % slower on the same
+    # bytes (copy-on-write of the memory it shares with this process, most likely), and then ships
+    # its arrays; with equal ranges this process waited 0.05-0.15 s for a 4M-frame log's worker
+    # (`tcdiag decode` as a process, nine alternating runs: median 1.28 s equal, 1.21 s at 1.25)
+    w = [MAIN_SHARE] + [1.0] * (n - 1)
+    cuts = [0] + [newline_after(path, int(size * sum(w[:k]) / sum(w))) for k in range(1, n)] + [size]
     futures = [fork_pool(n - 1).submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes) for k in range(1, n)]
     try:
         r = _ByteRange(path, cuts[0], cuts[1])
