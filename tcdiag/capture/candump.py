@@ -692,9 +692,13 @@ def _finish(parts, path, strict, ended_early: str = "", kind: str = "candump -l 
     if ended_early and strict:
         raise CaptureFormatError(f"{path}: the file ends early, {ended_early} (--strict)")
     if len(fr):
-        d = np.diff(fr.timestamp_s)
-        ln = np.concatenate([_line_numbers(p) for p in parts]) if (d < 0).any() or (np.abs(d) > 5.0).any() else None
-        fr = fr.repair_clock(ln)  # every frame kept: re-timed, sorted or re-based, and reported
+        from .clock import clean_report, in_order
+
+        if in_order(fr.timestamp_s):
+            fr.clock = clean_report()
+        else:
+            ln = np.concatenate([_line_numbers(p) for p in parts])
+            fr = fr.repair_clock(ln)  # every frame kept: re-timed, sorted or re-based, and reported
     if fr.lines_read == 0 and len(fr) == 0 and fr.skipped.total == 0:
         fr.skipped.add("empty file", [0])
     elif len(fr) == 0 and not ended_early and fr.skipped.counts.get("malformed line", 0) >= max(1, fr.lines_read // 2):

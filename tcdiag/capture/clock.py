@@ -60,6 +60,24 @@ def _fix_outliers(t):
     return t, np.flatnonzero(bad)
 
 
+def in_order(t: np.ndarray, block: int = 1 << 16) -> bool:
+    """True for the usual clock: every timestamp finite, none before the one ahead of it, no step
+    beyond :data:`JUMP_S`. Checked block by block (each block's differences stay in the cache; an
+    hour of 4M frames: no 32 MB temporaries) and stopped at the first block that fails."""
+    t = np.asarray(t, float)
+    for i in range(0, t.size - 1, block):
+        d = np.diff(t[i: i + block + 1])
+        if not (d.min() >= 0 and d.max() <= JUMP_S):  # NaN fails both
+            return False
+    return bool(t.size != 1 or np.isfinite(t[0]))
+
+
+def clean_report() -> dict:
+    """The report of a clock :func:`repair` left as it was."""
+    return {"retimed": 0, "retimed_at": [], "sorted": 0, "reordered_blocks": 0, "segments": 1, "steps_back": [],
+            "gaps": [], "n_gaps": 0}
+
+
 def repair(t: np.ndarray):
     """Timestamps in file order -> (new timestamps, order, report). ``t_new[order]`` is sorted."""
     t = np.asarray(t, float)
@@ -68,10 +86,8 @@ def repair(t: np.ndarray):
     n = t.size
     if n < 2 or not np.isfinite(t).all():
         return t, np.arange(n), rep
-    d = np.diff(t)
-    if d.min() >= 0 and d.max() <= JUMP_S:  # the usual clock: in order, no jump (one pass, nothing to do)
-        rep["n_gaps"] = 0
-        return t, np.arange(n), rep
+    if in_order(t):  # the usual clock: nothing to do
+        return t, np.arange(n), clean_report()
     t, bad = _fix_outliers(t)
     if bad.size:
         rep["retimed"] = int(bad.size)
