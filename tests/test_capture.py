@@ -395,3 +395,19 @@ def test_split_only_in_the_commands_main_process(tmp_path, monkeypatch):
     assert candump._split_workers(p, None) == min(os.cpu_count() or 1, 8, 4)
     with ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as ex:
         assert ex.submit(_split_count_here, str(p)).result() == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.floats(-0.5, 6.0), st.just(float("nan")), st.just(float("inf"))), max_size=40),
+       st.integers(1, 7))
+def test_clock_in_order_check_equals_the_plain_one(steps, block):
+    """The block-by-block in-order check agrees with the whole-array one for any block size:
+    finite, never back, no step over JUMP_S (a step exactly at a block edge included)."""
+    from tcdiag.capture.clock import JUMP_S, in_order
+
+    t = np.concatenate([[100.0], 100.0 + np.cumsum(steps)]) if steps else np.array([100.0])
+    with np.errstate(invalid="ignore"):
+        d = np.diff(t)
+        got = in_order(t, block=block)
+    plain = bool(np.isfinite(t).all() and (d >= 0).all() and (d <= JUMP_S).all())
+    assert got == plain
