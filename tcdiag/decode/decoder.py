@@ -333,9 +333,11 @@ class Decoder:
         short = 0
         undecodable = {}
         na = {}
-        order = np.argsort(midx, kind="stable")  # int16 keys: numpy's stable sort is a radix sort
-        sorted_m = midx[order]
-        bounds = np.searchsorted(sorted_m, np.arange(-1, len(self.dbcs.messages) + 1))
+        # numpy's stable sort of small integers is a radix sort: one pass per byte (int8 keys when the
+        # DBCs have fewer than 127 messages: 4M frames 56 -> 35 ms)
+        keys = midx.astype(np.int8) if len(self.dbcs.messages) < 127 else midx
+        order = np.argsort(keys, kind="stable")
+        bounds = np.searchsorted(keys[order], np.arange(-1, len(self.dbcs.messages) + 1).astype(keys.dtype))
         # 8-byte payloads are gathered as one uint64 per frame (a 2-D row gather is ~6x slower)
         d64 = frames.data.view(np.uint64).ravel() if frames.width == 8 and frames.data.flags.c_contiguous else None
         all8 = d64 is not None and bool((frames.dlc == 8).all())  # then no per-message length check
@@ -375,13 +377,17 @@ class Decoder:
                 new.append(signals[sig.out_name])
             if sink is not None and new:
                 sink(new)
-        unknown = midx < 0
-        unk_ids, unk_counts = np.unique(frames.arbitration_id[unknown & ~frames.is_error & ~frames.is_remote], return_counts=True)
+        # the frames of no message lead the sorted order: a gather, not a 4M-frame mask (20 -> 2 ms)
+        unk = order[: bounds[1]]
+        n_err, n_rtr = int(frames.is_error.sum()), int(frames.is_remote.sum())
+        if n_err or n_rtr:
+            unk = unk[~(frames.is_error[unk] | frames.is_remote[unk])]
+        unk_ids, unk_counts = np.unique(frames.arbitration_id[unk], return_counts=True)
         stats = {
-            "frames": len(frames), "decoded_frames": int((~unknown).sum()), "messages": per_msg,
-            "unknown_frames": int((unknown & ~frames.is_error & ~frames.is_remote).sum()),
+            "frames": len(frames), "decoded_frames": int(len(frames) - bounds[1]), "messages": per_msg,
+            "unknown_frames": int(unk.size),
             "unknown_ids": {f"0x{int(i):X}": int(c) for i, c in zip(unk_ids, unk_counts)},
-            "error_frames": int(frames.is_error.sum()), "remote_frames": int(frames.is_remote.sum()),
+            "error_frames": n_err, "remote_frames": n_rtr,
             "short_frames": short, "not_available_samples": na, "undecodable_frames": undecodable,
         }
         return DecodedCapture(signals, list(frames.channels), stats)
