@@ -55,16 +55,18 @@ def write_outputs(out_dir, capture, analysis, vehicle, png: bool = False) -> dic
         bursts = analysis.ledger.get("loss_bursts") or []
         figs["loss_burst"] = P.loss_burst(st, bursts[0] if bursts else None)
     paths = {"states": str(out / "states.parquet"), "ledger": str(out / "ledger.json")}
-    # each figure is serialized once: its div goes into its own page and into the report
+    # each figure is serialized once: its div goes into its own page and into the report. The pages
+    # share one plotly.js beside them (4.6 MB written once, not once per page: a one-minute capture's
+    # outputs 30 -> 10 MB and 0.27 -> 0.2 s); report.html keeps its own copy, to be sent on alone.
     divs = figure_divs(figs)
-    js = None
+    if figs:
+        from plotly.offline import get_plotlyjs
+
+        (out / PLOTLY_JS).write_text(get_plotlyjs(), encoding="utf-8")
+        paths["plotly_js"] = str(out / PLOTLY_JS)
     for k, f in figs.items():
         p = out / f"{k}.html"
-        if js is None:
-            from plotly.offline import get_plotlyjs
-
-            js = get_plotlyjs()
-        p.write_text(figure_page(divs[k], js), encoding="utf-8")
+        p.write_text(figure_page(divs[k]), encoding="utf-8")
         paths[k] = str(p)
         if png:
             try:
@@ -84,12 +86,17 @@ def figure_divs(figs: dict) -> dict:
     return {k: f.to_html(full_html=False, include_plotlyjs=False, div_id=f"plot-{k}") for k, f in figs.items()}
 
 
-def figure_page(div: str, plotly_js: str) -> str:
-    """A standalone page of one figure: plotly.js inline, then the figure's fragment (the page
-    plotly's own ``write_html(include_plotlyjs=True)`` writes, without serializing the figure again)."""
+PLOTLY_JS = "plotly.min.js"  # written beside the figure pages, which load it
+
+
+def figure_page(div: str, plotly_js: str | None = None) -> str:
+    """A page of one figure: plotly.js (inline when ``plotly_js`` is given, else loaded from
+    :data:`PLOTLY_JS` beside the page), then the figure's fragment (the page plotly's own
+    ``write_html`` writes, without serializing the figure again)."""
+    script = f"<script>{plotly_js}</script>" if plotly_js is not None else f'<script src="{PLOTLY_JS}"></script>'
     return ('<!doctype html>\n<html>\n<head>\n    <meta charset="utf-8" />\n    <style>html, body {height: 100%;}</style>\n'
             "</head>\n<body>\n    <script>window.PlotlyConfig = {MathJaxConfig: 'local'};</script>\n"
-            f"    <script>{plotly_js}</script>\n{div}\n</body>\n</html>\n")
+            f"    {script}\n{div}\n</body>\n</html>\n")
 
 
 def render_report(capture, analysis, figs, divs: dict | None = None) -> str:
