@@ -248,8 +248,11 @@ def decode(
         out.print_json(json.dumps(summary, default=str))
         return
     st = decoded.stats
+    tp = st.get("transport")
+    tp_txt = (f"; {tp['frames']} J1939 transport frames: {tp['complete']} of {tp['sessions']} sessions reassembled"
+              if tp else "")
     out.print(f"[bold]{capture}[/]: {len(frames)} frames, {st['decoded_frames']} decoded into {len(decoded.signals)} signals; "
-              f"{st['unknown_frames']} frames of {len(st['unknown_ids'])} unknown ids")
+              f"{st['unknown_frames']} frames of {len(st['unknown_ids'])} unknown ids{tp_txt}")
     if frames.skipped.total:
         out.print(f"[yellow]{frames.skipped.describe()}[/]")
     for w in dbcs.warnings:

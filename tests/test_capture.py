@@ -22,10 +22,14 @@ T0 = 1_760_000_000.0
 
 
 def _messages(n_per=40):
-    """Frames encoded with cantools for every bundled message: J1939 on can0, hybrid on can1."""
+    """Frames encoded with cantools for every bundled message that fits a classic CAN frame (EC1's
+    40 bytes travel as a J1939 transport session: tests/test_transport.py): J1939 on can0, hybrid
+    on can1."""
     dbcs = load_dbcs()
     msgs = []
     for k, m in enumerate(dbcs.messages):
+        if m.length > 8:
+            continue
         cm = m.cantools_message
         for i in range(n_per):
             vals = {s.name: float(RNG.uniform(s.minimum, s.maximum)) for s in cm.signals}

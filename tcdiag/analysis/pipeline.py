@@ -238,14 +238,34 @@ def _classify_and_evaluate(sp: _Speeds, opt: AnalysisOptions, n: int, notes: lis
     return out
 
 
+def reference_torque(w, veh: Vehicle, notes: list | None = None):
+    """The engine reference torque (N·m) the J1939 percent torques are of, and where it came from:
+    the engine's own EC1 broadcast (SPN 544, a transport-protocol message every 5 s) when the capture
+    carries it, else the vehicle preset's ``reference_torque_nm``. A bus whose engine differs from
+    the preset then still gets its torques in N·m right."""
+    preset = float(veh.engine.reference_torque_nm)
+    col = _col(w, "engine_reference_torque_nm")
+    if col is not None:
+        v = col[np.isfinite(col)]
+        v = v[(v >= 50.0) & (v <= 64255.0)]  # SPN 544's range; 0 and absurd values are not a reference
+        if v.size:
+            ref = float(np.median(v))
+            if notes is not None and abs(ref - preset) > 0.005 * preset:
+                notes.append(f"engine reference torque from the bus (EC1, SPN 544): {ref:.0f} N·m, not the vehicle "
+                             f"preset's {preset:.0f} N·m; the percent torques are taken of the bus's value")
+            return ref, f"EC1 (SPN 544): {ref:.0f} N·m"
+    return preset, f"vehicle preset: {preset:.0f} N·m (no EC1 on the bus)"
+
+
 def engine_net_torque(w, veh: Vehicle, notes: list):
     """Net (brake) engine torque from J1939, N·m, or None.
 
     EEC1's "actual engine percent torque" (SPN 513) is *indicated* torque, 0–125 % of the reference
     torque, never negative; EEC3's "nominal friction percent torque" (SPN 514) is the friction and
-    pumping the engine overcomes. Net torque = (SPN 513 − SPN 514) × reference torque (SPN 544, the
-    vehicle preset's ``reference_torque_nm``). Without SPN 514 the preset's friction line stands in."""
-    ref = veh.engine.reference_torque_nm
+    pumping the engine overcomes. Net torque = (SPN 513 − SPN 514) × reference torque (SPN 544 from
+    EC1, else the vehicle preset's: :func:`reference_torque`). Without SPN 514 the preset's friction
+    line stands in."""
+    ref, _ = reference_torque(w, veh)
     etq = _col(w, "engine_torque_pct")
     if etq is None:
         return None, None
@@ -265,7 +285,7 @@ def _engine_braking(w, sp: _Speeds, ev: dict, veh: Vehicle, n: int, notes: list)
     Unlocked, τ_e is the converter's impeller torque; locked, the net engine torque from J1939
     (:func:`engine_net_torque`), or with no EEC1 at all minus the friction (EEC3) while the
     accelerator is released."""
-    ref = veh.engine.reference_torque_nm
+    ref, _ = reference_torque(w, veh)
     tau_e_log, src = engine_net_torque(w, veh, notes)
     fric = _col(w, "engine_friction_torque_pct")
     tau_f = fric * ref / 100.0 if fric is not None else None
@@ -317,6 +337,8 @@ def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physi
     tau_e, p_eb, wt_check, tq_src = _engine_braking(w, sp, ev, veh, n, notes)
     caps = dict(sp.sources)
     caps["engine_torque"] = tq_src
+    ref_nm, ref_src = reference_torque(w, veh, notes if tq_src is not None or _col(w, "engine_friction_torque_pct") is not None else None)
+    caps["engine_reference_torque"] = ref_src
     caps["motor"] = "MOTOR_STATUS" if _col(w, "motor_torque_nm") is not None else None
     caps["battery"] = "BATTERY_STATUS" if _col(w, "battery_current_a") is not None else None
     # motor, battery
@@ -345,6 +367,7 @@ def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physi
     led = trip_ledger(states, dt, sp.mph) if ledger else {}
     led["method"] = {"turbine_speed": sp.sources["turbine_speed"], "gear": sp.sources["gear"],
                      "output_speed": sp.sources["output_speed"], "engine_torque": tq_src,
+                     "engine_reference_torque_nm": ref_nm, "engine_reference_torque": ref_src,
                      "drive_model": opt.drive_model, "overrun_model": opt.overrun_model, "geometry": opt.geometry,
                      "vehicle": veh.name, "no_flow_band": opt.no_flow_band}
     return Analysis(states, led, notes, caps)

@@ -41,6 +41,11 @@ class SignalSeries:
              else np.concatenate([getattr(self, k), getattr(later, k)]) for k in self._ARRAYS}
         return replace(later, **a)
 
+    def sorted(self) -> "SignalSeries":
+        """The samples in time order (stable)."""
+        o = np.argsort(self.timestamp_s, kind="stable")
+        return replace(self, **{k: None if getattr(self, k) is None else getattr(self, k)[o] for k in self._ARRAYS})
+
 
 class SignalWindow:
     """The recent samples of every signal, for a capture decoded batch by batch as it arrives (live):
@@ -227,6 +232,9 @@ class DecodedCapture:
         return pd.DataFrame(cols)
 
 
+TP_GROUP = -3  # Decoder.match's code for J1939 transport frames (TP.CM, TP.DT)
+
+
 class Decoder:
     """Decode frames with a set of DBCs.
 
@@ -274,6 +282,15 @@ class Decoder:
         self._ext_idx = np.array([i for _, i in ext], dtype=np.int16)
         # one table for both id kinds: key = bits 8..25 of a 29-bit id (J1939 PF, PS, DP, EDP, with
         # PDU1 destinations folded in), or 2^18 + an 11-bit id
+        # J1939 messages longer than 8 bytes arrive as transport sessions (tcdiag.decode.transport):
+        # their TP.CM/TP.DT frames are set apart in the lookup (unless a DBC defines them itself)
+        self._tp_want = {m.pgn: m.length for m in msgs if m.j1939 and m.length > 8}
+        if self._tp_want and self._pgn_lut is not None:
+            from .transport import TP_CM, TP_DT
+
+            for p_ in (TP_CM, TP_DT):
+                if self._pgn_lut[p_] == -1:
+                    self._pgn_lut[p_] = TP_GROUP
         self._lut = np.full((1 << 18) + 2048, -1, dtype=np.int16)
         if self._pgn_lut is not None:
             x = np.arange(1 << 18, dtype=np.int64)
@@ -282,7 +299,8 @@ class Decoder:
         self._lut[1 << 18:] = self._std_lut
 
     def match(self, frames: Frames) -> np.ndarray:
-        """Index of the DBC message of every frame (-1: unknown id, error or remote frame).
+        """Index of the DBC message of every frame (-1: unknown id, error or remote frame;
+        :data:`TP_GROUP`: a J1939 transport frame, when a DBC message needs them).
 
         Lookup tables instead of searches: one table indexed by the J1939 PGN bits of 29-bit ids
         (PDU1 destinations folded in) and by 11-bit ids; only non-J1939 extended ids (rare) are
@@ -337,6 +355,7 @@ class Decoder:
         # DBCs have fewer than 127 messages: 4M frames 56 -> 35 ms)
         keys = midx.astype(np.int8) if len(self.dbcs.messages) < 127 else midx
         order = np.argsort(keys, kind="stable")
+        # groups in order: transport frames (TP_GROUP), unknown (-1), then each message
         bounds = np.searchsorted(keys[order], np.arange(-1, len(self.dbcs.messages) + 1).astype(keys.dtype))
         # 8-byte payloads are gathered as one uint64 per frame (a 2-D row gather is ~6x slower)
         d64 = frames.data.view(np.uint64).ravel() if frames.width == 8 and frames.data.flags.c_contiguous else None
@@ -377,12 +396,33 @@ class Decoder:
                 new.append(signals[sig.out_name])
             if sink is not None and new:
                 sink(new)
-        # the frames of no message lead the sorted order: a gather, not a 4M-frame mask (20 -> 2 ms)
-        unk = order[: bounds[1]]
+        # the frames of no message come first in the sorted order: a gather, not a 4M-frame mask (20 -> 2 ms)
+        unk = order[bounds[0]: bounds[1]]
         n_err, n_rtr = int(frames.is_error.sum()), int(frames.is_remote.sum())
         if n_err or n_rtr:
             unk = unk[~(frames.is_error[unk] | frames.is_remote[unk])]
         unk_ids, unk_counts = np.unique(frames.arbitration_id[unk], return_counts=True)
+        transport = None
+        if bounds[0] and (wanted is None or any(sig.out_name in wanted for m in self.dbcs.messages
+                                                 if m.pgn in self._tp_want and m.j1939 for sig in m.signals)):
+            # transport frames: reassemble the sessions, decode the messages they carried
+            from .transport import reassemble
+
+            tp = order[: bounds[0]]
+            pf = (frames.arbitration_id[tp] >> 16) & 0xFF
+            msgs_tp, transport = reassemble(frames, tp[pf == 0xEC], tp[pf == 0xEB], self._tp_want)
+            transport["frames"] = int(tp.size)
+            if len(msgs_tp):
+                sub = self.decode(msgs_tp, None if wanted is None else list(wanted), sink)
+                for name, sr in sub.signals.items():
+                    signals[name] = signals[name].then(sr).sorted() if name in signals else sr
+                for k, v in sub.stats["messages"].items():
+                    per_msg[k] = per_msg.get(k, 0) + v
+                for k, v in sub.stats["not_available_samples"].items():
+                    na[k] = na.get(k, 0) + v
+                for k, v in sub.stats["undecodable_frames"].items():
+                    undecodable[k] = undecodable.get(k, 0) + v
+                short += sub.stats["short_frames"]
         stats = {
             "frames": len(frames), "decoded_frames": int(len(frames) - bounds[1]), "messages": per_msg,
             "unknown_frames": int(unk.size),
@@ -390,4 +430,6 @@ class Decoder:
             "error_frames": n_err, "remote_frames": n_rtr,
             "short_frames": short, "not_available_samples": na, "undecodable_frames": undecodable,
         }
+        if transport is not None:
+            stats["transport"] = transport
         return DecodedCapture(signals, list(frames.channels), stats)

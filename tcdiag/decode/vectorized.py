@@ -200,16 +200,17 @@ def encode_message(msg: CMessage, values: dict, n: int, width: int = 8) -> np.nd
 
     ``values`` maps signal names to arrays (or scalars) of physical values; missing signals encode
     as raw 0. Values are rounded to the signal's resolution and clipped to its raw range. Returns an
-    (n, width) uint8 matrix. Multiplexed messages are not supported here.
+    (n, max(width, message length)) uint8 matrix. Each signal is placed through the 64-bit window
+    that starts at its first byte, so messages longer than 8 bytes (J1939 transport, CAN FD)
+    encode too. Multiplexed messages are not supported here.
     """
-    data = np.zeros((n, width), dtype=np.uint8)
-    le = np.zeros((n,), dtype=np.uint64)  # little-endian image of bytes 0..7
-    be_bits = np.zeros((n,), dtype=np.uint64)  # big-endian image of bytes 0..7
+    w_out = max(width, msg.length)
+    buf = np.zeros((n, w_out + 8), dtype=np.uint8)
+    le: dict = {}  # first byte -> little-endian image of bytes b0..b0+7
+    be: dict = {}  # first byte -> big-endian image of bytes b0..b0+7
     for sig in msg.signals:
         if sig.name not in values:
             continue
-        if sig.byte_span[1] >= 8:
-            raise ValueError(f"encode_message: {msg.name}.{sig.name} lies past byte 8")
         v = np.broadcast_to(np.asarray(values[sig.name], dtype=np.float64), (n,))
         L = sig.length
         if sig.is_float:
@@ -227,10 +228,19 @@ def encode_message(msg: CMessage, values: dict, n: int, width: int = 8) -> np.nd
                 raw = r.astype(np.uint64) if L < 64 else r.astype(np.float64).astype(np.uint64)
         mask = ALL if L == 64 else U64((1 << L) - 1)
         raw = raw & mask
+        b0 = sig.start // 8
         if not sig.big_endian:
-            le |= raw << U64(sig.start)
+            sh = sig.start - 8 * b0
+            if sh + L > 64:
+                raise ValueError(f"encode_message: {msg.name}.{sig.name} spans more than 8 bytes")
+            le[b0] = le.get(b0, U64(0)) | (raw << U64(sh))
         else:
-            p = 8 * (sig.start // 8) + (7 - sig.start % 8)
-            be_bits |= raw << U64(64 - p - L)
-    data[:, :8] = le.view(np.uint8).reshape(n, 8) | be_bits.astype(">u8").view(np.uint8).reshape(n, 8)
-    return data
+            p = 7 - sig.start % 8  # bit position from the most significant bit of byte b0
+            if p + L > 64:
+                raise ValueError(f"encode_message: {msg.name}.{sig.name} spans more than 8 bytes")
+            be[b0] = be.get(b0, U64(0)) | (raw << U64(64 - p - L))
+    for b0, img in le.items():
+        buf[:, b0:b0 + 8] |= np.broadcast_to(img, (n,)).astype("<u8").view(np.uint8).reshape(n, 8)
+    for b0, img in be.items():
+        buf[:, b0:b0 + 8] |= np.broadcast_to(img, (n,)).astype(">u8").view(np.uint8).reshape(n, 8)
+    return np.ascontiguousarray(buf[:, :w_out])

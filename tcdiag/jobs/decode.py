@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 from .. import __version__
 from ..capture import Frames, detect_format, read_capture
 from ..decode.dbc import load_dbcs
-from ..decode.decoder import DecodedCapture, Decoder
+from ..decode.decoder import TP_GROUP, DecodedCapture, Decoder
 
 
 def _sha256(path) -> str:
@@ -271,7 +271,8 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
                 "id": f"0x{int(frames.arbitration_id[i]):08X}" if ext else f"0x{int(frames.arbitration_id[i]):03X}",
                 "extended": ext, "channel": frames.channels[frames.channel[i]] if frames.channels else "",
                 "frames": int(counts[j]), "rate_hz": float(counts[j] / dur) if dur > 0 else None,
-                "message": dbcs.messages[m].name if m >= 0 else None,
+                "message": dbcs.messages[m].name if m >= 0 else (_TP_NAMES.get(int(frames.arbitration_id[i] >> 16) & 0xFF)
+                                                                 if m == TP_GROUP else None),
                 "bits": float(bits_per_key[j]),
             })
         ids.sort(key=lambda r: (r["channel"], -r["frames"]))
@@ -297,6 +298,9 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
         "dbc": [n for n, _ in dbcs.files], "dbc_warnings": list(dbcs.warnings),
         "canonical_signals": dict(sorted(dbcs.mapping.items())),
     }
+
+
+_TP_NAMES = {0xEC: "TP.CM (J1939 transport)", 0xEB: "TP.DT (J1939 transport)"}
 
 
 def _clock_line(frames) -> str:

@@ -74,11 +74,45 @@ def frames_from_trace(trace: pd.DataFrame, dbcs: DBCSet | None = None, seed: int
             na = rng.random(n) < na_rate
             data[na] = 0xFF
         code = chan_names.index(channels.get(msg.db_name, "can0"))
+        if msg.length > 8:
+            if not msg.j1939:
+                continue  # a classic-CAN capture carries no longer frames; CAN FD is not synthesized
+            parts.append(_bam_parts(msg, data, ts + t0, code, chan_names))
+            continue
         ids = np.full(n, msg.frame_id, np.uint32)
         parts.append(build_frames(ts + t0, np.full(n, code), chan_names, ids, np.full(n, msg.is_extended), np.zeros(n, bool),
                                   np.zeros(n, bool), np.zeros(n, bool), np.full(n, msg.length), data))
-    fr = Frames.concat(parts)
+    fr = Frames.concat([p for p in parts if p is not None])
     order = np.argsort(fr.timestamp_s, kind="stable")
     out = fr.take(order)
     out.channels = chan_names
     return out
+
+
+def _bam_parts(msg, data, ts, code, chan_names) -> Frames | None:
+    """A J1939 message longer than 8 bytes as a real ECU sends it: a BAM transport session per
+    send time (TP.CM, then TP.DT packets 50 ms apart; tcdiag.decode.transport.bam_frames)."""
+    from ..decode.transport import bam_frames
+
+    sa = msg.frame_id & 0xFF
+    # bits no signal covers are sent as 1s, as a J1939 ECU does (not available / reserved)
+    cov = np.zeros(msg.length * 8, bool)
+    for sig in msg.signals:
+        if sig.big_endian:
+            b0, b1 = sig.byte_span
+            cov[8 * b0: 8 * (b1 + 1)] = True
+        else:
+            cov[sig.start: sig.start + sig.length] = True
+    data = data[:, : msg.length] | np.packbits(~cov, bitorder="little")[None, :]
+    t_all, id_all, d_all = [], [], []
+    for k in range(ts.size):
+        t, ids, d = bam_frames(bytes(data[k, : msg.length]), msg.pgn, sa, float(ts[k]))
+        t_all.append(t)
+        id_all.append(ids)
+        d_all.append(d)
+    if not t_all:
+        return None
+    t, ids, d = np.concatenate(t_all), np.concatenate(id_all), np.concatenate(d_all)
+    n = t.size
+    return build_frames(t, np.full(n, code), chan_names, ids, np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool),
+                        np.zeros(n, bool), np.full(n, 8), d)

@@ -664,6 +664,8 @@ def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
         "engine_torque_pct": np.clip(100.0 * (r["ti"] + r["fr"]) / ref, 0, 125),
         "engine_demand_torque_pct": np.clip(100.0 * (r["ti"] + r["fr"]) / ref, 0, 125),
         "engine_friction_torque_pct": np.clip(100.0 * r["fr"] / ref, -125, 125),
+        # SPN 544 (EC1, every 5 s as a transport session): the reference the percent torques are of
+        "engine_reference_torque_nm": np.full(r["t"].size, float(ref)),
         "accelerator_pedal_pct": acc_pedal,
         "brake_switch": (r["T_brake_w"] < -1.0).astype(float),
         "retarder_torque_pct": np.zeros(r["t"].size),

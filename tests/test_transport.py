@@ -1,0 +1,145 @@
+"""J1939 transport protocol: messages longer than 8 bytes reassembled from TP.CM/TP.DT frames.
+
+The frames are written out by hand from SAE J1939-21's layout (not by tcdiag's own sender), the
+payloads checked against cantools' decode of the bytes, and every way a session fails — a lost
+packet, an abort, a new announcement first, the 750 ms T1 time-out, packets without an
+announcement — is counted and yields no sample.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tcdiag.capture import read_capture
+from tcdiag.decode import Decoder, load_dbcs
+from tcdiag.decode.transport import bam_frames
+
+
+def _ec1_payload(ref_nm: int) -> bytes:
+    """EC1 (PGN 65251) as J1939-71 lays it out: 40 bytes, the reference torque (SPN 544, 1 N·m/bit)
+    little-endian in bytes 20-21 (1-based), every field this test does not fill 0xFF."""
+    b = bytearray(b"\xff" * 40)
+    b[19], b[20] = ref_nm & 0xFF, ref_nm >> 8
+    return bytes(b)
+
+
+def _bam_lines(t0: float, payload: bytes, pgn: int = 0xFEE3, sa: int = 0x00, drop=(), gap=0.05, prio=7):
+    size, npk = len(payload), (len(payload) + 6) // 7
+    cm = bytes([32, size & 0xFF, size >> 8, npk, 0xFF, pgn & 0xFF, (pgn >> 8) & 0xFF, pgn >> 16])
+    lines = [f"({t0:.6f}) can0 {(prio << 26) | 0xECFF00 | sa:08X}#{cm.hex().upper()}"]
+    pad = payload + b"\xff" * (7 * npk - size)
+    for k in range(npk):
+        if k + 1 in drop:
+            continue
+        dt = bytes([k + 1]) + pad[7 * k: 7 * k + 7]
+        lines.append(f"({t0 + gap * (k + 1):.6f}) can0 {(prio << 26) | 0xEBFF00 | sa:08X}#{dt.hex().upper()}")
+    return lines
+
+
+def _decode(tmp_path, lines, name="tp.log"):
+    p = tmp_path / name
+    p.write_text("\n".join(lines) + "\n")
+    return Decoder(load_dbcs()).decode(read_capture(p))
+
+
+def test_bam_sessions_decode_to_the_reference_torque_cantools_reads(tmp_path):
+    import cantools
+
+    dbcs = load_dbcs()
+    cm = dbcs.by_name("EC1").cantools_message
+    want = {r: cm.decode(_ec1_payload(r), decode_choices=False)["engine_reference_torque_nm"] for r in (1100, 1835)}
+    assert want == {1100: 1100, 1835: 1835}
+    eec1 = "(%.6f) can0 0CF00400#F07D7DC012000000"
+    lines = _bam_lines(10.0, _ec1_payload(1100)) + [eec1 % 10.02] + _bam_lines(15.0, _ec1_payload(1835))
+    lines.sort(key=lambda s: float(s[1:s.index(")")]))
+    out = _decode(tmp_path, lines)
+    s = out.signals["engine_reference_torque_nm"]
+    assert s.value.tolist() == [1100.0, 1835.0]
+    assert s.timestamp_s.tolist() == pytest.approx([10.30, 15.30])  # timed at the last packet
+    assert "engine_speed_rpm" in out.signals  # single frames around the sessions decode as before
+    tp = out.stats["transport"]
+    assert tp == {"sessions": 2, "complete": 2, "incomplete": 0, "aborted": 0, "other_pgns": 0, "orphan_packets": 0, "frames": 14}
+    assert out.stats["unknown_frames"] == 0 and out.stats["decoded_frames"] == 1
+    assert isinstance(cantools.__version__, str)
+
+
+def test_sessions_that_fail_are_counted_and_give_no_sample(tmp_path):
+    good = _bam_lines(1.0, _ec1_payload(900))
+    lost = _bam_lines(6.0, _ec1_payload(901), drop={4})  # one packet lost on the bus
+    late = _bam_lines(11.0, _ec1_payload(902), gap=0.8)  # packets 800 ms apart: past J1939-21's T1 (750 ms)
+    cut = _bam_lines(16.0, _ec1_payload(903))[:3] + _bam_lines(16.5, _ec1_payload(904))  # re-announced first
+    abort = _bam_lines(21.0, _ec1_payload(905))[:2] + ["(21.070000) can0 1CECFF00#FF01FFFFFFE3FE00"]
+    abort += [ln.replace("(21.", "(21.1") for ln in _bam_lines(21.0, _ec1_payload(905))[2:]]  # after the abort
+    orphan = ["(30.000000) can0 1CEBFF00#01FFFFFFFFFFFFFF"]
+    other = _bam_lines(31.0, bytes(range(20)), pgn=0xFECA, sa=0x03)  # DM1 from the transmission: not in the DBCs
+    lines = good + lost + late + cut + abort + orphan + other
+    lines.sort(key=lambda s: float(s[1:s.index(")")]))
+    out = _decode(tmp_path, lines)
+    assert out.signals["engine_reference_torque_nm"].value.tolist() == [900.0, 904.0]
+    tp = out.stats["transport"]
+    assert tp["sessions"] == 7 and tp["complete"] == 2 and tp["other_pgns"] == 1
+    assert tp["incomplete"] == 3 and tp["aborted"] == 1
+    # the orphan, the 5 packets after the abort and the 6 late ones past T1 belong to no session
+    assert tp["orphan_packets"] == 1 + 5 + 6
+    assert tp["frames"] == len(lines) and out.stats["unknown_frames"] == 0
+
+
+def test_rts_cts_session_with_a_packet_sent_again(tmp_path):
+    """Connection mode: RTS from the engine to the transmission (0x03), CTS and end-of-message
+    acknowledgement back; packet 3 is sent twice (the receiver asked again): its last copy counts."""
+    pay = _ec1_payload(1250)
+    size, npk = len(pay), 6
+    rts = bytes([16, size, 0, npk, 3, 0xE3, 0xFE, 0x00])
+    lines = [f"(1.000000) can0 1CEC0300#{rts.hex().upper()}",
+             "(1.010000) can0 1CEC0003#1106" + "01FFFFE3FE00"]
+    pad = pay + b"\xff" * (7 * npk - size)
+    t = 1.02
+    for k in [1, 2, 3, 3, 4, 5, 6]:
+        d = bytearray([k]) + pad[7 * (k - 1): 7 * k]
+        if k == 3 and t < 1.045:
+            d[6] ^= 0x55  # the first copy, corrupted: asked for again
+        lines.append(f"({t:.6f}) can0 1CEB0300#{bytes(d).hex().upper()}")
+        t += 0.01
+    lines.append(f"({t:.6f}) can0 1CEC0003#13280006FFE3FE00")
+    out = _decode(tmp_path, lines)
+    assert out.signals["engine_reference_torque_nm"].value.tolist() == [1250.0]
+    assert out.signals["engine_reference_torque_nm"].source.tolist() == [0x00]
+    assert out.stats["transport"]["complete"] == 1 and out.stats["transport"]["orphan_packets"] == 0
+
+
+def test_the_synth_sends_ec1_as_an_ecu_does():
+    """tcdiag's own sender (used by the synthetic captures) writes the frames these tests write by hand."""
+    t, ids, d = bam_frames(_ec1_payload(1100), 0xFEE3, 0x00, 10.0)
+    hand = _bam_lines(10.0, _ec1_payload(1100))
+    got = [f"({a:.6f}) can0 {int(i):08X}#{bytes(row).hex().upper()}" for a, i, row in zip(t, ids, d)]
+    assert got == hand
+    assert np.all(np.diff(t) == pytest.approx(0.05))
+
+
+def test_engine_torque_takes_the_engines_own_reference_torque(tmp_path):
+    """A bus whose engine has another reference torque than the vehicle preset (880 N·m against
+    1100; the percent torques it sends are of 880): with EC1 on the bus the analysis's engine
+    braking is that of the same bus with the preset's engine, whose percent torques differ; with
+    EC1 taken out of the capture the preset's 1100 N·m scales every logged engine torque by 1.25."""
+    from pathlib import Path
+
+    from tcdiag.analysis.pipeline import analyze_capture
+    from tcdiag.synth.capture import synth_capture
+    from tcdiag.vehicle.params import load_vehicle
+
+    eb = {}
+    for name, ref in (("preset", None), ("880", 880.0)):
+        veh = load_vehicle(None) if ref is None else load_vehicle(None).replace("engine", reference_torque_nm=ref)
+        synth_capture("udds_hdv", tmp_path / f"{name}.log", effects=("engine_braking",), vehicle=veh)
+        a, _, _ = analyze_capture(tmp_path / f"{name}.log")
+        eb[name] = a.ledger["engine_braking_wh"]
+        assert a.capabilities["engine_reference_torque"] == f"EC1 (SPN 544): {ref or 1100:.0f} N·m"
+    lines = Path(tmp_path / "880.log").read_text().splitlines(keepends=True)
+    kept = [ln for ln in lines if " 1CECFF00#" not in ln and " 1CEBFF00#" not in ln]
+    assert len(lines) - len(kept) > 100
+    (tmp_path / "880_no_ec1.log").write_text("".join(kept))
+    a, _, _ = analyze_capture(tmp_path / "880_no_ec1.log")
+    assert a.capabilities["engine_reference_torque"].startswith("vehicle preset")
+    assert eb["880"] == pytest.approx(eb["preset"], rel=0.01)
+    assert abs(a.ledger["engine_braking_wh"] / eb["preset"] - 1) > 0.08
