@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tcdiag.capture import read_capture
 from tcdiag.decode import Decoder, load_dbcs
@@ -143,3 +145,111 @@ def test_engine_torque_takes_the_engines_own_reference_torque(tmp_path):
     assert a.capabilities["engine_reference_torque"].startswith("vehicle preset")
     assert eb["880"] == pytest.approx(eb["preset"], rel=0.01)
     assert abs(a.ledger["engine_braking_wh"] / eb["preset"] - 1) > 0.08
+
+
+def _reference_receiver(frames, wanted):
+    """An independent reassembly, written as a J1939-21 receiver runs: frames one by one in file
+    order, one state per (channel, sender, destination); a session is judged when it ends (the
+    sender's next announcement, an abort from either end, a packet past T1, the end of the capture)."""
+    from tcdiag.decode.transport import ABORT, BAM, RTS, T1_S
+
+    rep = dict(sessions=0, complete=0, incomplete=0, aborted=0, other_pgns=0, orphan_packets=0)
+    msgs, live, dead = [], {}, set()
+
+    def judge(k, how):
+        s = live.pop(k)
+        if not s["want"]:
+            return
+        ok = 9 <= s["size"] <= 1785 and s["npk"] == (s["size"] + 6) // 7 and len(s["pk"]) == s["npk"]
+        if ok:
+            rep["complete"] += 1
+            body = b"".join(s["pk"][q][0] for q in range(1, s["npk"] + 1))[: min(s["size"], wanted[s["pgn"]])]
+            msgs.append((max(v[1] for v in s["pk"].values()), s["pgn"], s["sa"], body))
+        else:
+            rep["aborted" if how == "abort" else "incomplete"] += 1
+
+    for i in range(len(frames)):
+        fid = int(frames.arbitration_id[i])
+        pf, sa, da = (fid >> 16) & 0xFF, fid & 0xFF, (fid >> 8) & 0xFF
+        ch, d, t = int(frames.channel[i]), bytes(frames.data[i]), float(frames.timestamp_s[i])
+        k = (ch, sa, da)
+        if pf == 0xEC:
+            if d[0] in (BAM, RTS):
+                if k in live:
+                    judge(k, "next")
+                dead.discard(k)
+                rep["sessions"] += 1
+                pgn = d[5] | (d[6] << 8) | ((d[7] & 3) << 16)
+                want = pgn in wanted
+                rep["other_pgns"] += not want
+                live[k] = dict(size=d[1] | (d[2] << 8), npk=d[3], pgn=pgn, sa=sa, want=want, pk={}, last=t)
+            elif d[0] == ABORT:
+                for kk in (k, (ch, da, sa)):
+                    if kk in live:
+                        judge(kk, "abort")
+                        dead.add(kk)
+        elif pf == 0xEB:
+            if k not in live or k in dead:
+                rep["orphan_packets"] += 1
+                continue
+            s = live[k]
+            if t - s["last"] > T1_S:
+                judge(k, "timeout")
+                dead.add(k)
+                rep["orphan_packets"] += 1
+                continue
+            s["last"] = t
+            if 1 <= d[0] <= s["npk"]:
+                s["pk"][d[0]] = (d[1:8], t)
+    for k in list(live):
+        judge(k, "end")
+    return sorted(msgs), rep
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 2**32 - 1))
+def test_reassembly_equals_a_frame_by_frame_receiver(seed):
+    """Random interleaved sessions — BAM from three senders, RTS/CTS to the transmission, a PGN the
+    DBCs lack, lost and repeated packets, aborts, pauses past T1 — give what a receiver reading
+    the frames one by one gives: the same messages (bytes, times, ids) and the same counts."""
+    from tcdiag.capture.frames import build_frames
+    from tcdiag.decode.transport import reassemble, tp_kind
+
+    rng = np.random.default_rng(seed)
+    rows = []  # (t, id, data)
+    t = 0.0
+    for _ in range(int(rng.integers(3, 12))):
+        sa = int(rng.choice([0x00, 0x03, 0x10]))
+        rts = rng.random() < 0.3
+        da = 0x03 if rts else 0xFF
+        pgn = 0xFEE3 if rng.random() < 0.8 else 0xFECA
+        size = 40 if pgn == 0xFEE3 else int(rng.integers(9, 30))
+        pay = rng.integers(0, 256, size, dtype=np.uint8).tobytes()
+        npk = (size + 6) // 7 if rng.random() < 0.95 else 3  # now and then an announcement that contradicts itself
+        t += float(rng.uniform(0.0, 0.3))
+        rows.append((t, (7 << 26) | 0xEC0000 | (da << 8) | sa, bytes([16 if rts else 32, size, 0, npk, 0xFF, pgn & 0xFF, pgn >> 8, 0])))
+        tt = t
+        for q in range(1, (size + 6) // 7 + 1):
+            tt += float(rng.choice([0.05, 0.05, 0.05, 0.2, 0.8]))
+            if rng.random() < 0.08:
+                continue  # lost
+            body = (pay + b"\xff" * 7)[7 * (q - 1): 7 * q]
+            for _ in range(2 if rng.random() < 0.1 else 1):  # sent again
+                rows.append((tt, (7 << 26) | 0xEB0000 | (da << 8) | sa, bytes([q]) + body))
+        if rng.random() < 0.1:
+            rows.append((tt - 0.01, (7 << 26) | 0xEC0000 | (sa << 8) | da, bytes([255, 1, 0xFF, 0xFF, 0xFF, 0xE3, 0xFE, 0])))
+        if rng.random() < 0.05:
+            rows.append((tt + 0.01, (7 << 26) | 0xEB0000 | (0xFF << 8) | 0x21, bytes([1]) + b"\xff" * 7))  # orphan
+        t = tt if rng.random() < 0.5 else t  # sessions of different senders overlap
+    rows.sort(key=lambda r: r[0])
+    n = len(rows)
+    fr = build_frames([r[0] for r in rows], np.zeros(n), ["can0"], [r[1] for r in rows], np.ones(n, bool), np.zeros(n, bool),
+                      np.zeros(n, bool), np.zeros(n, bool), np.full(n, 8), np.frombuffer(b"".join(r[2] for r in rows), np.uint8).reshape(n, 8))
+    wanted = {0xFEE3: 40}
+    k = tp_kind(fr)
+    got, rep = reassemble(fr, np.flatnonzero(k == 1), np.flatnonzero(k == 2), wanted)
+    want_msgs, want_rep = _reference_receiver(fr, wanted)
+    assert rep == want_rep
+    mine = sorted((float(got.timestamp_s[i]), (int(got.arbitration_id[i]) >> 8) & 0x3FFFF, int(got.arbitration_id[i]) & 0xFF,
+                   bytes(got.data[i, : got.dlc[i]])) for i in range(len(got)))
+    assert mine == want_msgs

@@ -42,86 +42,130 @@ def tp_kind(frames: Frames) -> np.ndarray:
     return np.where(ok & (pf == 0xEC), 1, np.where(ok & (pf == 0xEB), 2, 0)).astype(np.int8)
 
 
+def _key(frames: Frames, ix: np.ndarray, reverse: bool = False) -> np.ndarray:
+    """A TP frame's session key: channel, sender (source address), destination (PDU-specific byte);
+    ``reverse``: the key of the session it answers (a CTS, acknowledgement or abort from the receiver)."""
+    ids = frames.arbitration_id[ix].astype(np.int64)
+    sa, da = ids & 0xFF, (ids >> 8) & 0xFF
+    if reverse:
+        sa, da = da, sa
+    return (frames.channel[ix].astype(np.int64) << 16) | (sa << 8) | da
+
+
 def reassemble(frames: Frames, idx_cm: np.ndarray, idx_dt: np.ndarray, wanted: dict | None = None):
     """Messages carried by transport sessions. ``idx_cm``/``idx_dt``: indices of the TP.CM and
     TP.DT frames (file order); ``wanted``: {PGN: bytes} to keep (sessions of other PGNs are
-    counted, not assembled). Returns (Frames of the messages, width = the longest, report)."""
+    counted, not assembled). Returns (Frames of the messages, width = the longest, report).
+
+    Whole columns, no loop over sessions (an hour of EC1 from two ECUs is 720 of them): each
+    packet finds its session by a search on (session key, file position), the session's end is the
+    sender's next announcement or an abort from either end, T1 and the sequence numbers are checked
+    per packet, and the last copy of each sequence number is placed at its offset."""
     rep = {"sessions": 0, "complete": 0, "incomplete": 0, "aborted": 0, "other_pgns": 0, "orphan_packets": 0}
-    out_t, out_ch, out_id, out_len, out_data = [], [], [], [], []
-    if idx_cm.size == 0:
+    empty = _frames(frames, [], [], [], [], [])
+    idx_cm = np.asarray(idx_cm, np.int64)
+    idx_dt = np.asarray(idx_dt, np.int64)
+    ctrl = frames.data[idx_cm, 0]
+    st = idx_cm[(ctrl == BAM) | (ctrl == RTS)]
+    ab = idx_cm[ctrl == ABORT]
+    if st.size == 0:
         rep["orphan_packets"] = int(idx_dt.size)
-        return _frames(frames, out_t, out_ch, out_id, out_len, out_data), rep
-    ids = frames.arbitration_id
-    # a session's key: channel, sender, destination (the PDU-specific byte of its TP frames)
-    key = (frames.channel.astype(np.int64) << 16) | ((ids & 0xFF).astype(np.int64) << 8) | ((ids >> 8) & 0xFF).astype(np.int64)
-    cm = idx_cm
-    ctrl = frames.data[cm, 0]
-    # a CTS or end-of-message acknowledgement comes from the receiver: its key is the session's
-    # reversed (receiver -> sender), so it neither starts nor ends the sender's session
-    starts = cm[(ctrl == BAM) | (ctrl == RTS)]
-    aborts = cm[ctrl == ABORT]
-    dt_key = key[idx_dt]
-    used = np.zeros(idx_dt.size, bool)
-    order_dt = np.argsort(dt_key, kind="stable")  # per key, in file order
-    sk = dt_key[order_dt]
-    for i, a in enumerate(starts):
-        rep["sessions"] += 1
-        k = key[a]
-        d = frames.data[a]
-        size = int(d[1]) | (int(d[2]) << 8)
-        npk = int(d[3])
-        pgn = int(d[5]) | (int(d[6]) << 8) | ((int(d[7]) & 0x3) << 16)
-        # the session ends at the sender's next announcement to the same destination, or at an
-        # abort from either end
-        later = starts[i + 1:]
-        nxt_start = later[key[later] == k][:1]
-        rev = (k & ~0xFFFF) | ((k & 0xFF) << 8) | ((k >> 8) & 0xFF)
-        ab = aborts[(aborts > a) & ((key[aborts] == k) | (key[aborts] == rev))][:1]
-        end = int(min(np.concatenate([nxt_start, ab]))) if (nxt_start.size or ab.size) else None
-        aborted = bool(ab.size and end == int(ab[0]))
-        lo, hi = np.searchsorted(sk, k), np.searchsorted(sk, k, side="right")
-        cand = order_dt[lo:hi]
-        pos = idx_dt[cand]
-        sel = pos > a
-        if end is not None:
-            sel &= pos < end
-        cand, pos = cand[sel], pos[sel]
-        # J1939-21 T1: no packet more than 750 ms after the one before (the first after the announcement)
-        if pos.size:
-            tt = frames.timestamp_s[np.concatenate([[a], pos])]
-            late = np.flatnonzero(np.diff(tt) > T1_S)
-            if late.size:
-                cand, pos = cand[: late[0]], pos[: late[0]]
-        used[cand] = True
-        if wanted is not None and pgn not in wanted:
-            rep["other_pgns"] += 1
-            continue
-        if not (9 <= size <= 1785) or npk != (size + 6) // 7:
-            rep["incomplete"] += 1  # an announcement that contradicts itself
-            continue
-        seq = frames.data[pos, 0].astype(np.int64)
-        ok = (seq >= 1) & (seq <= npk)
-        pos, seq = pos[ok], seq[ok]
-        # a packet sent again (an RTS/CTS receiver asks for it once more): its last copy counts
-        last = np.full(npk + 1, -1, np.int64)
-        last[seq] = pos  # fancy assignment keeps the last of repeated indices
-        if (last[1:] < 0).any():
-            rep["aborted" if aborted else "incomplete"] += 1
-            continue
-        payload = frames.data[last[1:], 1:8].reshape(-1)[:size]
-        keep = min(size, wanted[pgn]) if wanted is not None else size
-        rep["complete"] += 1
-        out_t.append(float(frames.timestamp_s[last[1:]].max()))
-        out_ch.append(int(frames.channel[a]))
-        sa = int(ids[a] & 0xFF)
-        da = int((ids[a] >> 8) & 0xFF)
-        pf = (pgn >> 8) & 0xFF
-        pgn_id = (pgn & 0x3FF00) | da if pf < 240 else pgn
-        out_id.append((6 << 26) | (pgn_id << 8) | sa)
-        out_len.append(keep)
-        out_data.append(payload[:keep])
-    rep["orphan_packets"] = int((~used).sum())
-    return _frames(frames, out_t, out_ch, out_id, out_len, out_data), rep
+        return empty, rep
+    N = np.int64(len(frames) + 1)
+    keys = [_key(frames, st), _key(frames, idx_dt), _key(frames, ab), _key(frames, ab, reverse=True)]
+    uniq, inv = np.unique(np.concatenate(keys), return_inverse=True)
+    cuts = np.cumsum([k.size for k in keys])[:-1]
+    kid_s, kid_d, kid_a, kid_ar = np.split(inv.astype(np.int64), cuts)
+    # announcements sorted by (session key, position)
+    cs = kid_s * N + st
+    o = np.argsort(cs, kind="stable")
+    st, cs, kid_s = st[o], cs[o], kid_s[o]
+    n_s = st.size
+    rep["sessions"] = int(n_s)
+    end = np.full(n_s, N, np.int64)
+    same = kid_s[1:] == kid_s[:-1]
+    end[:-1][same] = st[1:][same]  # the sender's next announcement to the same destination
+    ab_end = np.full(n_s, N, np.int64)
+    for kid in (kid_a, kid_ar):  # the first abort after the announcement, from the sender or the receiver
+        if kid.size:
+            ca = np.sort(kid * N + ab)
+            j = np.searchsorted(ca, cs, side="right")
+            jj = np.minimum(j, ca.size - 1)
+            hit = (j < ca.size) & (ca[jj] // N == kid_s)
+            ab_end = np.where(hit, np.minimum(ab_end, ca[jj] % N), ab_end)
+    aborted = ab_end < end  # (unless T1 ended it before the abort came: below)
+    end = np.minimum(end, ab_end)
+    d = frames.data[st]
+    size = d[:, 1].astype(np.int64) | (d[:, 2].astype(np.int64) << 8)
+    npk = d[:, 3].astype(np.int64)
+    pgn = d[:, 5].astype(np.int64) | (d[:, 6].astype(np.int64) << 8) | ((d[:, 7].astype(np.int64) & 0x3) << 16)
+    want = np.isin(pgn, np.fromiter(wanted, np.int64)) if wanted is not None else np.ones(n_s, bool)
+    rep["other_pgns"] = int((~want).sum())
+    # each packet's session: the last announcement with its key before it, if the session has not ended
+    cd = kid_d * N + idx_dt
+    od = np.argsort(cd, kind="stable")
+    dt, cd = idx_dt[od], cd[od]
+    j = np.searchsorted(cs, cd, side="right") - 1
+    jj = np.maximum(j, 0)
+    inside = (j >= 0) & (kid_s[jj] == kid_d[od]) & (dt < end[jj])
+    dt, j = dt[inside], j[inside]
+    # J1939-21 T1: a packet more than 750 ms after the one before it (the first: after the
+    # announcement) ends the session there
+    t = frames.timestamp_s[dt]
+    first = np.ones(dt.size, bool)
+    first[1:] = j[1:] != j[:-1]
+    prev = np.empty_like(t)
+    prev[1:] = t[:-1]
+    prev[first] = frames.timestamp_s[st[j[first]]]
+    late = (t - prev) > T1_S
+    died = np.full(n_s, N, np.int64)
+    np.minimum.at(died, j[late], dt[late])
+    aborted &= ab_end < died  # a session T1 had ended was not aborted by a later abort
+    c = np.cumsum(late)
+    base = np.maximum.accumulate(np.where(first, np.arange(dt.size), 0))  # each packet's session's first packet
+    seen_late = (c - (c[base] - late[base])) > 0
+    dt, j = dt[~seen_late], j[~seen_late]
+    rep["orphan_packets"] = int(idx_dt.size - dt.size)
+    # sequence numbers within 1..packets, the last copy of each; a session is complete with all of them
+    seq = frames.data[dt, 0].astype(np.int64)
+    ok = (seq >= 1) & (seq <= npk[j]) & want[j]
+    dt, j, seq = dt[ok], j[ok], seq[ok]
+    g = j * 256 + seq
+    og = np.argsort(g, kind="stable")  # positions stay in file order within a (session, sequence) group
+    g_s = g[og]
+    last = np.ones(og.size, bool)
+    last[:-1] = g_s[1:] != g_s[:-1]
+    pick = og[last]
+    dt, j, seq = dt[pick], j[pick], seq[pick]
+    have = np.bincount(j, minlength=n_s)
+    sane = (size >= 9) & (size <= 1785) & (npk == (size + 6) // 7)
+    complete = want & sane & (have == npk)
+    rep["complete"] = int(complete.sum())
+    failed = want & ~complete
+    rep["aborted"] = int((failed & aborted).sum())
+    rep["incomplete"] = int((failed & ~aborted).sum())
+    if not complete.any():
+        return empty, rep
+    sel = complete[j]
+    dt, j, seq = dt[sel], j[sel], seq[sel]
+    sess = np.flatnonzero(complete)
+    row = np.searchsorted(sess, j)  # the message row of each packet
+    width = int(npk[sess].max()) * 7
+    buf = np.zeros((sess.size, width), np.uint8)
+    cols = (seq - 1)[:, None] * 7 + np.arange(7)
+    buf[row[:, None], cols] = frames.data[dt, 1:8]
+    t_end = np.full(sess.size, -np.inf)
+    np.maximum.at(t_end, row, frames.timestamp_s[dt])
+    keep = size[sess]
+    if wanted is not None:
+        keep = np.minimum(keep, np.array([wanted[int(x)] for x in pgn[sess]], np.int64))
+    sa = (frames.arbitration_id[st[sess]] & 0xFF).astype(np.int64)
+    da = ((frames.arbitration_id[st[sess]] >> 8) & 0xFF).astype(np.int64)
+    p = pgn[sess]
+    pgn_id = np.where(((p >> 8) & 0xFF) < 240, (p & 0x3FF00) | da, p)  # a PDU1 PGN carries its destination
+    ids = (6 << 26) | (pgn_id << 8) | sa
+    data = [buf[i, : keep[i]] for i in range(sess.size)]
+    return _frames(frames, t_end.tolist(), frames.channel[st[sess]].tolist(), ids.tolist(), keep.tolist(), data), rep
 
 
 def _frames(src: Frames, t, ch, ids, lens, data) -> Frames:
