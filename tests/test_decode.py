@@ -231,7 +231,7 @@ def test_read_wide_on_two_cores_equals_one(tmp_path):
     for method in ("zoh", "linear"):
         w1, n1, s1 = read_wide(p, rate_hz=20.0, method=method, workers=1)
         w2, n2, s2 = read_wide(p, rate_hz=20.0, method=method, workers=2)
-        assert n1 == n2 == 607386 and s1["total"] == s2["total"] == 0
+        assert n1 == n2 == p.read_bytes().count(b"\n") and s1["total"] == s2["total"] == 0  # every line a frame
         assert list(w2.columns) == list(w1.columns)
         np.testing.assert_array_equal(w1.timestamp_s.to_numpy(), w2.timestamp_s.to_numpy())
         for c in w1.columns:

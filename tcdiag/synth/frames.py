@@ -41,7 +41,10 @@ def frames_from_trace(trace: pd.DataFrame, dbcs: DBCSet | None = None, seed: int
     """
     dbcs = dbcs or load_dbcs()
     channels = channels or DEFAULT_CHANNELS
-    rng = np.random.default_rng(seed)
+    main_rng = np.random.default_rng(seed)
+    # transport-protocol messages (longer than 8 bytes) draw from their own stream, so adding one to
+    # the DBCs leaves every other frame of a seeded capture as it was
+    tp_rng = np.random.default_rng([seed, 1939])
     noise = noise or {}
     t = trace["time_s"].to_numpy(float)
     parts = []
@@ -51,6 +54,7 @@ def frames_from_trace(trace: pd.DataFrame, dbcs: DBCSet | None = None, seed: int
         have = [n for n in names if n in trace.columns]
         if not have or not msg.cycle_time_ms:
             continue
+        rng = tp_rng if msg.length > 8 else main_rng
         per = msg.cycle_time_ms / 1000.0
         # a per-message phase so messages do not all fall on the same instant
         phase = rng.uniform(0, per)
