@@ -253,3 +253,40 @@ def test_reassembly_equals_a_frame_by_frame_receiver(seed):
     mine = sorted((float(got.timestamp_s[i]), (int(got.arbitration_id[i]) >> 8) & 0x3FFFF, int(got.arbitration_id[i]) & 0xFF,
                    bytes(got.data[i, : got.dlc[i]])) for i in range(len(got)))
     assert mine == want_msgs
+
+
+REAL = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "real"
+
+
+def _needs_real():
+    from conftest import needs_shared
+
+    return needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"shared data not found at {REAL}")
+
+
+@_needs_real()
+def test_the_real_trucks_engine_sends_its_reference_torque():
+    """The real truck capture carries 152 BAM sessions from its engine (SA 0x00): 25 of EC1 (39
+    bytes: the older J1939-71 length) and 127 DM1. All are complete, the messages are those the
+    frame-by-frame receiver assembles, and the reference torque (bytes 20-21) reads 2386 N·m in
+    each — by the bundled DBC and by cantools on the same bytes."""
+    from tcdiag.decode.transport import reassemble, tp_kind
+
+    fr = read_capture(REAL / "j1939_truck_1.log")
+    out = Decoder(load_dbcs()).decode(fr)
+    tp = out.stats["transport"]
+    assert tp == {"sessions": 152, "complete": 25, "incomplete": 0, "aborted": 0, "other_pgns": 127,
+                  "orphan_packets": 0, "frames": 152 + 531}
+    ref = out.signals["engine_reference_torque_nm"]
+    assert ref.value.size == 25 and set(ref.value.tolist()) == {2386.0} and set(ref.source.tolist()) == {0}
+    k = tp_kind(fr)
+    got, _ = reassemble(fr, np.flatnonzero(k == 1), np.flatnonzero(k == 2), None)
+    want_msgs, want_rep = _reference_receiver(fr, {0xFEE3: 40, 0xFECA: 1785})
+    assert want_rep["complete"] == 152
+    mine = sorted((float(got.timestamp_s[i]), (int(got.arbitration_id[i]) >> 8) & 0x3FFFF, int(got.arbitration_id[i]) & 0xFF,
+                   bytes(got.data[i, : got.dlc[i]])) for i in range(len(got)))
+    assert mine == want_msgs
+    cm = load_dbcs().by_name("EC1").cantools_message
+    ec1 = [m for m in mine if m[1] == 0xFEE3]
+    assert len(ec1) == 25 and all(len(m[3]) == 39 for m in ec1)
+    assert {cm.decode(m[3] + b"\xff", decode_choices=False)["engine_reference_torque_nm"] for m in ec1} == {2386}
