@@ -296,6 +296,17 @@ def info(
         out.print(f"  {ch}: bus load {bl:.1f} % of {l['assumed_bitrate'] // 1000} kbit/s" if bl is not None else f"  {ch}: bus load n/a")
     out.print(f"  error frames {i['error_frames']}, remote frames {i['remote_frames']}, FD frames {i['fd_frames']}")
     out.print(f"  unknown ids {len(i['unknown_ids'])} ({i['unknown_frames']} frames)")
+    tp = i.get("transport")
+    if tp:
+        what = ", ".join(f"{k} {v}" for k, v in sorted(tp["messages"].items(), key=lambda kv: -kv[1]))
+        fails = [f"{tp[k]} {k}" for k in ("incomplete", "aborted") if tp[k]] + ([f"{tp['orphan_packets']} packets of no session"]
+                                                                                  if tp["orphan_packets"] else [])
+        out.print(f"  J1939 transport: {tp['sessions']} sessions, {tp['complete'] + tp['other_pgns']} complete"
+                  + (f" ({what})" if what else "") + (f"; {', '.join(fails)}" if fails else ""))
+    if i.get("active_dtcs"):
+        out.print("  [yellow]active DTCs (DM1):[/] " + "; ".join(
+            f"SA 0x{d['source']:02X} SPN {d['spn']} FMI {d['fmi']}" + (f" ×{d['occurrences']}" if d["occurrences"] else "")
+            for d in i["active_dtcs"][:8]) + (" ..." if len(i["active_dtcs"]) > 8 else ""))
     sk = i["skipped"]
     out.print(f"  skipped lines {sk['total']}" + (f": {sk['counts']}, first at {sk['first_lines']}" if sk["total"] else ""))
     if i["clock"].get("summary"):

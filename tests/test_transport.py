@@ -290,3 +290,33 @@ def test_the_real_trucks_engine_sends_its_reference_torque():
     ec1 = [m for m in mine if m[1] == 0xFEE3]
     assert len(ec1) == 25 and all(len(m[3]) == 39 for m in ec1)
     assert {cm.decode(m[3] + b"\xff", decode_choices=False)["engine_reference_torque_nm"] for m in ec1} == {2386}
+
+
+def test_info_lists_dm1_trouble_codes_from_single_frames_and_sessions(tmp_path):
+    """DM1 (SAE J1939-73) as an engine sends it: one DTC fits a single frame, more go by BAM.
+    Bytes written by hand from the layout: SPN 3216 / FMI 20 / 2 occurrences is 90 0C 14 02
+    (SPN low byte, middle byte, top 3 bits with the FMI, count); SPN 524287 is "no DTC"."""
+    from tcdiag.jobs.decode import capture_info
+
+    single = "(1.000000) can0 18FECA00#0400900C1402FFFF"  # lamps 04 00, SPN 3216 FMI 20 x2
+    three = bytes.fromhex("0400" "900C1402" "61020901" "D4030919" "FFFFFFFF")  # +SPN 609/9 x1, SPN 980/9 x25
+    lines = [single] + _bam_lines(2.0, three, pgn=0xFECA) + ["(3.000000) can0 18FECA03#0000000000000000"]  # no DTC
+    p = tmp_path / "dm1.log"
+    p.write_text("\n".join(lines) + "\n")
+    info = capture_info(p)
+    got = {(d["source"], d["spn"], d["fmi"]): (d["occurrences"], d["messages"]) for d in info["active_dtcs"]}
+    assert got == {(0, 3216, 20): (2, 2), (0, 609, 9): (1, 1), (0, 980, 9): (25, 1)}
+    assert info["transport"]["messages"] == {"DM1": 1}
+    assert info["transport"]["sessions"] == info["transport"]["complete"] == 1
+
+
+@_needs_real()
+def test_the_real_trucks_trouble_codes():
+    """What the real truck's engine reports in its 127 DM1 sessions (SAE J1939-73 layout: SPN 609
+    is controller #2, 980 the engine PTO enable switch, 3216 the aftertreatment intake NOx; FMI 9
+    an abnormal update rate, 12 a bad device, 20 data drifted high)."""
+    from tcdiag.jobs.decode import capture_info
+
+    info = capture_info(REAL / "j1939_truck_1.log")
+    assert {(d["spn"], d["fmi"]) for d in info["active_dtcs"]} == {(609, 9), (609, 12), (980, 9), (3216, 20)}
+    assert info["transport"]["messages"] == {"DM1": 127, "EC1": 25}

@@ -195,3 +195,33 @@ def bam_frames(payload: bytes, pgn: int, sa: int, t0: float, gap_s: float = 0.05
     ids = [(priority << 26) | (TP_CM << 8) | (0xFF << 8) | sa] + [(priority << 26) | (TP_DT << 8) | (0xFF << 8) | sa] * npk
     times = t0 + gap_s * np.arange(npk + 1)
     return times, np.asarray(ids, np.uint32), np.frombuffer(b"".join(rows), np.uint8).reshape(npk + 1, 8)
+
+
+# parameter groups often carried by transport sessions, for reports (the DBCs name their own)
+KNOWN_PGNS = {0xFECA: "DM1", 0xFECB: "DM2", 0xFEDA: "SOFT", 0xFEE3: "EC1", 0xFEEB: "CI", 0xFEEC: "VI", 0xFDC5: "ECUID"}
+DM1 = 0xFECA
+
+
+def active_dtcs(payloads) -> list:
+    """Active diagnostic trouble codes from DM1 payloads (SAE J1939-73): after the two lamp-status
+    bytes, four bytes per DTC — SPN (19 bits: byte 1, byte 2, top 3 bits of byte 3), FMI (low 5
+    bits of byte 3), occurrence count (low 7 bits of byte 4; its top bit the SPN conversion method,
+    0 in current editions). "No DTC" (SPN 0 / FMI 0, or all 1s) is left out. ``payloads``:
+    (source address, time, bytes) per DM1. Returns one dict per (source, SPN, FMI): first and last
+    time seen, messages carrying it, the last occurrence count."""
+    seen: dict = {}
+    for sa, t, b in payloads:
+        for k in range(2, len(b) - 3, 4):
+            d = b[k: k + 4]
+            spn = d[0] | (d[1] << 8) | ((d[2] >> 5) << 16)
+            fmi = d[2] & 0x1F
+            if (spn == 0 and fmi == 0) or spn == 0x7FFFF:
+                continue
+            e = seen.setdefault((sa, spn, fmi), {"source": sa, "spn": spn, "fmi": fmi, "first_s": t, "last_s": t,
+                                                 "messages": 0, "occurrences": None})
+            e["last_s"] = max(e["last_s"], t)
+            e["first_s"] = min(e["first_s"], t)
+            e["messages"] += 1
+            oc = d[3] & 0x7F
+            e["occurrences"] = None if oc == 0x7F else oc
+    return sorted(seen.values(), key=lambda e: (e["source"], e["spn"], e["fmi"]))

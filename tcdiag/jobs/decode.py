@@ -286,6 +286,7 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
     for r in ids:
         r.pop("bits")
     unknown = [r for r in ids if r["message"] is None]
+    transport, dtcs = _transport_summary(frames, midx, dbcs)
     return {
         "capture": str(path), "format": fmt, "duration_s": dur, "frames": n,
         "start_s": float(frames.timestamp_s[0]) if n else None, "end_s": float(frames.timestamp_s[-1]) if n else None,
@@ -293,6 +294,7 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
         "error_frames": int(frames.is_error.sum()), "remote_frames": int(frames.is_remote.sum()),
         "fd_frames": int(frames.is_fd.sum()),
         "ids": ids, "unknown_ids": [r["id"] for r in unknown], "unknown_frames": int(sum(r["frames"] for r in unknown)),
+        "transport": transport, "active_dtcs": dtcs,
         "skipped": frames.skipped.as_dict(), "lines_read": frames.lines_read,
         "clock": dict(frames.clock, summary=_clock_line(frames)), "ended_early": frames.ended_early or None,
         "dbc": [n for n, _ in dbcs.files], "dbc_warnings": list(dbcs.warnings),
@@ -301,6 +303,33 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
 
 
 _TP_NAMES = {0xEC: "TP.CM (J1939 transport)", 0xEB: "TP.DT (J1939 transport)"}
+
+
+def _transport_summary(frames, midx, dbcs):
+    """J1939 transport sessions by parameter group, and the active DTCs of every DM1 (single
+    frames and sessions): (summary or None, list of DTCs)."""
+    from ..decode.transport import DM1, KNOWN_PGNS, active_dtcs, reassemble, tp_kind
+
+    names = {m.pgn: m.name for m in dbcs.messages if m.j1939}
+    kind = tp_kind(frames)
+    cm, dt = np.flatnonzero(kind == 1), np.flatnonzero(kind == 2)
+    summary = None
+    payloads = []
+    if cm.size or dt.size:
+        msgs, rep = reassemble(frames, cm, dt, None)
+        pg = ((msgs.arbitration_id >> 8) & 0x3FFFF).astype(np.int64)
+        by = {}
+        for p in pg.tolist():
+            key = names.get(p) or KNOWN_PGNS.get(p) or f"PGN 0x{p:04X}"
+            by[key] = by.get(key, 0) + 1
+        summary = dict(rep, frames=int(cm.size + dt.size), messages=by)
+        for i in np.flatnonzero(pg == DM1):
+            payloads.append((int(msgs.arbitration_id[i] & 0xFF), float(msgs.timestamp_s[i]), bytes(msgs.data[i, : msgs.dlc[i]])))
+    ids = frames.arbitration_id
+    single = np.flatnonzero(frames.is_extended & ~frames.is_error & ~frames.is_remote & (((ids >> 8) & 0x3FFFF) == DM1))
+    for i in single:
+        payloads.append((int(ids[i] & 0xFF), float(frames.timestamp_s[i]), bytes(frames.data[i, : frames.dlc[i]])))
+    return summary, active_dtcs(payloads)
 
 
 def _clock_line(frames) -> str:
