@@ -61,7 +61,8 @@ def test_bam_sessions_decode_to_the_reference_torque_cantools_reads(tmp_path):
     assert s.timestamp_s.tolist() == pytest.approx([10.30, 15.30])  # timed at the last packet
     assert "engine_speed_rpm" in out.signals  # single frames around the sessions decode as before
     tp = out.stats["transport"]
-    assert tp == {"sessions": 2, "complete": 2, "incomplete": 0, "aborted": 0, "other_pgns": 0, "orphan_packets": 0, "frames": 14}
+    assert tp == {"sessions": 2, "complete": 2, "incomplete": 0, "aborted": 0, "other_pgns": 0, "orphan_packets": 0, "frames": 14,
+                  "malformed_frames": 0}
     assert out.stats["unknown_frames"] == 0 and out.stats["decoded_frames"] == 1
     assert isinstance(cantools.__version__, str)
 
@@ -74,14 +75,16 @@ def test_sessions_that_fail_are_counted_and_give_no_sample(tmp_path):
     abort = _bam_lines(21.0, _ec1_payload(905))[:2] + ["(21.070000) can0 1CECFF00#FF01FFFFFFE3FE00"]
     abort += [ln.replace("(21.", "(21.1") for ln in _bam_lines(21.0, _ec1_payload(905))[2:]]  # after the abort
     orphan = ["(30.000000) can0 1CEBFF00#01FFFFFFFFFFFFFF"]
+    short = _bam_lines(26.0, _ec1_payload(906))
+    short[3] = short[3][: short[3].index("#") + 9]  # packet 3 cut to 4 bytes: not a packet, the session incomplete
     other = _bam_lines(31.0, bytes(range(20)), pgn=0xFECA, sa=0x03)  # DM1 from the transmission: not in the DBCs
-    lines = good + lost + late + cut + abort + orphan + other
+    lines = good + lost + late + cut + abort + short + orphan + other
     lines.sort(key=lambda s: float(s[1:s.index(")")]))
     out = _decode(tmp_path, lines)
     assert out.signals["engine_reference_torque_nm"].value.tolist() == [900.0, 904.0]
     tp = out.stats["transport"]
-    assert tp["sessions"] == 7 and tp["complete"] == 2 and tp["other_pgns"] == 1
-    assert tp["incomplete"] == 3 and tp["aborted"] == 1
+    assert tp["sessions"] == 8 and tp["complete"] == 2 and tp["other_pgns"] == 1
+    assert tp["incomplete"] == 4 and tp["aborted"] == 1 and tp["malformed_frames"] == 1
     # the orphan, the 5 packets after the abort and the 6 late ones past T1 belong to no session
     assert tp["orphan_packets"] == 1 + 5 + 6
     assert tp["frames"] == len(lines) and out.stats["unknown_frames"] == 0
@@ -276,7 +279,7 @@ def test_the_real_trucks_engine_sends_its_reference_torque():
     out = Decoder(load_dbcs()).decode(fr)
     tp = out.stats["transport"]
     assert tp == {"sessions": 152, "complete": 25, "incomplete": 0, "aborted": 0, "other_pgns": 127,
-                  "orphan_packets": 0, "frames": 152 + 531}
+                  "orphan_packets": 0, "frames": 152 + 531, "malformed_frames": 0}
     ref = out.signals["engine_reference_torque_nm"]
     assert ref.value.size == 25 and set(ref.value.tolist()) == {2386.0} and set(ref.source.tolist()) == {0}
     k = tp_kind(fr)

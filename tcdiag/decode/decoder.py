@@ -408,10 +408,15 @@ class Decoder:
             # transport frames: reassemble the sessions, decode the messages they carried
             from .transport import reassemble
 
-            tp = order[: bounds[0]]
+            tp_all = order[: bounds[0]]
+            # J1939-21 transport frames are classic 8-byte frames: a shorter one (or a CAN FD one) is
+            # no packet of a session, and is counted, not read past its end
+            good = (frames.dlc[tp_all] >= 8) & ~frames.is_fd[tp_all]
+            tp = tp_all[good]
             pf = (frames.arbitration_id[tp] >> 16) & 0xFF
             msgs_tp, transport = reassemble(frames, tp[pf == 0xEC], tp[pf == 0xEB], self._tp_want)
-            transport["frames"] = int(tp.size)
+            transport["frames"] = int(tp_all.size)
+            transport["malformed_frames"] = int(tp_all.size - tp.size)
             if len(msgs_tp):
                 sub = self.decode(msgs_tp, None if wanted is None else list(wanted), sink)
                 for name, sr in sub.signals.items():

@@ -38,7 +38,7 @@ def tp_kind(frames: Frames) -> np.ndarray:
     """Per frame: 1 for TP.CM, 2 for TP.DT, 0 otherwise (29-bit J1939 ids, data frames only)."""
     pf = (frames.arbitration_id >> 16) & 0xFF
     dp = (frames.arbitration_id >> 24) & 0x3  # EDP, DP: both 0 for the transport PGNs
-    ok = frames.is_extended & ~frames.is_error & ~frames.is_remote & (dp == 0) & (frames.dlc >= 8)
+    ok = frames.is_extended & ~frames.is_error & ~frames.is_remote & ~frames.is_fd & (dp == 0) & (frames.dlc >= 8)
     return np.where(ok & (pf == 0xEC), 1, np.where(ok & (pf == 0xEB), 2, 0)).astype(np.int8)
 
 
