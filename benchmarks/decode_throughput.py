@@ -34,7 +34,7 @@ def make_log(path: Path, n_frames: int, seed: int = 3) -> int:
 
     rng = np.random.default_rng(seed)
     dbcs = load_dbcs()
-    msgs = [m for m in dbcs.messages if m.cycle_time_ms]
+    msgs = [m for m in dbcs.messages if m.cycle_time_ms and m.length <= 8]  # single frames (EC1 travels by J1939 transport)
     rate = sum(1000.0 / m.cycle_time_ms for m in msgs)
     dur = n_frames / rate
     parts = []
