@@ -37,15 +37,6 @@ def strs(items) -> pa.Array:
     return pa.Array.from_buffers(pa.string(), len(enc), [None, pa.py_buffer(offs), pa.py_buffer(b"".join(enc))])
 
 
-def dictionary(codes, values, mask=None) -> pa.DictionaryArray:
-    """Dictionary-encoded strings: signed integer ``codes`` (int8/16/32 kept as they are, others as
-    int32) into the list ``values``."""
-    codes = np.asarray(codes)
-    if codes.dtype not in (np.int8, np.int16, np.int32):
-        codes = codes.astype(np.int32)
-    return pa.DictionaryArray.from_arrays(num(codes, mask), strs(values))
-
-
 def chunked_dictionary(chunks, dictionary: pa.Array, index_type=pa.int16()) -> pa.ChunkedArray:
     """A chunked dictionary column over one shared ``dictionary`` (the Parquet writer then keeps
     one dictionary per column chunk instead of falling back to plain values). ``chunks``: pairs

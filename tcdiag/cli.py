@@ -250,7 +250,7 @@ def decode(
     st = decoded.stats
     tp = st.get("transport")
     tp_txt = (f"; {tp['frames']} J1939 transport frames: {tp['complete']} of {tp['sessions']} sessions reassembled"
-              if tp else "")
+              if tp and "sessions" in tp else "")
     out.print(f"[bold]{capture}[/]: {len(frames)} frames, {st['decoded_frames']} decoded into {len(decoded.signals)} signals; "
               f"{st['unknown_frames']} frames of {len(st['unknown_ids'])} unknown ids{tp_txt}")
     if frames.skipped.total:
@@ -301,7 +301,7 @@ def info(
         what = ", ".join(f"{k} {v}" for k, v in sorted(tp["messages"].items(), key=lambda kv: -kv[1]))
         fails = [f"{tp[k]} {k}" for k in ("incomplete", "aborted") if tp[k]] + ([f"{tp['orphan_packets']} packets of no session"]
                                                                                   if tp["orphan_packets"] else [])
-        out.print(f"  J1939 transport: {tp['sessions']} sessions, {tp['complete'] + tp['other_pgns']} complete"
+        out.print(f"  J1939 transport: {tp['sessions']} sessions, {tp['complete']} complete"
                   + (f" ({what})" if what else "") + (f"; {', '.join(fails)}" if fails else ""))
     if i.get("active_dtcs"):
         out.print("  [yellow]active DTCs (DM1):[/] " + "; ".join(

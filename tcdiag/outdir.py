@@ -11,13 +11,13 @@ previous run left it. A non-empty DIR that no tcdiag run wrote (no manifest) is 
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import json
 import os
 import shutil
 import uuid
 from pathlib import Path
 
+from ._hashing import file_sha256 as _sha
 from .errors import TcdiagError
 
 MANIFEST = "tcdiag-run.json"
@@ -25,14 +25,6 @@ MANIFEST = "tcdiag-run.json"
 
 class OutputDirError(TcdiagError, ValueError):
     """An output folder cannot be used (a file, or someone else's non-empty folder)."""
-
-
-def _sha(p: Path) -> str:
-    h = hashlib.sha256()
-    with open(p, "rb") as f:
-        while b := f.read(1 << 20):
-            h.update(b)
-    return h.hexdigest()
 
 
 class RunDir:

@@ -20,7 +20,7 @@ ALLOWED = {
     "synth": {"vehicle", "decode", "capture"},
     "gap": {"analysis", "vehicle", "converter", "decode", "capture", "synth", "plots"},
 }
-SHARED = {"errors", "units", "defaults", "ledger", "_arrow", "_tuning", "_procs", "samples", "fixtures", "__init__"}
+SHARED = {"errors", "units", "defaults", "ledger", "_arrow", "_hashing", "_tuning", "_procs", "samples", "fixtures", "__init__"}
 
 
 def _imports(path: Path) -> set:

@@ -468,3 +468,23 @@ def test_a_decode_that_fails_leaves_no_partial_output(tmp_path, monkeypatch):
         jd.decode_to(tmp_path / "direct", SAMPLE)  # the writer itself removes its partial file
     assert (tmp_path / "direct").is_dir() and not list((tmp_path / "direct").iterdir())
     assert not [t for t in threading.enumerate() if t.name.startswith("signals.parquet")]
+
+
+def test_a_write_that_fails_after_the_decode_stops_the_signals_writer(tmp_path, monkeypatch):
+    """The decode finished, the signals writer still encoding, then the wide table fails: the
+    writer's thread is stopped and its file removed before the error reaches the caller."""
+    import threading
+
+    import tcdiag.decode.decoder as dd
+    import tcdiag.jobs.decode as jd
+
+    monkeypatch.setattr(jd, "FLUSH_ROWS", 100)
+
+    def broken(self, *a, **k):
+        raise RuntimeError("wide table broke")
+
+    monkeypatch.setattr(dd.DecodedCapture, "wide", broken)
+    with pytest.raises(RuntimeError, match="wide table broke"):
+        jd.decode_to(tmp_path / "out", SAMPLE)
+    assert not (tmp_path / "out" / "signals.parquet").exists()
+    assert not [t for t in threading.enumerate() if t.name.startswith("signals.parquet")]

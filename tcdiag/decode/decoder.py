@@ -280,8 +280,6 @@ class Decoder:
         ext.sort()
         self._ext_keys = np.array([k for k, _ in ext], dtype=np.uint32)
         self._ext_idx = np.array([i for _, i in ext], dtype=np.int16)
-        # one table for both id kinds: key = bits 8..25 of a 29-bit id (J1939 PF, PS, DP, EDP, with
-        # PDU1 destinations folded in), or 2^18 + an 11-bit id
         # J1939 messages longer than 8 bytes arrive as transport sessions (tcdiag.decode.transport):
         # their TP.CM/TP.DT frames are set apart in the lookup (unless a DBC defines them itself)
         self._tp_want = {m.pgn: m.length for m in msgs if m.j1939 and m.length > 8}
@@ -291,6 +289,8 @@ class Decoder:
             for p_ in (TP_CM, TP_DT):
                 if self._pgn_lut[p_] == -1:
                     self._pgn_lut[p_] = TP_GROUP
+        # one table for both id kinds: key = bits 8..25 of a 29-bit id (J1939 PF, PS, DP, EDP, with
+        # PDU1 destinations folded in), or 2^18 + an 11-bit id
         self._lut = np.full((1 << 18) + 2048, -1, dtype=np.int16)
         if self._pgn_lut is not None:
             x = np.arange(1 << 18, dtype=np.int64)
@@ -402,21 +402,19 @@ class Decoder:
         if n_err or n_rtr:
             unk = unk[~(frames.is_error[unk] | frames.is_remote[unk])]
         unk_ids, unk_counts = np.unique(frames.arbitration_id[unk], return_counts=True)
-        transport = None
+        # transport frames are neither decoded nor unknown: counted here even when no wanted signal
+        # travels by transport (then they are not reassembled)
+        transport = {"frames": int(bounds[0])} if bounds[0] else None
         if bounds[0] and (wanted is None or any(sig.out_name in wanted for m in self.dbcs.messages
                                                  if m.pgn in self._tp_want and m.j1939 for sig in m.signals)):
             # transport frames: reassemble the sessions, decode the messages they carried
-            from .transport import reassemble
+            from .transport import reassemble, tp_kind
 
-            tp_all = order[: bounds[0]]
-            # J1939-21 transport frames are classic 8-byte frames: a shorter one (or a CAN FD one) is
-            # no packet of a session, and is counted, not read past its end
-            good = (frames.dlc[tp_all] >= 8) & ~frames.is_fd[tp_all]
-            tp = tp_all[good]
-            pf = (frames.arbitration_id[tp] >> 16) & 0xFF
-            msgs_tp, transport = reassemble(frames, tp[pf == 0xEC], tp[pf == 0xEB], self._tp_want)
-            transport["frames"] = int(tp_all.size)
-            transport["malformed_frames"] = int(tp_all.size - tp.size)
+            tp = order[: bounds[0]]
+            kind = tp_kind(frames, tp)  # 0: a short or CAN FD frame with a TP id, counted, not read past its end
+            msgs_tp, transport = reassemble(frames, tp[kind == 1], tp[kind == 2], self._tp_want)
+            transport["frames"] = int(tp.size)
+            transport["malformed_frames"] = int(np.count_nonzero(kind == 0))
             if len(msgs_tp):
                 sub = self.decode(msgs_tp, None if wanted is None else list(wanted), sink)
                 for name, sr in sub.signals.items():

@@ -34,11 +34,15 @@ BAM, RTS, CTS, EOMA, ABORT = 32, 16, 17, 19, 255
 T1_S = 0.75  # J1939-21: a receiver's time-out after the last packet of a session
 
 
-def tp_kind(frames: Frames) -> np.ndarray:
-    """Per frame: 1 for TP.CM, 2 for TP.DT, 0 otherwise (29-bit J1939 ids, data frames only)."""
-    pf = (frames.arbitration_id >> 16) & 0xFF
-    dp = (frames.arbitration_id >> 24) & 0x3  # EDP, DP: both 0 for the transport PGNs
-    ok = frames.is_extended & ~frames.is_error & ~frames.is_remote & ~frames.is_fd & (dp == 0) & (frames.dlc >= 8)
+def tp_kind(frames: Frames, idx=None) -> np.ndarray:
+    """Per frame (of ``idx``, default all): 1 for TP.CM, 2 for TP.DT, 0 otherwise. J1939-21 transport
+    frames are classic 8-byte data frames with a 29-bit id: a shorter or CAN FD one is no packet."""
+    sl = slice(None) if idx is None else idx
+    ids = frames.arbitration_id[sl]
+    pf = (ids >> 16) & 0xFF
+    dp = (ids >> 24) & 0x3  # EDP, DP: both 0 for the transport PGNs
+    ok = (frames.is_extended[sl] & ~frames.is_error[sl] & ~frames.is_remote[sl] & ~frames.is_fd[sl] & (dp == 0)
+          & (frames.dlc[sl] >= 8))
     return np.where(ok & (pf == 0xEC), 1, np.where(ok & (pf == 0xEB), 2, 0)).astype(np.int8)
 
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -13,26 +12,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
+from .._hashing import file_sha256 as _sha256
 from ..capture import Frames, detect_format, read_capture
 from ..decode.dbc import load_dbcs
 from ..decode.decoder import TP_GROUP, DecodedCapture, Decoder
-
-
-def _sha256(path) -> str:
-    """The file hashed in one ``update`` over a memory map: hashlib releases the GIL for the whole
-    file (read block by block, a hashing thread had to take the GIL back after every block, and
-    waited behind the decode's numpy work each time)."""
-    import mmap
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        try:
-            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
-                h.update(m)
-        except (ValueError, OSError):  # empty file, or not mappable (a pipe, some network file systems)
-            for block in iter(lambda: f.read(16 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
 
 
 _HASHING: dict = {}  # (path, size, mtime) -> Future of the hash started by hash_in_background
@@ -239,11 +222,11 @@ def decode_to(out_dir, path, dbc_paths=None, fmt=None, strict=False, source_filt
     w = SignalsWriter(out / "signals.parquet", frames.channels, pa.int16() if n_sig < 32768 else pa.int32())
     try:
         decoded = Decoder(dbcs, source_filter=source_filter).decode(frames, sink=w)
+        summary = write_decoded(out, path, frames, decoded, dbcs, rate_hz=rate_hz, staleness_s=staleness_s,
+                                write_frames=write_frames, signals_writer=w)
     except BaseException:
-        w.abort()
+        w.abort()  # its thread stopped and its partial file gone before the caller cleans up
         raise
-    summary = write_decoded(out, path, frames, decoded, dbcs, rate_hz=rate_hz, staleness_s=staleness_s,
-                            write_frames=write_frames, signals_writer=w)
     return frames, decoded, dbcs, summary
 
 
@@ -286,7 +269,7 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
     for r in ids:
         r.pop("bits")
     unknown = [r for r in ids if r["message"] is None]
-    transport, dtcs = _transport_summary(frames, midx, dbcs)
+    transport, dtcs = _transport_summary(frames, dbcs)
     return {
         "capture": str(path), "format": fmt, "duration_s": dur, "frames": n,
         "start_s": float(frames.timestamp_s[0]) if n else None, "end_s": float(frames.timestamp_s[-1]) if n else None,
@@ -305,7 +288,7 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
 _TP_NAMES = {0xEC: "TP.CM (J1939 transport)", 0xEB: "TP.DT (J1939 transport)"}
 
 
-def _transport_summary(frames, midx, dbcs):
+def _transport_summary(frames, dbcs):
     """J1939 transport sessions by parameter group, and the active DTCs of every DM1 (single
     frames and sessions): (summary or None, list of DTCs)."""
     from ..decode.transport import DM1, KNOWN_PGNS, active_dtcs, reassemble, tp_kind
