@@ -57,11 +57,16 @@ def _interrupted(out_dir=None, what: str | None = None) -> None:
     raise typer.Exit(130)
 
 
-@app.callback()
-def _main(version: bool = typer.Option(False, "--version", help="Print the version and exit.")):
-    if version:
+def _version(value: bool) -> None:
+    if value:
         out.print(f"tcdiag {__version__}")
         raise typer.Exit()
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", is_eager=True, callback=_version,
+                                       help="Print the version and exit.")):
+    """CAN captures of hybrid school buses turned into torque-converter and engine-braking diagnoses."""
 
 
 # -- converter ---------------------------------------------------------------------------
@@ -529,8 +534,9 @@ def simulate(
 
 def _print_ledger(L: dict) -> None:
     out.print(f"[bold]{L['cycle']}[/] · {L['vehicle']} · {L['formulation']} · effects: {', '.join(L['effects']) or 'none (baseline)'}")
-    out.print(f"  {L['distance_mi']:.2f} mi in {L['duration_s']:.0f} s; electric {L['electric_kwh']:.2f} kWh = "
-              f"{L['kwh_per_mile']:.2f} kWh/mi; fuel {L['fuel_gal']:.3f} gal = {L['mpg']:.1f} MPG")
+    out.print(f"  {L['distance_mi']:.2f} mi in {L['duration_s']:.0f} s; battery {L['battery_energy_wh'] / 1000:.2f} kWh at the "
+              f"terminals = {L['kwh_per_mile']:.2f} kWh/mi ({L['battery_cell_kwh']:.2f} kWh from the cells); "
+              f"fuel {L['fuel_gal']:.3f} gal = {L['mpg']:.1f} MPG")
     t = Table(title="energy ledger (Wh)")
     t.add_column("sink")
     t.add_column("Wh", justify="right")
@@ -561,10 +567,11 @@ def _print_compare(res: dict) -> None:
         row("converter loss (Wh)", "converter_loss_wh", "{:,.0f}", "converter_loss_wh")
         row("  of which in overrun (Wh)", "converter_loss_overrun_wh", "{:,.0f}")
         row("  of which at stops (Wh)", "converter_loss_at_stops_wh", "{:,.0f}")
-        row("share of electric energy (%)", "converter_loss_share_of_battery_pct", "{:.1f}", "share_of_battery_pct")
+        row("share of battery energy, terminals (%)", "converter_loss_share_of_battery_pct", "{:.1f}", "share_of_battery_pct")
+        row("share of motor traction (%)", "converter_loss_share_of_traction_pct", "{:.1f}")
         row("engine braking (Wh)", "engine_braking_wh", "{:,.0f}")
-        row("electric energy (kWh)", "electric_kwh", "{:.2f}", "battery_kwh")
-        row("kWh per mile", "kwh_per_mile", "{:.2f}")
+        row("battery energy from the cells (kWh)", "battery_cell_kwh", "{:.2f}", "battery_kwh")
+        row("kWh per mile, terminals", "kwh_per_mile", "{:.2f}")
         row("fuel economy (MPG)", "mpg", "{:.1f}", "mpg")
         row("ledger closure (%)", "closure_error_pct", "{:+.3f}")
         out.print(t)
@@ -748,9 +755,14 @@ def gap_diagnose(
         return
     gp = s["gap"]
     out.print(f"[bold]{s['answer']}[/]")
-    out.print(f"  gap ({gp['metric']}): {gp['before']:+,.0f} Wh ({gp['before_pct'] or 0:+.1f} %) -> {gp['after']:+,.0f} Wh "
-              f"({gp['after_pct'] or 0:+.1f} %); kWh/mi logged {gp['kwh_per_mile_logged'] or 0:.3f}, simulated "
-              f"{gp['kwh_per_mile_sim_before'] or 0:.3f} -> {gp['kwh_per_mile_sim_after'] or 0:.3f}")
+    if gp["logged_wh"] is None:  # the headline channel is not logged: say what is missing, never print zeros
+        miss = next((n for n in s["notes"] if n.startswith(f"metric {s['gap']['metric']}") or "cannot be computed" in n), "")
+        out.print(f"  gap: {miss or 'the headline channel is not logged'}; held-out objective shrink "
+                  f"{gp['objective_shrink_heldout']:.2f}")
+    else:
+        out.print(f"  gap ({gp['metric']}): {gp['before']:+,.0f} Wh ({gp['before_pct'] or 0:+.1f} %) -> {gp['after']:+,.0f} Wh "
+                  f"({gp['after_pct'] or 0:+.1f} %); kWh/mi logged {gp['kwh_per_mile_logged']:.3f}, simulated "
+                  f"{gp['kwh_per_mile_sim_before']:.3f} -> {gp['kwh_per_mile_sim_after']:.3f}")
     t = Table(title="candidates (fitted on training trips, scored on held-out ones)")
     for c in ("effect", "fitted", "held-out shrink", "accepted"):
         t.add_column(c)
@@ -773,16 +785,23 @@ def gap_validate(
     cycle: List[str] = typer.Option([], "--cycle", "-c", help="cycles to draw trips from; repeat (default: the six bundled bus cycles)"),
     noise: float = typer.Option(1.0, "--noise", help="sensor-noise level (1 = typical; 0 = none)"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset the cases vary around"),
+    plant: str = typer.Option("model", "--plant", help="model: tcdiag's own vehicle model, varied per bus; independent: "
+                              "a bus simulator written apart from it (tcdiag.plant, docs/plant.md)"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write validation.json here"),
     as_json: bool = typer.Option(False, "--json", help="print the validation summary as JSON"),
 ):
     """The blind check: synthesize buses with a hidden effect (or none, or two), their own mass,
     rolling resistance, drag and motor losses, sensor noise and dropped frames; diagnose each
-    without telling it; print the confusion matrix and the scores.
+    without telling it; print the confusion matrix and the scores. With [bold]--plant independent[/]
+    the buses come from a forward simulator of its own (driver, shift and lockup dynamics, inertias,
+    its own loss forms, battery RC and BMS, J1939 as an ECU sends it) and some carry causes the
+    library lacks, which must come out `unexplained`.
 
     [bold]Examples[/]
 
       tcdiag gap validate --cases 20 --seed 1
+
+      tcdiag gap validate --plant independent --cases 40 --seed 7 -o validation/
 
       tcdiag gap validate --cases 5 --cycle cbd_bus --cycle new_york_bus --noise 2 --json
     """
@@ -790,6 +809,10 @@ def gap_validate(
 
     from .gap.validate import CYCLES, validate, write_validation
 
+    if plant not in ("model", "independent"):
+        _fail(TcdiagError(f"--plant {plant!r}: choose model or independent"))
+    if cases < 1:
+        _fail(TcdiagError(f"--cases {cases}: at least 1"))
     try:
         with Progress(console=console, transient=True) as prog:
             task = prog.add_task("validating", total=cases)
@@ -797,7 +820,8 @@ def gap_validate(
             def tick(k, n, r):
                 prog.update(task, completed=k, description=f"case {k}/{n}: {r['truth_label']} -> {r['answer_label']}")
 
-            summ = validate(cases=cases, seed=seed, cycles=tuple(cycle) or CYCLES, noise=noise, vehicle=vehicle, progress=tick)
+            summ = validate(cases=cases, seed=seed, cycles=tuple(cycle) or CYCLES, noise=noise, vehicle=vehicle, progress=tick,
+                            plant=plant)
     except (TcdiagError, FileNotFoundError) as e:
         _fail(e)
     if out_dir is not None:
@@ -806,9 +830,12 @@ def gap_validate(
         out.print_json(json.dumps({k: v for k, v in summ.items()}, default=float))
         return
     pct = lambda x: "—" if x is None else f"{100 * x:.0f} %"  # noqa: E731
-    out.print(f"[bold]{summ['cases']} withheld cases[/]: {summ['n_single']} single, {summ['n_pair']} pairs, {summ['n_clean']} clean")
+    out.print(f"[bold]{summ['cases']} withheld cases ({plant} plant)[/]: {summ['n_single']} single, {summ['n_pair']} pairs, "
+              f"{summ['n_clean']} clean, {summ['n_outside']} outside the library")
     out.print(f"  single effect ranked first {pct(summ['single_top1'])}, answered exactly {pct(summ['single_exact'])}; "
               f"both of a pair found {pct(summ['pair_both_found'])}; clean answered none {pct(summ['clean_none'])}")
+    if summ["n_outside"]:
+        out.print(f"  causes outside the library answered unexplained or none {pct(summ['outside_unexplained'])}")
     mh = summ["median_heldout_shrink_true_effect"]
     me = summ["median_param_rel_error"]
     out.print(f"  median held-out shrink with the true effect {pct(mh)}; parameter error median {pct(me)}, within 15 % {pct(summ['param_within_15pct'])}")

@@ -40,18 +40,23 @@ def run_demo(out_dir, console=None):
         con.print(f"  wrote {v}")
     from .jobs.analyze import run_analyze
 
-    # the fixture's bus has ADVISOR's lookup converter in drive and the physics one in overrun
-    # (its truth JSON says so); the analysis uses the same, as it would the real bus's converter
-    truth_p = cap.with_name(cap.name.split(".")[0] + ".truth.json")
-    conv = json.loads(truth_p.read_text())["ledger"]["converter"] if truth_p.exists() else {"drive": "physics", "overrun": "physics"}
-    a, paths = run_analyze(cap, out / "analysis", drive_model=conv["drive"] or "physics", overrun_model=conv["overrun"])
+    # what a user runs: the defaults (the TC-210's physics model in every regime), never the model
+    # the sample's truth file says it was synthesized with
+    a, paths = run_analyze(cap, out / "analysis")
     L = a.ledger
-    con.print(f"  analysis: converter loss {L['converter_loss_wh']:,.0f} Wh (overrun {L['by_state']['regime-3']['converter_loss_wh']:,.0f} Wh), "
+    bs = L["by_state"]
+    con.print(f"  analysis: converter loss {L['converter_loss_wh']:,.0f} Wh (overrun {bs['regime-3']['converter_loss_wh']:,.0f} Wh, "
+              f"drive {bs['regime-1']['converter_loss_wh'] + bs['regime-2']['converter_loss_wh']:,.0f} Wh, "
+              f"stalled at stops {bs['stall-at-stop']['converter_loss_wh']:,.0f} Wh), "
               f"engine braking {L['engine_braking_wh']:,.0f} Wh, {L['kwh_per_mile']:.2f} kWh/mi")
-    if truth_p.exists():
+    truth_p = cap.with_name(cap.name.split(".")[0] + ".truth.json")
+    if truth_p.exists():  # the answer is printed beside the result, never used to compute it
         T = json.loads(truth_p.read_text())["ledger"]
-        con.print(f"  against the simulation's truth: converter loss {T['converter_loss_wh']:,.0f} Wh, "
-                  f"engine braking {T['sinks']['engine_braking_wh']:,.0f} Wh")
+        tb = T["by_state"]
+        con.print(f"  against the simulation's truth: overrun {tb['regime-3']['converter_loss_wh']:,.0f} Wh, "
+                  f"engine braking {T['sinks']['engine_braking_wh']:,.0f} Wh; in total {T['converter_loss_wh']:,.0f} Wh, because the "
+                  f"sample was simulated with {T['converter']['drive']} in drive and at stops (the seed's ADVISOR model) where the "
+                  f"analysis uses the TC-210's physics model, as a real converter behaves")
     con.print(f"  wrote {paths['report']}")
     # the seed's story: the sample diagnosed against the baseline model (ADVISOR's lookup converter,
     # the engine pinned at idle): where the gap lies, which effect the model leaves out, how far it shrinks

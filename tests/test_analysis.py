@@ -31,7 +31,7 @@ def _truth(name):
 def _accuracy(a, t, sim):
     """State agreement at the simulation's own step times (the 20 Hz grid holds every one of them)."""
     tt = sim.trace.time_s.to_numpy() + t["start_epoch_s"]
-    ts = sim.trace.converter_state.to_numpy()
+    ts = sim.trace.state_code.to_numpy()
     s = a.states
     x = s.timestamp_s.to_numpy()
     k = np.clip(np.searchsorted(tt, x - 1e-4), 0, tt.size - 1)
@@ -93,7 +93,6 @@ def _chromium():
     return None
 
 
-@needs_peer(_chromium() is None, reason="no chromium on this machine (.ci/run installs Debian's chromium)")
 def _figure_traces(src: str, div_id: str) -> list:
     """The trace list of ``Plotly.newPlot("div_id", [...], ...)`` in a report's source."""
     i = src.find('Plotly.newPlot(')
@@ -130,6 +129,7 @@ def _subtree(html: str, div_id: str) -> str:
     return html[open_at:]
 
 
+@needs_peer(_chromium() is None, reason="no chromium on this machine (.ci/run installs Debian's chromium)")
 def test_report_renders_in_headless_chromium(tmp_path):
     a, paths = run_analyze(FIX / "udds_hdv_overrun_braking.log.xz", tmp_path)
     report = Path(paths["report"]).resolve()
@@ -217,7 +217,7 @@ def test_accuracy_where_the_analysis_could_be_wrong(tmp_path):
     T = res["ledger"]
     sim = res["result"]
     t0 = json.loads((tmp_path / "c.truth.json").read_text())["start_epoch_s"]
-    tt, ts = sim.trace.time_s.to_numpy() + t0, sim.trace.converter_state.to_numpy()
+    tt, ts = sim.trace.time_s.to_numpy() + t0, sim.trace.state_code.to_numpy()
 
     def agree(a):
         x = a.states.timestamp_s.to_numpy()

@@ -51,7 +51,7 @@ def test_overrun_and_braking_named_and_the_gap_shrinks(ob):
     # the residuals table: per observation, both trips, logged and simulated before/after
     r = ob.residuals
     assert set(r.trip.unique()) == {p.name for p in OB}
-    e_before = np.nansum(r.battery_power_w_logged - r.battery_power_w_sim_before) / 3600
+    e_before = np.nansum(r.battery_terminal_power_w_logged - r.battery_terminal_power_w_sim_before) / 3600
     assert e_before == pytest.approx(g["before"], rel=1e-6)
 
 

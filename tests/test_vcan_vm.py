@@ -11,6 +11,7 @@ import glob
 import gzip
 import lzma
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -127,6 +128,27 @@ poweroff -f
     return img
 
 
+def _dropcount(line: str) -> int:
+    """candump -d's last 'DROPCOUNT: dropped N CAN frames on 'x' socket (total drops T)' line -> T."""
+    m = re.search(r"total drops (\d+)", line)
+    return int(m.group(1)) if m else 0
+
+
+def _subsequence(sent, got):
+    """Indices into ``sent`` of the frames of ``got`` when ``got`` is ``sent`` with some frames
+    left out (same order, equal id and bytes), else None."""
+    keep = []
+    i = 0
+    for j in range(len(got)):
+        while i < len(sent) and not (sent.arbitration_id[i] == got.arbitration_id[j] and np.array_equal(sent.data[i], got.data[j])):
+            i += 1
+        if i == len(sent):
+            return None
+        keep.append(i)
+        i += 1
+    return np.array(keep, dtype=np.int64)
+
+
 @needs_peer(bool(_missing()), reason=f"needs {', '.join(_missing())}")
 def test_live_on_a_real_vcan_in_a_vm(tmp_path):
     k, ver = _kernel()
@@ -145,7 +167,9 @@ def test_live_on_a_real_vcan_in_a_vm(tmp_path):
 export HOME={R} TMPDIR={R} PYTHONDONTWRITEBYTECODE=1 TCDIAG_NO_MALLOPT=1
 ip link add dev vcan0 type vcan && ip link set up vcan0 || exit 3
 cd {REPO}
-candump -L vcan0 > {R}/candump.log &
+# the peer gets the receive buffer it needs (8 MB, root may force it) and counts its own drops
+# (SO_RXQ_OVFL): under emulation and load it is the peer, not tcdiag, that fell behind before
+candump -L -d -r 8388608 vcan0 > {R}/candump.raw &
 CD=$!
 {py} -m tcdiag.cli live -i socketcan -c vcan0 --record {R}/live.log --out {R}/live --ready-file {R}/ready --quiet > {R}/live.json 2> {R}/live.err &
 LV=$!
@@ -155,7 +179,9 @@ sleep 2
 canplayer -I {R}/play.log vcan0=can0 vcan0=can1
 sleep 3
 kill -TERM $LV; wait $LV; echo $? > {R}/live_rc
-kill $CD
+kill $CD; wait $CD
+grep -v DROPCOUNT {R}/candump.raw > {R}/candump.log
+grep DROPCOUNT {R}/candump.raw | tail -1 > {R}/candump_drops
 cat /sys/class/net/vcan0/statistics/rx_dropped > {R}/rx_dropped
 echo done > {R}/finished
 """
@@ -180,17 +206,21 @@ echo done > {R}/finished
           f"p99 {stats['latency_p99_ms']:.0f} ms")
     drops = int((results / "rx_dropped").read_text().strip() or 0) + int(stats["kernel_drops"])
     assert (results / "live_rc").read_text().strip() == "0", (results / "live.err").read_text()[-3000:]
-    # at this load nothing may be lost: no drop reported, every frame recorded by both, in order
+    # at this load tcdiag may lose nothing: no drop on the interface or in live's socket
     assert drops == 0, stats
-    assert len(peer) == n, f"candump saw {len(peer)} of {n}"
+    # tcdiag live against what was sent: every frame, in order, bit for bit
     assert len(rec) == n, f"tcdiag live recorded {len(rec)} of {n}"
-    np.testing.assert_array_equal(rec.arbitration_id, peer.arbitration_id)
-    np.testing.assert_array_equal(rec.data, peer.data)
-    np.testing.assert_array_equal(peer.arbitration_id, ex.arbitration_id)
-    np.testing.assert_array_equal(peer.data, ex.data)
+    np.testing.assert_array_equal(rec.arbitration_id, ex.arbitration_id)
+    np.testing.assert_array_equal(rec.data, ex.data)
+    # the peer against what was sent, minus the drops it reports itself: what it kept is in order
+    # and equal to what was sent (a subsequence), and what it lost it counted
+    peer_drops = _dropcount((results / "candump_drops").read_text())
+    keep = _subsequence(ex, peer)
+    assert keep is not None, "candump's frames are not a subsequence of the frames sent"
+    assert len(peer) + peer_drops == n, f"candump saw {len(peer)} of {n} and counted {peer_drops} drops"
     # timestamps: live's record and candump's are the same kernel receive times; the played
     # timing (canplayer at the capture's rate) is kept to within scheduling jitter
-    assert np.max(np.abs(rec.timestamp_s - peer.timestamp_s)) < 1e-3
+    assert np.max(np.abs(rec.timestamp_s[keep] - peer.timestamp_s)) < 1e-3
     span_played = ex.timestamp_s[-1] - ex.timestamp_s[0]
     span_rx = rec.timestamp_s[-1] - rec.timestamp_s[0]
     assert abs(span_rx - span_played) < 0.05 * span_played, (span_rx, span_played)

@@ -61,12 +61,12 @@ def test_overrun_appears_in_motor_launches_in_low_gears_at_idle():
     launch = (tr.motor_torque_nm > 0) & (tr.gear_current <= 2) & (tr.accelerator_pedal_pct == 0) & (tr.vehicle_speed_kph > 1)
     fast_turbine = launch & (tr.trans_input_speed_rpm > idle * 1.02)
     assert fast_turbine.sum() > 200
-    assert (tr.converter_state[fast_turbine] == 3).mean() > 0.99
+    assert (tr.state_code[fast_turbine] == 3).mean() > 0.99
     # there the engine sits at idle (this run pins it: engine_braking is off) and the turbine overruns it
     assert np.allclose(tr.engine_speed_rpm[fast_turbine], idle)
     # with engine braking the converter drags the impeller above idle
     eb = simulate("wvu_suburban", effects=["converter_overrun", "engine_braking"]).trace
-    over = eb.converter_state == 3
+    over = eb.state_code == 3
     pulled = over & (eb.engine_speed_rpm > idle + 1)
     assert pulled.sum() > 100
     assert (eb.engine_speed_rpm[over] < eb.trans_input_speed_rpm[over]).all()
@@ -74,8 +74,8 @@ def test_overrun_appears_in_motor_launches_in_low_gears_at_idle():
     fric = 60.0 + 0.03 * eb.engine_speed_rpm[pulled]
     np.testing.assert_allclose(-eb.impeller_torque_nm[pulled], fric, rtol=1e-6)
     # never overrun while locked, never overrun standing still
-    assert not ((tr.tc_lockup_engaged == 1) & (tr.converter_state == 3)).any()
-    assert not ((tr.vehicle_speed_kph < 0.1) & (tr.converter_state == 3)).any()
+    assert not ((tr.tc_lockup_engaged == 1) & (tr.state_code == 3)).any()
+    assert not ((tr.vehicle_speed_kph < 0.1) & (tr.state_code == 3)).any()
 
 
 def test_physics_converter_costs_the_motor_more_in_overrun():
@@ -83,8 +83,8 @@ def test_physics_converter_costs_the_motor_more_in_overrun():
     phys = simulate("wvu_suburban", effects=["converter_overrun"]).ledger
     both = simulate("wvu_suburban", effects=["converter_overrun", "engine_braking"]).ledger
     assert phys["by_state"]["regime-3"]["converter_loss_wh"] > 3 * base["by_state"]["regime-3"]["converter_loss_wh"]
-    assert phys["electric_kwh"] > base["electric_kwh"]
-    assert both["electric_kwh"] > phys["electric_kwh"]
+    assert phys["battery_cell_kwh"] > base["battery_cell_kwh"]
+    assert both["battery_cell_kwh"] > phys["battery_cell_kwh"]
     # realism, not targets: near 1.0 kWh/mi with the lookup, rising toward the 1.5 seen in service
     assert 0.8 < base["kwh_per_mile"] < 1.3
     assert both["kwh_per_mile"] > base["kwh_per_mile"] + 0.2
@@ -96,9 +96,9 @@ def test_every_effect_changes_the_run():
     base = simulate("udds_hdv").ledger
     for name in EFFECTS:
         L = simulate("udds_hdv", effects=[name]).ledger
-        assert L["electric_kwh"] != pytest.approx(base["electric_kwh"], rel=1e-6) or L["fuel_gal"] != pytest.approx(base["fuel_gal"], rel=1e-6), name
+        assert L["battery_cell_kwh"] != pytest.approx(base["battery_cell_kwh"], rel=1e-6) or L["fuel_gal"] != pytest.approx(base["fuel_gal"], rel=1e-6), name
     heavy = simulate("udds_hdv", effects=["payload_mass:kg=4000"]).ledger
-    assert heavy["electric_kwh"] > simulate("udds_hdv", effects=["payload_mass:kg=1000"]).ledger["electric_kwh"]
+    assert heavy["battery_cell_kwh"] > simulate("udds_hdv", effects=["payload_mass:kg=1000"]).ledger["battery_cell_kwh"]
 
 
 def test_effect_and_preset_errors(tmp_path):
@@ -144,7 +144,7 @@ def test_fixtures_match_their_truth():
         assert cap.exists(), cap
         L = simulate(t["cycle"], effects=t["effects"], formulation=t["formulation"]).ledger
         assert L["converter_loss_wh"] == pytest.approx(t["ledger"]["converter_loss_wh"], rel=1e-9)
-        assert L["electric_kwh"] == pytest.approx(t["ledger"]["electric_kwh"], rel=1e-9)
+        assert L["battery_cell_kwh"] == pytest.approx(t["ledger"]["battery_cell_kwh"], rel=1e-9)
 
 
 def test_simulation_driven_by_a_logged_speed_trace():
@@ -155,7 +155,7 @@ def test_simulation_driven_by_a_logged_speed_trace():
     L = simulate(cyc).ledger
     ref = simulate("udds_hdv").ledger
     assert L["distance_mi"] == pytest.approx(ref["distance_mi"], rel=0.01)
-    assert L["electric_kwh"] == pytest.approx(ref["electric_kwh"], rel=0.05)
+    assert L["battery_cell_kwh"] == pytest.approx(ref["battery_cell_kwh"], rel=0.05)
 
 
 def test_seed_advisor_table():
@@ -172,7 +172,7 @@ def test_seed_advisor_table():
     pins = {"lookup": (7.15, 841.0, 8.77), "model": (6.41, 683.0, 8.62)}
     for key, (kwh, conv, mpg) in pins.items():
         L = got[key]
-        assert L["electric_kwh"] == pytest.approx(kwh, rel=0.01)
+        assert L["battery_cell_kwh"] == pytest.approx(kwh, rel=0.01)
         assert L["converter_loss_wh"] == pytest.approx(conv, rel=0.01)
         assert L["mpg"] == pytest.approx(mpg, rel=0.01)
     # reached within 15 % of the seed: fuel economy in both cases, the modelled converter's loss
@@ -190,11 +190,11 @@ def test_advisor_parallel_control_follows_its_soc_rules():
     v = load_vehicle("seed_advisor")
     hi = simulate("udds_hdv", v, formulation="seed").ledger
     low = simulate("udds_hdv", v.replace("battery", soc_initial=0.45), formulation="seed").ledger
-    assert hi["electric_kwh"] > 3.0                      # depleting: the pack supplies traction
-    assert low["electric_kwh"] < 0.0                     # sustaining below cs_lo_soc: the engine recharges it
+    assert hi["battery_cell_kwh"] > 3.0                      # depleting: the pack supplies traction
+    assert low["battery_cell_kwh"] < 0.0                     # sustaining below cs_lo_soc: the engine recharges it
     assert low["soc_final_pct"] > 45.0 and low["mpg"] < hi["mpg"]
     all_engine = simulate("udds_hdv", v.replace("control", cs_off_trq_frac=0.0), formulation="seed").ledger
-    assert all_engine["electric_kwh"] < 0.5 * hi["electric_kwh"]   # the engine drives whenever the bus does
+    assert all_engine["battery_cell_kwh"] < 0.5 * hi["battery_cell_kwh"]   # the engine drives whenever the bus does
     for L in (hi, low, all_engine):
         assert abs(L["closure_error_pct"]) < 0.1
 

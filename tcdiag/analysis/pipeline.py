@@ -361,7 +361,7 @@ def analyze_wide(wide, vehicle=None, drive_model="physics", overrun_model="physi
         "q_m3_s": ev["Q"], "impeller_torque_nm": ev["tau_i"], "turbine_torque_nm": ev["tau_t"], "converter_loss_w": ev["loss"],
         "engine_torque_nm": tau_e, "engine_braking_w": p_eb, "turbine_speed_from_engine_torque_rpm": wt_check,
         "motor_torque_nm": tm if tm is not None else nan, "motor_speed_rpm": ms if ms is not None else nan,
-        "motor_power_w": p_motor, "battery_power_w": p_batt, "shifting": sp.shifting, "locked": sp.locked,
+        "motor_power_w": p_motor, "battery_terminal_power_w": p_batt, "shifting": sp.shifting, "locked": sp.locked,
     }
     states = states_frame(cols) if (as_frame or ledger) else cols
     led = trip_ledger(states, dt, sp.mph) if ledger else {}
@@ -393,52 +393,22 @@ def _bursts(t, loss, v, threshold_w=2000.0, gap_s=1.0, top=5):
 
 
 def trip_ledger(states: pd.DataFrame, dt, mph) -> dict:
-    """The trip ledger of a states table: time, loss (Wh) and engine braking (Wh) by converter state,
-    distance (mi), terminal battery energy (Wh, from the logged V·I), kWh/mi, motor traction and
-    regeneration (Wh), the largest loss bursts; ``None`` where not computed. ``dt``: step lengths
+    """The trip ledger of a states table: the entries the simulation shares, by their one definition
+    (:func:`tcdiag.trace.trip_ledger`: time, loss and engine braking by converter state, distance,
+    terminal battery energy, kWh/mi, motor traction and regeneration, the shares), the samples, the
+    largest loss bursts and the cumulative loss; ``None`` where not computed. ``dt``: step lengths
     (s), ``mph``: road speed per step."""
-    def wh(p):
-        return float(np.nansum(np.asarray(p, float) * dt) / 3600.0)
+    from ..trace import trip_ledger as shared_ledger
 
-    def wh_or_none(p):  # None: not computed (no finite sample), never a 0 that was not measured
-        p = np.asarray(p, float)
-        return wh(p) if np.isfinite(p).any() else None
-
-    code = states.state_code.to_numpy()
-    miles = float(np.nansum(mph * dt) / 3600.0) if mph is not None else None
+    led = shared_ledger(states, dt, speed_kph=None if mph is None else np.asarray(mph, float) * KM_PER_MILE)
     loss = states.converter_loss_w.to_numpy()
-    eb = states.engine_braking_w.to_numpy()
-    pm = states.motor_power_w.to_numpy()
-    pb = states.battery_power_w.to_numpy()
-    loss_ok, eb_ok = bool(np.isfinite(loss).any()), bool(np.isfinite(eb).any())
-    motor_drives = np.nan_to_num(states.motor_torque_nm.to_numpy()) > 0
-    motor_regen = np.nan_to_num(states.motor_torque_nm.to_numpy()) < 0
-    by_state = {}
-    for i, name in enumerate(STATES):
-        m = code == i
-        by_state[name] = {"time_s": float(np.sum(dt[m])),
-                          "converter_loss_wh": wh(np.where(m, loss, 0.0)) if loss_ok else None,
-                          "engine_braking_wh": wh(np.where(m, eb, 0.0)) if eb_ok else None}
-    batt = wh(pb) if np.isfinite(pb).any() else None
     t = states.timestamp_s.to_numpy()
     v = states.vehicle_speed_kph.to_numpy()
     cum = np.nancumsum(np.nan_to_num(loss) * dt) / 3600.0
-    return {
-        "duration_s": float(np.sum(dt)), "samples": int(len(states)), "distance_mi": miles,
-        "battery_energy_wh": batt,
-        "motor_traction_wh": wh(np.maximum(np.nan_to_num(pm), 0.0)) if np.isfinite(pm).any() else None,
-        "motor_regen_wh": wh(np.maximum(-np.nan_to_num(pm), 0.0)) if np.isfinite(pm).any() else None,
-        "kwh_per_mile": (batt / 1000.0 / miles) if (batt is not None and miles) else None,
-        "converter_loss_wh": wh_or_none(loss),
-        "engine_braking_wh": wh_or_none(eb),
-        "engine_braking_while_motor_drives_wh": wh(np.where(motor_drives, eb, 0.0)) if eb_ok else None,
-        "engine_braking_while_motor_regenerates_wh": wh(np.where(motor_regen, eb, 0.0)) if eb_ok else None,
-        "converter_loss_while_motor_drives_wh": wh(np.where(motor_drives, loss, 0.0)) if loss_ok else None,
-        "converter_loss_share_of_battery_pct": (100.0 * wh(loss) / batt) if (batt and loss_ok) else None,
-        "by_state": by_state,
-        "loss_bursts": _bursts(t, loss, v),
-        "cumulative_loss_final_wh": float(cum[-1]) if cum.size else 0.0,
-    }
+    led["samples"] = int(len(states))
+    led["loss_bursts"] = _bursts(t, loss, v)
+    led["cumulative_loss_final_wh"] = float(cum[-1]) if cum.size else 0.0
+    return led
 
 
 def analyze_capture(path, dbc_paths=None, vehicle=None, rate_hz: float = 20.0, drive_model="physics",

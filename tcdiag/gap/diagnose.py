@@ -45,7 +45,7 @@ from ..vehicle.params import Vehicle, load_vehicle
 from .trips import CHANNELS, Trip, TripError, load_trip
 
 ALL_CHANNELS = tuple(CHANNELS)
-OBJECTIVE = {"battery_power_w": 1500.0, "battery_voltage_v": 1.5, "motor_torque_nm": 15.0, "engine_speed_rpm": 40.0,
+OBJECTIVE = {"battery_terminal_power_w": 1500.0, "battery_voltage_v": 1.5, "motor_torque_nm": 15.0, "engine_speed_rpm": 40.0,
              "motor_speed_ratio": 0.005}  # scales; the ratio's is relative to its median
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
@@ -53,8 +53,8 @@ MIN_SHRINK = 0.25
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
 FINE = 81
-METRICS = {"battery_energy": "battery_power_w", "motor_energy": "motor_power_w", "motor_power": "motor_power_w",
-           "battery_power": "battery_power_w"}
+METRICS = {"battery_energy": "battery_terminal_power_w", "motor_energy": "motor_power_w", "motor_power": "motor_power_w",
+           "battery_power": "battery_terminal_power_w"}
 
 
 class GapError(TcdiagError, ValueError):
@@ -98,18 +98,18 @@ def sim_channels(trip: Trip, veh: Vehicle, items, formulation="physical") -> dic
     from ..vehicle.model import simulate_trace
 
     cfg = apply_effects(RunConfig(vehicle=_trip_vehicle(veh, trip), formulation=formulation), _effect_args(items))
-    r = simulate_trace(trip.t, trip.v, gear=trip.gear, locked=trip.locked, config=cfg, name=trip.name)
+    r = simulate_trace(trip.t, trip.v, gear=trip.gear, locked=trip.locked, config=cfg, name=trip.name, grade_pct=trip.grade)
     tr = r.trace
     ms = tr.motor_speed_rpm.to_numpy()
     vk = 0.5 * (trip.v[1:] + trip.v[:-1]) * 3.6
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(vk > 10.0, ms / vk, np.nan)
     return {
-        "battery_power_w": tr.battery_terminal_power_w.to_numpy(), "battery_voltage_v": tr.battery_voltage_v.to_numpy(),
+        "battery_terminal_power_w": tr.battery_terminal_power_w.to_numpy(), "battery_voltage_v": tr.battery_voltage_v.to_numpy(),
         "battery_current_a": tr.battery_current_a.to_numpy(), "battery_soc_pct": tr.battery_soc_pct.to_numpy(),
         "motor_torque_nm": tr.motor_torque_nm.to_numpy(), "motor_speed_rpm": ms,
         "motor_power_w": tr.motor_torque_nm.to_numpy() * ms * np.pi / 30.0, "motor_speed_ratio": ratio,
-        "engine_speed_rpm": tr.engine_speed_rpm.to_numpy(), "state": tr.converter_state.to_numpy(),
+        "engine_speed_rpm": tr.engine_speed_rpm.to_numpy(), "state": tr.state_code.to_numpy(),
     }
 
 
@@ -369,6 +369,55 @@ def _candidates(effects):
     return names
 
 
+MIN_DRIVING_S = 120.0   # moving time a diagnosis needs in all (s): below it the data cannot decide
+MIN_DRIVING_MI = 0.25   # and distance (mi)
+MOVING_M_S = 1.0        # a step counts as driving above this road speed (m/s)
+
+
+def _refuse_duplicates(trips) -> None:
+    """The same trip given twice (same content, whatever its name) would be held out against itself."""
+    from .._hashing import file_sha256
+
+    seen = {}
+    for tp in trips:
+        if isinstance(tp, Trip):
+            continue
+        try:
+            h = file_sha256(tp)
+        except OSError:
+            continue  # load_trip says what is wrong with it
+        if h in seen:
+            raise GapError(f"the same trip given twice: {seen[h]} and {tp} have the same content "
+                           "(a trip held out against itself would score its own fit)")
+        seen[h] = str(tp)
+
+
+def _driving(trip: Trip) -> tuple:
+    moving = 0.5 * (trip.v[1:] + trip.v[:-1]) > MOVING_M_S
+    return float(np.sum(trip.dt[moving])), float(trip.miles)
+
+
+def _enough_driving(trips, notes) -> list:
+    """Trips with too little driving to tell an effect from noise are left out (noted); with too
+    little in all, the data cannot decide and the diagnosis says so instead of answering `none`."""
+    keep = []
+    for t in trips:
+        s, mi = _driving(t)
+        if s < MIN_DRIVING_S / 4 or mi < MIN_DRIVING_MI / 4:
+            notes.append(f"{t.name}: only {s:.0f} s and {mi:.2f} mi of driving: left out")
+        else:
+            keep.append(t)
+    tot_s = sum(_driving(t)[0] for t in keep)
+    tot_mi = sum(_driving(t)[1] for t in keep)
+    if tot_s < MIN_DRIVING_S or tot_mi < MIN_DRIVING_MI:
+        all_s = sum(_driving(t)[0] for t in trips)
+        all_mi = sum(_driving(t)[1] for t in trips)
+        raise GapError(f"the data cannot decide: {all_s:.0f} s and {all_mi:.2f} mi of driving in "
+                       f"{len(trips)} trip(s); a diagnosis needs at least {MIN_DRIVING_S:.0f} s and {MIN_DRIVING_MI} mi "
+                       f"(above {MOVING_M_S * 3.6:.1f} km/h)")
+    return keep
+
+
 def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery_energy", dbc_paths=None,
              workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None) -> GapResult:
     """Diagnose the gap between the model and the logged trips of one bus.
@@ -382,6 +431,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         raise GapError(f"--metric {metric!r}: choose from {', '.join(METRICS)}")
     notes = []
     loaded, failed = [], []
+    _refuse_duplicates(trips)
     for tp in trips:
         if isinstance(tp, Trip):
             loaded.append(tp)
@@ -389,6 +439,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         loaded.append(load_trip(tp, dbc_paths, vehicle=veh))  # TripError names the missing signal
     if not loaded:
         raise GapError("no trips given")
+    loaded = _enough_driving(loaded, notes)
     _check_one_bus(loaded)
     if len(loaded) == 1:
         notes.append("one trip only: parameters are fitted and scored on contiguous time folds of it (no trip held out)")
@@ -626,7 +677,7 @@ def _where(trips, d: _Data, R, Jb_obs):
     allbins = [_obs_bins(t) for t in trips]
     keys = sorted(set().union(*[b.keys() for b in allbins]))
     tot = Jb_obs.sum()
-    j_bp = ALL_CHANNELS.index("battery_power_w")
+    j_bp = ALL_CHANNELS.index("battery_terminal_power_w")
     e_obs = np.nan_to_num(R[:, j_bp]) * OBS_S / J_PER_WH
     for k in keys:
         lab = np.concatenate([b.get(k, np.full(n, "unknown")) for b, n in zip(allbins, d.n_obs)])
@@ -643,7 +694,7 @@ def _per_obs_J(R, d):
 
 
 def _segments(trips, d, R, top=5, win_s=30.0):
-    j_bp = ALL_CHANNELS.index("battery_power_w")
+    j_bp = ALL_CHANNELS.index("battery_terminal_power_w")
     segs = []
     off = 0
     J = _per_obs_J(R, d)
@@ -677,6 +728,9 @@ def _energy(R, d, ch, mask=None):
 
 
 def _logged_energy(trips, ch):
+    """Logged energy (Wh) of a channel over the trips; None when no trip logs it (never a 0 not measured)."""
+    if not any(ch in t.logged for t in trips):
+        return None
     out = 0.0
     for t in trips:
         x = t.logged.get(ch)
@@ -690,7 +744,10 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     ch = METRICS[metric]
     have = sorted({c for t in trips for c in t.logged})
     if not any(ch in t.logged for t in trips):
-        notes.append(f"metric {metric}: {ch} is not logged; the gap is reported in the objective only")
+        need = " and ".join(CHANNELS[ch])
+        notes.append(f"metric {metric}: {ch} cannot be computed: {need} not logged (the hybrid bus's "
+                     f"{'BATTERY_STATUS' if ch.startswith('battery') else 'MOTOR_STATUS'}); the gap is reported in the "
+                     "objective only, no kWh/mi")
     logged_e = _logged_energy(trips, ch)
     miles = sum(t.miles for t in trips)
     test_obs = test_all[d.block_of]
@@ -711,9 +768,9 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
         a = float(np.nansum(np.nan_to_num(R1[sl, ALL_CHANNELS.index(ch)])) * OBS_S / J_PER_WH)
         mi = t.miles
         per_trip.append({"trip": t.name, "miles": mi, "logged_wh": le, "before_wh": b, "after_wh": a,
-                         "kwh_per_mile_logged": le / 1000 / mi if mi > 0 else None,
-                         "kwh_per_mile_sim_before": (le - b) / 1000 / mi if mi > 0 else None,
-                         "kwh_per_mile_sim_after": (le - a) / 1000 / mi if mi > 0 else None,
+                         "kwh_per_mile_logged": le / 1000 / mi if (le is not None and mi > 0) else None,
+                         "kwh_per_mile_sim_before": (le - b) / 1000 / mi if (le is not None and mi > 0) else None,
+                         "kwh_per_mile_sim_after": (le - a) / 1000 / mi if (le is not None and mi > 0) else None,
                          "objective_before": float(J0_obs[sl].sum()), "objective_after": float(J1_obs[sl].sum()),
                          "notes": t.notes})
         off += n
@@ -744,9 +801,9 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
         "gap": {"metric": metric if ch in have else "objective", "channel": ch, "before": before, "after": after,
                 "shrink": shrink_e, "before_pct": gap_pct, "after_pct": 100 * after / logged_e if logged_e else None,
                 "logged_wh": logged_e, "miles": miles,
-                "kwh_per_mile_logged": logged_e / 1000 / miles if miles > 0 else None,
-                "kwh_per_mile_sim_before": (logged_e - before) / 1000 / miles if miles > 0 else None,
-                "kwh_per_mile_sim_after": (logged_e - after) / 1000 / miles if miles > 0 else None,
+                "kwh_per_mile_logged": logged_e / 1000 / miles if (logged_e is not None and miles > 0) else None,
+                "kwh_per_mile_sim_before": (logged_e - before) / 1000 / miles if (logged_e is not None and miles > 0) else None,
+                "kwh_per_mile_sim_after": (logged_e - after) / 1000 / miles if (logged_e is not None and miles > 0) else None,
                 "objective_before": float(J0b[test_all].sum()), "objective_after_heldout": float(after_b[test_all].sum()),
                 "objective_shrink_heldout": heldout_shrink_total, "objective_per_obs_before": J0_per_obs},
         "where": where[:12],

@@ -24,7 +24,7 @@ class TripError(TcdiagError, ValueError):
 
 # logged quantities the diagnosis compares with the simulation, and the signals each needs
 CHANNELS = {
-    "battery_power_w": ("battery_voltage_v", "battery_current_a"),
+    "battery_terminal_power_w": ("battery_voltage_v", "battery_current_a"),
     "battery_voltage_v": ("battery_voltage_v",),
     "battery_current_a": ("battery_current_a",),
     "battery_soc_pct": ("battery_soc_pct",),
@@ -34,10 +34,15 @@ CHANNELS = {
     "motor_speed_ratio": ("motor_speed_rpm", "vehicle_speed_kph"),
     "engine_speed_rpm": ("engine_speed_rpm",),
 }
+# road grade where the capture carries it, best first: an inclinometer (J1939 SSI, PGN 61459, SPN
+# 3318), the navigation pitch (VDS, PGN 65256, SPN 583), the altitude (VDS, SPN 580) over the distance
+GRADE_SIGNALS = ("slope_pitch_deg", "vehicle_pitch_deg", "altitude_m")
+GRADE_SMOOTH_S = 5.0  # altitude is differentiated over the distance: a centred moving average first (s)
 SIGNALS = sorted({s for v in CHANNELS.values() for s in v} | {"vehicle_speed_kph", "gear_current", "tc_lockup_engaged",
                                                                  "trans_input_speed_rpm", "trans_output_speed_rpm",
                                                                  "shift_in_process", "engine_torque_pct",
-                                                                 "engine_friction_torque_pct", "accelerator_pedal_pct"})
+                                                                 "engine_friction_torque_pct", "accelerator_pedal_pct"}
+                 | set(GRADE_SIGNALS))
 SMOOTH_S = 0.3  # moving-average window on the logged speed (s)
 RATIO_MIN_KPH = 10.0  # the motor/vehicle speed ratio only where the bus moves
 
@@ -61,6 +66,7 @@ class Trip:
     t0: float
     bus: str | None = None
     notes: list = field(default_factory=list)
+    grade: np.ndarray | None = None  # road grade per step (%, + uphill) where the capture carries it
 
     @property
     def n_steps(self) -> int:
@@ -142,8 +148,8 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         return None if a is None else np.asarray(a, float)
 
     logged = {}
-    if "battery_power_w" in have:
-        logged["battery_power_w"] = _mid(col("battery_voltage_v") * col("battery_current_a"))
+    if "battery_terminal_power_w" in have:
+        logged["battery_terminal_power_w"] = _mid(col("battery_voltage_v") * col("battery_current_a"))
     for c in ("battery_voltage_v", "battery_current_a", "battery_soc_pct", "motor_torque_nm", "motor_speed_rpm", "engine_speed_rpm"):
         if c in have:
             logged[c] = _mid(col(c))
@@ -161,11 +167,62 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         notes.append("gear (ETC2) not logged: the simulation shifts by the preset's schedule")
     if locked is None:
         notes.append("lockup (ETC1) not logged: the simulation locks by the preset's schedule")
+    grade = _grade(col, v, tt, grid_s, notes)
     an = analyze_wide(w, vehicle=vehicle, ledger=False, as_frame=False)
     st = np.asarray(an.states["state_code"], np.int8)[:-1]
     accel = np.diff(v) / np.diff(tt)
     return Trip(name=p.name, path=str(p), t=tt - tt[0], v=v, logged=logged, gear=gear, locked=locked, state=st,
-                accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes)
+                accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes, grade=grade)
+
+
+def _smooth(x, k):
+    if k <= 1 or x.size <= k:
+        return x
+    pad = k // 2
+    ext = np.concatenate([np.full(pad, x[0]), x, np.full(pad, x[-1])])
+    return np.convolve(ext, np.ones(k) / k, mode="valid")
+
+
+def _fill(x):
+    """NaN held over from the last finite value (leading NaN from the first)."""
+    ok = np.isfinite(x)
+    if not ok.any():
+        return None
+    idx = np.where(ok, np.arange(x.size), 0)
+    np.maximum.accumulate(idx, out=idx)
+    out = x[idx]
+    first = np.flatnonzero(ok)[0]
+    out[:first] = x[first]
+    return out
+
+
+def _grade(col, v, tt, grid_s, notes):
+    """Road grade per step (%) from the first of :data:`GRADE_SIGNALS` the capture carries, else None."""
+    for name in GRADE_SIGNALS[:2]:
+        a = col(name)
+        if a is not None and np.isfinite(a).sum() > 10:
+            pitch = _fill(a)
+            notes.append(f"road grade from the logged {name} (tan of the pitch)")
+            return _mid(100.0 * np.tan(np.radians(np.clip(pitch, -30, 30))))
+    alt = col("altitude_m")
+    if alt is not None and np.isfinite(alt).sum() > 10:
+        k = max(int(round(GRADE_SMOOTH_S / grid_s)) | 1, 1)
+        h = _smooth(_fill(alt), k)
+        ds = 0.5 * (v[1:] + v[:-1]) * np.diff(tt)
+        dh = np.diff(h)
+        # over distance, not time: at a stop there is no grade to read (held from the last motion)
+        dist = np.cumsum(ds)
+        win = 30.0  # m of road over which the climb is read
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lo = np.searchsorted(dist, dist - win / 2)
+            hi = np.minimum(np.searchsorted(dist, dist + win / 2), dist.size - 1)
+            H = np.concatenate([[0.0], np.cumsum(dh)])
+            g = np.where(dist[hi] - dist[lo] > 5.0, 100.0 * (H[hi + 1] - H[lo]) / (dist[hi] - dist[lo]), np.nan)
+        g = _fill(np.clip(g, -15, 15))
+        if g is not None:
+            notes.append("road grade from the logged altitude (VDS, SPN 580) over the distance driven")
+            return g
+    return None
 
 
 __all__ = ["Trip", "TripError", "load_trip", "CHANNELS"]

@@ -117,22 +117,90 @@ def make_case(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kin
     return {"case": k, "kind": kind, "effects": hidden, "params": params, "unit": var, "cycles": cyc, "trips": trips}
 
 
+# the independent plant (tcdiag.plant: written from physics and public sources, not from
+# tcdiag.vehicle): its cases, and the causes it can produce that the library lacks
+ROUTE_KINDS = ("urban", "suburban", "rural", "interstate")
+OUTSIDE = ("road_grade", "control_strategy", "hvac_ambient", "motor_degradation", "aero_drag")
+"""Out-of-library causes of `--plant independent`. The last two are library effects *withheld from the
+candidate list* of their case, so that `unexplained` stays tested however the library grows."""
+
+
+def make_case_independent(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kind: str | None = None,
+                          effect: str | None = None, candidates=None) -> dict:
+    """One withheld case of the independent plant (two trips of one bus of its own: one on a bundled
+    cycle, one on a random route of its own), written as candump captures; its truth as a dict."""
+    from .. import plant
+
+    unit = plant.draw_unit(rng)
+    kind = kind or "single"
+    cands = list(candidates or EFFECTS)
+    if kind == "none":
+        hidden = []
+    elif kind == "single":
+        hidden = [effect or str(rng.choice(cands))]
+    elif kind == "pair":
+        hidden = list(PAIRS[int(rng.integers(len(PAIRS)))])
+    else:  # outside the library (or withheld from the candidates)
+        hidden = [effect or str(rng.choice(OUTSIDE))]
+        if hidden[0] in EFFECTS:
+            cands = [c for c in cands if c != hidden[0]]
+    preset = load_vehicle(None)
+    params, plant_effects = {}, {}
+    for e in hidden:
+        if e in SPECS and SPECS[e].param is not None:
+            p = _draw_param(rng, e, preset)
+            params[e] = p
+            plant_effects[e] = {SPECS[e].param: p}
+        elif e in SPECS:
+            params[e] = None
+            plant_effects[e] = {}
+        else:
+            kw = plant.draw_effect_params(rng, e)
+            params[e] = kw
+            plant_effects[e] = kw
+    cyc_name = str(rng.choice(list(cycles)))
+    route_kind = str(rng.choice(ROUTE_KINDS))
+    routes = [(cyc_name, plant.load_cycle(cyc_name)), (f"route-{route_kind}", plant.random_route(rng, route_kind))]
+    if rng.random() < 0.5:
+        routes.reverse()
+    trips = []
+    day = int(rng.integers(1, 28))
+    for j, (nm, cyc) in enumerate(routes):
+        res = plant.simulate_trip(cyc, unit, effects=plant_effects, seed=int(rng.integers(1 << 30)))
+        pth = out_dir / f"case{k:03d}_trip{j}_{nm}.log"
+        plant.write_trip(res, pth, seed=int(rng.integers(1 << 30)), start_utc=f"2025-10-{day:02d}T{7 + 7 * j:02d}:00:00Z",
+                         bus=f"case-{k:03d}", district="validate", sensor_noise=noise)
+        trips.append(str(pth))
+    return {"case": k, "kind": kind, "effects": hidden, "params": params, "unit": unit.as_dict(),
+            "cycles": [nm for nm, _ in routes], "trips": trips, "candidates": cands}
+
+
 def _label(effects):
     return "+".join(sorted(effects)) if effects else "none"
 
 
+MIX = {"model": ("none", "single", "single", "pair", "single"),
+       "independent": ("none", "single", "outside", "single", "pair", "single", "none", "single", "outside", "single")}
+"""The case mix by plant, repeated: clean controls, singles (the library in turn), pairs, and for the
+independent plant causes outside the library."""
+
+
 def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, out_dir=None, vehicle=None,
-             workers=None, progress=None, keep_files: bool = False) -> dict:
-    """Run ``cases`` withheld cases and score the diagnosis on them (see module doc)."""
+             workers=None, progress=None, keep_files: bool = False, plant: str = "model") -> dict:
+    """Run ``cases`` withheld cases and score the diagnosis on them (see module doc). ``plant``:
+    "model" (tcdiag's own vehicle model, varied per bus) or "independent" (:mod:`tcdiag.plant`)."""
     from .diagnose import diagnose
 
+    if plant not in MIX:
+        raise ValueError(f"plant {plant!r}: choose model or independent")
     rng = np.random.default_rng(seed)
     # the mix: a clean control, the single effects in turn, then pairs; shuffled by seed
-    kinds = []
-    for k in range(cases):
-        kinds.append(["none", "single", "single", "pair", "single"][k % 5])
+    kinds = [MIX[plant][k % len(MIX[plant])] for k in range(cases)]
     singles = list(EFFECTS)
     rng.shuffle(singles)
+    outside = list(OUTSIDE)
+    rng.shuffle(outside)
+    oi = 0
     results = []
     tmp = tempfile.TemporaryDirectory(prefix="tcdiag-validate-")
     base = Path(out_dir) / "cases" if (out_dir and keep_files) else Path(tmp.name)
@@ -145,21 +213,30 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
         if kind == "single":  # every effect in turn, so a small run covers the library
             name = singles[si % len(singles)]
             si += 1
-        case = make_case(k, crng, base, cycles=cycles, noise=noise, kind=kind, vehicle=vehicle, effect=name)
-        g = diagnose(case["trips"], vehicle=vehicle, workers=workers)
+        if plant == "independent":
+            if kind == "outside":
+                name = outside[oi % len(outside)]
+                oi += 1
+            case = make_case_independent(k, crng, base, cycles=cycles, noise=noise, kind=kind, effect=name)
+        else:
+            case = make_case(k, crng, base, cycles=cycles, noise=noise, kind=kind, vehicle=vehicle, effect=name)
+        g = diagnose(case["trips"], vehicle=vehicle, workers=workers, effects=case.get("candidates") or "all")
         s = g.summary
         answer = [e for e in s["effects"] if e not in ("none", "unexplained")]
         true_row = next((r for r in s["ranking"] if case["effects"] and r["effect"] == case["effects"][0]), None)
         perr = {}
         for e, f in s["fitted"].items():
-            if e in case["params"] and case["params"][e] is not None and f["value"] is not None:
+            if e in case["params"] and isinstance(case["params"][e], float) and f["value"] is not None:
                 perr[e] = abs(f["value"] - case["params"][e]) / abs(case["params"][e])
-        res = {**{k2: v for k2, v in case.items() if k2 != "trips"}, "answer": s["effects"], "top1": s["ranking"][0]["effect"],
+        res = {**{k2: v for k2, v in case.items() if k2 not in ("trips", "candidates")}, "plant": plant,
+               "answer": s["effects"], "top1": s["ranking"][0]["effect"],
                "truth_label": _label(case["effects"]), "answer_label": _label(answer) if answer else s["effects"][0],
                "true_effect_heldout_shrink": (true_row["heldout_shrink"] if true_row else None),
                "objective_shrink": s["gap"]["objective_shrink_heldout"], "energy_gap_before_pct": s["gap"]["before_pct"],
                "energy_gap_after_pct": s["gap"]["after_pct"], "param_rel_error": perr,
-               "top_where": (s["where"][0]["by"] + "=" + s["where"][0]["bin"]) if s["where"] else None}
+               "top_where": (s["where"][0]["by"] + "=" + s["where"][0]["bin"]) if s["where"] else None,
+               "where_after": (s["where_after"][0]["by"] + "=" + s["where_after"][0]["bin"]) if s.get("where_after") else None,
+               "truth_ledger_shrink": _resim_check(s)}
         results.append(res)
         if progress:
             progress(k + 1, cases, res)
@@ -171,11 +248,23 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
     return score(results)
 
 
+def _resim_check(s: dict):
+    """The reported held-out shrink beside the one the final re-simulation with the fitted parameters
+    really gives (all trips): they must agree for the reported number to mean anything."""
+    g = s["gap"]
+    if not s["fitted"]:
+        return None
+    before = sum(t["objective_before"] for t in s["trips"])
+    after = sum(t["objective_after"] for t in s["trips"])
+    return {"reported": g["objective_shrink_heldout"], "resimulated": (1 - after / before) if before > 0 else None}
+
+
 def score(results: list) -> dict:
     """The validation table from the cases' results."""
     singles = [r for r in results if r["kind"] == "single"]
     pairs = [r for r in results if r["kind"] == "pair"]
     clean = [r for r in results if r["kind"] == "none"]
+    outside = [r for r in results if r["kind"] == "outside"]
     labels = sorted({r["truth_label"] for r in results} | {r["answer_label"] for r in results})
     conf = {t: {a: 0 for a in labels} for t in sorted({r["truth_label"] for r in results})}
     for r in results:
@@ -193,7 +282,11 @@ def score(results: list) -> dict:
         "median_heldout_shrink_true_effect": float(np.median(shr)) if shr else None,
         "median_param_rel_error": float(np.median(perr)) if perr else None,
         "param_within_15pct": frac([v <= 0.15 for v in perr]),
-        "n_single": len(singles), "n_pair": len(pairs), "n_clean": len(clean),
+        "outside_unexplained": frac([not any(e in EFFECTS for e in r["answer"]) for r in outside]),
+        "n_single": len(singles), "n_pair": len(pairs), "n_clean": len(clean), "n_outside": len(outside),
+        "clean_energy_gap_pct": sorted(r["energy_gap_before_pct"] for r in clean if r["energy_gap_before_pct"] is not None),
+        "resim_agreement": [r["truth_label"] + ": " + (f"{c['reported']:.2f} vs {c['resimulated']:.2f}" if c["resimulated"] is not None else "-")
+                            for r in results if (c := r.get("truth_ledger_shrink"))],
         "confusion": conf,
         "results": results,
     }

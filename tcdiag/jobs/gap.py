@@ -57,7 +57,7 @@ def _figures(g):
             src = tr[key]
             if src is None:
                 continue
-            for row, ch, sc in ((1, "battery_power_w", 1e-3), (2, "motor_torque_nm", 1.0)):
+            for row, ch, sc in ((1, "battery_terminal_power_w", 1e-3), (2, "motor_torque_nm", 1.0)):
                 y = src.get(ch)
                 if y is None:
                     continue

@@ -13,7 +13,8 @@ SEED = {
     "kwh_per_mile": {"expected": 1.0, "in_service": 1.5},
 }
 
-KEYS = ("converter_loss_wh", "converter_loss_share_of_battery_pct", "electric_kwh", "kwh_per_mile", "mpg")
+KEYS = ("converter_loss_wh", "converter_loss_share_of_battery_pct", "converter_loss_share_of_traction_pct", "battery_cell_kwh",
+        "kwh_per_mile", "mpg")
 
 
 def summary(ledger: dict) -> dict:

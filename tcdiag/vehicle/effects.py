@@ -14,6 +14,16 @@ the vehicle parameters of the preset. Each effect changes one thing:
 | payload_mass | more passengers and load | kg (2000) |
 | battery_resistance | an aged pack: internal resistance times a factor | factor (2.0) |
 | final_drive | another axle ratio | ratio (5.57) |
+| aero_drag | more aerodynamic drag (a roof rack, open windows, a damaged fairing) | cda_m2 (6.5) |
+| motor_degradation | a degraded motor/inverter (weakened magnets, worn bearings, aged power stage): every loss term times a factor | loss_factor (2.0) |
+
+Causes real buses have that are *not* effects here, and why: a dragging brake is a constant force
+while moving, the signature of rolling resistance in every signal a bus logs (the two cannot be told
+apart from the logs: the diagnosis names rolling resistance and says so); road grade is an input, not
+an effect (the logged pitch or altitude drives the model where the capture carries them, J1939 PGN
+65256 / 61459; without them a hilly route is outside the library and comes out `unexplained`); an
+HVAC load that follows the ambient temperature needs the ambient temperature logged (J1939 AMB,
+PGN 65269, not in the bundled DBCs): without it, it is an accessory load that differs from trip to trip.
 """
 
 from __future__ import annotations
@@ -77,6 +87,17 @@ def _final_drive(cfg: RunConfig, ratio: float = 5.57) -> RunConfig:
     return cfg.with_(vehicle=cfg.vehicle.replace("driveline", final_drive=float(ratio)))
 
 
+def _aero_drag(cfg: RunConfig, cda_m2: float = 6.5) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("body", cda_m2=float(cda_m2)))
+
+
+def _motor_degradation(cfg: RunConfig, loss_factor: float = 2.0) -> RunConfig:
+    m = cfg.vehicle.motor
+    f = float(loss_factor)
+    return cfg.with_(vehicle=cfg.vehicle.replace("motor", loss_fixed_w=m.loss_fixed_w * f, loss_copper_w_per_nm2=m.loss_copper_w_per_nm2 * f,
+                                                 loss_iron_w_per_rad_s=m.loss_iron_w_per_rad_s * f))
+
+
 EFFECTS = {
     "converter_overrun": _converter_overrun,
     "engine_braking": _engine_braking,
@@ -86,6 +107,8 @@ EFFECTS = {
     "payload_mass": _payload_mass,
     "battery_resistance": _battery_resistance,
     "final_drive": _final_drive,
+    "aero_drag": _aero_drag,
+    "motor_degradation": _motor_degradation,
 }
 
 
@@ -178,5 +201,11 @@ SPECS = {
     "final_drive": EffectSpec("final_drive", "ratio", "", 3.6, 6.6, (3.6, 4.6, 5.6, 6.6),
                               null=lambda v: v.driveline.final_drive, band=_rel_band(lambda v: v.driveline.final_drive, 0.03),
                               realistic=(4.1, 5.9), signature="motor speed over vehicle speed"),
+    "aero_drag": EffectSpec("aero_drag", "cda_m2", "m²", 3.0, 10.0, (3.0, 6.5, 10.0),
+                            null=lambda v: v.body.cda_m2, band=_rel_band(lambda v: v.body.cda_m2, 0.15),
+                            realistic=(6.2, 8.5), signature="motor torque growing with the square of speed, at cruise above all"),
+    "motor_degradation": EffectSpec("motor_degradation", "loss_factor", "×", 0.5, 4.0, (0.5, 2.0, 4.0),
+                                    null=lambda v: 1.0, band=lambda v: (0.7, 1.4), realistic=(1.8, 3.5),
+                                    signature="battery power beyond the motor's shaft power, growing with torque and speed"),
 }
 """The gap diagnosis's view of :data:`EFFECTS`: one spec per effect (add both when adding an effect)."""

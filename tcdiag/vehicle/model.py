@@ -30,10 +30,10 @@ import numpy as np
 import pandas as pd
 
 from ..converter import get_model
-from ..converter.states import STATE_NAMES, classify
+from ..converter.states import classify
 from ..defaults import DEFAULT_GEOMETRY
 from ..samples import load_cycle
-from ..units import G, L_PER_GAL, MILE_M, MPH, RAD_S_TO_RPM, RPM
+from ..units import G, L_PER_GAL, MPH, RAD_S_TO_RPM, RPM
 from .effects import RunConfig, apply_effects
 from .params import Vehicle, load_vehicle
 
@@ -121,6 +121,7 @@ class BusModel:
             self.drive = get_model(cfg.drive_model, cfg.geometry)
             self.over = get_model(cfg.overrun_model, cfg.geometry)
         self.idle = self.veh.engine.idle_rpm * RPM
+        self.grade_pct = None  # per-step road grade (%), set from a logged trace; else the body's constant
 
     # -- converter with the engine not commanded ---------------------------------------------
     def idle_state(self, wt, stopped, locked):
@@ -287,10 +288,11 @@ class BusModel:
         torque (N·m), the retarder's spin torque (N·m)."""
         b, d, cfg = self.veh.body, self.veh.driveline, self.cfg
         # demand at the wheel
-        theta = math.atan(b.grade_pct / 100.0)
-        f_roll = np.where(moving, b.mass_kg * G * b.crr * math.cos(theta), 0.0)
+        g = self.grade_pct
+        theta = np.arctan(np.asarray(g, float) / 100.0) if g is not None and np.size(g) == np.size(v) else math.atan(b.grade_pct / 100.0)
+        f_roll = np.where(moving, b.mass_kg * G * b.crr * np.cos(theta), 0.0)
         f_aero = 0.5 * b.air_density_kg_m3 * b.cda_m2 * v * v
-        f_grade = b.mass_kg * G * math.sin(theta)
+        f_grade = b.mass_kg * G * np.sin(theta) * np.ones_like(v)
         f_in = b.mass_kg * b.inertia_factor * a
         T_w_req = (f_roll + f_aero + f_grade + f_in) * b.wheel_radius_m
         T_out_target = _wheel_to_fd_out(T_w_req, d.final_drive, d.final_drive_efficiency)
@@ -480,7 +482,9 @@ def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4, gear_log=None, 
         return r, v_trace.copy()
     v_grid = np.linspace(0.0, max(float(v_trace.max()), 1.0) * 1.05, 400)
     caps = (_capability(model, v_grid, False), _capability(model, v_grid, True))
-    theta = math.atan(b.grade_pct / 100.0)
+    th = (np.arctan(np.asarray(model.grade_pct, float) / 100.0) if model.grade_pct is not None
+          else np.full(dt.size, math.atan(b.grade_pct / 100.0)))
+    cos_th, sin_th = np.cos(th), np.sin(th)
     v_cur = v_trace.copy()
     margin = 0.995
     for _ in range(max_iter):
@@ -491,8 +495,8 @@ def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4, gear_log=None, 
         vn = v_trace[start]
         for k in range(start, dt.size):
             f_cap = np.interp(vn, v_grid, caps[int(lk[k])][gear[k] - 1])
-            f_road = (b.mass_kg * G * b.crr * math.cos(theta) if vn > 0.05 else 0.0) + 0.5 * b.air_density_kg_m3 * b.cda_m2 * vn * vn \
-                + b.mass_kg * G * math.sin(theta)
+            f_road = (b.mass_kg * G * b.crr * cos_th[k] if vn > 0.05 else 0.0) + 0.5 * b.air_density_kg_m3 * b.cda_m2 * vn * vn \
+                + b.mass_kg * G * sin_th[k]
             a_max = (margin * f_cap - f_road) / m_eff
             vn = min(v_trace[k + 1], max(0.0, vn + a_max * dt[k]))
             v_new[k + 1] = vn
@@ -529,13 +533,13 @@ def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, ge
     v_trace = np.interp(t_nodes, cyc.time_s.to_numpy(float), cyc.speed_mph.to_numpy(float)) * MPH
     model = BusModel(cfg)
     r, v_act = _track(model, t_nodes, v_trace)
-    ledger = _ledger(r, v_trace, v_act, cfg, name)
     trace = _trace(r, veh, v_trace)
-    return SimResult(trace, ledger, cfg)
+    return SimResult(trace, _ledger(r, trace, v_trace, v_act, cfg, name), cfg)
 
 
 def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None, formulation="physical",
-                   geometry=DEFAULT_GEOMETRY, config: RunConfig | None = None, name: str = "logged trace") -> SimResult:
+                   geometry=DEFAULT_GEOMETRY, config: RunConfig | None = None, name: str = "logged trace",
+                   grade_pct=None) -> SimResult:
     """Run the bus on a logged speed trace at the trace's own resolution (no resampling).
 
     Parameters
@@ -543,6 +547,8 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
     t_s, v_m_s : array_like
         Node times (s, increasing) and road speeds (m/s); the steps are the intervals between
         nodes, so the result has ``len(t_s) - 1`` rows at the interval midpoints.
+    grade_pct : array_like, optional
+        Road grade (%, + uphill) per *step*, from a logged pitch or altitude; else the body's constant.
     gear, locked : array_like, optional
         The logged gear (1-based; NaN or 0 where unknown) and lockup state (0/1) per *step*:
         followed instead of the preset's shift and lockup schedule, so that a calibration differing
@@ -556,18 +562,30 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
     t_nodes = np.asarray(t_s, float)
     v_trace = np.maximum(np.nan_to_num(np.asarray(v_m_s, float), nan=0.0), 0.0)
     model = BusModel(config)
+    if grade_pct is not None:
+        g = np.nan_to_num(np.asarray(grade_pct, float), nan=config.vehicle.body.grade_pct)
+        if g.size != t_nodes.size - 1:
+            raise ValueError(f"grade_pct has {g.size} values for {t_nodes.size - 1} steps")
+        model.grade_pct = g
     r, v_act = _track(model, t_nodes, v_trace, gear_log=gear, locked_log=locked)
-    return SimResult(_trace(r, config.vehicle, v_trace), _ledger(r, v_trace, v_act, config, name), config)
+    trace = _trace(r, config.vehicle, v_trace)
+    return SimResult(trace, _ledger(r, trace, v_trace, v_act, config, name), config)
 
 
 def _wh(p, dt):
     return float(np.sum(p * dt) / 3600.0)
 
 
-def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
+def _ledger(r, trace, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
+    """The simulation's ledger: the entries the analysis shares from the trace by their one
+    definition (:func:`tcdiag.trace.trip_ledger`), then what only a model knows: every source and
+    sink of energy from its own physics, the closure, fuel, the cells' energy, the cycle following."""
+    from ..trace import trip_ledger
+
     dt = r["dt"]
     veh = cfg.vehicle
-    miles = float(np.sum(r["v"] * dt) / MILE_M)
+    shared = trip_ledger(trace, dt)
+    miles = shared["distance_mi"]
     sinks = {
         "aero_wh": _wh(r["f_aero"] * r["v"], dt),
         "rolling_wh": _wh(r["f_roll"] * r["v"], dt),
@@ -591,15 +609,7 @@ def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
     fuel_kg = sources["fuel_wh"] * 3600.0 / veh.engine.fuel_lhv_j_kg
     gal = fuel_kg / veh.engine.fuel_density_kg_l / L_PER_GAL
     elec_kwh = sources["battery_chemical_wh"] / 1000.0
-    st = r["state"]
-    by_state = {}
-    for code, nm in enumerate(STATE_NAMES):
-        msk = st == code
-        by_state[nm] = {"time_s": float(np.sum(dt[msk])), "converter_loss_wh": _wh(np.where(msk, r["p_slip"], 0.0), dt),
-                        "engine_braking_wh": _wh(np.where(msk, r["p_eb"], 0.0), dt)}
-    motor_drive = (r["tau_m"] > 0) & ~r["engine_on"]
     err = (v_act - v_trace) / MPH
-    drive_wh = _wh(np.maximum(r["p_mech"], 0.0), dt)
     return {
         "cycle": cycle_name, "vehicle": veh.name, "formulation": cfg.formulation, "effects": list(cfg.effects),
         "converter": {"drive": cfg.drive_model if cfg.formulation == "physical" else None,
@@ -608,16 +618,8 @@ def _ledger(r, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
         "sources": sources, "sinks": sinks,
         "closure_error_pct": 100.0 * (total_sink - total_src) / max(abs(total_src), 1e-9),
         "fuel_gal": gal, "mpg": miles / gal if gal > 0 else None,
-        "electric_kwh": elec_kwh, "kwh_per_mile": elec_kwh / miles if miles > 0 else None,
-        "converter_loss_wh": sinks["converter_loss_wh"],
-        "converter_loss_share_of_battery_pct": 100.0 * sinks["converter_loss_wh"] / max(sources["battery_chemical_wh"], 1e-9),
-        "battery_energy_wh": _wh(r["p_term"], dt),
-        "engine_braking_wh": sinks["engine_braking_wh"],
-        "converter_loss_while_motor_drives_wh": _wh(np.where(motor_drive, r["p_slip"], 0.0), dt),
-        "engine_braking_while_motor_drives_wh": _wh(np.where(motor_drive, r["p_eb"], 0.0), dt),
-        "motor_traction_wh": drive_wh,
-        "motor_regen_wh": -_wh(np.minimum(r["p_mech"], 0.0), dt),
-        "by_state": by_state,
+        "battery_cell_kwh": elec_kwh,
+        **shared,
         "shortfall_time_s": float(np.sum(dt[r.get("ever_short", r["shortfall_w"] > 1e-6)])),
         "cycle_following_rms_mph": float(np.sqrt(np.mean(err * err))),
         "cycle_following_max_mph": float(np.max(np.abs(err))),
@@ -672,10 +674,11 @@ def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
         # ground truth, not on the bus
         "turbine_torque_nm": r["tt"],
         "impeller_torque_nm": r["ti"],
-        "converter_state": r["state"],
+        "state_code": r["state"].astype(np.int8),
         "converter_loss_w": r["p_slip"],
         "engine_braking_w": r["p_eb"],
-        "battery_power_w": r["p_chem"],
+        "motor_power_w": r["p_mech"],
+        "battery_cell_power_w": r["p_chem"],
         "battery_terminal_power_w": r["p_term"],
         "fuel_power_w": r["p_fuel"],
     })
