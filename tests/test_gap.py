@@ -81,13 +81,41 @@ def test_bad_trips_are_named(tmp_path):
     # two buses in one call
     import shutil
 
-    for name, bus in (("a", "bus-1"), ("b", "bus-2")):
-        shutil.copy(OB[1], tmp_path / f"{name}.log.xz")
+    for name, bus, src in (("a", "bus-1", OB[0]), ("b", "bus-2", OB[1])):
+        shutil.copy(src, tmp_path / f"{name}.log.xz")
         (tmp_path / f"{name}.truth.json").write_text(json.dumps({"bus": bus}))
     with pytest.raises(GapError, match="different buses.*bus-1.*bus-2"):
         diagnose([str(tmp_path / "a.log.xz"), str(tmp_path / "b.log.xz")])
     with pytest.raises(GapError, match="unknown effect"):
         diagnose([str(OB[1])], effects="no_such_effect")
+
+
+def test_bad_input_is_refused_or_noted(tmp_path):
+    """Found by trying it: the same trip twice (under two names) was held out against itself; a
+    5-second trip or 8 s at a stop answered `none` with a fitted −1800 kg; a J1939-only trip
+    printed "kWh/mi logged 0.000"."""
+    import shutil
+
+    shutil.copy(OB[1], tmp_path / "copy.log.xz")
+    with pytest.raises(GapError, match="same trip given twice"):
+        diagnose([str(OB[1]), str(tmp_path / "copy.log.xz")])
+    fr = read_capture(OB[1])
+    t = fr.timestamp_s - fr.timestamp_s[0]
+    for name, sel in (("five_s", t < 5.0), ("stop", t < 8.0)):  # the cycle starts at a stop
+        p = tmp_path / f"{name}.log"
+        write_candump_log(fr.take(np.flatnonzero(sel)), p)
+        with pytest.raises((GapError, TripError), match="cannot decide|too short"):
+            diagnose([str(p)])
+    # J1939 only (can0): no battery, no motor; engine speed is compared, kWh/mi is not invented
+    p = tmp_path / "j1939_only.log"
+    write_candump_log(fr.take(np.flatnonzero((fr.channel == fr.channels.index("can0")) & (t < 600))), p)
+    g = diagnose([str(p)], effects="engine_braking,rolling_resistance", pairs=False)
+    assert g.summary["gap"]["kwh_per_mile_logged"] is None and g.summary["gap"]["logged_wh"] is None
+    assert any("battery_voltage_v and battery_current_a not logged" in n for n in g.summary["notes"])
+    r = subprocess.run([sys.executable, "-m", "tcdiag.cli", "gap", "diagnose", str(p), "--effects", "rolling_resistance"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "0.000" not in r.stdout and "not logged" in r.stdout, r.stdout
 
 
 def test_blind_validation_small():

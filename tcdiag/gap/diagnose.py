@@ -520,8 +520,6 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         ranking.append(row)
         dbs[name] = (d_b, after_b, fidx)
     ranking.sort(key=lambda r: -r["heldout_shrink"])
-    accepted = [r for r in ranking if r["accepted"]]
-    chosen = [accepted[0]["effect"]] if accepted else []
 
     pair_rows = []
     test_all = np.zeros(J0b.size, bool)
@@ -540,66 +538,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                        "train_shrink": float(1 - Jp.sum() / J0b.sum()) if J0b.sum() > 0 else 0.0}
                 pair_rows.append(row)
         pair_rows.sort(key=lambda r: -r["train_shrink"])
-    second = None
-    refined = {}
-    if chosen:
-        # forward selection on real simulations: every other effect mapped with the first one on at
-        # its fitted value (superposition misses interactions such as the overrun converter's with
-        # engine braking, whose balance the converter sets)
-        first = chosen[0]
-        m1 = maps[first]
-        v1 = float(m1.fine[_fit_idx(m1.Jb, np.ones(J0b.size, bool))]) if SPECS[first].param else None
-        _, after1_b, _ = dbs[first]
-        others = [n for n in maps if n != first]
-        tasks = []
-        for name in others:
-            spec2 = SPECS[name]
-            for v in (spec2.grid if spec2.param else (None,)):
-                tasks += [(i, ((first, v1), (name, v))) for i in range(len(trips_k))]
-        got = {(ti, items): o for ti, items, o, err in _run_tasks(tasks, workers) if o is not None}
-        best = None
-        for name in others:
-            spec2 = SPECS[name]
-            vals = list(spec2.grid) if spec2.param else [None]
-            if not all((i, ((first, v1), (name, v))) in got for v in vals for i in range(len(trips_k))):
-                continue
-            Rs = np.stack([np.concatenate([got[(i, ((first, v1), (name, v)))][0] for i in range(len(trips_k))]) for v in vals])
-            cm = _build_map(name, [np.nan if v is None else v for v in vals], Rs, d)
-            after_b = np.zeros(J0b.size)
-            for train, test in folds:
-                after_b[test] = cm.Jb[_fit_idx(cm.Jb, train), test]
-            gain_b = after1_b - after_b
-            rem = after1_b[test_all].sum()
-            gshr = float(gain_b[test_all].sum() / rem) if rem > 0 else 0.0
-            C = _boot_counts(J0b.size, rng, blocks=test_all)
-            p05 = float(np.percentile(C @ gain_b, 5))
-            ka = _fit_idx(cm.Jb, np.ones(J0b.size, bool))
-            p2 = float(cm.fine[ka]) if spec2.param else None
-            ok_band = True
-            if spec2.param and spec2.band is not None:
-                blo, bhi = spec2.band(veh)
-                ok_band = not (blo <= p2 <= bhi)
-            cand = {"effect": name, "with": first, "remainder_shrink": gshr, "p05": p05,
-                    "accepted": bool(p05 > 0 and gshr >= MIN_SHRINK and ok_band), "v1": v1, "v2": p2, "after_b": after_b}
-            if cand["accepted"] and (best is None or gshr > best["remainder_shrink"]):
-                best = cand
-        if best is not None:
-            second = best
-            chosen.append(best["effect"])
-            refined[best["effect"]] = best["v2"]
-            refined[first] = v1
-            # and the first effect refitted with the second on
-            spec = SPECS[first]
-            if spec.param is not None:
-                vals = sorted(set(spec.grid) | {v1})
-                tasks = [(i, ((best["effect"], best["v2"]), (first, v))) for v in vals for i in range(len(trips_k))]
-                got = {(ti, items): o for ti, items, o, err in _run_tasks(tasks, workers) if o is not None}
-                if len(got) == len(tasks):
-                    Rs = np.stack([np.concatenate([got[(i, ((best["effect"], best["v2"]), (first, v)))][0] for i in range(len(trips_k))]) for v in vals])
-                    cm = _build_map(first, vals, Rs, d)
-                    refined[first] = float(cm.fine[_fit_idx(cm.Jb, np.ones(J0b.size, bool))])
-            notes.append("pair fitted on real simulations of each effect with the other on: "
-                         + ", ".join(f"{k} = {v:.4g}" for k, v in refined.items() if v is not None))
+    chosen, second, refined = _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh, notes)
 
     # the final model: accepted effects at their fitted values (all trips), simulated for real
     final_items = []
@@ -640,6 +579,125 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                            "after": out[(i, final_items)][1] if final_items and (i, final_items) in out else None}
     _CTX.clear()
     return GapResult(summary, resid, traces)
+
+
+BEAM = 3  # first effects tried by forward selection: the best three singles by held-out shrink
+
+
+def _fold_fit_first(m1: _Map, v1, folds):
+    """Per fold, the first effect's parameter fitted on the training blocks only, and the shift of
+    the residual from its all-trips value (superposition): the held-out score of a second effect
+    never sees a parameter fitted on its own test blocks."""
+    out = []
+    for train, test in folds:
+        if SPECS[m1.name].param is None:
+            out.append(None)
+            continue
+        k = _fit_idx(m1.Jb, train)
+        out.append(m1.at(m1.fine[k]) - m1.at(v1))
+    return out
+
+
+def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, workers, rng, veh, after1_b):
+    """The second effect ``name`` mapped on real simulations with the first on at ``v1``; its gain on
+    the first's held-out remainder (fold fits on training blocks only, the first refitted per fold)."""
+    spec2 = SPECS[name]
+    vals = list(spec2.grid) if spec2.param else [None]
+    tasks = [(i, ((first_name, v1), (name, v))) for v in vals for i in range(len(trips_k))]
+    got = {(ti, items): o for ti, items, o, err in _run_tasks(tasks, workers) if o is not None}
+    if len(got) < len(tasks):
+        return None
+    Rs = np.stack([np.concatenate([got[(i, ((first_name, v1), (name, v)))][0] for i in range(len(trips_k))]) for v in vals])
+    cm = _build_map(name, [np.nan if v is None else v for v in vals], Rs, d)
+    shifts = _fold_fit_first(m1, v1, folds)
+    after_b = np.zeros(J0b.size)
+    fold_p2 = []
+    for (train, test), sh in zip(folds, shifts):
+        if sh is None or spec2.param is None:
+            Jb = cm.Jb if sh is None else np.stack([_J_blocks(cm.at(p) + sh, d) for p in cm.fine])
+        else:
+            Jb = np.stack([_J_blocks(cm.at(p) + sh, d) for p in cm.fine])
+        k = _fit_idx(Jb, train)
+        fold_p2.append(float(cm.fine[k]) if spec2.param else None)
+        after_b[test] = Jb[k, test]
+    gain_b = after1_b - after_b
+    rem = after1_b[test_all].sum()
+    gshr = float(gain_b[test_all].sum() / rem) if rem > 0 else 0.0
+    C = _boot_counts(J0b.size, rng, blocks=test_all)
+    p05 = float(np.percentile(C @ gain_b, 5))
+    ka = _fit_idx(cm.Jb, np.ones(J0b.size, bool))
+    p2 = float(cm.fine[ka]) if spec2.param else None
+    ok_band = True
+    if spec2.param and spec2.band is not None:
+        blo, bhi = spec2.band(veh)
+        ok_band = not (blo <= p2 <= bhi)
+    return {"effect": name, "with": first_name, "remainder_shrink": gshr, "p05": p05,
+            "accepted": bool(p05 > 0 and gshr >= MIN_SHRINK and ok_band), "v1": v1, "v2": p2, "after_b": after_b,
+            "fold_params": fold_p2}
+
+
+def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh, notes):
+    """Forward selection from each of the :data:`BEAM` best singles, then backward: a pair is kept
+    only when each of its effects earns its place given the other (held-out gain on the other's
+    remainder, p05 > 0, at least MIN_SHRINK, parameter outside the null band); among the models
+    that pass (singles accepted on their own, pairs), the one with the largest held-out shrink of J.
+
+    Why a beam and not the best single: when the cause is a pair whose effects interact (the overrun
+    converter sets the impeller balance that engine braking acts through), neither effect alone
+    explains much, and a single that absorbs a part of both (rolling resistance: a drag while moving)
+    could rank first, and nothing would be added to it. Measured on two synthesized trips (UDDS-HDV +
+    New York bus) of the seed's case: singles rolling resistance 0.67, engine braking 0.61, overrun
+    0.25 held out; the old first-then-second answer was rolling resistance alone."""
+    nb = J0b.size
+    tot0 = J0b[test_all].sum()
+    best = None  # (shrink, chosen, second, refined)
+    by_name = {r["effect"]: r for r in ranking}
+    for r in ranking:
+        if r["accepted"]:
+            sh = 1 - dbs[r["effect"]][1][test_all].sum() / tot0 if tot0 > 0 else 0.0
+            if best is None or sh > best[0]:
+                best = (sh, [r["effect"]], None, {})
+    firsts = [r["effect"] for r in ranking[:BEAM] if r["heldout_shrink"] > 0]
+    tried = []
+    for first in firsts:
+        m1 = maps[first]
+        v1 = float(m1.fine[_fit_idx(m1.Jb, np.ones(nb, bool))]) if SPECS[first].param else None
+        after1_b = dbs[first][1]
+        cand = None
+        for name in maps:
+            if name == first:
+                continue
+            c = _with_first(m1, v1, first, name, d, J0b, folds, test_all, trips_k, workers, rng, veh, after1_b)
+            if c is not None and c["accepted"] and (cand is None or c["remainder_shrink"] > cand["remainder_shrink"]):
+                cand = c
+        if cand is None:
+            continue
+        # backward: the first must earn its place given the second (its gain on the second's own
+        # held-out remainder, the first refitted with the second on)
+        sec = cand["effect"]
+        m2 = maps[sec]
+        back = _with_first(m2, float(m2.fine[_fit_idx(m2.Jb, np.ones(nb, bool))]) if SPECS[sec].param else None,
+                           sec, first, d, J0b, folds, test_all, trips_k, workers, rng, veh, dbs[sec][1])
+        keep_first = back is not None and back["accepted"]
+        tried.append(f"{first}+{sec}: second's gain {cand['remainder_shrink']:.2f}, first's gain given the second "
+                     f"{back['remainder_shrink'] if back else float('nan'):.2f}" + ("" if keep_first else " (first not needed)"))
+        if not keep_first:
+            continue
+        sh = 1 - cand["after_b"][test_all].sum() / tot0 if tot0 > 0 else 0.0
+        if best is None or sh > best[0]:
+            refined = {sec: cand["v2"], first: back["v2"] if SPECS[first].param else None}
+            best = (sh, [first, sec], cand, refined)
+    if tried:
+        notes.append("forward selection from the best singles, each pair checked backward: " + "; ".join(tried))
+    if best is None:
+        return [], None, {}
+    _, chosen, second, refined = best
+    if second is not None:
+        notes.append("pair fitted on real simulations of each effect with the other on: "
+                     + ", ".join(f"{k} = {v:.4g}" for k, v in refined.items() if v is not None))
+        if not by_name[chosen[0]]["accepted"]:
+            notes.append(f"{chosen[0]} explains little alone; with {chosen[1]} each earns its place (an interaction)")
+    return chosen, second, refined
 
 
 # -- where the gap lies ----------------------------------------------------------------------------
