@@ -36,8 +36,11 @@ fleet_app = typer.Typer(help="Fleet batch: every capture of every bus into one P
                         no_args_is_help=True)
 app.add_typer(fleet_app, name="fleet")
 
-console = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)  # piped output: one line per line, never wrapped at 80 columns
+# to a terminal, its own width; to a pipe or a file, whole values: rich would size tables to 80
+# columns and cut a capture's path to "/home/…/fl…"
+_WIDE = 4096
+console = Console(stderr=True, soft_wrap=True, width=None if sys.stderr.isatty() else _WIDE)
+out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else _WIDE)  # one line per line, never wrapped
 
 
 def _fail(e: Exception) -> None:
@@ -257,7 +260,9 @@ def decode(
     tp_txt = (f"; {tp['frames']} J1939 transport frames: {tp['complete']} of {tp['sessions']} sessions reassembled"
               if tp and "sessions" in tp else "")
     out.print(f"[bold]{capture}[/]: {len(frames)} frames, {st['decoded_frames']} decoded into {len(decoded.signals)} signals; "
-              f"{st['unknown_frames']} frames of {len(st['unknown_ids'])} unknown ids{tp_txt}")
+              f"{st['unknown_frames']} frames of {len(st['unknown_ids'])} unknown ids"
+              + (f"; {st['filtered_frames']} frames of other sources left out by --source" if st.get("filtered_frames") else "")
+              + tp_txt)
     if frames.skipped.total:
         out.print(f"[yellow]{frames.skipped.describe()}[/]")
     for w in dbcs.warnings:
@@ -325,7 +330,7 @@ def info(
     for w in i.get("dbc_warnings", []):
         out.print(f"  [yellow]DBC:[/] {w}")
     cs = i.get("canonical_signals", {})
-    out.print(f"  canonical signals {len(cs)}: " + ", ".join(f"{k}" + ("" if v == "name" else f" [dim]<- {v}[/]") for k, v in cs.items()))
+    out.print(f"  canonical signals {len(cs)} present (of {i.get('canonical_signals_in_dbcs', len(cs))} the DBCs map): " + ", ".join(f"{k}" + ("" if v == "name" else f" [dim]<- {v}[/]") for k, v in cs.items()))
     t = Table(title="ids")
     for c in ("channel", "id", "message", "frames", "rate Hz"):
         t.add_column(c)

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "tcdiag"
-DOMAIN = ["capture", "decode", "converter", "vehicle", "analysis", "gap", "synth", "plots"]
+DOMAIN = ["capture", "decode", "converter", "vehicle", "analysis", "gap", "synth", "plots", "plant"]
 ABOVE = {"jobs", "cli", "fleet", "live", "batch", "demo", "outdir"}
 # what each domain package may import of tcdiag's other packages (the arrows of the picture)
 ALLOWED = {
@@ -18,9 +18,12 @@ ALLOWED = {
     "analysis": {"converter", "vehicle", "decode", "capture"},
     "plots": set(),
     "synth": {"vehicle", "decode", "capture"},
-    "gap": {"analysis", "vehicle", "converter", "decode", "capture", "synth", "plots"},
+    "gap": {"analysis", "vehicle", "converter", "decode", "capture", "synth", "plots", "plant"},
+    # the independent plant is written apart from the model it validates: the CAN layer only, never
+    # the vehicle model, the converter model, the synth or the diagnosis (docs/plant.md)
+    "plant": {"capture", "decode"},
 }
-SHARED = {"errors", "units", "defaults", "ledger", "_arrow", "_hashing", "_tuning", "_procs", "samples", "fixtures", "__init__"}
+SHARED = {"errors", "units", "defaults", "ledger", "trace", "_arrow", "_hashing", "_tuning", "_procs", "samples", "fixtures", "__init__"}
 
 
 def _imports(path: Path) -> set:

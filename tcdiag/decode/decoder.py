@@ -401,6 +401,14 @@ class Decoder:
         n_err, n_rtr = int(frames.is_error.sum()), int(frames.is_remote.sum())
         if n_err or n_rtr:
             unk = unk[~(frames.is_error[unk] | frames.is_remote[unk])]
+        filtered = 0
+        if self.source_filter is not None and unk.size:
+            # frames of a known message from a source --source left out: filtered, not unknown
+            uid = frames.arbitration_id[unk]
+            known = frames.is_extended[unk] & (self._lut[(uid >> 8) & 0x3FFFF] != -1)
+            drop = known & ~np.isin(uid & 0xFF, self.source_filter)
+            filtered = int(np.count_nonzero(drop))
+            unk = unk[~drop]
         unk_ids, unk_counts = np.unique(frames.arbitration_id[unk], return_counts=True)
         # transport frames are neither decoded nor unknown: counted here even when no wanted signal
         # travels by transport (then they are not reassembled)
@@ -428,7 +436,7 @@ class Decoder:
                 short += sub.stats["short_frames"]
         stats = {
             "frames": len(frames), "decoded_frames": int(len(frames) - bounds[1]), "messages": per_msg,
-            "unknown_frames": int(unk.size),
+            "unknown_frames": int(unk.size), "filtered_frames": filtered,
             "unknown_ids": {f"0x{int(i):X}": int(c) for i, c in zip(unk_ids, unk_counts)},
             "error_frames": n_err, "remote_frames": n_rtr,
             "short_frames": short, "not_available_samples": na, "undecodable_frames": undecodable,

@@ -73,7 +73,10 @@ def write_outputs(out_dir, capture, analysis, vehicle, png: bool = False) -> dic
                 f.write_image(out / f"{k}.png")
                 paths[k + "_png"] = str(out / f"{k}.png")
             except Exception as e:  # no static renderer installed
-                analysis.notes.append(f"PNG of {k} not written: {type(e).__name__}: {e}".split("\n")[0])
+                why = (str(e).strip().split("\n")[0] if str(e).strip() else "") or type(e).__name__
+                analysis.notes.append(f"PNG of {k} not written: {why} (PNGs need a static renderer: pip install kaleido, "
+                                      "and a Chrome it can find)")
+                png = False  # said once: the next figures would fail the same way
     rp = out / "report.html"
     rp.write_text(render_report(capture, analysis, figs, divs), encoding="utf-8")
     paths["report"] = str(rp)
@@ -99,6 +102,19 @@ def figure_page(div: str, plotly_js: str | None = None) -> str:
             f"    {script}\n{div}\n</body>\n</html>\n")
 
 
+def _ledger_rows(L: dict) -> str:
+    from ..trace import LEDGER_ENTRIES
+
+    rows = []
+    for k, meaning in LEDGER_ENTRIES.items():
+        v = L.get(k)
+        val = "not computed" if v is None else (f"{v:,.3f}" if abs(v) < 10 else f"{v:,.1f}")
+        rows.append(f"<tr><th>{html.escape(k)}</th><td>{html.escape(val)}</td><td>{html.escape(meaning)}</td></tr>")
+    for k, v in (L.get("method") or {}).items():
+        rows.append(f"<tr><th>method: {html.escape(k)}</th><td>{html.escape(str(v))}</td><td></td></tr>")
+    return "\n".join(rows)
+
+
 def render_report(capture, analysis, figs, divs: dict | None = None) -> str:
     """The self-contained report.html of one analysis (plotly inline) as a string; ``divs``: the
     figures' fragments from :func:`figure_divs` when the caller has them already."""
@@ -108,7 +124,9 @@ def render_report(capture, analysis, figs, divs: dict | None = None) -> str:
         ("battery energy out", _fmt(L["battery_energy_wh"], "Wh", 0)), ("electric consumption", _fmt(L["kwh_per_mile"], "kWh/mi", 2)),
         ("motor traction / regeneration", f"{_fmt(L['motor_traction_wh'], 'Wh', 0)} / {_fmt(L['motor_regen_wh'], 'Wh', 0)}"),
         ("converter loss", _fmt(L["converter_loss_wh"], "Wh", 0)),
-        ("converter loss share of battery energy", _fmt(L["converter_loss_share_of_battery_pct"], "%", 1)),
+        ("converter loss share of battery energy (terminals, net of regeneration)", _fmt(L["converter_loss_share_of_battery_pct"], "%", 1)),
+        ("converter loss / engine braking share of the motor's traction work",
+         f"{_fmt(L.get('converter_loss_share_of_traction_pct'), '%', 1)} / {_fmt(L.get('engine_braking_share_of_traction_pct'), '%', 1)}"),
         ("engine braking", _fmt(L["engine_braking_wh"], "Wh", 0)),
         ("engine braking while the motor drives / regenerates",
          f"{_fmt(L['engine_braking_while_motor_drives_wh'], 'Wh', 0)} / {_fmt(L['engine_braking_while_motor_regenerates_wh'], 'Wh', 0)}"),
@@ -167,7 +185,9 @@ converter model: drive <code>{html.escape(L['method']['drive_model'])}</code>, o
 <ul id="notes">{notes}</ul>
 <h2>What could not be computed</h2><ul id="cannot">{cannot_html}</ul>
 <p>Skipped input lines: {cap.get('skipped', {}).get('total', 0)} · frames of unknown ids: {cap.get('unknown_frames', 0):,}.</p>
-<h2>Ledger</h2><pre id="ledger">{html.escape(json.dumps({k: v for k, v in L.items() if k not in ('by_state', 'loss_bursts')}, indent=1, default=float))}</pre>
+<h2>Ledger</h2><p>Every entry by its one definition (<code>tcdiag.trace</code>); the whole ledger is in
+<code>ledger.json</code> beside this page.</p>
+<table id="ledger"><tr><th>entry</th><th>value</th><th>definition</th></tr>{_ledger_rows(L)}</table>
 </body></html>
 """
 

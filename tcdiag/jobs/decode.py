@@ -281,8 +281,21 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
         "skipped": frames.skipped.as_dict(), "lines_read": frames.lines_read,
         "clock": dict(frames.clock, summary=_clock_line(frames)), "ended_early": frames.ended_early or None,
         "dbc": [n for n, _ in dbcs.files], "dbc_warnings": list(dbcs.warnings),
-        "canonical_signals": dict(sorted(dbcs.mapping.items())),
+        # the canonical signals this capture carries (a message of theirs is in it, as a frame or a
+        # complete transport session), not every name the DBCs map
+        "canonical_signals": _present_signals(dbcs, midx, transport),
+        "canonical_signals_in_dbcs": len(dbcs.mapping),
     }
+
+
+def _present_signals(dbcs, midx, transport) -> dict:
+    present = set(np.unique(midx[midx >= 0]).tolist()) if midx.size else set()
+    tp_names = set((transport or {}).get("messages", {})) if (transport or {}).get("complete") else set()
+    names = set()
+    for i, m in enumerate(dbcs.messages):
+        if i in present or m.name in tp_names:
+            names.update(getattr(s, "out_name", s.name) for s in m.signals)
+    return {k: v for k, v in sorted(dbcs.mapping.items()) if k in names}
 
 
 _TP_NAMES = {0xEC: "TP.CM (J1939 transport)", 0xEB: "TP.DT (J1939 transport)"}

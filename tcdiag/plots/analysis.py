@@ -126,15 +126,24 @@ def loss_burst(states, burst) -> go.Figure:
     else:
         s = states.iloc[:0]
     t = s.timestamp_s - t0
-    fig = make_subplots(specs=[[{"secondary_y": True}]])
-    fig.add_trace(go.Scatter(x=t, y=s.converter_loss_w / 1000, name="converter loss (kW)", line=dict(color="#d62728")))
-    fig.add_trace(go.Scatter(x=t, y=s.engine_braking_w / 1000, name="engine braking (kW)", line=dict(color="#ff7f0e")))
-    fig.add_trace(go.Scatter(x=t, y=s.vehicle_speed_kph, name="vehicle speed (km/h)", line=dict(color="#333")), secondary_y=True)
-    fig.add_trace(go.Scatter(x=t, y=s.engine_speed_rpm / 100, name="engine speed (100 rpm)", line=dict(color="#2ca02c", dash="dot")), secondary_y=True)
-    fig.add_trace(go.Scatter(x=t, y=s.turbine_speed_rpm / 100, name="turbine speed (100 rpm)", line=dict(color="#1f77b4", dash="dot")), secondary_y=True)
+    # power above; below, road speed (km/h, left) and the converter's two shaft speeds (rpm, right):
+    # one unit per axis, each axis titled
+    fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08, row_heights=[0.55, 0.45],
+                        specs=[[{}], [{"secondary_y": True}]])
+    fig.add_trace(go.Scatter(x=t, y=s.converter_loss_w / 1000, name="converter loss (kW)", line=dict(color="#d62728")), row=1, col=1)
+    fig.add_trace(go.Scatter(x=t, y=s.engine_braking_w / 1000, name="engine braking (kW)", line=dict(color="#ff7f0e")), row=1, col=1)
+    fig.add_trace(go.Scatter(x=t, y=s.vehicle_speed_kph, name="vehicle speed (km/h)", line=dict(color="#333")),
+                  row=2, col=1, secondary_y=False)
+    fig.add_trace(go.Scatter(x=t, y=s.engine_speed_rpm, name="engine = impeller speed (rpm)", line=dict(color="#2ca02c", dash="dot")),
+                  row=2, col=1, secondary_y=True)
+    fig.add_trace(go.Scatter(x=t, y=s.turbine_speed_rpm, name="turbine speed (rpm)", line=dict(color="#1f77b4", dash="dot")),
+                  row=2, col=1, secondary_y=True)
     title = "Largest converter loss burst (seed Fig 4-6)"
     if burst:
         title += f": {burst['energy_wh']:.1f} Wh at {burst['start_s'] - t0:.0f} s"
-    fig.update_layout(title=title, xaxis_title="time (s)", template="plotly_white")
-    fig.update_yaxes(title_text="power (kW)", secondary_y=False)
+    fig.update_layout(title=title, template="plotly_white", height=650)
+    fig.update_yaxes(title_text="power (kW)", row=1, col=1)
+    fig.update_yaxes(title_text="vehicle speed (km/h)", row=2, col=1, secondary_y=False)
+    fig.update_yaxes(title_text="shaft speed (rpm)", row=2, col=1, secondary_y=True)
+    fig.update_xaxes(title_text="time (s)", row=2, col=1)
     return fig
