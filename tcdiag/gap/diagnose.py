@@ -658,7 +658,7 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             if best is None or sh > best[0]:
                 best = (sh, [r["effect"]], None, {})
     firsts = [r["effect"] for r in ranking[:BEAM] if r["heldout_shrink"] > 0]
-    tried = []
+    tried, seen = [], set()
     for first in firsts:
         m1 = maps[first]
         v1 = float(m1.fine[_fit_idx(m1.Jb, np.ones(nb, bool))]) if SPECS[first].param else None
@@ -670,8 +670,9 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             c = _with_first(m1, v1, first, name, d, J0b, folds, test_all, trips_k, workers, rng, veh, after1_b)
             if c is not None and c["accepted"] and (cand is None or c["remainder_shrink"] > cand["remainder_shrink"]):
                 cand = c
-        if cand is None:
+        if cand is None or frozenset((first, cand["effect"])) in seen:
             continue
+        seen.add(frozenset((first, cand["effect"])))
         # backward: the first must earn its place given the second (its gain on the second's own
         # held-out remainder, the first refitted with the second on)
         sec = cand["effect"]
@@ -692,11 +693,13 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
     if best is None:
         return [], None, {}
     _, chosen, second, refined = best
-    if second is not None:
+    rank = {r["effect"]: i for i, r in enumerate(ranking)}
+    chosen = sorted(chosen, key=lambda e: rank[e])  # the answer lists a pair's effects in their single ranking    if second is not None:
         notes.append("pair fitted on real simulations of each effect with the other on: "
                      + ", ".join(f"{k} = {v:.4g}" for k, v in refined.items() if v is not None))
-        if not by_name[chosen[0]]["accepted"]:
-            notes.append(f"{chosen[0]} explains little alone; with {chosen[1]} each earns its place (an interaction)")
+        for a, b in ((chosen[0], chosen[1]), (chosen[1], chosen[0])):
+            if not by_name[a]["accepted"]:
+                notes.append(f"{a} explains little alone; with {b} each earns its place (an interaction)")
     return chosen, second, refined
 
 
