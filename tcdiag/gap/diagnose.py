@@ -694,7 +694,8 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         return [], None, {}
     _, chosen, second, refined = best
     rank = {r["effect"]: i for i, r in enumerate(ranking)}
-    chosen = sorted(chosen, key=lambda e: rank[e])  # the answer lists a pair's effects in their single ranking    if second is not None:
+    chosen = sorted(chosen, key=lambda e: rank[e])  # the answer lists a pair's effects in their single ranking
+    if second is not None:
         notes.append("pair fitted on real simulations of each effect with the other on: "
                      + ", ".join(f"{k} = {v:.4g}" for k, v in refined.items() if v is not None))
         for a, b in ((chosen[0], chosen[1]), (chosen[1], chosen[0])):
