@@ -67,7 +67,8 @@ def test_one_trip_uses_time_folds_and_says_so():
     s = diagnose([str(OB[1])], effects="engine_braking,accessory_load,converter_overrun").summary
     assert s["holdout"] == "four contiguous time folds"
     assert any("one trip only" in n for n in s["notes"])
-    assert s["effects"][0] == "engine_braking"
+    # the fixture's bus has both (its truth JSON): found together, listed in their single ranking
+    assert s["effects"] == ["engine_braking", "converter_overrun"], s["answer"]
 
 
 def test_bad_trips_are_named(tmp_path):
