@@ -42,7 +42,7 @@ SIGNALS = sorted({s for v in CHANNELS.values() for s in v} | {"vehicle_speed_kph
                                                                  "trans_input_speed_rpm", "trans_output_speed_rpm",
                                                                  "shift_in_process", "engine_torque_pct",
                                                                  "engine_friction_torque_pct", "accelerator_pedal_pct"}
-                 | set(GRADE_SIGNALS))
+                 | set(GRADE_SIGNALS) | {"engine_reference_torque_nm"})
 SMOOTH_S = 0.3  # moving-average window on the logged speed (s)
 RATIO_MIN_KPH = 10.0  # the motor/vehicle speed ratio only where the bus moves
 
@@ -67,6 +67,7 @@ class Trip:
     bus: str | None = None
     notes: list = field(default_factory=list)
     grade: np.ndarray | None = None  # road grade per step (%, + uphill) where the capture carries it
+    engine: dict | None = None  # the logged engine per step: speed_rpm, net_torque_nm (the split follows it)
 
     @property
     def n_steps(self) -> int:
@@ -168,11 +169,12 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
     if locked is None:
         notes.append("lockup (ETC1) not logged: the simulation locks by the preset's schedule")
     grade = _grade(col, v, tt, grid_s, notes)
+    engine = _engine(col, vehicle, notes)
     an = analyze_wide(w, vehicle=vehicle, ledger=False, as_frame=False)
     st = np.asarray(an.states["state_code"], np.int8)[:-1]
     accel = np.diff(v) / np.diff(tt)
     return Trip(name=p.name, path=str(p), t=tt - tt[0], v=v, logged=logged, gear=gear, locked=locked, state=st,
-                accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes, grade=grade)
+                accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes, grade=grade, engine=engine)
 
 
 def _smooth(x, k):
@@ -194,6 +196,26 @@ def _fill(x):
     first = np.flatnonzero(ok)[0]
     out[:first] = x[first]
     return out
+
+
+def _engine(col, vehicle, notes):
+    """The logged engine per step: speed and net (brake) torque, actual minus friction percent torque
+    (EEC1 SPN 513, EEC3 SPN 514) of the reference torque (EC1 SPN 544, else the preset's); None
+    without them (then the model's controller decides where the engine drives, noted)."""
+    w, ind, fr = col("engine_speed_rpm"), col("engine_torque_pct"), col("engine_friction_torque_pct")
+    if w is None or ind is None or fr is None or not (np.isfinite(ind).any() and np.isfinite(fr).any()):
+        notes.append("engine percent torques (EEC1/EEC3) not logged: the model's controller decides where the engine drives")
+        return None
+    ref = col("engine_reference_torque_nm")
+    if ref is not None and np.isfinite(ref).any():
+        r = float(np.nanmedian(ref))
+    else:
+        from ..vehicle.params import load_vehicle
+
+        veh = vehicle if vehicle is not None and not isinstance(vehicle, str) else load_vehicle(vehicle)
+        r = float(veh.engine.reference_torque_nm)
+    net = (ind - fr) * r / 100.0
+    return {"speed_rpm": _mid(w), "net_torque_nm": _mid(net), "reference_torque_nm": r}
 
 
 def _grade(col, v, tt, grid_s, notes):

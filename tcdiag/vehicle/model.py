@@ -107,6 +107,10 @@ def _friction(veh: Vehicle, wi):
     return np.where(wi > 0, e.friction_a_nm + e.friction_b_nm_per_rpm * wi / RPM, 0.0)
 
 
+ENGINE_DELIVERS_NM = 40.0  # a logged net engine torque above this, moving: the engine drives (not idling)
+MOTOR_RATING_MARGIN = 1.1  # the motor's torque rating when it follows a log: sensor gain and overload allowance
+
+
 class BusModel:
     """The vehicle and its converter models, ready to run cycles."""
 
@@ -122,6 +126,7 @@ class BusModel:
             self.over = get_model(cfg.overrun_model, cfg.geometry)
         self.idle = self.veh.engine.idle_rpm * RPM
         self.grade_pct = None  # per-step road grade (%), set from a logged trace; else the body's constant
+        self.engine_log = None  # per-step logged engine (simulate_trace(engine=...)): followed where it delivers
 
     # -- converter with the engine not commanded ---------------------------------------------
     def idle_state(self, wt, stopped, locked):
@@ -384,9 +389,40 @@ class BusModel:
             wi[j], ti[j], tt[j] = wi_e, ti_e, tt_e
             T_conv_out[j] = _gear_turbine_to_out(tt_e, ratio[j], d.gear_efficiency)
             T_m_out[j] = np.minimum(cap_out[j], T_out_target[j] - (T_conv_out[j] - T_ret[j]))
+        if self.engine_log is not None:
+            return self._follow_engine(stopped, locked, ratio, w_t, moving, T_out_target, T_ret, cap_out, regen_out,
+                                       wi, ti, tt)
         T_m_out = np.clip(T_m_out, -regen_out, cap_out)
         T_out = T_m_out + T_conv_out - T_ret
         return wi, ti, tt, T_conv_out, T_m_out, T_out, engine_on
+
+    def _follow_engine(self, stopped, locked, ratio, w_t, moving, T_out_target, T_ret, cap_out, regen_out, wi, ti, tt):
+        """The split as the bus logged it: where the logged engine delivers torque (moving, its net
+        torque above :data:`ENGINE_DELIVERS_NM`), it turns at its logged speed and the converter
+        passes what the model's converter passes at the logged engine and the model's turbine
+        speeds (in lockup, the engine's net torque itself); the motor takes the rest of the demand,
+        within its torque rating (the bus did it: a power envelope of the model's would hand the
+        rest to an engine the log shows idling). Elsewhere the engine is the model's: idling,
+        stalled or dragged (converter overrun and engine braking stay the model's physics)."""
+        d, m = self.veh.driveline, self.veh.motor
+        log = self.engine_log
+        on = log["delivers"] & moving & ~stopped
+        if on.any():
+            j = np.flatnonzero(on)
+            w_e = np.maximum(log["w_e"][j], self.idle)
+            lk = locked[j]
+            op = self.drive.known_speeds(w_e, np.minimum(w_t[j], w_e))
+            ti_j, tt_j = np.maximum(op.tau_i, 0.0), np.maximum(op.tau_t, 0.0)
+            t_net = np.maximum(log["t_e"][j], 0.0)
+            ti_j[lk], tt_j[lk] = t_net[lk], t_net[lk]
+            wi_j = np.where(lk, w_t[j], w_e)
+            wi, ti, tt = wi.copy(), ti.copy(), tt.copy()
+            wi[j], ti[j], tt[j] = wi_j, ti_j, tt_j
+        T_conv_out = _gear_turbine_to_out(tt, ratio, d.gear_efficiency)
+        rating = m.max_torque_nm * m.reduction * MOTOR_RATING_MARGIN
+        T_m_out = np.clip(T_out_target - (T_conv_out - T_ret), -regen_out, rating)
+        T_out = T_m_out + T_conv_out - T_ret
+        return wi, ti, tt, T_conv_out, T_m_out, T_out, on
 
     def _pass(self, t_nodes, v_nodes, gear_log=None, locked_log=None, soc_guess=None):
         """One pass: kinematics, demand, motor envelope, converter and the split of the demand
@@ -539,7 +575,7 @@ def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, ge
 
 def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None, formulation="physical",
                    geometry=DEFAULT_GEOMETRY, config: RunConfig | None = None, name: str = "logged trace",
-                   grade_pct=None) -> SimResult:
+                   grade_pct=None, engine=None) -> SimResult:
     """Run the bus on a logged speed trace at the trace's own resolution (no resampling).
 
     Parameters
@@ -547,6 +583,11 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
     t_s, v_m_s : array_like
         Node times (s, increasing) and road speeds (m/s); the steps are the intervals between
         nodes, so the result has ``len(t_s) - 1`` rows at the interval midpoints.
+    engine : dict, optional
+        The logged engine per *step*: ``speed_rpm`` and ``net_torque_nm`` (brake torque: actual minus
+        friction percent torque of the reference torque, NaN where unknown). Where it delivers torque
+        the split follows it (see ``BusModel._follow_engine``): a bus whose controller shares the
+        demand otherwise than the model's does not pose as an effect.
     grade_pct : array_like, optional
         Road grade (%, + uphill) per *step*, from a logged pitch or altitude; else the body's constant.
     gear, locked : array_like, optional
@@ -567,6 +608,14 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
         if g.size != t_nodes.size - 1:
             raise ValueError(f"grade_pct has {g.size} values for {t_nodes.size - 1} steps")
         model.grade_pct = g
+    if engine is not None:
+        w = np.asarray(engine["speed_rpm"], float)
+        tq = np.asarray(engine["net_torque_nm"], float)
+        if w.size != t_nodes.size - 1 or tq.size != w.size:
+            raise ValueError(f"engine log has {w.size} values for {t_nodes.size - 1} steps")
+        ok = np.isfinite(w) & np.isfinite(tq)
+        model.engine_log = {"w_e": np.where(ok, w, 0.0) * RPM, "t_e": np.where(ok, tq, 0.0),
+                            "delivers": ok & (tq > ENGINE_DELIVERS_NM)}
     r, v_act = _track(model, t_nodes, v_trace, gear_log=gear, locked_log=locked)
     trace = _trace(r, config.vehicle, v_trace)
     return SimResult(trace, _ledger(r, trace, v_trace, v_act, config, name), config)
