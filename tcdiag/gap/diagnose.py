@@ -322,7 +322,7 @@ def _score_single(m: _Map, d: _Data, J0b, folds, rng, veh):
         row["param_unit"] = spec.unit
         row["fold_params"] = [float(m.fine[k]) for k in fold_idx]
         if spec.band is not None:
-            blo, bhi = _band(m.name, veh)
+            blo, bhi = spec.band(veh)
             inside = (pb >= blo) & (pb <= bhi)
             in_band_frac = float(inside.mean()) if (blo <= p <= bhi) is False else 1.0
             row["null_band"] = [float(blo), float(bhi) if bhi < 1e8 else None]
@@ -422,9 +422,6 @@ def _enough_driving(trips, notes) -> list:
 # -- the bus's own calibration: nuisance parameters within their null bands ----------------------
 
 NUISANCE_ROUNDS = 3
-RELATIVE = {"payload_mass": "add", "battery_resistance": "mul", "motor_degradation": "mul"}
-"""Effects whose parameter is relative to the vehicle it is applied to (kg added, a factor): on the
-calibrated bus their values and bands are converted to and from the preset's terms."""
 
 
 def _nuisance_names():
@@ -432,10 +429,13 @@ def _nuisance_names():
 
 
 def _nuisance_fit(maps, R0, d, veh) -> dict:
-    """Every effect with a null band fitted *within* its band on all trips (superposition of the
-    single-effect response maps, coordinate descent): the bus's own unit variation and the part of
-    the model-form error that looks like it. Conservative by construction: a baseline calibrated on
-    the held-out trips too can only make an effect's held-out gain smaller."""
+    """Every effect with a null band fitted *within* its band on all trips at once (superposition of
+    the single-effect response maps, coordinate descent): how far the bus's own unit variation, and
+    the model-form error that looks like it, can take the model. It decides `none` against
+    `unexplained` when no effect is accepted; it never makes or unmakes an effect. (As the baseline
+    effects are scored against, it was tried and measured: all bands at their edges together absorb
+    a real pair — the seed's case on UDDS-HDV + New York bus went from a 19.4 % gap to 3.9 % and was
+    answered `none`.)"""
     names = [n for n in _nuisance_names() if n in maps]
     val = {n: float(SPECS[n].null(veh)) for n in names}
     delta = {n: np.zeros_like(R0) for n in names}
@@ -453,29 +453,8 @@ def _nuisance_fit(maps, R0, d, veh) -> dict:
     return {n: v for n, v in val.items() if abs(v - float(SPECS[n].null(veh))) > 1e-12}
 
 
-def _to_calibrated(name, value, nuis):
-    """A preset-terms parameter value in the terms of the calibrated bus (and :func:`_to_preset` back)."""
-    if name not in nuis or name not in RELATIVE:
-        return value
-    return value - nuis[name] if RELATIVE[name] == "add" else value / nuis[name]
-
-
-def _to_preset(name, value, nuis):
-    if value is None or name not in nuis or name not in RELATIVE:
-        return value
-    return value + nuis[name] if RELATIVE[name] == "add" else value * nuis[name]
-
-
-def _band(name, veh):
-    """An effect's null band in the terms of the vehicle the diagnosis simulates."""
-    blo, bhi = SPECS[name].band(_CTX.get("preset", veh))
-    nuis = _CTX.get("nuisance") or {}
-    return _to_calibrated(name, blo, nuis), (_to_calibrated(name, bhi, nuis) if bhi < 1e8 else bhi)
-
-
 def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery_energy", dbc_paths=None,
-             workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None, calibrate: bool = True,
-             _preset=None, _nuisance=None, _outer=None) -> GapResult:
+             workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None, calibrate: bool = True) -> GapResult:
     """Diagnose the gap between the model and the logged trips of one bus.
 
     ``trips``: capture paths or :class:`Trip` objects; ``effects``: "all" or names; ``holdout``:
@@ -502,9 +481,8 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     cands = _candidates(effects)
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
     rng = np.random.default_rng(seed)
-    outer = calibrate and _nuisance is None
-    _CTX.update(trips=loaded, vehicle=veh, formulation="physical", preset=_preset or veh, nuisance=_nuisance or {})
-    mapped = list(cands) + ([n for n in _nuisance_names() if n not in cands] if outer else [])
+    _CTX.update(trips=loaded, vehicle=veh, formulation="physical")
+    mapped = list(cands) + ([n for n in _nuisance_names() if n not in cands] if calibrate else [])
 
     # baseline and the response maps: all simulations at once
     tasks = [(i, ()) for i in range(len(loaded))]
@@ -552,16 +530,13 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         vals = list(spec.grid) if spec.param else [np.nan]
         Rs = np.stack([stack(((name, None if spec.param is None else v),)) for v in (spec.grid if spec.param else (None,))])
         maps[name] = _build_map(name, vals, Rs, d)
-    if outer:
-        # the bus's own calibration first, then the diagnosis against the calibrated bus
+    calib = None
+    if calibrate:
+        # what the bus's own unit variation reaches: every null-band parameter within its band at
+        # once; decides `none` against `unexplained` when no effect is accepted (never an effect)
         nuis = _nuisance_fit(maps, R0, d, veh)
-        if nuis:
-            veh_cal = apply_effects(RunConfig(vehicle=veh), _effect_args(list(nuis.items()))).vehicle
-            raw = {"R0": R0, "d": d, "J0b": J0b, "trips": trips_k, "failed": failed, "notes": list(notes), "metric": metric,
-                   "nuisance": nuis}
-            _CTX.clear()
-            return diagnose(trips_k, vehicle=veh_cal, effects=effects, holdout=holdout, metric=metric, workers=workers,
-                            seed=seed, pairs=pairs, progress=progress, calibrate=False, _preset=veh, _nuisance=nuis, _outer=raw)
+        R_cal = R0 + sum((maps[n].at(v) - R0 for n, v in nuis.items()), np.zeros_like(R0))
+        calib = {"nuisance": nuis, "R": R_cal}
     maps = {n: m for n, m in maps.items() if n in cands}
     # refine each parameterized map with one simulation at its fitted optimum
     refine = []
@@ -640,9 +615,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                      f"the final simulation of the pair {real_shrink:.2f} (all trips)")
 
     summary = _summary(trips_k, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
-                       heldout_shrink_total, fold_kind, notes, failed, veh, cands, second)
-    if _outer is not None:
-        _merge_calibration(summary, _outer, d, test_all, veh)
+                       heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib)
     resid = _residual_table(trips_k, d, R0, R1)
     traces = {}
     for i, tr in enumerate(trips_k):
@@ -650,35 +623,6 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                            "after": out[(i, final_items)][1] if final_items and (i, final_items) in out else None}
     _CTX.clear()
     return GapResult(summary, resid, traces)
-
-
-def _merge_calibration(summary, raw, d, test_all, veh):
-    """The calibrated diagnosis's summary gets the preset's gap (what the user's model misses) as its
-    headline "before", the calibration's own values, and the notes of the first pass."""
-    g = summary["gap"]
-    ch = g["channel"]
-    test_obs = test_all[d.block_of]
-    before_raw = _energy(raw["R0"], raw["d"], ch, test_obs) if ch in ALL_CHANNELS else g["before"]
-    le = g["logged_wh"]
-    cal = raw["nuisance"]
-    g["calibrated_before"], g["calibrated_before_pct"] = g["before"], g["before_pct"]
-    g["before"] = before_raw
-    g["before_pct"] = 100 * before_raw / le if le else None
-    g["shrink"] = float(1 - abs(g["after"]) / abs(before_raw)) if abs(before_raw) > 1e-9 else 0.0
-    mi = g["miles"]
-    if le is not None and mi > 0:
-        g["kwh_per_mile_sim_before"] = (le - before_raw) / 1000 / mi
-    summary["calibration"] = {"nuisance": {n: {"param": SPECS[n].param, "value": v, "unit": SPECS[n].unit,
-                                               "preset": float(SPECS[n].null(_CTX.get("preset", veh))),
-                                               "null_band": [float(x) if x < 1e8 else None for x in SPECS[n].band(_CTX.get("preset", veh))]}
-                                           for n, v in cal.items()},
-                              "gap_before_pct_preset": g["before_pct"], "gap_before_pct_calibrated": g["calibrated_before_pct"]}
-    desc = ", ".join(f"{n} {SPECS[n].param} = {v:.4g}" for n, v in cal.items())
-    summary["notes"] = [n for n in raw["notes"] if n not in summary["notes"]] + summary["notes"] + [
-        f"the bus's own calibration, each within its null band (unit-to-unit variation, fitted first): {desc}; "
-        f"the gap {g['before_pct'] if g['before_pct'] is not None else float('nan'):+.1f} % of the preset model is "
-        f"{g['calibrated_before_pct'] if g['calibrated_before_pct'] is not None else float('nan'):+.1f} % of the calibrated one"]
-    summary["failed_trips"] = raw["failed"] + [f for f in summary["failed_trips"] if f not in raw["failed"]]
 
 
 BEAM = 3  # first effects tried by forward selection: the best three singles by held-out shrink
@@ -729,7 +673,7 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     p2 = float(cm.fine[ka]) if spec2.param else None
     ok_band = True
     if spec2.param and spec2.band is not None:
-        blo, bhi = _band(name, veh)
+        blo, bhi = spec2.band(veh)
         ok_band = not (blo <= p2 <= bhi)
     return {"effect": name, "with": first_name, "remainder_shrink": gshr, "p05": p05,
             "accepted": bool(p05 > 0 and gshr >= MIN_SHRINK and ok_band), "v1": v1, "v2": p2, "after_b": after_b,
@@ -902,7 +846,7 @@ def _logged_energy(trips, ch):
 
 
 def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
-             heldout_shrink_total, fold_kind, notes, failed, veh, cands, second):
+             heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib=None):
     ch = METRICS[metric]
     have = sorted({c for t in trips for c in t.logged})
     if not any(ch in t.logged for t in trips):
@@ -938,32 +882,36 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
         off += n
     J0_per_obs = float(J0b.sum() / max(sum(d.n_obs), 1))
     gap_pct = 100 * before / logged_e if logged_e else None
+    # `none` or `unexplained` when no effect is accepted: by the gap that remains once the bus's own
+    # unit variation (every null band at once) has done what it can
+    cal_pct, calibration = gap_pct, None
+    if calib is not None and ch in ALL_CHANNELS:
+        cal_e = _energy(calib["R"], d, ch, test_obs)
+        cal_pct = 100 * cal_e / logged_e if logged_e else None
+        calibration = {"nuisance": {n: {"param": SPECS[n].param, "value": v, "unit": SPECS[n].unit,
+                                        "preset": float(SPECS[n].null(veh))} for n, v in calib["nuisance"].items()},
+                       "gap_wh": cal_e, "gap_pct": cal_pct}
     if chosen:
         effects = list(chosen)
-    elif gap_pct is not None and abs(gap_pct) > UNEXPLAINED_PCT:
+    elif cal_pct is not None and abs(cal_pct) > UNEXPLAINED_PCT:
         effects = ["unexplained"]
     else:
         effects = ["none"]
+    if not chosen and calibration is not None and gap_pct is not None and cal_pct is not None:
+        desc = ", ".join(f"{n} {SPECS[n].param} = {v:.4g}" for n, v in calib["nuisance"].items()) or "the preset"
+        notes.append(f"no effect accepted; within the null bands the bus's own variation takes the gap from {gap_pct:+.1f} % to "
+                     f"{cal_pct:+.1f} % ({desc}): " + ("beyond" if effects == ["unexplained"] else "within")
+                     + f" the {UNEXPLAINED_PCT:.0f} % that `unexplained` needs")
     unexplained = bool(effects == ["unexplained"] or (chosen and heldout_shrink_total < 0.5))
     if unexplained and chosen:
         notes.append(f"the accepted effects remove only {100 * heldout_shrink_total:.0f} % of the held-out objective: "
                      "most of the gap is unexplained by the library; see where_after for where the remainder lies")
-    nuis = _CTX.get("nuisance") or {}
     fitted = {}
     for name, v in final_items:
         spec = SPECS[name]
         r = next(x for x in ranking if x["effect"] == name)
-        iv = r["param_interval"].get(spec.param) if spec.param else None
-        # in the preset's terms: a payload on the calibrated bus plus the calibration's own
-        fitted[name] = {"param": spec.param, "value": _to_preset(name, v, nuis), "unit": spec.unit,
-                        "interval": [_to_preset(name, x, nuis) for x in iv] if iv else None}
-    for r in ranking:
-        for k in list(r["params"]):
-            r["params"][k] = _to_preset(r["effect"], r["params"][k], nuis)
-            r["param_interval"][k] = [_to_preset(r["effect"], x, nuis) for x in r["param_interval"][k]]
-        if "null_band" in r:
-            r["null_band"] = list(SPECS[r["effect"]].band(_CTX.get("preset", veh)))
-            r["null_band"][1] = r["null_band"][1] if r["null_band"][1] < 1e8 else None
+        fitted[name] = {"param": spec.param, "value": v, "unit": spec.unit,
+                        "interval": r["param_interval"].get(spec.param) if spec.param else None}
     return {
         "effects": effects,
         "answer": _answer(effects, fitted, heldout_shrink_total, where),
@@ -982,6 +930,7 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
         "where_after": where_after[:8] if where_after else None,
         "segments": _segments(trips, d, R0),
         "unexplained": unexplained,
+        "calibration": calibration,
         "trips": per_trip,
         "failed_trips": failed,
         "channels_compared": have,
