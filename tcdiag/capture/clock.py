@@ -40,6 +40,7 @@ def _fix_outliers(t):
     n = t.size
     starts, ends = _blocks(t, JUMP_S)
     bad = np.zeros(n, bool)
+    at_end = []
     for k in range(starts.size):
         s, e = starts[k], ends[k]
         if e - s > MAX_OUTLIER or n <= 4 * MAX_OUTLIER:
@@ -50,6 +51,9 @@ def _fix_outliers(t):
             if abs(next_t - prev_t) <= JUMP_S:  # the neighbours agree; this run does not
                 bad[s:e] = True
         elif prev_t is not None or next_t is not None:  # a run at either end of the capture
+            at_end.append((s, e))
+    for s, e in at_end:  # judged by its one neighbour, if that one is not a bad timestamp itself
+        if not bad[s - 1 if s > 0 else e]:
             bad[s:e] = True
     if not bad.any():
         return t, np.zeros(0, np.int64)
