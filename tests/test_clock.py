@@ -153,16 +153,19 @@ SMALL = st.lists(st.integers(0, 30).map(float), min_size=0, max_size=40)  # ties
 @given(st.one_of(clocks(), SMALL.map(np.array)))
 # edge cases: a capture of exactly 4 runs (12 frames) and one longer, each with a bad timestamp; a run
 # of exactly 3 and of 4; a step of exactly 5 s back beside a real step back; a re-based segment whose
-# first frame is not its earliest; the same bad run at the start and at the end
-@example(np.r_[np.arange(12.0), ] + np.r_[np.zeros(6), 100.0, np.zeros(5)])
-@example(np.r_[np.arange(13.0), ] + np.r_[np.zeros(6), 100.0, np.zeros(6)])
+# first frame is not its earliest; the same bad run at the start and at the end; three copies of one
+# stretch (a clock reset twice)
+@example(np.arange(12.0) + np.r_[np.zeros(6), 100.0, np.zeros(5)])
+@example(np.arange(13.0) + np.r_[np.zeros(6), 100.0, np.zeros(6)])
 @example(np.r_[np.arange(30.0)] + np.r_[np.zeros(10), [50.0] * 3, np.zeros(17)])
 @example(np.r_[np.arange(30.0)] + np.r_[np.zeros(10), [50.0] * 4, np.zeros(16)])
 @example(np.r_[np.arange(0, 3, 0.1), np.arange(1000, 1003, 0.1) - 5.0 - 997.0, np.arange(0, 3, 0.1) - 20.0])
 @example(np.r_[np.arange(0, 10, 0.5), [100.0, 99.0, 100.5, 101.0], np.arange(50, 60, 0.5)])
+@example(np.r_[np.arange(100, 120, 0.1), [50.1, 50.0], np.arange(50.2, 60, 0.1)])
 @example(np.r_[[500.0, 500.1], np.arange(0, 4, 0.1)])
 @example(np.r_[np.arange(0, 4, 0.1), [500.0, 500.1]])
 @example(np.r_[np.arange(0, 20, 0.1), np.arange(0, 20, 0.1), np.arange(0, 20, 0.1)])
+@example(np.r_[np.arange(19.0, 29.0), np.arange(0.0, 15.0)])  # blocks that join exactly JUMP_S apart
 def test_repair_equals_the_plain_reference(t):
     _same(repair(t), reference(t))
 
