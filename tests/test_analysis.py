@@ -72,7 +72,7 @@ def test_missing_signals_are_worked_around(name):
     assert _accuracy(a2, t, sim) >= acc_full - 0.02
 
 
-@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
+@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"the real truck capture is not at {REAL / 'j1939_truck_1.log'} (the shared data beside the checkout)")
 def test_real_truck_capture_gives_a_clear_report(tmp_path):
     # the bundled J1939 DBC matches the truck by PGN: engine speed, vehicle speed, no converter signals
     a, paths = run_analyze(REAL / "j1939_truck_1.log", tmp_path)
@@ -129,7 +129,7 @@ def _subtree(html: str, div_id: str) -> str:
     return html[open_at:]
 
 
-@needs_peer(_chromium() is None, reason="no chromium on this machine (.ci/run installs Debian's chromium)")
+@needs_peer(_chromium() is None, reason="no chromium, chromium-browser or google-chrome on PATH (.ci/run installs Debian's chromium)")
 def test_report_renders_in_headless_chromium(tmp_path):
     a, paths = run_analyze(FIX / "udds_hdv_overrun_braking.log.xz", tmp_path)
     report = Path(paths["report"]).resolve()

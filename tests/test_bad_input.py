@@ -191,7 +191,7 @@ def test_interrupt_leaves_the_earlier_outputs(tmp_path):
     p.send_signal(signal.SIGINT)
     o, e = p.communicate(timeout=60)
     if p.returncode == 0:  # the machine finished first: nothing to check about an interrupt
-        pytest.skip("the analysis finished within 1.5 s")
+        pytest.skip("the analysis of 3 M frames finished before the interrupt 1.5 s in: nothing left to interrupt on this machine")
     assert p.returncode == 130, e
     assert e.strip().count("\n") == 0 and "interrupted" in e and "Traceback" not in e
     assert (out / "tcdiag-run.json").read_text() == before

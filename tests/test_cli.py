@@ -22,7 +22,7 @@ def run(*args):
     return r
 
 
-@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
+@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"the real truck capture is not at {REAL / 'j1939_truck_1.log'} (the shared data beside the checkout)")
 def test_info_json_counts_frames():
     r = run("info", REAL / "j1939_truck_1.log", "--dbc", REAL / "j1939_demo.dbc", "--json")
     assert r.exit_code == 0, r.output
@@ -175,7 +175,7 @@ def test_gap_diagnose_json():
     assert "engine_braking" in d["effects"] and d["gap"]["after_pct"] is not None
 
 
-@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
+@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"the real truck capture is not at {REAL / 'j1939_truck_1.log'} (the shared data beside the checkout)")
 def test_real_truck_by_spn_and_not_computed_shown_as_dash(tmp_path):
     """The truck's own DBC names its signals its own way: they reach the analysis by SPN; what the
     capture cannot give is shown as not computed (—), never as 0, and no figure is claimed."""

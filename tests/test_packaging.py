@@ -42,6 +42,6 @@ def test_wheel_has_every_module(wheel):
 def test_no_artefacts_committed():
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
     if not files:
-        pytest.skip("not a git checkout")
+        pytest.skip("git ls-files lists nothing: not a git checkout (an sdist or a copy), no committed files to check")
     bad = [f for f in files if f.endswith((".whl", ".pyc", ".egg")) or "/__pycache__/" in f]
     assert not bad, f"build artefacts committed: {bad}"

@@ -121,7 +121,7 @@ def run_tests(tree: Path, tests: list, timeout: float, cache: Path) -> tuple[str
     env.update(PYTHONPATH=str(tree), PYTHONDONTWRITEBYTECODE="1", TCDIAG_CACHE_DIR=str(cache),
                PYTHONHASHSEED="0")
     shutil.rmtree(cache, ignore_errors=True)
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "--no-header", "-rfE", *tests]
+    cmd = [sys.executable, "-m", "pytest", "-x", "-p", "no:cacheprovider", "--no-header", "-rfE", *tests]
     t0 = time.perf_counter()
     try:
         r = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, timeout=timeout)
