@@ -186,3 +186,30 @@ def test_real_truck_by_spn_and_not_computed_shown_as_dash(tmp_path):
     assert r.exit_code == 0, r.output
     assert "converter loss — Wh, engine braking — Wh, — kWh/mi" in r.output
     assert "no figure" in r.output and "engine_speed_rpm is missing" not in r.output
+
+
+def test_demo_the_readmes_first_command(tmp_path):
+    """`make demo` is `tcdiag demo`: every output the README lists is written, the frames counted
+    are the lines of the sample, and the analysis agrees with the sample's truth (the simulation
+    that wrote the capture). The gap diagnosis's numbers are tests/test_gap.py's business."""
+    import lzma
+
+    from tcdiag.demo import sample_capture
+
+    out = tmp_path / "demo"
+    r = run("demo", "--out", out)
+    assert r.exit_code == 0, r.output
+    for f in ("info.json", "decoded/signals.parquet", "decoded/wide.parquet", "decoded/frames.parquet",
+              "analysis/report.html", "analysis/states.parquet", "analysis/ledger.json", "analysis/plotly.min.js",
+              "converter/curves.csv", "converter/coefficients.csv", "converter/curves.html", "gap/report.html"):
+        assert (out / f).stat().st_size > 0, f
+    cap = sample_capture()
+    lines = lzma.decompress(cap.read_bytes()).count(b"\n")
+    assert json.loads((out / "info.json").read_text())["frames"] == lines
+    truth = json.loads(cap.with_name(cap.name.split(".")[0] + ".truth.json").read_text())["ledger"]
+    got = json.loads((out / "analysis" / "ledger.json").read_text())["ledger"]
+    assert got["distance_mi"] == pytest.approx(truth["distance_mi"], rel=1e-3)
+    assert got["battery_energy_wh"] == pytest.approx(truth["battery_energy_wh"], rel=0.01)
+    assert got["converter_loss_wh"] == pytest.approx(truth["converter_loss_wh"], rel=0.05)
+    assert got["engine_braking_wh"] == pytest.approx(truth["sinks"]["engine_braking_wh"], rel=0.05)
+    assert "against the simulation's truth" in r.output and "gap answer" in r.output
