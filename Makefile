@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench fixtures clean install lint
+.PHONY: demo test bench fixtures clean install lint mutate
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -32,6 +32,10 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/cli_throughput.py
 	$(BIN)/python benchmarks/fleet_throughput.py
 	$(BIN)/python benchmarks/gap_throughput.py
+
+# planted bugs (tools/mutants.toml) against the tests that should catch them; minutes, not part of `test`
+mutate: $(STAMP)
+	$(BIN)/python tools/mutate.py
 
 fixtures: $(STAMP)
 	$(BIN)/python -m tcdiag.fixtures fixtures/candumps

@@ -151,22 +151,26 @@ BA_ "ProtocolType" "J1939";
 '''
 
 
-def _dbc(tmp_path, pgns, length=8):
-    """A J1939 DBC with one message per PGN (an 8-bit signal in its last byte), of
-    ``length`` bytes."""
+def _dbc(tmp_path, pgns, length=8, sources=None):
+    """A J1939 DBC with one message per PGN (an 8-bit signal in its last byte), of ``length``
+    bytes; with ``sources``, one message per PGN and source address (signal ``s_<PGN>_<SA>``)."""
     body, attrs = [], []
     for p in pgns:
-        fid = (6 << 26) | (p << 8) | 0x80000000
-        body.append(f"BO_ {fid} m_{p:05X}: {length} ECU\n SG_ s_{p:05X} : {8 * (length - 1)}|8@1+ (1,0) [0|255] \"\" Vector__XXX\n")
-        attrs.append(f'BA_ "VFrameFormat" BO_ {fid} 3;\n')
-    f = tmp_path / f"pdu{length}.dbc"
+        for sa in sources or (None,):
+            fid = (6 << 26) | (p << 8) | (sa or 0) | 0x80000000
+            name = f"{p:05X}" if sa is None else f"{p:05X}_{sa:02X}"
+            body.append(f"BO_ {fid} m_{name}: {length} ECU\n SG_ s_{name} : {8 * (length - 1)}|8@1+ (1,0) [0|255] \"\" Vector__XXX\n")
+            attrs.append(f'BA_ "VFrameFormat" BO_ {fid} 3;\n')
+    f = tmp_path / f"pdu{length}{'-by-source' if sources else ''}.dbc"
     f.write_text(HEAD + "\n" + "\n".join(body) + "\n" + TAIL + "".join(attrs))
     return f
 
 
-def test_the_decoder_matches_pdu1_by_pgn_for_any_destination_and_pdu2_by_group_extension(tmp_path):
-    """One message per PGN either side of the boundary; frames sent to several destinations (PDU1)
-    or with their group extension (PDU2), from two sources: each decodes as its own message."""
+@pytest.mark.parametrize("per_source", [False, True])
+def test_the_decoder_matches_pdu1_by_pgn_for_any_destination_and_pdu2_by_group_extension(tmp_path, per_source):
+    """One message per PGN either side of the boundary (or, ``per_source``, one per PGN and source
+    address: the decoder's by-source lookup); frames sent to several destinations (PDU1) or with
+    their group extension (PDU2), from two sources: each decodes as its own message."""
     from tcdiag.capture import read_capture
     from tcdiag.decode import Decoder, load_dbcs
 
@@ -180,11 +184,12 @@ def test_the_decoder_matches_pdu1_by_pgn_for_any_destination_and_pdu2_by_group_e
                 val = (k * 16 + da + sa) % 250
                 fid = _id(6, (p >> 17) & 1, (p >> 16) & 1, pf, da, sa)
                 lines.append(f"({t:.6f}) can0 {fid:08X}#FFFFFFFFFFFFFF{val:02X}")
-                want.setdefault(f"s_{p:05X}", []).append(float(val))
+                want.setdefault(f"s_{p:05X}" + (f"_{sa:02X}" if per_source else ""), []).append(float(val))
                 t += 0.01
     cap = tmp_path / "pdu.log"
     cap.write_text("\n".join(lines) + "\n")
-    out = Decoder(load_dbcs([_dbc(tmp_path, BOUNDARY_PGNS)])).decode(read_capture(cap))
+    dbc = _dbc(tmp_path, BOUNDARY_PGNS, sources=(0x00, 0x3D) if per_source else None)
+    out = Decoder(load_dbcs([dbc])).decode(read_capture(cap))
     assert out.stats["unknown_frames"] == 0
     got = {k: out.signals[k].value.tolist() for k in want if k in out.signals}
     assert got == want
