@@ -48,30 +48,58 @@ def test_every_conversion_round_trips(x):
     assert U.wh(np.full(4, x), 900.0) == pytest.approx(x, rel=1e-12, abs=1e-12)  # 4 x 900 s = 1 h of x W
 
 
-def test_energy_counts_a_missing_sample_as_zero_not_as_nan():
+@pytest.mark.parametrize("energy", ["units.wh", "trace.energy_wh"])
+def test_energy_counts_a_missing_sample_as_zero_not_as_nan(energy):
+    from tcdiag import trace
+
+    f = U.wh if energy == "units.wh" else trace.energy_wh
     p = np.array([1000.0, np.nan, 1000.0, 2000.0])
-    assert U.wh(p, 1.8) == pytest.approx((1000 + 1000 + 2000) * 1.8 / 3600.0)
-    assert U.wh(p, np.array([1.0, 5.0, 2.0, 0.5])) == pytest.approx((1000 + 2000 + 1000) / 3600.0)
+    assert f(p, 1.8) == pytest.approx((1000 + 1000 + 2000) * 1.8 / 3600.0)
+    assert f(p, np.array([1.0, 5.0, 2.0, 0.5])) == pytest.approx((1000 + 2000 + 1000) / 3600.0)
+    assert f(np.full(4, 250.0), 900.0) == pytest.approx(250.0)  # 4 x 900 s = 1 h of 250 W
 
 
 # -- road grade: percent (rise over run), not degrees ---------------------------------------------
+@pytest.mark.parametrize("logged", [False, True])
 @pytest.mark.parametrize("grade_pct", [-6.0, 2.5, 8.0])
-def test_road_grade_is_percent_rise_over_run(grade_pct):
-    """A bus at a steady 8 m/s for 60 s on a grade of g %: the grade force is m·G·sin θ with tan θ =
-    g/100, so sin θ = g/√(100² + g²) and cos θ = 100/√(100² + g²) (a grade read as degrees gives
-    sin(g°): 7 % off at 8 %)."""
+def test_road_grade_is_percent_rise_over_run(grade_pct, logged):
+    """A bus at a steady 8 m/s for 60 s on a grade of g % (the vehicle's own, or logged per step):
+    the grade force is m·G·sin θ with tan θ = g/100, so sin θ = g/√(100² + g²) and cos θ =
+    100/√(100² + g²) (a grade read as degrees gives sin(g°): 7 % off at 8 %)."""
     from tcdiag.vehicle.model import simulate_trace
     from tcdiag.vehicle.params import load_vehicle
 
     veh = load_vehicle()
-    veh = dataclasses.replace(veh, body=dataclasses.replace(veh.body, grade_pct=grade_pct))
     t = np.arange(0.0, 60.0 + 1e-9, 0.1)
-    r = simulate_trace(t, np.full(t.size, 8.0), vehicle=veh)
+    if logged:
+        r = simulate_trace(t, np.full(t.size, 8.0), vehicle=veh, grade_pct=np.full(t.size - 1, grade_pct))
+    else:
+        veh = dataclasses.replace(veh, body=dataclasses.replace(veh.body, grade_pct=grade_pct))
+        r = simulate_trace(t, np.full(t.size, 8.0), vehicle=veh)
     b = veh.body
     dist_m = 8.0 * 60.0
     hyp = math.hypot(100.0, grade_pct)
     assert r.ledger["sinks"]["grade_wh"] == pytest.approx(b.mass_kg * 9.80665 * grade_pct / hyp * dist_m / HOUR_S, rel=1e-9)
     assert r.ledger["sinks"]["rolling_wh"] == pytest.approx(b.mass_kg * 9.80665 * b.crr * 100.0 / hyp * dist_m / HOUR_S, rel=1e-9)
+
+
+@pytest.mark.parametrize("grade_pct", [-10.0, 10.0])
+def test_a_logged_grade_is_the_vehicles_grade_even_where_the_bus_falls_behind(grade_pct):
+    """A launch the powertrain cannot follow (3 m/s² to 20 m/s) on a 10 % grade up or down: the
+    same grade given as the vehicle's constant or logged per step gives the same run, also where
+    the bus accelerates at its limit and catches up (the tracking computes the road force again)."""
+    from tcdiag.vehicle.model import simulate_trace
+    from tcdiag.vehicle.params import load_vehicle
+
+    veh = load_vehicle()
+    t = np.arange(0.0, 40.0 + 1e-9, 0.1)
+    v = np.minimum(t * 3.0, 20.0)
+    logged = simulate_trace(t, v, vehicle=veh, grade_pct=np.full(t.size - 1, grade_pct))
+    const = simulate_trace(t, v, vehicle=dataclasses.replace(veh, body=dataclasses.replace(veh.body, grade_pct=grade_pct)))
+    behind = logged.trace.vehicle_speed_kph.to_numpy() < logged.trace.cycle_speed_kph.to_numpy() - 1.0
+    assert behind.sum() > 20  # the case is the one it is meant to be
+    np.testing.assert_allclose(logged.trace.vehicle_speed_kph, const.trace.vehicle_speed_kph, rtol=1e-12, atol=1e-9)
+    assert logged.ledger["sinks"]["grade_wh"] == pytest.approx(const.ledger["sinks"]["grade_wh"], rel=1e-12)
 
 
 # -- net engine torque: indicated minus friction, with and without EEC3 ----------------------------
