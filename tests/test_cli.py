@@ -191,7 +191,8 @@ def test_real_truck_by_spn_and_not_computed_shown_as_dash(tmp_path):
 def test_demo_the_readmes_first_command(tmp_path):
     """`make demo` is `tcdiag demo`: every output the README lists is written, the frames counted
     are the lines of the sample, and the analysis agrees with the sample's truth (the simulation
-    that wrote the capture). The gap diagnosis's numbers are tests/test_gap.py's business."""
+    that wrote the capture) where the demo's default models are the simulation's. The gap
+    diagnosis's numbers are tests/test_gap.py's business."""
     import lzma
 
     from tcdiag.demo import sample_capture
@@ -210,6 +211,9 @@ def test_demo_the_readmes_first_command(tmp_path):
     got = json.loads((out / "analysis" / "ledger.json").read_text())["ledger"]
     assert got["distance_mi"] == pytest.approx(truth["distance_mi"], rel=1e-3)
     assert got["battery_energy_wh"] == pytest.approx(truth["battery_energy_wh"], rel=0.01)
-    assert got["converter_loss_wh"] == pytest.approx(truth["converter_loss_wh"], rel=0.05)
+    # the demo analyzes with the defaults (the TC-210's physics model everywhere); the sample was
+    # simulated with that model in overrun, so overrun loss and engine braking are comparable
+    assert truth["converter"]["overrun"] == "physics"
+    assert got["by_state"]["regime-3"]["converter_loss_wh"] == pytest.approx(truth["by_state"]["regime-3"]["converter_loss_wh"], rel=0.05)
     assert got["engine_braking_wh"] == pytest.approx(truth["sinks"]["engine_braking_wh"], rel=0.05)
     assert "against the simulation's truth" in r.output and "gap answer" in r.output
