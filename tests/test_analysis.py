@@ -129,7 +129,7 @@ def _subtree(html: str, div_id: str) -> str:
     return html[open_at:]
 
 
-@needs_peer(_chromium() is None, reason="no chromium, chromium-browser or google-chrome on PATH (.ci/run installs Debian's chromium)")
+@needs_peer(_chromium() is None, reason="no chromium on this machine (.ci/run installs Debian's chromium)")
 def test_report_renders_in_headless_chromium(tmp_path):
     a, paths = run_analyze(FIX / "udds_hdv_overrun_braking.log.xz", tmp_path)
     report = Path(paths["report"]).resolve()
