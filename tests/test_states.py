@@ -46,3 +46,21 @@ def test_precedence_neutral_then_stall_then_locked_then_regimes_and_unknown_over
     st = classify(wi, wt, CP, locked=locked, neutral=neutral, stopped=stopped, no_flow=no_flow, valid=valid,
                   no_flow_band=BAND)
     assert st.tolist() == [S.NEUTRAL, S.STALL_AT_STOP, S.LOCKED, S.NO_FLOW, S.REGIME_1, S.UNKNOWN]
+
+
+def test_the_analysis_holds_a_bus_stalled_at_a_stop_by_road_speed_or_else_by_turbine_speed():
+    """As tcdiag/analysis/pipeline.py states it (STOP_KPH, step 2): at rest in gear below 0.2 km/h of
+    logged road speed; with no road speed (nor an output shaft or motor speed to derive it from), a
+    turbine below 1 % of the impeller speed."""
+    from tcdiag.analysis.pipeline import analyze_wide
+    from tcdiag.converter.states import STATE_NAMES
+
+    n = 8
+    w = {"timestamp_s": np.arange(n) * 0.1, "engine_speed_rpm": np.full(n, 700.0), "gear_current": np.ones(n),
+         "trans_input_speed_rpm": np.array([0.0, 3.0, 6.9, 7.1, 20.0, 100.0, 300.0, 500.0])}
+    names = lambda a: [STATE_NAMES[c] for c in a.states["state_code"]]  # noqa: E731
+    held = ["stall-at-stop"] * 3 + ["regime-1"] * 5  # 6.9 rpm < 1 % of 700 rpm < 7.1 rpm
+    assert names(analyze_wide(w, ledger=False, as_frame=False)) == held
+    w["trans_input_speed_rpm"] = np.full(n, 50.0)  # a creeping launch: 7 % of the impeller speed
+    w["vehicle_speed_kph"] = np.array([0.0, 0.1, 0.19, 0.21, 0.5, 2.0, 5.0, 10.0])
+    assert names(analyze_wide(w, ledger=False, as_frame=False)) == held
