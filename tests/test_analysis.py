@@ -72,7 +72,7 @@ def test_missing_signals_are_worked_around(name):
     assert _accuracy(a2, t, sim) >= acc_full - 0.02
 
 
-@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason="shared data not found")
+@needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"the real truck capture is not at {REAL / 'j1939_truck_1.log'} (the shared data beside the checkout)")
 def test_real_truck_capture_gives_a_clear_report(tmp_path):
     # the bundled J1939 DBC matches the truck by PGN: engine speed, vehicle speed, no converter signals
     a, paths = run_analyze(REAL / "j1939_truck_1.log", tmp_path)
