@@ -582,7 +582,8 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                        "train_shrink": float(1 - Jp.sum() / J0b.sum()) if J0b.sum() > 0 else 0.0}
                 pair_rows.append(row)
         pair_rows.sort(key=lambda r: -r["train_shrink"])
-    chosen, second, refined = _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh, notes)
+    chosen, second, refined = _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh, notes,
+                                      pair_rows if pairs else None)
 
     # the final model: accepted effects at their fitted values (all trips), simulated for real
     final_items = []
@@ -626,6 +627,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
 
 
 BEAM = 3  # first effects tried by forward selection: the best three singles by held-out shrink
+SECONDS = 4  # second effects simulated with each first: its best partners by superposition
 
 
 def _fold_fit_first(m1: _Map, v1, folds):
@@ -680,7 +682,7 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
             "fold_params": fold_p2}
 
 
-def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh, notes):
+def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh, notes, pair_rows=None):
     """Forward selection from each of the :data:`BEAM` best singles, then backward: a pair is kept
     only when each of its effects earns its place given the other (held-out gain on the other's
     remainder, p05 > 0, at least MIN_SHRINK, parameter outside the null band); among the models
@@ -701,16 +703,17 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             sh = 1 - dbs[r["effect"]][1][test_all].sum() / tot0 if tot0 > 0 else 0.0
             if best is None or sh > best[0]:
                 best = (sh, [r["effect"]], None, {})
-    firsts = [r["effect"] for r in ranking[:BEAM] if r["heldout_shrink"] > 0]
+    firsts = [r["effect"] for r in ranking[:BEAM] if r["heldout_shrink"] > 0] if pair_rows is not None else []
     tried, seen = [], set()
     for first in firsts:
         m1 = maps[first]
         v1 = float(m1.fine[_fit_idx(m1.Jb, np.ones(nb, bool))]) if SPECS[first].param else None
         after1_b = dbs[first][1]
         cand = None
-        for name in maps:
-            if name == first:
-                continue
+        # the seconds worth real simulations: the best by superposition with this first (the
+        # superposed pairs cost no simulation; an interaction they miss still ranks its partner high)
+        seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first][:SECONDS]
+        for name in seconds:
             c = _with_first(m1, v1, first, name, d, J0b, folds, test_all, trips_k, workers, rng, veh, after1_b)
             if c is not None and c["accepted"] and (cand is None or c["remainder_shrink"] > cand["remainder_shrink"]):
                 cand = c
