@@ -331,6 +331,11 @@ def _score_single(m: _Map, d: _Data, J0b, folds, rng, veh):
     return row, d_b, after_b, fold_idx
 
 
+def _rank(rows: list) -> list:
+    """Candidates by their held-out shrink, best first (never by what they did on their own fit)."""
+    return sorted(rows, key=lambda r: -r["heldout_shrink"])
+
+
 def _pair_Jb(m1: _Map, m2: _Map, k1: int, d: _Data, R0):
     """J blocks of the superposed pair over m2's fine grid with m1 fixed at fine index k1."""
     base1 = m1.at(m1.fine[k1]) - R0
@@ -563,7 +568,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         row, d_b, after_b, fidx = _score_single(m, d, J0b, folds, rng, veh)
         ranking.append(row)
         dbs[name] = (d_b, after_b, fidx)
-    ranking.sort(key=lambda r: -r["heldout_shrink"])
+    ranking = _rank(ranking)
 
     pair_rows = []
     test_all = np.zeros(J0b.size, bool)
