@@ -100,8 +100,7 @@ def random_route(rng: np.random.Generator, kind: str = "urban", length_m: float 
     # smooth the corners (drivers do not jerk): 2 s moving average, stops kept at zero
     w = int(2.0 / dt)
     vs = np.convolve(v_arr, np.ones(w) / w, mode="same")
-    vs[v_arr == 0] = np.minimum(vs[v_arr == 0], 0.0)
-    vs = np.clip(vs, 0, None)
+    vs[vs < 0.05] = 0.0
     t = np.arange(len(vs)) * dt
     return Cycle(f"random_{kind}", t, vs)
 

@@ -71,7 +71,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
     cda = eff["aero_drag"]["cda_m2"] if "aero_drag" in eff else u.cda_m2
     fd = eff["final_drive"]["ratio"] if "final_drive" in eff else u.final_drive
     rfac = eff.get("battery_resistance", {}).get("factor", 1.0)
-    mloss = u.motor_loss_scale * eff.get("motor_degradation", {}).get("loss_factor", 1.0)
+    lf_m = eff.get("motor_degradation", {}).get("loss_factor", 1.0)
     regen_kw = eff["regen_limit"]["kw"] if "regen_limit" in eff else u.regen_max_kw
     acc_kw = eff.get("accessory_load", {}).get("kw", 0.0)
     drag_n = eff.get("brake_drag", {}).get("force_n", 0.0)
@@ -177,11 +177,15 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
     dcdc = 0.0
     prev_brk_on = False
     w_t_free = 0.0  # turbine speed in neutral (spinning down)
+    assist_on = False
+    assist_t = 0.0
+    eng_dem_frac = 0.0
 
     L = dict(battery_terminal_wh=0.0, battery_cell_wh=0.0, battery_r0_wh=0.0, battery_r1_wh=0.0, battery_c1_wh=0.0,
              coulombic_loss_wh=0.0, fuel_g=0.0, fuel_energy_wh=0.0, engine_indicated_wh=0.0, engine_thermal_wh=0.0,
              engine_friction_wh=0.0, engine_braking_wh=0.0, idle_hold_wh=0.0, engine_kinetic_wh=0.0,
-             converter_loss_wh=0.0, converter_overrun_loss_wh=0.0, converter_drive_loss_wh=0.0, gear_loss_wh=0.0,
+             converter_loss_wh=0.0, converter_overrun_loss_wh=0.0, converter_drive_loss_wh=0.0, overrun_drag_wh=0.0,
+             overrun_engine_braking_wh=0.0, lockup_engine_braking_wh=0.0, gear_loss_wh=0.0,
              shift_clutch_wh=0.0, trans_spin_wh=0.0, retarder_spin_wh=0.0, final_drive_loss_wh=0.0, motor_loss_wh=0.0,
              motor_mech_out_wh=0.0, motor_regen_wh=0.0, aux_wh=0.0, accessory_wh=0.0, hvac_wh=0.0, starter_wh=0.0,
              aero_wh=0.0, rolling_wh=0.0, grade_wh=0.0, brake_drag_wh=0.0, friction_brake_wh=0.0, vehicle_kinetic_wh=0.0,
@@ -191,6 +195,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
     rows = []
     m_eq = m_base + Jt * (ratios[0] * fd / rw) ** 2
     r_prev = ratios[0]
+    v_dc_prev = u.ocv_empty_v + (u.ocv_full_v - u.ocv_empty_v) * _ocv_shape(u.soc_initial)
 
     for k in range(n):
         t = k * dt
@@ -341,11 +346,24 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
         t_dem = acc * t_nom * 1.25
         t_m = min(t_dem, t_mot_max)
         surplus = t_dem - t_m
-        eng_dem_frac = 0.0
+        want = 0.0
         if acc > assist_thr:
-            eng_dem_frac = min(1.0, (acc - assist_thr) / max(1.0 - assist_thr, 1e-6) + surplus / max(t_nom, 1.0))
+            want = min(1.0, (acc - assist_thr) / max(1.0 - assist_thr, 1e-6) + surplus / max(t_nom, 1.0))
         elif surplus > 1.0:
-            eng_dem_frac = min(1.0, surplus / max(t_nom, 1.0) * 2.0)
+            want = min(1.0, surplus / max(t_nom, 1.0) * 2.0)
+        # assist with hysteresis: on after 0.4 s of need, off after 1.5 s without; demand rate-limited
+        if want > 0.0:
+            assist_t = assist_t + dt if assist_t > 0 else dt
+        else:
+            assist_t = assist_t - dt if assist_t < 0 else -dt
+        if not assist_on and assist_t > 0.4:
+            assist_on = True
+        elif assist_on and assist_t < -1.5:
+            assist_on = False
+        target = max(want, 0.1) if assist_on else 0.0
+        eng_dem_frac += max(-1.2 * dt, min(0.8 * dt, target - eng_dem_frac))
+        if not assist_on and eng_dem_frac < 0.02:
+            eng_dem_frac = 0.0
         # engine start-stop (control_strategy): off when not needed, transmission neutral (no pump pressure)
         if start_stop:
             if eng_on and eng_dem_frac == 0.0 and not locked:
@@ -474,19 +492,10 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
         # turbine torque through the gears (efficiency by power direction), the shift's torque dip
         if (not eng_on) or neutral:
             t_tr_out = 0.0
-            gear_loss_p = 0.0
-            clutch_p = 0.0
-            w_tt = 0.0
+        elif t_tb >= 0.0:
+            t_tr_out = t_tb * r * ge * dip  # the dip's share goes into the shift clutches
         else:
-            w_tt = w_out * r
-            if t_tb >= 0.0:
-                t_nd = t_tb * r * ge
-                t_tr_out = t_nd * dip
-            else:
-                t_nd = t_tb * r / ge
-                t_tr_out = t_nd
-            gear_loss_p = 0.0  # computed on mid speeds below
-            clutch_p = 0.0
+            t_tr_out = t_tb * r / ge  # power flows back: the output pays the gear losses
         t_spin = (u.trans_spin_nm + u.trans_spin_nm_per_rads * w_out) * (w_out / (w_out + 2.0))
         t_ret = ret_nm * (w_out / (w_out + 5.0)) if (eng_brake or u.retarder_spin_nm > 0) else 0.0
         # motor: limits on the command, then the shaft
@@ -507,8 +516,6 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
             if f_fric_brk < 0.0:
                 f_fric_brk = 0.0  # (no rollback modelled on the brake-released uphill case)
             f_net = 0.0
-            if brk < 0.02 and f_tr - f_grade < 0:
-                pass
         v_new = v + dt * f_net / m_eq
         if v_new < 0.0:
             # the brakes stop the bus within the step: they take exactly the rest of its energy
@@ -522,10 +529,12 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
             i_ph = math.sqrt(i_ph * i_ph + (0.35 * t_mmax / kt * (wm - w_base) / wm) ** 2)  # field weakening current
         p_cu = 3.0 * u.motor_rs_ohm * i_ph * i_ph
         p_fe = (u.motor_kh_w_per_rads * w_out_mid + u.motor_ke_w_per_rads2 * w_out_mid * w_out_mid)
-        vdc = max(vo - 0.0, 1.0)
+        vdc = max(v_dc_prev, 1.0)
         p_cond = 3.0 * (u.inv_v0_v * i_ph * 0.9 + u.inv_ron_ohm * i_ph * i_ph)
         p_sw = 3.0 * u.inv_fsw_hz * u.inv_esw_j * (i_ph / 400.0) * (vdc / 600.0) / 3.0 * 3.0 / 3.0
-        p_mloss = mloss * (p_cu + p_fe + p_cond + p_sw) + u.motor_fixed_w * u.motor_loss_scale
+        # degradation (a weaker rotor field): more current per torque (kt / sqrt(f): copper and conduction
+        # x f), iron and switching losses x f
+        p_mloss = u.motor_loss_scale * (p_cu + p_cond + (p_fe + p_sw) * lf_m) + u.motor_fixed_w * u.motor_loss_scale
         if i_ph < 0.5 and w_out_mid < 0.5:
             p_mloss = u.motor_fixed_w * 0.5 * u.motor_loss_scale  # standing, zero torque: controls only
         p_mech_m = t_m * w_out_mid
@@ -539,6 +548,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
         i_b = (vo - math.sqrt(disc)) / (2.0 * r0)
         v_term = vo - i_b * r0
         p_term = v_term * i_b
+        v_dc_prev = v_term - 0.004 * i_b  # cables, contactors, fuse to the inverter's DC link
         # RC branch (explicit, tau >> dt)
         dv1 = dt * (i_b / c1 - v1 / (r1 * c1))
         L["battery_r1_wh"] += v1 * v1 / r1 * dt * J2WH
@@ -584,7 +594,6 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
                 L["traction_accel_wh"] += trac * dt * J2WH
         if eng_on and not neutral:
             w_t_mid = w_out_mid * r
-            p_turb = t_tb * w_t_mid
             p_gear_out = t_tr_out * w_out_mid
             if t_tb >= 0.0:
                 gl = t_tb * w_t_mid * (1.0 - ge)
@@ -594,13 +603,13 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
                 cl = 0.0
             L["gear_loss_wh"] += gl * dt * J2WH
             L["shift_clutch_wh"] += cl * dt * J2WH
-            _ = p_turb
             if locked:
                 wem = w_t_mid
                 L["engine_friction_wh"] += t_fr * wem * dt * J2WH
                 L["engine_indicated_wh"] += t_ind * wem * dt * J2WH
                 if t_ind < t_fr:
                     L["engine_braking_wh"] += (t_fr - t_ind) * wem * dt * J2WH
+                    L["lockup_engine_braking_wh"] += (t_fr - t_ind) * wem * dt * J2WH
                 L["lockup_time_s"] += dt
                 fuel_w = t_ind * wem
             else:
@@ -610,6 +619,8 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
                 L["converter_loss_wh"] += closs * dt * J2WH
                 if regime == 3:
                     L["converter_overrun_loss_wh"] += closs * dt * J2WH
+                    L["overrun_drag_wh"] += -t_tb * w_t_mid * dt * J2WH
+                    L["overrun_engine_braking_wh"] += (t_fr - t_ind) * wem * dt * J2WH if t_ind < t_fr else 0.0
                     L["overrun_time_s"] += dt
                 else:
                     L["converter_drive_loss_wh"] += closs * dt * J2WH
@@ -636,7 +647,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
         if k % trace_every == 0:
             rows.append((t, v, vcyc[k], x, h, grade, acc, brk, gear, r, 1 if shifting else 0, 1 if locked else 0,
                          we if eng_on else 0.0, (w_out * r) if (eng_on and not neutral) else w_t_free, w_out, t_ind, t_fr,
-                         t_fr_nom, t_dem_ind, t_i, t_tb, regime, t_m, i_ph, vdc, p_mloss, i_b, v_term, ocv, soc, tb, tm, ti_c,
+                         t_fr_nom, t_dem_ind, t_i, t_tb, regime, t_m, i_ph, v_dc_prev, p_mloss, i_b, v_term, ocv, soc, tb, tm, ti_c,
                          p_aux + p_start, f_tr, f_fric_brk, t_ret, 1 if eng_on else 0, 1 if brk_on else 0, p_term, ambient,
                          1 if neutral else 0))
         # ---------------- integrate the vehicle; inertia changes at shifts/lockup (clutch impulse)

@@ -3,9 +3,8 @@ unit-to-unit variation, drawn as real units vary (tolerances from production spr
 
 from __future__ import annotations
 
-import math
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from importlib import resources
 
 import numpy as np
@@ -172,4 +171,3 @@ def air_density(ambient_c: float, pressure_pa: float = 101325.0) -> float:
     return pressure_pa / (287.05 * (ambient_c + 273.15))
 
 
-_ = math, field
