@@ -181,8 +181,8 @@ def build_tables(n: int = 2000) -> ConverterTables:
             ct.append(0.0)
             continue
         o = solve_known_speeds(1.0, sr)
-        ci.append(o["tau_i"])
-        ct.append(o["tau_t"])
+        ci.append(float(o["tau_i"]))
+        ct.append(float(o["tau_t"]))
     op, oa = [], []
     for k in range(n + 1):
         nu = k / n
@@ -191,8 +191,8 @@ def build_tables(n: int = 2000) -> ConverterTables:
             oa.append(0.0)
             continue
         o = solve_speeds(nu, 1.0, 3)
-        op.append(o["tau_t"])  # TR = 1 in regime 3: tau_i == tau_t (both negative)
-        oa.append(advisor_overrun_torque(nu, 1.0) if nu > 0 else advisor_overrun_torque(1e-6, 1.0))
+        op.append(float(o["tau_t"]))  # TR = 1 in regime 3: tau_i == tau_t (both negative)
+        oa.append(float(advisor_overrun_torque(nu, 1.0) if nu > 0 else advisor_overrun_torque(1e-6, 1.0)))
     return ConverterTables(n, ci, ct, op, oa)
 
 
