@@ -365,6 +365,11 @@ def test_bad_input_is_refused():
         simulate_trip(load_cycle("cbd_bus"), nominal_unit(), effects={"warp_drive": {}})
     with pytest.raises(ValueError, match="unknown parameter"):
         simulate_trip(load_cycle("cbd_bus"), nominal_unit(), effects={"payload_mass": {"lbs": 3}})
+    with pytest.raises(ValueError, match="time_s must increase"):
+        simulate_trip((np.array([0.0, 0.0]), np.array([1.0, 1.0])), nominal_unit())
+    c = load_cycle("cbd_bus")
+    r = simulate_trip((c.time_s[:200], c.speed_mps[:200]), nominal_unit(), seed=1)
+    assert r.cycle.name == "custom" and r.duration_s == pytest.approx(199.0, abs=0.05)
     with pytest.raises(ValueError, match="no bundled cycle"):
         load_cycle("nope")
     with pytest.raises(ValueError, match="unknown route kind"):

@@ -63,6 +63,11 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
 
     effects: {name: {param: value}} (see tcdiag.plant.EFFECTS); a bus with none is clean."""
     eff = resolve_effects(effects)
+    if not isinstance(cycle, Cycle):
+        t_in, v_in = (np.asarray(a, float) for a in cycle)  # (time_s, speed_mps) arrays
+        if t_in.ndim != 1 or t_in.shape != v_in.shape or t_in.size < 2 or np.any(np.diff(t_in) <= 0) or np.any(v_in < 0):
+            raise ValueError("cycle: time_s must increase and speed_mps be >= 0, equal lengths")
+        cycle = Cycle("custom", t_in - t_in[0], v_in)
     rng = np.random.default_rng(seed)
     u = unit
     # ---- effects as physical changes of the unit / controller
