@@ -335,6 +335,23 @@ def test_control_strategy_turns_the_engine_off():
 
 # ---------------------------------------------------------------- units, routes, errors
 
+def test_plant_imports_no_model_of_tcdiag():
+    """Independence: tcdiag.plant imports from tcdiag only the CAN layer (capture), no shared helper either."""
+    import ast
+
+    pkg = REPO / "tcdiag" / "plant"
+    got = set()
+    for f in pkg.glob("*.py"):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("tcdiag"):
+                got.add(node.module)
+            elif isinstance(node, ast.ImportFrom) and node.level > 1:
+                got.add("relative-up:" + str(node.module))
+            elif isinstance(node, ast.Import):
+                got |= {a.name for a in node.names if a.name.startswith("tcdiag")}
+    assert got and all(m.startswith("tcdiag.capture.") for m in got), got
+
+
 def test_draw_unit_varies_within_spread():
     rng = np.random.default_rng(0)
     units = [draw_unit(rng) for _ in range(200)]
