@@ -230,6 +230,12 @@ def test_energy_balance_closes(effects):
     cda = effects.get("aero_drag", {}).get("cda_m2", u.cda_m2)
     aero = np.trapezoid(0.5 * rho * cda * v ** 3, t) / 3600
     assert aero == pytest.approx(res.ledger["aero_wh"], rel=0.01)
+    m = u.mass_kg + (res.effects["payload_mass"]["kg"] if "payload_mass" in res.effects else 0.0)
+    crr = u.crr * (1 + u.crr_speed_rel_per_mps * (v - 10.0)) * (v > 0) / np.sqrt(1 + tr["grade"].to_numpy() ** 2)
+    roll = np.trapezoid(crr * m * 9.80665 * v, t) / 3600
+    assert roll == pytest.approx(res.ledger["rolling_wh"], rel=0.01)
+    pot = np.trapezoid(m * 9.80665 * v * tr["grade"].to_numpy() / np.sqrt(1 + tr["grade"].to_numpy() ** 2), t) / 3600
+    assert pot == pytest.approx(res.ledger["grade_wh"], rel=0.02, abs=2.0)
     assert res.ledger["vehicle_kinetic_wh"] == pytest.approx(0.0, abs=5.0)  # stands at the start and the end
 
 
