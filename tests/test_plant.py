@@ -334,6 +334,15 @@ def test_seed_numbers_wvu_suburban():
     assert L["fuel_g"] < L0["fuel_g"]  # fuel cut instead of fuelled zero torque
 
 
+def test_charge_sustaining_keeps_the_pack_off_empty():
+    u = nominal_unit().copy(soc_initial=0.25)
+    res = simulate_trip(random_route(np.random.default_rng(1), "interstate", length_m=35000), u, seed=1)
+    tr = res.trace
+    assert (tr["hybrid_mode"] == 2).mean() > 0.3
+    assert tr["battery_soc"].min() > 0.05 and res.ledger["shortfall_time_s"] == 0
+    assert abs(energy_balance(res.ledger)["relative"]) < 0.005
+
+
 def test_control_strategy_turns_the_engine_off():
     L = trip("udds_hdv", {"control_strategy": {}}).ledger
     assert L["engine_off_time_s"] > 100 and L["starter_wh"] > 0

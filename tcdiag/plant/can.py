@@ -243,7 +243,7 @@ def build_frames_for_trip(res, seed: int = 0, grade_signals: bool = False, senso
          channel=1)
     t = _times(rng, 0, t_end, 0.100, J)
     ib = _interp(tr, "battery_current_a", t) * err["battery_current_gain"] + err["battery_current_offset_a"]
-    mode = np.where(_interp(tr, "motor_torque_nm", t) < -5, 3, 1)
+    mode = np.where(_interp(tr, "motor_torque_nm", t) < -5, 3, _hold(tr, "hybrid_mode", t))  # regen, else depleting/sustaining
     emit(hdb, "BATTERY_STATUS", t, {"battery_voltage_v": _interp(tr, "battery_voltage_v", t) + noise(0.2, len(t)),
                                     "battery_current_a": ib + noise(0.5, len(t)),
                                     "battery_soc_pct": np.clip(_interp(tr, "battery_soc", t) * 100 + err["soc_offset_pct"], 0, 100),

@@ -183,6 +183,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
     prev_brk_on = False
     w_t_free = 0.0  # turbine speed in neutral (spinning down)
     assist_on = False
+    sustain = False
     assist_t = 0.0
     eng_dem_frac = 0.0
 
@@ -300,7 +301,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
         r_s = 1.0 + (0.9 * (0.2 - soc) / 0.2 if soc < 0.2 else 0.0) + (0.15 * (soc - 0.9) / 0.1 if soc > 0.9 else 0.0)
         r0 = r0_25 * r_t * r_s
         r1 = r1_25 * r_t * r_s
-        der_d = 1.0 if soc > 0.15 else max(0.1, soc / 0.15)
+        der_d = 1.0 if soc > 0.15 else max(0.0, (soc - 0.05) / 0.10)
         der_c = 1.0 if soc < 0.92 else max(0.05, (1.0 - soc) / 0.08)
         if tb < 5.0:
             der_c *= max(0.1, (tb + 10.0) / 15.0)
@@ -349,11 +350,18 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
         # traction demand at the output shaft from the pedal: the motor first, engine assist beyond
         t_nom = t_mmax if wm <= w_base else p_mpk / max(wm, 1.0)
         t_dem = acc * t_nom * 1.25
-        t_m = min(t_dem, t_mot_max)
+        # charge sustaining below 15 % SOC (back to depleting above 20 %): the engine drives, the
+        # motor helps little and charges while the engine delivers
+        if sustain and soc > 0.20:
+            sustain = False
+        elif not sustain and soc < 0.15:
+            sustain = True
+        thr = 0.3 if sustain else assist_thr
+        t_m = min(t_dem, t_mot_max * (0.3 if sustain else 1.0))
         surplus = t_dem - t_m
         want = 0.0
-        if acc > assist_thr:
-            want = min(1.0, (acc - assist_thr) / max(1.0 - assist_thr, 1e-6) + surplus / max(t_nom, 1.0))
+        if acc > thr:
+            want = min(1.0, (acc - thr) / max(1.0 - thr, 1e-6) + surplus / max(t_nom, 1.0))
         elif surplus > 1.0:
             want = min(1.0, surplus / max(t_nom, 1.0) * 2.0)
         # assist with hysteresis: on after 0.4 s of need, off after 1.5 s without; demand rate-limited
@@ -369,6 +377,11 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
         eng_dem_frac += max(-1.2 * dt, min(0.8 * dt, target - eng_dem_frac))
         if not assist_on and eng_dem_frac < 0.02:
             eng_dem_frac = 0.0
+        if sustain and (eng_dem_frac > 0.05 or locked) and wm > 20.0 and acc > 0.0:
+            # the motor generates up to 12 kW while the engine drives (more the emptier the pack)
+            t_m -= min(12e3 / wm, t_lim_m, t_gen_bms) * (1.0 - 0.5 * min(1.0, soc / 0.2))
+            if eng_dem_frac < 0.1:
+                eng_dem_frac = 0.1  # the engine carries the charging load
         # engine start-stop (control_strategy): off when not needed, transmission neutral (no pump pressure)
         if start_stop:
             if eng_on and eng_dem_frac == 0.0 and not locked:
@@ -654,7 +667,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
                          we if eng_on else 0.0, (w_out * r) if (eng_on and not neutral) else w_t_free, w_out, t_ind, t_fr,
                          t_fr_nom, t_dem_ind, t_i, t_tb, regime, t_m, i_ph, v_dc_prev, p_mloss, i_b, v_term, ocv, soc, tb, tm, ti_c,
                          p_aux + p_start, f_tr, f_fric_brk, t_ret, 1 if eng_on else 0, 1 if brk_on else 0, p_term, ambient,
-                         1 if neutral else 0))
+                         1 if neutral else 0, 2 if sustain else 1))
         # ---------------- integrate the vehicle; inertia changes at shifts/lockup (clutch impulse)
         x += v_mid * dt
         h += v_mid * dt * sth
@@ -707,7 +720,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
             "impeller_torque_nm", "turbine_torque_nm", "converter_regime", "motor_torque_nm", "motor_current_a",
             "dc_bus_voltage_v", "motor_loss_w", "battery_current_a", "battery_voltage_v", "battery_ocv_v", "battery_soc",
             "battery_temp_c", "motor_temp_c", "inverter_temp_c", "aux_power_w", "tractive_force_n", "friction_brake_n",
-            "retarder_spin_nm", "engine_on", "brake_on", "battery_power_w", "ambient_c", "neutral"]
+            "retarder_spin_nm", "engine_on", "brake_on", "battery_power_w", "ambient_c", "neutral", "hybrid_mode"]
     tr = pd.DataFrame(rows, columns=cols)
     dist_m = x
     L["distance_mi"] = dist_m / 1609.344
