@@ -50,6 +50,7 @@ OBJECTIVE = {"battery_terminal_power_w": 1500.0, "battery_voltage_v": 1.5, "moto
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
+EXPLAINS_MOST = 0.5  # an answer naming effects must remove at least half the held-out objective
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
 FINE = 81
@@ -910,10 +911,15 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
         notes.append(f"no effect accepted; within the null bands the bus's own variation takes the gap from {gap_pct:+.1f} % to "
                      f"{cal_pct:+.1f} % ({desc}): " + ("beyond" if effects == ["unexplained"] else "within")
                      + f" the {UNEXPLAINED_PCT:.0f} % that `unexplained` needs")
-    unexplained = bool(effects == ["unexplained"] or (chosen and heldout_shrink_total < 0.5))
-    if unexplained and chosen:
-        notes.append(f"the accepted effects remove only {100 * heldout_shrink_total:.0f} % of the held-out objective: "
-                     "most of the gap is unexplained by the library; see where_after for where the remainder lies")
+    # a cause the library lacks must not come out as the library effect that looks most like it: an
+    # accepted model that leaves most of the held-out objective is not the cause, only its shadow
+    partial = []
+    if chosen and heldout_shrink_total < EXPLAINS_MOST:
+        partial, effects = list(chosen), ["unexplained"]
+        notes.append(f"the best the library has ({' + '.join(chosen)}) removes only {100 * heldout_shrink_total:.0f} % of the "
+                     f"held-out objective (a cause needs {100 * EXPLAINS_MOST:.0f} %): the gap is unexplained by the library; "
+                     "where_after shows where the remainder lies")
+    unexplained = effects == ["unexplained"]
     fitted = {}
     for name, v in final_items:
         spec = SPECS[name]
@@ -922,7 +928,8 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
                         "interval": r["param_interval"].get(spec.param) if spec.param else None}
     return {
         "effects": effects,
-        "answer": _answer(effects, fitted, heldout_shrink_total, where),
+        "answer": _answer(effects, fitted, heldout_shrink_total, where_after if partial and where_after else where, partial),
+        "partial_effects": partial,
         "ranking": [{k: v for k, v in r.items()} for r in ranking],
         "pairs": pair_rows[:10],
         "fitted": fitted,
@@ -950,12 +957,13 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     }
 
 
-def _answer(effects, fitted, shrink, where):
+def _answer(effects, fitted, shrink, where, partial=()):
     if effects == ["none"]:
         return "no effect of the library explains a gap beyond the noise floor: none"
     if effects == ["unexplained"]:
         top = where[0] if where else None
-        return ("the gap is unexplained by the library" + (f"; it lies above all in {top['by']} = {top['bin']} "
+        return ("the gap is unexplained by the library"
+                + (f" (the closest, {' + '.join(partial)}, removes only {100 * shrink:.0f} % of it)" if partial else "") + (f"; it lies above all in {top['by']} = {top['bin']} "
                                                           f"({100 * top['share_of_gap']:.0f} % of the gap in {100 * top['share_of_time']:.0f} % of the time)" if top else ""))
     parts = []
     for e in effects:

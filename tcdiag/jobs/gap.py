@@ -21,7 +21,7 @@ def _figures(g):
     # waterfall: baseline gap -> each accepted effect -> remainder (held-out objective)
     steps = [("baseline gap", gap["objective_before"], "absolute")]
     rem = gap["objective_before"]
-    for e in [e for e in s["effects"] if e not in ("none", "unexplained")]:
+    for e in [e for e in s["effects"] if e not in ("none", "unexplained")] or list(s.get("partial_effects") or []):
         r = next((x for x in s["ranking"] if x["effect"] == e), None)
         frac = r["heldout_shrink"] if r else 0.0
         if len(steps) > 1:  # the second effect: what is left after the pair
