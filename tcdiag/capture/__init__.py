@@ -11,7 +11,8 @@ from pathlib import Path
 from ..errors import CaptureFormatError
 from .candump import read_candump_log, read_candump_screen, sniff_candump
 from .frames import Frames, SkipReport
-from .pycan import read_mf4, read_python_can
+from .mf4 import read_mf4
+from .pycan import read_python_can
 
 FORMATS = {
     "candump-log": read_candump_log,
@@ -54,7 +55,7 @@ def detect_format(path: str | Path) -> str:
         return "candump-log"  # empty: let the reader report it
     raise CaptureFormatError(
         f"{p}: cannot tell the capture format from its name or content; supported: candump -l logs, candump "
-        f"screen output, .asc, .blf, .trc, .csv (python-can), .mf4 (asammdf); pass --format to force one"
+        f"screen output, .asc, .blf, .trc, .csv (python-can), .mf4 (MDF 4 bus logging); pass --format to force one"
     )
 
 

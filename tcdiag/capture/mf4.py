@@ -1,0 +1,674 @@
+"""ASAM MDF 4 bus logging (``CAN_DataFrame`` groups, as CANedge loggers, python-can's MF4Writer and
+asammdf write them) read in whole arrays: the block tree walked with :mod:`struct`, the records
+taken as numpy views of the file, no per-frame Python and no asammdf import.
+
+The layout (ASAM MDF 4.1/4.2), as far as a bus log needs it:
+
+* every block: a 24-byte header (4-character id ``##XX``, 4 reserved bytes, the block length and
+  the number of links as uint64), the links (uint64 file offsets, 0 = none), then its data;
+* ``##HD`` (at offset 64): links to the first data group; data: the start time (ns since 1970,
+  uint64), the time-zone and DST offsets (minutes, int16), time flags (bit 0 local time, bit 1
+  offsets valid);
+* ``##DG`` data group: links next DG, first CG, data; data: the record-id size (0, 1, 2, 4, 8
+  bytes). A DG with a record id holds the records of several CGs interleaved ("unsorted", as
+  CANedge writes them), each record led by its CG's id;
+* ``##CG`` channel group: links next CG, first CN, acquisition name, source, ...; data: record id,
+  cycle count, flags (bit 0: VLSD group, whose records are uint32 length + bytes; bit 1: bus
+  event), path separator, data bytes and invalidation bytes per record;
+* ``##CN`` channel: links next CN, composition (its children, e.g. ``CAN_DataFrame.ID`` under
+  ``CAN_DataFrame``), name (``##TX``), source, conversion (``##CC``), data (for a VLSD channel:
+  its ``##SD`` stream or the VLSD CG); data: channel type (1 VLSD, 2 master), sync type, data type
+  (0/1 unsigned LE/BE, 2/3 signed, 4/5 float, 10 byte array), bit offset, byte offset, bit count;
+* ``##CC`` conversion: type (0 identity, 1 linear ``a + b·x``) and its parameters;
+* ``##DT``/``##SD`` the records / the VLSD stream (uint32 length + bytes per sample, the record
+  holding the uint64 offset of its sample); ``##DZ`` either of them deflated (zip type 0) or
+  transposed and deflated (1: the bytes of whole records stored column by column, the remainder
+  as is); ``##DL`` a list of them (links next DL, the blocks), ``##HL`` a DL header.
+
+A cut file (a logger's power lost, a download stopped) keeps every whole record before the cut;
+an unfinalized one (CANedge writes them so) is read to its end. Both are reported in
+``Frames.ended_early`` / ``Frames.skipped``.
+"""
+
+from __future__ import annotations
+
+import mmap
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CaptureFormatError
+from .frames import Frames, SkipReport, build_frames
+
+_HDR = struct.Struct("<4s4xQQ")
+CAN_KINDS = ("CAN_DataFrame", "CAN_RemoteFrame", "CAN_ErrorFrame")
+# CAN FD: DLC code -> payload bytes
+FD_LEN = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64], np.int64)
+
+
+@dataclass
+class _Channel:
+    name: str
+    cn_type: int
+    sync_type: int
+    data_type: int
+    bit_offset: int
+    byte_offset: int
+    bit_count: int
+    conversion: tuple | None  # (a, b) of a linear conversion, None for identity
+    data_link: int  # a VLSD channel's signal data (SD/DZ/DL/HL) or VLSD CG
+    children: list = field(default_factory=list)
+
+
+@dataclass
+class _Group:
+    record_id: int
+    cycles: int
+    flags: int
+    data_bytes: int
+    inval_bytes: int
+    channels: list
+    address: int
+    kind: str = ""  # CAN_DataFrame / CAN_RemoteFrame / CAN_ErrorFrame, else ""
+
+    @property
+    def size(self) -> int:
+        return self.data_bytes + self.inval_bytes
+
+
+class _File:
+    """The file's bytes (memory-mapped) and its blocks."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        with open(path, "rb") as fh:
+            size = fh.seek(0, 2)
+            self.mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+        self.size = size
+        self.buf = np.frombuffer(self.mm, np.uint8) if size else np.zeros(0, np.uint8)
+        self.cut = ""  # where the file ended before a block did
+        self.unfin = 0  # the unfinalized flags of the file identification block
+
+    def block(self, off: int, want: tuple = ()) -> tuple[bytes, tuple, int, int]:
+        """(id, links, data offset, data end) of the block at ``off``; its end is clipped to the
+        file's (and noted) when the file was cut inside it."""
+        if off < 64 or off + 24 > self.size:
+            raise CaptureFormatError(f"{self.path}: MDF block link {off:#x} points past the file's end ({self.size} bytes)")
+        bid, length, nlinks = _HDR.unpack_from(self.mm, off)
+        if want and bid not in want:
+            raise CaptureFormatError(f"{self.path}: expected an MDF {'/'.join(w.decode() for w in want)} block at {off:#x}, found {bid!r}")
+        if nlinks > (1 << 20) or length < 24 + 8 * nlinks:
+            raise CaptureFormatError(f"{self.path}: corrupt MDF block {bid!r} at {off:#x}")
+        d0 = off + 24 + 8 * nlinks
+        if d0 > self.size:
+            raise CaptureFormatError(f"{self.path}: the file ends inside the MDF block {bid!r} at {off:#x}")
+        links = struct.unpack_from(f"<{nlinks}Q", self.mm, off + 24)
+        end = off + length
+        if end > self.size:
+            self.cut = self.cut or f"the file ends inside its {bid.decode(errors='replace')} block at byte {off} ({end - self.size} bytes missing)"
+            end = self.size
+        return bid, links, d0, end
+
+    def text(self, link: int) -> str:
+        if not link:
+            return ""
+        bid, _, d0, end = self.block(link)
+        raw = bytes(self.mm[d0:end]).split(b"\0", 1)[0]
+        if bid == b"##MD":
+            import re
+
+            m = re.search(rb"<TX>(.*?)</TX>", raw, re.S)
+            raw = m.group(1) if m else raw
+        return raw.decode("utf-8", "replace").strip()
+
+
+def _conversion(f: _File, link: int):
+    if not link:
+        return None
+    _, _, d0, end = f.block(link, (b"##CC",))
+    cc_type = f.mm[d0]
+    if cc_type == 0:
+        return None
+    if cc_type == 1:
+        nval = struct.unpack_from("<H", f.mm, d0 + 6)[0]
+        if nval >= 2:
+            a, b = struct.unpack_from("<2d", f.mm, d0 + 24)
+            return (a, b)
+    return ("unsupported", cc_type)
+
+
+def _channels(f: _File, link: int, depth: int = 0) -> list:
+    out = []
+    seen = set()
+    while link and link not in seen and depth < 8:
+        seen.add(link)
+        _, links, d0, end = f.block(link, (b"##CN",))
+        cn_type, sync, dtype, bit_off, byte_off, bit_count = struct.unpack_from("<BBBBII", f.mm, d0)
+        ch = _Channel(f.text(links[2]), cn_type, sync, dtype, bit_off, byte_off, bit_count, _conversion(f, links[4]), links[5])
+        if links[1]:
+            bid = f.block(links[1])[0]
+            if bid == b"##CN":
+                ch.children = _channels(f, links[1], depth + 1)
+        out.append(ch)
+        link = links[0]
+    return out
+
+
+def _stream(f: _File, link: int, kinds=(b"##DT",), note: list | None = None) -> np.ndarray:
+    """The bytes of a data (or signal data) stream: one DT/SD block, a DZ, or a DL/HL list of them,
+    joined (a single uncompressed block is a view of the mapped file, no copy). In an unfinalized
+    file whose last data block's length was never written, that block runs to the file's end."""
+    note = note if note is not None else []
+    leaves: list = []
+    _leaf_blocks(f, link, kinds, leaves, note, set())
+    parts = []
+    for i, (bid, d0, end) in enumerate(leaves):
+        if bid == b"##DZ":
+            parts.append(_inflate(f, d0, end, note))
+        else:
+            if f.unfin & 4 and i == len(leaves) - 1 and end < f.size:
+                end = f.size
+            parts.append(f.buf[d0:end])
+    if not parts:
+        return np.zeros(0, np.uint8)
+    if len(parts) == 1:
+        return parts[0]
+    return np.concatenate(parts)
+
+
+def _leaf_blocks(f, link, kinds, out, note, seen):
+    while link and link not in seen:
+        seen.add(link)
+        try:
+            bid, links, d0, end = f.block(link)
+        except CaptureFormatError as e:  # a block past a cut: what came before it stays
+            note.append(str(e).split(": ", 1)[-1])
+            return False
+        if bid in kinds or bid == b"##DZ":
+            out.append((bid, d0, end))
+            return True
+        if bid == b"##HL":
+            link = links[0] if links else 0
+            continue
+        if bid == b"##DL":
+            for lk in links[1:]:
+                if lk and not _leaf_blocks(f, lk, kinds, out, note, seen):
+                    return False
+            link = links[0]
+            continue
+        raise CaptureFormatError(f"{f.path}: unexpected MDF block {bid!r} in a data list at {link:#x}")
+    return True
+
+
+def _inflate(f: _File, d0: int, end: int, note: list) -> np.ndarray:
+    """A DZ block's original bytes: inflated, and un-transposed for zip type 1."""
+    org = bytes(f.mm[d0:d0 + 2])
+    zip_type, param, org_len, zip_len = struct.unpack_from("<BxIQQ", f.mm, d0 + 2)
+    comp = f.mm[d0 + 24: min(end, d0 + 24 + zip_len)]
+    cut = d0 + 24 + zip_len > end
+    try:
+        raw = zlib.decompress(comp) if not cut else zlib.decompressobj().decompress(comp)
+    except zlib.error as e:
+        note.append(f"a corrupt compressed {org.decode(errors='replace')} block ({e})")
+        return np.zeros(0, np.uint8)
+    if cut:
+        note.append(f"the file ends inside a compressed block ({len(raw)} of {org_len} bytes recovered)")
+    out = np.frombuffer(raw, np.uint8)
+    if zip_type == 1 and param > 1:
+        if out.size < org_len:  # a transposed block needs all of it: the rows are the last thing stored
+            note.append(f"a cut transposed block: its {org_len} bytes are lost")
+            return np.zeros(0, np.uint8)
+        rows = org_len // param
+        body = out[: rows * param].reshape(param, rows).T.ravel()
+        out = np.concatenate([body, out[rows * param: org_len]])
+    elif zip_type not in (0, 1):
+        note.append(f"a compressed block of unknown zip type {zip_type}")
+        return np.zeros(0, np.uint8)
+    return out[:org_len]
+
+
+def _leaves(chs, prefix=""):
+    """Every channel below a channel list, as (full dotted name, channel)."""
+    for c in chs:
+        name = c.name if not prefix or c.name.startswith(prefix + ".") else f"{prefix}.{c.name}"
+        if c.children:
+            yield from _leaves(c.children, name)
+        else:
+            yield name, c
+
+
+def _field_ints(rec: np.ndarray, c: _Channel) -> np.ndarray:
+    """An integer (uint64 / int64) or float (float64) channel of every record: ``rec`` is
+    (n, record bytes) uint8 (a view)."""
+    nb = (c.bit_offset + c.bit_count + 7) // 8
+    big = c.data_type in (1, 3, 5)
+    if c.data_type in (4, 5):
+        dt = {32: "f4", 64: "f8"}.get(c.bit_count)
+        if dt is None or c.bit_offset:
+            raise ValueError(f"a float of {c.bit_count} bits at bit {c.bit_offset}")
+        raw = np.ascontiguousarray(rec[:, c.byte_offset: c.byte_offset + c.bit_count // 8])
+        return raw.view((">" if big else "<") + dt).ravel().astype(np.float64)
+    if c.data_type not in (0, 1, 2, 3) or nb > 8:
+        raise ValueError(f"data type {c.data_type} of {c.bit_count} bits is no integer")
+    if big and (c.bit_offset or c.bit_count % 8):
+        raise ValueError("a big-endian integer not on byte boundaries")
+    width = next(w for w in (1, 2, 4, 8) if w >= nb)
+    raw = rec[:, c.byte_offset: c.byte_offset + nb]
+    if nb != width:
+        pad = np.zeros((rec.shape[0], width), np.uint8)
+        if big:
+            pad[:, width - nb:] = raw
+        else:
+            pad[:, :nb] = raw
+        raw = pad
+    else:
+        raw = np.ascontiguousarray(raw)
+    v = raw.view(f"{'>' if big else '<'}u{width}").ravel().astype(np.uint64)
+    if c.bit_offset:
+        v = v >> np.uint64(c.bit_offset)
+    if c.bit_count < 64:
+        v = v & np.uint64((1 << c.bit_count) - 1)
+        if c.data_type in (2, 3):
+            sign = np.uint64(1 << (c.bit_count - 1))
+            return v.astype(np.int64) - ((v & sign) << np.uint64(1)).astype(np.int64)
+    elif c.data_type in (2, 3):
+        return v.view(np.int64)
+    return v
+
+
+def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
+    """Record starts and ids of an unsorted data stream (records of several groups, each led by
+    its ``idsz``-byte id; a VLSD group's records are uint32 length + bytes).
+
+    Whole arrays: the record at a position is taken to repeat with the period of the last record
+    (or the last pair of records: a frame and its VLSD bytes), and every position that period
+    predicts is checked at once; only where the pattern breaks (another group's record, another
+    payload length) is one record stepped over. A bus log's runs are long, so the steps are few.
+    Returns (starts, ids, where the stream stopped early or "")."""
+    n = buf.size
+    known = np.array(sorted(set(fixed) | set(vlsd)), np.int64)
+    fsz = np.array([fixed.get(int(k), -1) for k in known], np.int64)
+    isv = np.array([int(k) in vlsd for k in known], bool)
+    wts = (np.uint64(1) << (np.arange(idsz, dtype=np.uint64) * np.uint64(8)))
+
+    def rid_at(p):
+        p = np.asarray(p, np.int64)
+        if idsz == 1:
+            return buf[p].astype(np.int64)
+        b = buf[p[:, None] + np.arange(idsz)].astype(np.uint64)
+        return (b * wts).sum(axis=1).astype(np.int64)
+
+    def size_at(p):
+        """Total bytes of the record at each position (-1: unknown id, or not whole in the stream)."""
+        p = np.asarray(p, np.int64)
+        ok = p + idsz <= n
+        pp = np.where(ok, p, 0)
+        r = rid_at(pp)
+        j = np.searchsorted(known, r)
+        jj = np.minimum(j, known.size - 1)
+        hit = ok & (known[jj] == r)
+        s = np.where(hit, fsz[jj] + idsz, -1)
+        v = hit & isv[jj]
+        if v.any():
+            q = pp[v] + idsz
+            okl = q + 4 <= n
+            qq = np.where(okl, q, 0)
+            ln = (buf[qq].astype(np.int64) | (buf[qq + 1].astype(np.int64) << 8) | (buf[qq + 2].astype(np.int64) << 16)
+                  | (buf[qq + 3].astype(np.int64) << 24))
+            s[v] = np.where(okl, idsz + 4 + ln, -1)
+        s[hit & (p + s > n)] = -1
+        return s, r
+
+    starts, ids = [], []
+    p = 0
+    m = 256
+    stop = ""
+    while p < n:
+        s0, r0 = size_at([p])
+        s0, r0 = int(s0[0]), int(r0[0])
+        if s0 <= 0:
+            stop = (f"an unknown record id {r0} at byte {p} of the data (the rest, {n - p} bytes, is not read)"
+                    if p + idsz <= n and r0 not in set(known.tolist()) else f"a cut record at the end ({n - p} bytes)")
+            break
+        best = None
+        s1, _ = size_at([p + s0])
+        tmpl = [(0, s0, r0)]
+        if int(s1[0]) > 0:
+            tmpl2 = tmpl + [(s0, int(s1[0]), int(size_at([p + s0])[1][0]))]
+        else:
+            tmpl2 = None
+        for t in (tmpl, tmpl2):
+            if t is None:
+                continue
+            period = sum(x[1] for x in t)
+            kmax = min(m, (n - p) // period)
+            if kmax < 2:
+                continue
+            q = p + period * np.arange(kmax, dtype=np.int64)
+            good = np.ones(kmax, bool)
+            for off, sz, rid in t:
+                s, r = size_at(q + off)
+                good &= (s == sz) & (r == rid)
+            k = int(np.argmin(good)) if not good.all() else kmax
+            if k >= 2 and (best is None or k * len(t) > best[0] * len(best[1])):
+                best = (k, t, q[:k], period)
+        if best is None:
+            starts.append(np.array([p], np.int64))
+            ids.append(np.array([r0], np.int64))
+            p += s0
+            m = 256
+            continue
+        k, t, q, period = best
+        for off, _, rid in t:
+            starts.append(q + off)
+            ids.append(np.full(k, rid, np.int64))
+        p += k * period
+        m = min(m * 4, 1 << 22) if k == min(m, k) and k >= m // 2 else max(256, 2 * k)
+    if not starts:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), stop
+    st = np.concatenate(starts)
+    rid = np.concatenate(ids)
+    o = np.argsort(st, kind="stable")
+    return st[o], rid[o], stop
+
+
+def _vlsd_bytes(stream: np.ndarray, offs: np.ndarray, width: int):
+    """VLSD samples at ``offs`` in a signal-data stream (uint32 length + bytes each): (lengths,
+    (n, width) uint8 zero-padded), in whole arrays."""
+    n = offs.size
+    offs = offs.astype(np.int64)
+    ok = (offs >= 0) & (offs + 4 <= stream.size)
+    o = np.where(ok, offs, 0)
+    ln = np.zeros(n, np.int64)
+    if stream.size >= 4:
+        ln = (stream[o].astype(np.int64) | (stream[o + 1].astype(np.int64) << 8) | (stream[o + 2].astype(np.int64) << 16)
+              | (stream[o + 3].astype(np.int64) << 24))
+    ln = np.where(ok, ln, -1)
+    ln = np.where(o + 4 + np.maximum(ln, 0) <= stream.size, ln, -1)  # a sample past a cut: missing
+    w = min(width, int(ln.max()) if n and ln.max() > 0 else 0) or 0
+    out = np.zeros((n, width), np.uint8)
+    if w:
+        col = np.arange(w)
+        take = col[None, :] < np.maximum(ln, 0)[:, None]
+        idx = np.where(take, o[:, None] + 4 + col[None, :], 0)
+        out[:, :w] = np.where(take, stream[idx], 0)
+    return ln, out
+
+
+def header_start_s(path) -> float | None:
+    """The measurement's absolute start (s since 1970, UTC) from an MDF 4 header, or None. A start
+    flagged as local time (no zone given: asammdf and python-can write naive local time so) is
+    taken in this machine's zone, as asammdf reads it."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(64 + 24 + 6 * 8 + 16)
+    except OSError:
+        return None
+    if len(head) < 64 + 24 + 48 + 14 or head[:8] not in (b"MDF     ", b"UnFinMF ") or head[64:68] != b"##HD":
+        return None
+    nl = struct.unpack_from("<Q", head, 80)[0]
+    d0 = 64 + 24 + 8 * nl
+    if d0 + 14 > len(head):
+        with open(path, "rb") as fh:
+            fh.seek(d0)
+            tail = fh.read(14)
+    else:
+        tail = head[d0: d0 + 14]
+    if len(tail) < 14:
+        return None
+    ns, tz_min, dst_min, flags = struct.unpack_from("<QhhB", tail)
+    if ns == 0:
+        return None
+    t = ns / 1e9
+    if flags & 1 and not flags & 2:  # local wall time of an unknown zone: this machine's
+        import datetime as _dt
+
+        t = _dt.datetime.fromtimestamp(t, _dt.timezone.utc).replace(tzinfo=None).timestamp()
+    return t
+
+
+def read_mf4(path: str | Path, strict: bool = False) -> Frames:
+    """Read an MDF 4 bus log's CAN frames (data, remote and error frame groups, every bus channel)
+    into :class:`Frames`, absolute times from the header's start time. See the module notes."""
+    path = Path(path)
+    f = _File(path)
+    if f.size < 64 + 24 or bytes(f.mm[:8]) not in (b"MDF     ", b"UnFinMF "):
+        raise CaptureFormatError(f"{path}: not an MDF file (it does not start with 'MDF')")
+    version = int(struct.unpack_from("<H", f.mm, 28)[0])
+    if version < 400:
+        raise CaptureFormatError(f"{path}: MDF version {version / 100:.2f}; bus logs are read from MDF 4 (convert with asammdf)")
+    unfin = int(struct.unpack_from("<H", f.mm, 60)[0]) if bytes(f.mm[:8]) == b"UnFinMF " else 0
+    f.unfin = unfin
+    rep = SkipReport()
+    notes: list = []
+    start = header_start_s(path) or 0.0
+    _, hd_links, _, _ = f.block(64, (b"##HD",))
+    parts, positions = [], []
+    base = 0  # record numbers across the file (1-based in skip reports)
+    dg = hd_links[0]
+    seen_dg = set()
+    other_bus = 0
+    while dg and dg not in seen_dg:
+        seen_dg.add(dg)
+        try:
+            _, dl, d0, _ = f.block(dg, (b"##DG",))
+        except CaptureFormatError as e:
+            notes.append(str(e).split(": ", 1)[-1])
+            break
+        idsz = int(f.mm[d0])
+        groups = []
+        cg = dl[1]
+        seen_cg = set()
+        while cg and cg not in seen_cg:
+            seen_cg.add(cg)
+            _, cl, c0, _ = f.block(cg, (b"##CG",))
+            rid, cycles, flags, _sep, nbytes, ninval = struct.unpack_from("<QQHH4xII", f.mm, c0)
+            g = _Group(rid, cycles, flags, nbytes, ninval, [] if flags & 1 else _channels(f, cl[1]), cg)
+            names = {n for n, _ in _leaves(g.channels)} | {c.name for c in g.channels}
+            for k in CAN_KINDS:
+                if k in names or f"{k}.ID" in names:
+                    g.kind = k
+            groups.append(g)
+            cg = cl[0]
+        wanted = [g for g in groups if g.kind]
+        if not wanted:
+            other_bus += sum(g.cycles for g in groups if g.flags & 2 and not g.flags & 1)
+            dg = dl[0]
+            continue
+        note: list = []
+        data = _stream(f, dl[2], (b"##DT",), note)
+        if idsz:
+            fixed = {g.record_id: g.size for g in groups if not g.flags & 1}
+            vl = {g.record_id for g in groups if g.flags & 1}
+            starts, rids, stop = _walk(data, idsz, fixed, vl)
+            if stop:
+                note.append(stop)
+            by = {g.record_id: starts[rids == g.record_id] + idsz for g in groups}
+            order_of = {g.record_id: np.flatnonzero(rids == g.record_id) for g in groups}
+            vlsd_stream = {g.address: _vlsd_records(data, by[g.record_id]) for g in groups if g.flags & 1}
+            for g in groups:
+                if not g.kind and g.flags & 2 and not g.flags & 1:
+                    other_bus += int(by[g.record_id].size)
+        else:
+            g0 = wanted[0]
+            nrec = data.size // g0.size if g0.size else 0
+            if not unfin & 1 and g0.cycles < nrec:
+                nrec = int(g0.cycles)  # a finalized group's count is the truth (padding after it)
+            elif nrec < g0.cycles and not unfin & 1:
+                note.append(f"{g0.cycles - nrec} of {g0.cycles} records of {g0.kind} missing (the data ends early)")
+            by = {g0.record_id: np.arange(nrec, dtype=np.int64) * g0.size}
+            order_of = {g0.record_id: np.arange(nrec, dtype=np.int64)}
+            vlsd_stream = {}
+            wanted = [g0]
+        for g in wanted:
+            pos = by[g.record_id]
+            try:
+                fr = _group_frames(f, g, data, pos, groups, vlsd_stream, start, note, sorted_dg=not idsz)
+            except CaptureFormatError:
+                raise
+            except ValueError as e:
+                raise CaptureFormatError(f"{path}: {g.kind}: cannot read its channels ({e})") from None
+            if fr is None:
+                continue
+            parts.append(fr)
+            positions.append(base + order_of[g.record_id])
+        base += int(sum(v.size for v in order_of.values()))
+        notes.extend(note)
+        dg = dl[0]
+    f_cut = f.cut
+    if not parts:
+        if notes or f_cut:
+            raise CaptureFormatError(f"{path}: no CAN frame could be read ({'; '.join(notes) or f_cut})")
+        raise CaptureFormatError(f"{path}: no CAN_DataFrame bus-logging group in this MDF file"
+                                 + (f" ({other_bus} records of other bus events)" if other_bus else ""))
+    if other_bus:
+        rep.counts["records of other (non-CAN) bus events"] = other_bus
+    fr = Frames.concat(parts) if len(parts) > 1 else parts[0]
+    pos = np.concatenate(positions)
+    t = fr.timestamp_s
+    if len(parts) > 1 or (t.size > 1 and (np.diff(t) < 0).any()):
+        order = np.lexsort((pos, t))
+        fr = fr.take(order)
+    fr.source = str(path)
+    fr.lines_read = len(fr)
+    fr.skipped = rep
+    ended = "; ".join(dict.fromkeys(notes)) or f_cut
+    fr.ended_early = ended
+    if strict and (rep.total or ended):
+        raise CaptureFormatError(f"{path}: {rep.describe() if rep.total else 'the file ends early, ' + ended} (--strict)")
+    return fr
+
+
+def _vlsd_records(data: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """The records of a VLSD channel group (uint32 length + bytes, the id stripped) joined into a
+    signal-data stream, in whole arrays: a VLSD channel's offsets index this stream."""
+    if pos.size == 0:
+        return np.zeros(0, np.uint8)
+    ln = (data[pos].astype(np.int64) | (data[pos + 1].astype(np.int64) << 8) | (data[pos + 2].astype(np.int64) << 16)
+          | (data[pos + 3].astype(np.int64) << 24)) + 4
+    total = int(ln.sum())
+    out_start = np.concatenate([[0], np.cumsum(ln)[:-1]])
+    # every byte's source: its record's start + its place in the record
+    rec = np.repeat(np.arange(pos.size), ln)
+    src = pos[rec] + (np.arange(total) - out_start[rec])
+    return data[src]
+
+
+def _group_frames(f, g: _Group, data, pos, groups, vlsd_stream, start, note, sorted_dg) -> Frames | None:
+    n = pos.size
+    leaves = {}
+    master = None
+    for name, c in _leaves(g.channels):
+        if c.cn_type in (2, 3) and c.sync_type in (0, 1):
+            master = master or c
+            continue
+        leaves[name.rsplit(".", 1)[-1] if name.startswith(g.kind + ".") else name] = c
+    if "ID" not in leaves:
+        raise CaptureFormatError(f"{f.path}: the {g.kind} group has no ID channel")
+    if sorted_dg:
+        if n:
+            rec = np.lib.stride_tricks.as_strided(data, shape=(n, g.size), strides=(g.size, 1))
+        else:
+            rec = np.zeros((0, g.size), np.uint8)
+    else:
+        need = max((c.byte_offset + (c.bit_offset + c.bit_count + 7) // 8 for c in list(leaves.values()) + [master] if c is not None
+                    and not (c.data_type == 10 and c.cn_type == 0 and c.bit_count > 64)), default=0)
+        need = min(max(need, 1), g.size)
+        rec = data[pos[:, None] + np.arange(need)] if n else np.zeros((0, need), np.uint8)
+
+    def ints(name, default=None):
+        c = leaves.get(name)
+        if c is None:
+            return default
+        if c.cn_type == 1:
+            raise ValueError(f"{name} is variable-length")
+        return _field_ints(rec, c)
+
+    if master is not None:
+        if master.cn_type == 3:  # virtual master: the record index
+            t = np.arange(n, dtype=np.float64)
+        else:
+            t = _field_ints(rec, master).astype(np.float64)
+        cv = master.conversion
+        if cv is not None:
+            if cv[0] == "unsupported":
+                raise ValueError(f"time conversion of type {cv[1]}")
+            t = cv[0] + cv[1] * t
+    else:
+        t = np.zeros(n)
+    raw_id = ints("ID").astype(np.uint64)
+    ide = ints("IDE")
+    ide = (raw_id & np.uint64(0x80000000)) != 0 if ide is None else ide.astype(bool)
+    ids = (raw_id & np.uint64(0x1FFFFFFF)).astype(np.uint32)
+    bus = ints("BusChannel", np.zeros(n, np.uint64)).astype(np.int64)
+    edl = ints("EDL", np.zeros(n, np.uint64)).astype(bool)
+    dlc_code = ints("DLC")
+    dlen = ints("DataLength")
+    if dlen is None and dlc_code is not None:
+        code = np.minimum(dlc_code.astype(np.int64), 15)
+        dlen = np.where(edl, FD_LEN[code], np.minimum(code, 8))
+    db = leaves.get("DataBytes")
+    width = 8
+    if db is not None and db.cn_type == 1:  # variable-length: offsets into the signal data
+        offs = _field_ints(rec, db).astype(np.int64)
+        stream = _vlsd_source(f, db, groups, vlsd_stream, note)
+        width = 64 if edl.any() else 8
+        ln, payload = _vlsd_bytes(stream, offs, 64)
+        if (ln > 8).any() and width == 8:
+            width = 64
+        payload = payload[:, :width]
+        if dlen is None:
+            dlen = np.maximum(ln, 0)
+        else:
+            dlen = np.where(ln >= 0, np.minimum(dlen.astype(np.int64), ln), 0)
+        missing = int((ln < 0).sum())
+        if missing:
+            note.append(f"{missing} frames' data bytes past the file's end (kept with no data)")
+    elif db is not None:
+        nb = db.bit_count // 8
+        if dlen is None:
+            dlen = np.full(n, nb)
+        dl = np.minimum(dlen.astype(np.int64), nb)
+        width = 64 if (edl.any() or (dl > 8).any()) else 8
+        k = min(width, nb)
+        if sorted_dg:
+            payload = np.zeros((n, width), np.uint8)
+            payload[:, :k] = rec[:, db.byte_offset: db.byte_offset + k]
+        else:
+            payload = np.zeros((n, width), np.uint8)
+            payload[:, :k] = data[pos[:, None] + db.byte_offset + np.arange(k)] if n else 0
+        dlen = dl
+        # bytes past the frame's length are zero in Frames
+        if (dl < width).any():
+            payload[np.arange(width)[None, :] >= dl[:, None]] = 0
+    else:
+        payload = np.zeros((n, 8), np.uint8)
+        if dlen is None:
+            dlen = np.zeros(n)
+    dlen = np.asarray(dlen, np.int64)
+    remote = g.kind == "CAN_RemoteFrame"
+    err = g.kind == "CAN_ErrorFrame"
+    if remote:
+        payload[:] = 0
+        if dlen is None or leaves.get("DataLength") is None:
+            dlen = np.minimum(dlc_code.astype(np.int64), 8) if dlc_code is not None else np.zeros(n, np.int64)
+    ubus = np.unique(bus)
+    codes = np.searchsorted(ubus, bus).astype(np.int16)
+    return build_frames(t + start, codes, [f"CAN{int(b)}" for b in ubus], ids, ide, edl, np.full(n, err), np.full(n, remote),
+                        np.minimum(dlen, 255).astype(np.uint8), payload, lines_read=n, source=str(f.path))
+
+
+def _vlsd_source(f, c: _Channel, groups, vlsd_stream, note) -> np.ndarray:
+    """The signal-data stream a VLSD channel's offsets index: its SD (DZ, DL, HL) blocks, or the
+    records of the VLSD channel group its data link names."""
+    if not c.data_link:
+        return np.zeros(0, np.uint8)
+    if c.data_link in vlsd_stream:
+        return vlsd_stream[c.data_link]
+    bid = f.block(c.data_link)[0]
+    if bid == b"##CG":
+        return np.zeros(0, np.uint8)  # a VLSD group of another (sorted) data group: not a layout bus loggers use
+    return _stream(f, c.data_link, (b"##SD",), note)
