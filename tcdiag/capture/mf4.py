@@ -159,24 +159,46 @@ def _channels(f: _File, link: int, depth: int = 0) -> list:
 
 def _stream(f: _File, link: int, kinds=(b"##DT",), note: list | None = None) -> np.ndarray:
     """The bytes of a data (or signal data) stream: one DT/SD block, a DZ, or a DL/HL list of them,
-    joined (a single uncompressed block is a view of the mapped file, no copy). In an unfinalized
-    file whose last data block's length was never written, that block runs to the file's end."""
+    joined (a single uncompressed block is a view of the mapped file, no copy). Compressed blocks
+    are inflated on a thread per core (zlib releases the GIL) straight into the joined buffer. In
+    an unfinalized file whose last data block's length was never written, that block runs to the
+    file's end."""
     note = note if note is not None else []
     leaves: list = []
     _leaf_blocks(f, link, kinds, leaves, note, set())
-    parts = []
-    for i, (bid, d0, end) in enumerate(leaves):
-        if bid == b"##DZ":
-            parts.append(_inflate(f, d0, end, note))
-        else:
-            if f.unfin & 4 and i == len(leaves) - 1 and end < f.size:
-                end = f.size
-            parts.append(f.buf[d0:end])
-    if not parts:
+    if leaves and f.unfin & 4 and leaves[-1][0] != b"##DZ" and leaves[-1][2] < f.size:
+        leaves[-1] = (leaves[-1][0], leaves[-1][1], f.size)
+    if not leaves:
         return np.zeros(0, np.uint8)
-    if len(parts) == 1:
-        return parts[0]
-    return np.concatenate(parts)
+    if len(leaves) == 1:
+        bid, d0, end = leaves[0]
+        return _inflate(f, d0, end, note) if bid == b"##DZ" else f.buf[d0:end]
+    sizes = [int(struct.unpack_from("<Q", f.mm, d0 + 8)[0]) if bid == b"##DZ" else end - d0 for bid, d0, end in leaves]
+    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    out = np.empty(int(starts[-1]), np.uint8)
+    got = [0] * len(leaves)
+
+    def fill(i):
+        bid, d0, end = leaves[i]
+        dst = out[starts[i]: starts[i + 1]]
+        if bid == b"##DZ":
+            got[i] = _inflate(f, d0, end, note, dst)
+        else:
+            dst[:] = f.buf[d0:end]
+            got[i] = end - d0
+
+    if any(b == b"##DZ" for b, _, _ in leaves) and len(leaves) > 2:
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(len(leaves), os.cpu_count() or 1, 8)) as ex:
+            list(ex.map(fill, range(len(leaves))))
+    else:
+        for i in range(len(leaves)):
+            fill(i)
+    if got != sizes:  # a block came short (a cut or corrupt one): keep what each gave, in order
+        out = np.concatenate([out[starts[i]: starts[i] + got[i]] for i in range(len(leaves))])
+    return out
 
 
 def _leaf_blocks(f, link, kinds, out, note, seen):
@@ -203,31 +225,42 @@ def _leaf_blocks(f, link, kinds, out, note, seen):
     return True
 
 
-def _inflate(f: _File, d0: int, end: int, note: list) -> np.ndarray:
-    """A DZ block's original bytes: inflated, and un-transposed for zip type 1."""
-    org = bytes(f.mm[d0:d0 + 2])
+def _inflate(f: _File, d0: int, end: int, note: list, dst: np.ndarray | None = None, transposed: bool = False):
+    """A DZ block's original bytes: inflated, and un-transposed for zip type 1 (unless
+    ``transposed``: then as stored, column by column). With ``dst`` (a buffer of the original
+    length) they are written there and their count returned."""
+    org = bytes(f.mm[d0:d0 + 2]).decode(errors="replace")
     zip_type, param, org_len, zip_len = struct.unpack_from("<BxIQQ", f.mm, d0 + 2)
     comp = f.mm[d0 + 24: min(end, d0 + 24 + zip_len)]
     cut = d0 + 24 + zip_len > end
+    empty = 0 if dst is not None else np.zeros(0, np.uint8)
+    if zip_type not in (0, 1):
+        note.append(f"a compressed {org} block of unknown zip type {zip_type}")
+        return empty
     try:
-        raw = zlib.decompress(comp) if not cut else zlib.decompressobj().decompress(comp)
+        raw = zlib.decompress(comp, bufsize=max(int(org_len), 1)) if not cut else zlib.decompressobj().decompress(comp)
     except zlib.error as e:
-        note.append(f"a corrupt compressed {org.decode(errors='replace')} block ({e})")
-        return np.zeros(0, np.uint8)
+        note.append(f"a corrupt compressed {org} block ({e})")
+        return empty
     if cut:
         note.append(f"the file ends inside a compressed block ({len(raw)} of {org_len} bytes recovered)")
-    out = np.frombuffer(raw, np.uint8)
-    if zip_type == 1 and param > 1:
-        if out.size < org_len:  # a transposed block needs all of it: the rows are the last thing stored
+    src = np.frombuffer(raw, np.uint8)[:org_len]
+    if transposed and src.size < org_len:
+        note.append(f"a cut transposed block: its {org_len} bytes are lost")
+        return empty
+    if zip_type == 1 and param > 1 and not transposed:
+        if src.size < org_len:  # a transposed block needs all of it: the rows are the last thing stored
             note.append(f"a cut transposed block: its {org_len} bytes are lost")
-            return np.zeros(0, np.uint8)
+            return empty
         rows = org_len // param
-        body = out[: rows * param].reshape(param, rows).T.ravel()
-        out = np.concatenate([body, out[rows * param: org_len]])
-    elif zip_type not in (0, 1):
-        note.append(f"a compressed block of unknown zip type {zip_type}")
-        return np.zeros(0, np.uint8)
-    return out[:org_len]
+        out = dst if dst is not None else np.empty(org_len, np.uint8)
+        out[: rows * param].reshape(rows, param)[:] = src[: rows * param].reshape(param, rows).T
+        out[rows * param: org_len] = src[rows * param:]
+        return org_len if dst is not None else out
+    if dst is not None:
+        dst[: src.size] = src
+        return int(src.size)
+    return src
 
 
 def _leaves(chs, prefix=""):
@@ -240,41 +273,141 @@ def _leaves(chs, prefix=""):
             yield name, c
 
 
-def _field_ints(rec: np.ndarray, c: _Channel) -> np.ndarray:
-    """An integer (uint64 / int64) or float (float64) channel of every record: ``rec`` is
-    (n, record bytes) uint8 (a view)."""
+class _Records:
+    """The records of one channel group, as segments: row-major ``(n_i, size)`` views of the file
+    (one per DT block, no copy) or column-major ``(size, n_i)`` arrays (a transposed DZ block as
+    inflated: byte j of every record is one contiguous run, so a field needs no transposition of
+    the block, only of its own few bytes). ``take(offset, k)`` gives every record's bytes
+    ``[offset, offset + k)`` as one contiguous ``(n, k)`` array."""
+
+    def __init__(self, segments: list, size: int):
+        self.segments = [sg for sg in segments if sg[1].size]
+        self.size = size
+        self.n = sum(a.shape[0] if kind == "rows" else a.shape[1] for kind, a in self.segments)
+
+    def limit(self, n: int) -> None:
+        """Keep the first ``n`` records."""
+        keep, left = [], n
+        for kind, a in self.segments:
+            m = a.shape[0] if kind == "rows" else a.shape[1]
+            if left <= 0:
+                break
+            keep.append((kind, a[:left] if kind == "rows" else a[:, :left]))
+            left -= min(m, left)
+        self.segments = keep
+        self.n = min(self.n, n)
+
+    def take(self, off: int, k: int) -> np.ndarray:
+        if len(self.segments) == 1 and self.segments[0][0] == "rows":
+            return np.array(self.segments[0][1][:, off: off + k], order="C")
+        out = np.empty((self.n, k), np.uint8)
+        i = 0
+        for kind, a in self.segments:
+            if kind == "rows":
+                m = a.shape[0]
+                out[i: i + m] = a[:, off: off + k]
+            else:
+                m = a.shape[1]
+                if k == 1:
+                    out[i: i + m, 0] = a[off]
+                else:
+                    out[i: i + m] = a[off: off + k].T
+            i += m
+        return out
+
+
+def _segments(f: _File, link: int, size: int, note: list) -> _Records | None:
+    """The records of a sorted data group as :class:`_Records`, when every data block holds whole
+    records (as writers store them); None when records straddle blocks (then the joined stream is
+    read instead)."""
+    leaves: list = []
+    _leaf_blocks(f, link, (b"##DT",), leaves, note, set())
+    if leaves and f.unfin & 4 and leaves[-1][0] != b"##DZ" and leaves[-1][2] < f.size:
+        leaves[-1] = (leaves[-1][0], leaves[-1][1], f.size)
+    plan = []
+    for i, (bid, d0, end) in enumerate(leaves):
+        last = i == len(leaves) - 1
+        if bid == b"##DZ":
+            zip_type, param, org_len = struct.unpack_from("<BxIQ", f.mm, d0 + 2)
+            if org_len % size and not last:
+                return None
+            plan.append(("dz", d0, end, zip_type == 1 and param == size and org_len % size == 0))
+        else:
+            if (end - d0) % size and not last:
+                return None
+            plan.append(("dt", d0, end, False))
+    segs: list = [None] * len(plan)
+
+    def fill(i):
+        kind, d0, end, cols = plan[i]
+        if kind == "dt":
+            m = (end - d0) // size
+            segs[i] = ("rows", np.lib.stride_tricks.as_strided(f.buf[d0:], shape=(m, size), strides=(size, 1)))
+        elif cols:
+            raw = _inflate(f, d0, end, note, transposed=True)
+            m = raw.size // size
+            segs[i] = ("cols", raw[: m * size].reshape(size, m)) if raw.size == m * size else ("rows", np.zeros((0, size), np.uint8))
+        else:
+            raw = _inflate(f, d0, end, note)
+            m = raw.size // size
+            segs[i] = ("rows", raw[: m * size].reshape(m, size))
+
+    if sum(p[0] == "dz" for p in plan) > 1:
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(len(plan), os.cpu_count() or 1, 8)) as ex:
+            list(ex.map(fill, range(len(plan))))
+    else:
+        for i in range(len(plan)):
+            fill(i)
+    # a block that came short (cut, corrupt) ends the group's records there: what follows it is not
+    # the records that follow
+    out = []
+    for i, (kind, d0, end, cols) in enumerate(plan):
+        out.append(segs[i])
+        a = segs[i][1]
+        m = a.shape[0] if segs[i][0] == "rows" else a.shape[1]
+        full = (end - d0) // size if kind == "dt" else struct.unpack_from("<Q", f.mm, d0 + 8)[0] // size
+        if m < full and i < len(plan) - 1:
+            note.append(f"records after a damaged data block are not read ({len(plan) - 1 - i} blocks)")
+            break
+    return _Records(out, size)
+
+
+def _field_ints(take, c: _Channel) -> np.ndarray:
+    """An integer (uint64 / int64) or float (float64) channel of every record; ``take(offset, k)``
+    gives the records' bytes [offset, offset + k) as a contiguous (n, k) array."""
     nb = (c.bit_offset + c.bit_count + 7) // 8
     big = c.data_type in (1, 3, 5)
     if c.data_type in (4, 5):
         dt = {32: "f4", 64: "f8"}.get(c.bit_count)
         if dt is None or c.bit_offset:
             raise ValueError(f"a float of {c.bit_count} bits at bit {c.bit_offset}")
-        raw = np.ascontiguousarray(rec[:, c.byte_offset: c.byte_offset + c.bit_count // 8])
-        return raw.view((">" if big else "<") + dt).ravel().astype(np.float64)
+        return take(c.byte_offset, c.bit_count // 8).view((">" if big else "<") + dt).ravel().astype(np.float64)
     if c.data_type not in (0, 1, 2, 3) or nb > 8:
         raise ValueError(f"data type {c.data_type} of {c.bit_count} bits is no integer")
     if big and (c.bit_offset or c.bit_count % 8):
         raise ValueError("a big-endian integer not on byte boundaries")
     width = next(w for w in (1, 2, 4, 8) if w >= nb)
-    raw = rec[:, c.byte_offset: c.byte_offset + nb]
+    raw = take(c.byte_offset, nb)
     if nb != width:
-        pad = np.zeros((rec.shape[0], width), np.uint8)
+        pad = np.zeros((raw.shape[0], width), np.uint8)
         if big:
             pad[:, width - nb:] = raw
         else:
             pad[:, :nb] = raw
         raw = pad
-    else:
-        raw = np.ascontiguousarray(raw)
-    v = raw.view(f"{'>' if big else '<'}u{width}").ravel().astype(np.uint64)
+    v = raw.view(f"{'>' if big else '<'}u{width}").ravel()
     if c.bit_offset:
-        v = v >> np.uint64(c.bit_offset)
-    if c.bit_count < 64:
-        v = v & np.uint64((1 << c.bit_count) - 1)
-        if c.data_type in (2, 3):
+        v = v >> np.array(c.bit_offset, v.dtype)
+    if c.bit_count < 8 * width:
+        v = v & np.array((1 << c.bit_count) - 1, v.dtype)
+    if c.data_type in (2, 3):
+        v = v.astype(np.uint64)
+        if c.bit_count < 64:
             sign = np.uint64(1 << (c.bit_count - 1))
             return v.astype(np.int64) - ((v & sign) << np.uint64(1)).astype(np.int64)
-    elif c.data_type in (2, 3):
         return v.view(np.int64)
     return v
 
@@ -479,8 +612,8 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
             dg = dl[0]
             continue
         note: list = []
-        data = _stream(f, dl[2], (b"##DT",), note)
         if idsz:
+            data = _stream(f, dl[2], (b"##DT",), note)
             fixed = {g.record_id: g.size for g in groups if not g.flags & 1}
             vl = {g.record_id for g in groups if g.flags & 1}
             starts, rids, stop = _walk(data, idsz, fixed, vl)
@@ -494,19 +627,31 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
                     other_bus += int(by[g.record_id].size)
         else:
             g0 = wanted[0]
-            nrec = data.size // g0.size if g0.size else 0
+            recs = _segments(f, dl[2], g0.size, note) if g0.size else _Records([], 1)
+            if recs is None:  # records straddle the data blocks: read the joined stream
+                data = _stream(f, dl[2], (b"##DT",), note)
+                m = data.size // g0.size
+                recs = _Records([("rows", np.lib.stride_tricks.as_strided(data, shape=(m, g0.size), strides=(g0.size, 1)))], g0.size)
+            nrec = recs.n
             if not unfin & 1 and g0.cycles < nrec:
                 nrec = int(g0.cycles)  # a finalized group's count is the truth (padding after it)
             elif nrec < g0.cycles and not unfin & 1:
                 note.append(f"{g0.cycles - nrec} of {g0.cycles} records of {g0.kind} missing (the data ends early)")
-            by = {g0.record_id: np.arange(nrec, dtype=np.int64) * g0.size}
+            recs.limit(nrec)
             order_of = {g0.record_id: np.arange(nrec, dtype=np.int64)}
             vlsd_stream = {}
             wanted = [g0]
         for g in wanted:
-            pos = by[g.record_id]
+            if idsz:
+                pos = by[g.record_id]
+
+                def take(o, k, _pos=pos, _data=data):
+                    return _data[_pos[:, None] + (o + np.arange(k))] if _pos.size else np.zeros((0, k), np.uint8)
+                n = pos.size
+            else:
+                take, n = recs.take, recs.n
             try:
-                fr = _group_frames(f, g, data, pos, groups, vlsd_stream, start, note, sorted_dg=not idsz)
+                fr = _group_frames(f, g, take, n, groups, vlsd_stream, start, note)
             except CaptureFormatError:
                 raise
             except ValueError as e:
@@ -557,8 +702,7 @@ def _vlsd_records(data: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return data[src]
 
 
-def _group_frames(f, g: _Group, data, pos, groups, vlsd_stream, start, note, sorted_dg) -> Frames | None:
-    n = pos.size
+def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> Frames | None:
     leaves = {}
     master = None
     for name, c in _leaves(g.channels):
@@ -568,16 +712,6 @@ def _group_frames(f, g: _Group, data, pos, groups, vlsd_stream, start, note, sor
         leaves[name.rsplit(".", 1)[-1] if name.startswith(g.kind + ".") else name] = c
     if "ID" not in leaves:
         raise CaptureFormatError(f"{f.path}: the {g.kind} group has no ID channel")
-    if sorted_dg:
-        if n:
-            rec = np.lib.stride_tricks.as_strided(data, shape=(n, g.size), strides=(g.size, 1))
-        else:
-            rec = np.zeros((0, g.size), np.uint8)
-    else:
-        need = max((c.byte_offset + (c.bit_offset + c.bit_count + 7) // 8 for c in list(leaves.values()) + [master] if c is not None
-                    and not (c.data_type == 10 and c.cn_type == 0 and c.bit_count > 64)), default=0)
-        need = min(max(need, 1), g.size)
-        rec = data[pos[:, None] + np.arange(need)] if n else np.zeros((0, need), np.uint8)
 
     def ints(name, default=None):
         c = leaves.get(name)
@@ -585,13 +719,13 @@ def _group_frames(f, g: _Group, data, pos, groups, vlsd_stream, start, note, sor
             return default
         if c.cn_type == 1:
             raise ValueError(f"{name} is variable-length")
-        return _field_ints(rec, c)
+        return _field_ints(take, c)
 
     if master is not None:
         if master.cn_type == 3:  # virtual master: the record index
             t = np.arange(n, dtype=np.float64)
         else:
-            t = _field_ints(rec, master).astype(np.float64)
+            t = _field_ints(take, master).astype(np.float64)
         cv = master.conversion
         if cv is not None:
             if cv[0] == "unsupported":
@@ -613,7 +747,7 @@ def _group_frames(f, g: _Group, data, pos, groups, vlsd_stream, start, note, sor
     db = leaves.get("DataBytes")
     width = 8
     if db is not None and db.cn_type == 1:  # variable-length: offsets into the signal data
-        offs = _field_ints(rec, db).astype(np.int64)
+        offs = take(db.byte_offset, 8).view("<u8").ravel().astype(np.int64)
         stream = _vlsd_source(f, db, groups, vlsd_stream, note)
         width = 64 if edl.any() else 8
         ln, payload = _vlsd_bytes(stream, offs, 64)
@@ -634,16 +768,14 @@ def _group_frames(f, g: _Group, data, pos, groups, vlsd_stream, start, note, sor
         dl = np.minimum(dlen.astype(np.int64), nb)
         width = 64 if (edl.any() or (dl > 8).any()) else 8
         k = min(width, nb)
-        if sorted_dg:
-            payload = np.zeros((n, width), np.uint8)
-            payload[:, :k] = rec[:, db.byte_offset: db.byte_offset + k]
-        else:
-            payload = np.zeros((n, width), np.uint8)
-            payload[:, :k] = data[pos[:, None] + db.byte_offset + np.arange(k)] if n else 0
+        payload = take(db.byte_offset, k)
+        if k < width:
+            payload = np.concatenate([payload, np.zeros((n, width - k), np.uint8)], axis=1)
         dlen = dl
         # bytes past the frame's length are zero in Frames
-        if (dl < width).any():
-            payload[np.arange(width)[None, :] >= dl[:, None]] = 0
+        short = np.flatnonzero(dl < width)
+        if short.size:
+            payload[short[:, None], np.arange(width)[None, :]] *= (np.arange(width)[None, :] < dl[short, None])
     else:
         payload = np.zeros((n, 8), np.uint8)
         if dlen is None:
@@ -655,8 +787,11 @@ def _group_frames(f, g: _Group, data, pos, groups, vlsd_stream, start, note, sor
         payload[:] = 0
         if dlen is None or leaves.get("DataLength") is None:
             dlen = np.minimum(dlc_code.astype(np.int64), 8) if dlc_code is not None else np.zeros(n, np.int64)
-    ubus = np.unique(bus)
-    codes = np.searchsorted(ubus, bus).astype(np.int16)
+    if n and 0 <= bus.min() and bus.max() < 4096:
+        ubus = np.flatnonzero(np.bincount(bus))
+    else:
+        ubus = np.unique(bus)
+    codes = np.searchsorted(ubus, bus).astype(np.int16) if ubus.size > 1 else np.zeros(n, np.int16)
     return build_frames(t + start, codes, [f"CAN{int(b)}" for b in ubus], ids, ide, edl, np.full(n, err), np.full(n, remote),
                         np.minimum(dlen, 255).astype(np.uint8), payload, lines_read=n, source=str(f.path))
 
