@@ -656,10 +656,12 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
                 raise
             except ValueError as e:
                 raise CaptureFormatError(f"{path}: {g.kind}: cannot read its channels ({e})") from None
-            if fr is None:
-                continue
+            fr, keep = fr
+            where = base + order_of[g.record_id]
+            if keep is not None:
+                fr, where = fr.take(keep), where[keep]
             parts.append(fr)
-            positions.append(base + order_of[g.record_id])
+            positions.append(where)
         base += int(sum(v.size for v in order_of.values()))
         notes.extend(note)
         dg = dl[0]
@@ -702,7 +704,8 @@ def _vlsd_records(data: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return data[src]
 
 
-def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> Frames | None:
+def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tuple:
+    """The frames of one CAN group, and which of them are whole (None: all)."""
     leaves = {}
     master = None
     for name, c in _leaves(g.channels):
@@ -746,6 +749,7 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> Fr
         dlen = np.where(edl, FD_LEN[code], np.minimum(code, 8))
     db = leaves.get("DataBytes")
     width = 8
+    lost = None
     if db is not None and db.cn_type == 1:  # variable-length: offsets into the signal data
         offs = take(db.byte_offset, 8).view("<u8").ravel().astype(np.int64)
         stream = _vlsd_source(f, db, groups, vlsd_stream, note)
@@ -758,9 +762,9 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> Fr
             dlen = np.maximum(ln, 0)
         else:
             dlen = np.where(ln >= 0, np.minimum(dlen.astype(np.int64), ln), 0)
-        missing = int((ln < 0).sum())
-        if missing:
-            note.append(f"{missing} frames' data bytes past the file's end (kept with no data)")
+        if (ln < 0).any():  # its data bytes lie past a cut: the frame is not whole
+            lost = ln < 0
+            note.append(f"{int(lost.sum())} frames whose data bytes lie past the file's end are not read")
     elif db is not None:
         nb = db.bit_count // 8
         if dlen is None:
@@ -781,6 +785,8 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> Fr
         if dlen is None:
             dlen = np.zeros(n)
     dlen = np.asarray(dlen, np.int64)
+    if lost is not None:
+        dlen = np.where(lost, 0, dlen)
     remote = g.kind == "CAN_RemoteFrame"
     err = g.kind == "CAN_ErrorFrame"
     if remote:
@@ -792,8 +798,9 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> Fr
     else:
         ubus = np.unique(bus)
     codes = np.searchsorted(ubus, bus).astype(np.int16) if ubus.size > 1 else np.zeros(n, np.int16)
-    return build_frames(t + start, codes, [f"CAN{int(b)}" for b in ubus], ids, ide, edl, np.full(n, err), np.full(n, remote),
-                        np.minimum(dlen, 255).astype(np.uint8), payload, lines_read=n, source=str(f.path))
+    fr = build_frames(t + start, codes, [f"CAN{int(b)}" for b in ubus], ids, ide, edl, np.full(n, err), np.full(n, remote),
+                      np.minimum(dlen, 255).astype(np.uint8), payload, lines_read=n, source=str(f.path))
+    return fr, (None if lost is None else ~lost)
 
 
 def _vlsd_source(f, c: _Channel, groups, vlsd_stream, note) -> np.ndarray:

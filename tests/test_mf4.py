@@ -1,0 +1,308 @@
+"""MDF 4 bus logs (tcdiag.capture.mf4) against asammdf, the reference reader, on files as loggers
+write them: python-can's MF4Writer (plain, deflate, transposed + deflate), CANedge-style
+(unsorted, unfinalized, packed bits, fixed or VLSD data bytes), asammdf's own sorted copies; the
+decoded values against asammdf's ``extract_bus_logging``; cut files."""
+
+import re
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from asammdf import MDF
+
+from tcdiag.capture import read_capture
+from tcdiag.capture.mf4 import header_start_s, read_mf4
+from tcdiag.decode import Decoder, bundled_dbc_paths, load_dbcs
+from tcdiag.errors import CaptureFormatError
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from mdf_writer import write_canedge_style  # noqa: E402
+
+RNG = np.random.default_rng(27)
+T0 = 1_760_000_000.0
+
+
+def _bus(n_per=30, fd=True):
+    """cantools-encoded frames of every bundled single-frame message on two channels, with remote,
+    error and (optionally) CAN FD frames between them, in time order (python-can Messages)."""
+    dbcs = load_dbcs()
+    msgs = []
+    for k, m in enumerate(dbcs.messages):
+        if m.length > 8:
+            continue
+        cm = m.cantools_message
+        for i in range(n_per):
+            data = cm.encode({s.name: float(RNG.uniform(s.minimum, s.maximum)) for s in cm.signals}, strict=False)
+            ts = T0 + 0.01 * i + 0.0001 * k
+            msgs.append(can.Message(timestamp=ts, arbitration_id=m.frame_id, is_extended_id=m.is_extended, data=data,
+                                    channel="can0" if m.j1939 else "can1", is_rx=True))
+    for i in range(10):
+        ts = T0 + 0.0333 * i + 0.00005
+        msgs.append(can.Message(timestamp=ts, arbitration_id=0x7E0 + i, is_remote_frame=True, dlc=i % 9, channel="can1"))
+        msgs.append(can.Message(timestamp=ts + 0.00001, arbitration_id=0x4, is_error_frame=True, channel="can0",
+                                data=bytes([0, 0, 8, 0, 0, 0, 0, 0])))
+        msgs.append(can.Message(timestamp=ts + 0.00002, arbitration_id=0x18FF0000 + i, is_extended_id=True, channel="can0",
+                                data=bytes(range(i % 8))))  # short frames: DataLength below 8
+        if fd:
+            msgs.append(can.Message(timestamp=ts + 0.00003, arbitration_id=0x123, is_fd=True, bitrate_switch=True, channel="can1",
+                                    data=bytes(range(12 + 4 * (i % 4)))))
+    msgs.sort(key=lambda m: m.timestamp)
+    return dbcs, msgs
+
+
+def _write_pycan(msgs, path, level):
+    w = can.MF4Writer(str(path), compression_level=level)
+    for m in msgs:
+        w.on_message_received(m)
+    w.stop()
+    return path
+
+
+def _asammdf_frames(path):
+    """Every CAN frame of an MDF bus log as asammdf reads it (its channels, group by group):
+    (kind, absolute time, bus, id, ide, payload bytes) in file-group order."""
+    mdf = MDF(str(path))
+    start = mdf.header.start_time.timestamp()
+    rows = []
+    for gi, g in enumerate(mdf.groups):
+        names = {c.name for c in g.channels}
+        kind = next((k for k in ("CAN_DataFrame", "CAN_RemoteFrame", "CAN_ErrorFrame") if f"{k}.ID" in names), None)
+        if kind is None:
+            continue
+
+        def get(name, _gi=gi):
+            return mdf.get(f"{kind}.{name}", _gi, raw=True)
+
+        ids = get("ID")
+        t = ids.timestamps + start
+        bus = get("BusChannel").samples.astype(int)
+        ide = get("IDE").samples.astype(bool)
+        dl = get("DataLength").samples.astype(int) if f"{kind}.DataLength" in names else np.zeros(t.size, int)
+        db = get("DataBytes").samples if f"{kind}.DataBytes" in names else None
+        for i in range(t.size):
+            payload = b"" if db is None or kind == "CAN_RemoteFrame" else bytes(np.asarray(db[i], np.uint8)[: dl[i]])
+            rows.append((kind, float(t[i]), int(bus[i]), int(ids.samples[i]) & 0x1FFFFFFF, bool(ide[i]), payload))
+    mdf.close()
+    return rows
+
+
+def _ours(fr):
+    kind = np.where(fr.is_remote, "CAN_RemoteFrame", np.where(fr.is_error, "CAN_ErrorFrame", "CAN_DataFrame"))
+    names = fr.channel_names()
+    return [(str(kind[i]), float(fr.timestamp_s[i]), int(names[i][3:]), int(fr.arbitration_id[i]), bool(fr.is_extended[i]),
+             b"" if fr.is_remote[i] else bytes(fr.data[i, : fr.dlc[i]])) for i in range(len(fr))]
+
+
+def _assert_same_frames(fr, ref, atol=1e-6):
+    """Frame for frame (each kind in its own order, as asammdf keeps each group), times to 1 µs."""
+    ours = _ours(fr)
+    assert len(ours) == len(ref)
+    for kind in ("CAN_DataFrame", "CAN_RemoteFrame", "CAN_ErrorFrame"):
+        a = [r for r in ours if r[0] == kind]
+        b = [r for r in ref if r[0] == kind]
+        assert [r[2:] for r in a] == [r[2:] for r in b], kind
+        if a:
+            np.testing.assert_allclose([r[1] for r in a], [r[1] for r in b], rtol=0, atol=atol)
+    assert np.all(np.diff(fr.timestamp_s) >= 0)
+
+
+@pytest.mark.parametrize("level", [0, 1, 2])
+def test_python_can_mf4writer_files_equal_asammdf_frame_for_frame(tmp_path, level):
+    _, msgs = _bus()
+    p = _write_pycan(msgs, tmp_path / f"pc{level}.mf4", level)
+    fr = read_capture(p)
+    assert not fr.ended_early and fr.skipped.total == 0
+    _assert_same_frames(fr, _asammdf_frames(p))
+    # and the frames are the messages written (times from the header's absolute start)
+    assert len(fr) == len(msgs)
+    np.testing.assert_allclose(fr.timestamp_s, [m.timestamp for m in msgs], rtol=0, atol=2e-6)
+    assert fr.is_fd.sum() == sum(m.is_fd for m in msgs) and fr.width == 64
+    assert fr.is_remote.sum() == 10 and fr.is_error.sum() == 10
+    assert set(fr.channels) == {"CAN0", "CAN1"}
+    i = int(np.flatnonzero(fr.is_fd)[-1])
+    m = [x for x in msgs if x.is_fd][-1]
+    assert bytes(fr.data[i, : fr.dlc[i]]) == bytes(m.data) and not fr.data[i, fr.dlc[i]:].any()
+
+
+def _canedge_columns(n=3000, fd=False, seed=3):
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0, 0.002, n))
+    bus = rng.integers(1, 3, n)
+    ext = rng.random(n) < 0.7
+    ids = np.where(ext, rng.integers(0, 1 << 29, n), rng.integers(0, 2048, n))
+    dlc = np.where(rng.random(n) < 0.9, 8, rng.integers(0, 9, n))
+    if fd:
+        dlc[rng.random(n) < 0.1] = 64
+    data = rng.integers(0, 256, (n, 64), dtype=np.uint8)
+    rem = rng.random(n) < 0.02
+    err = (rng.random(n) < 0.01) & ~rem
+    return t, bus, ids, ext, dlc, data, rem, err
+
+
+@pytest.mark.parametrize("vlsd,finalized", [(False, False), (True, False), (False, True), (True, True)])
+def test_canedge_style_unsorted_files_equal_asammdf(tmp_path, vlsd, finalized):
+    cols = _canedge_columns(fd=not vlsd)
+    p = write_canedge_style(tmp_path / "00000001.MF4", *cols, vlsd=vlsd, finalized=finalized)
+    fr = read_capture(p)
+    assert fr.skipped.total == 0 and not fr.ended_early, fr.ended_early
+    _assert_same_frames(fr, _asammdf_frames(p))
+    t, bus, ids, ext, dlc, data, rem, err = cols
+    ok = ~rem & ~err
+    d = ~fr.is_remote & ~fr.is_error
+    np.testing.assert_array_equal(fr.arbitration_id[d], ids[ok])
+    np.testing.assert_array_equal(fr.dlc[d], dlc[ok])
+    assert fr.channels == ["CAN1", "CAN2"]
+    np.testing.assert_allclose(fr.timestamp_s[d], T0 + t[ok], rtol=0, atol=1e-5)  # 10 µs ticks
+
+
+@pytest.mark.parametrize("compression", [0, 1, 2])
+def test_asammdf_sorted_copies_of_a_logger_file_read_the_same(tmp_path, compression):
+    """What CANedge users do: asammdf sorts (and compresses) the logger's file; VLSD data bytes
+    then live in SD blocks."""
+    cols = _canedge_columns(n=5000)
+    src = write_canedge_style(tmp_path / "raw.mf4", *cols, vlsd=True)
+    out = tmp_path / f"sorted{compression}.mf4"
+    mdf = MDF(str(src))
+    mdf.save(str(out), compression=compression, overwrite=True)
+    mdf.close()
+    a, b = read_capture(src), read_capture(out)
+    _assert_same_frames(b, _asammdf_frames(out))
+    for k in ("arbitration_id", "is_extended", "dlc", "data", "is_remote", "is_error", "channel"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+    np.testing.assert_allclose(a.timestamp_s, b.timestamp_s, rtol=0, atol=1e-6)
+
+
+def _extract_values(path):
+    """asammdf's extract_bus_logging with the bundled DBCs: {(message, bus, source address or -1,
+    signal): (absolute times, values)}."""
+    mdf = MDF(str(path))
+    start = mdf.header.start_time.timestamp()
+    out = mdf.extract_bus_logging({"CAN": [(str(p), 0) for p in bundled_dbc_paths()]})
+    res = {}
+    for g in out.groups:
+        # the group's comment: "CAN1 - message MOTOR_STATUS 0x120 EXT=False", J1939: "CAN0 ID=0xCF00203
+        # ETC1 PGN=0xF002 SA=0x3"
+        text = g.channel_group.comment
+        m = re.match(r"CAN(\d+) (?:- message (\S+)|ID=0x[0-9A-Fa-f]+ (\S+))", text)
+        bus, msg = int(m.group(1)), m.group(2) or m.group(3)
+        m_sa = re.search(r"\bSA=0x([0-9A-Fa-f]+)", text)
+        sa = int(m_sa.group(1), 16) if m_sa else -1
+        gi = out.groups.index(g)
+        for c in g.channels:
+            if c.name == "time":
+                continue
+            s = out.get(c.name, gi, raw=False)
+            r = out.get(c.name, gi, raw=True)  # signals with a value table are compared by raw field
+            phys = np.asarray(s.samples, float) if s.samples.dtype.kind not in "SUO" else None
+            res[(msg, bus, sa, c.name)] = (s.timestamps + start, phys, np.asarray(r.samples, float))
+    mdf.close()
+    out.close()
+    return res
+
+
+def _compare_with_extract(fr, path):
+    dbcs = load_dbcs()
+    dec = Decoder(dbcs).decode(fr)
+    ref = _extract_values(path)
+    assert ref
+    checked = 0
+    for (msg, bus, sa, name), (t_ref, phys, raw_ref) in ref.items():
+        s = dec.signals[name]
+        raw = bool(s.choices)
+        v_ref = raw_ref if raw else phys
+        assert s.message == msg
+        keep = np.asarray(fr.channels)[s.channel] == f"CAN{bus}"
+        if sa >= 0:
+            keep &= s.source == sa
+        t, v = s.timestamp_s[keep], (s.raw if raw else s.value)[keep].astype(float)
+        assert t.size == t_ref.size, (msg, name)  # frame for frame
+        np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-6)
+        # value for value; tcdiag marks J1939's "not available" raw fields NaN, asammdf keeps the number
+        both = np.isfinite(v)
+        np.testing.assert_allclose(v[both], v_ref[both], rtol=1e-12, atol=1e-9, err_msg=f"{msg}.{name}")
+        checked += int(both.sum())
+    assert checked > 500
+
+
+@pytest.mark.parametrize("kind", ["python-can", "canedge"])
+def test_decoded_values_equal_asammdf_extract_bus_logging(tmp_path, kind):
+    if kind == "python-can":
+        _, msgs = _bus(fd=False)
+        p = _write_pycan(msgs, tmp_path / "bus.mf4", 2)
+    else:
+        dbcs, msgs = _bus(fd=False)
+        msgs = [m for m in msgs if not m.is_remote_frame and not m.is_error_frame]
+        n = len(msgs)
+        data = np.zeros((n, 64), np.uint8)
+        for i, m in enumerate(msgs):
+            data[i, : len(m.data)] = np.frombuffer(bytes(m.data), np.uint8)
+        p = write_canedge_style(tmp_path / "bus.mf4", np.array([m.timestamp - T0 for m in msgs]),
+                                np.array([int(m.channel[-1]) + 1 for m in msgs]), np.array([m.arbitration_id for m in msgs]),
+                                np.array([m.is_extended_id for m in msgs]), np.array([len(m.data) for m in msgs]), data,
+                                vlsd=True, tick_s=1e-6)
+    _compare_with_extract(read_capture(p), p)
+
+
+def test_a_cut_logger_file_keeps_every_frame_before_the_cut(tmp_path):
+    cols = _canedge_columns(n=4000)
+    for vlsd in (False, True):
+        p = write_canedge_style(tmp_path / f"whole{vlsd}.mf4", *cols, vlsd=vlsd)
+        whole = read_mf4(p)
+        raw = p.read_bytes()
+        for frac in (0.999, 0.7, 0.31):
+            cut = tmp_path / f"cut{vlsd}{frac}.mf4"
+            cut.write_bytes(raw[: int(len(raw) * frac)])
+            fr = read_capture(cut)
+            k = len(fr)
+            assert 0 < k < len(whole)
+            assert fr.ended_early  # said, not silent
+            # every whole record before the cut is kept: a prefix of the file's frames, and at
+            # most the one record the cut ran through is lost
+            lost_bytes = len(raw) - len(cut.read_bytes())
+            assert len(whole) - k <= lost_bytes // 23 + 2
+            np.testing.assert_array_equal(fr.arbitration_id, whole.arbitration_id[:k])
+            np.testing.assert_array_equal(fr.data, whole.data[:k, : fr.width])
+            np.testing.assert_array_equal(fr.timestamp_s, whole.timestamp_s[:k])
+            with pytest.raises(CaptureFormatError, match="strict"):
+                read_mf4(cut, strict=True)
+
+
+def test_a_file_cut_before_its_metadata_is_a_clear_error(tmp_path):
+    _, msgs = _bus(n_per=5)
+    p = _write_pycan(msgs, tmp_path / "pc.mf4", 0)  # asammdf writes the data first, the channel tree last
+    cut = tmp_path / "cut.mf4"
+    cut.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    with pytest.raises(CaptureFormatError) as e:
+        read_capture(cut)
+    assert "cut.mf4" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_not_an_mdf_file_and_other_bus_logs(tmp_path):
+    p = tmp_path / "x.mf4"
+    p.write_text("(1760000000.000000) can0 123#00\n")
+    with pytest.raises(CaptureFormatError, match="not an MDF file"):
+        read_capture(p)
+    # an MDF file without CAN groups: said so
+    from asammdf import Signal
+
+    mdf = MDF(version="4.10")
+    mdf.append(Signal(np.arange(10.0), np.arange(10.0), name="speed"))
+    q = tmp_path / "signals.mf4"
+    mdf.save(str(q), overwrite=True)
+    with pytest.raises(CaptureFormatError, match="no CAN_DataFrame"):
+        read_capture(q)
+
+
+def test_header_start_time_is_the_absolute_clock(tmp_path):
+    cols = _canedge_columns(n=50)
+    start_ns = 1_735_787_045_250_000_000  # 2025-01-02 03:04:05.25 UTC
+    p = write_canedge_style(tmp_path / "a.mf4", *cols, start_ns=start_ns)
+    assert header_start_s(p) == start_ns / 1e9
+    fr = read_capture(p)
+    assert abs(fr.timestamp_s[0] - (start_ns / 1e9 + cols[0][0])) < 1e-5
+    mdf = MDF(str(p))
+    assert abs(mdf.header.start_time.timestamp() - header_start_s(p)) < 1e-6
+    mdf.close()
+    assert header_start_s(tmp_path / "missing.mf4") is None
