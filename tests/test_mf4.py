@@ -306,3 +306,41 @@ def test_header_start_time_is_the_absolute_clock(tmp_path):
     assert abs(mdf.header.start_time.timestamp() - header_start_s(p)) < 1e-6
     mdf.close()
     assert header_start_s(tmp_path / "missing.mf4") is None
+
+
+def test_fleet_dates_mf4_and_asc_captures_from_their_headers(tmp_path):
+    """An ASC's frames carry times from the file's start and an MF4's from its header's start: the
+    fleet dates both from the header's absolute start time, not date=unknown."""
+    import datetime as dt
+
+    import pyarrow.parquet as pq
+
+    from tcdiag.fleet.ingest import ingest
+    from tcdiag.fleet.sources import capture_start_s
+
+    src = read_capture(Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "udds_hdv_overrun_braking.log.xz")
+    fr = src.take(np.arange(min(len(src), 40000)))
+    shift = 1_735_787_045.0 - float(fr.timestamp_s[0])  # the trip starts 2025-01-02 03:04:05 UTC
+    root = tmp_path / "fleet" / "north" / "B7"
+    root.mkdir(parents=True)
+    names = fr.channel_names()
+    w = can.ASCWriter(str(root / "trip.asc"))
+    for i in range(len(fr)):
+        w.on_message_received(can.Message(timestamp=float(fr.timestamp_s[i]) + shift, arbitration_id=int(fr.arbitration_id[i]),
+                                          is_extended_id=bool(fr.is_extended[i]), data=bytes(fr.data[i, : fr.dlc[i]]),
+                                          channel=int(names[i][-1]) + 1))
+    w.stop()
+    write_canedge_style(root / "00000001.MF4", fr.timestamp_s - fr.timestamp_s[0], np.array([int(c[-1]) + 1 for c in names]),
+                        fr.arbitration_id, fr.is_extended, fr.dlc, np.pad(fr.data, ((0, 0), (0, 64 - fr.width))),
+                        start_ns=int(round((float(fr.timestamp_s[0]) + shift) * 1e9)), tick_s=1e-6)
+    asc = read_capture(root / "trip.asc")
+    assert asc.timestamp_s[0] < 1e9  # relative in the file
+    assert abs(capture_start_s(root / "trip.asc") - 1_735_787_045.0) < 1.0  # the date line keeps milliseconds
+    assert abs(capture_start_s(root / "00000001.MF4") - 1_735_787_045.0) < 1e-6
+    assert capture_start_s(tmp_path / "none.asc") is None
+    s = ingest([tmp_path / "fleet"], tmp_path / "store", workers=1)
+    assert s["done"] == 2, s
+    rows = pq.read_table(tmp_path / "store" / "trips").to_pylist()
+    want = dt.date(2025, 1, 2).isoformat()
+    assert sorted(r["date"] for r in rows) == [want, want]
+    assert all(r["start_utc"].startswith("2025-01-02T03:0") for r in rows)

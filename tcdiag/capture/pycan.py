@@ -1,8 +1,8 @@
-"""Logger formats through python-can's readers (ASC, BLF, TRC, CSV) and MF4 through asammdf.
+"""Logger formats through python-can's readers (ASC, BLF, TRC, CSV).
 
 python-can yields one Message object per frame; this module gathers them into columns in one pass
-and hands back the same :class:`Frames` table as the candump reader. For MF4 the bus-logging
-channel group (``CAN_DataFrame``) is read column-wise with asammdf, no per-frame objects.
+and hands back the same :class:`Frames` table as the candump reader. MF4 has its own whole-array
+reader (:mod:`tcdiag.capture.mf4`).
 """
 
 from __future__ import annotations
@@ -116,66 +116,3 @@ def _assemble(ts, ch, ids, ext, fd, err, rtr, dlc, payloads, n, source) -> Frame
     fr = build_frames(np.asarray(ts, float), codes, names, np.asarray(ids, np.uint32), ext, fd, err, rtr,
                       np.asarray(dlc, np.uint8), data.copy(), lines_read=n, source=source)
     return fr
-
-
-def read_mf4(path: str | Path, strict: bool = False) -> Frames:
-    """ASAM MDF4 bus logging (CAN_DataFrame) through asammdf, column-wise."""
-    try:
-        from asammdf import MDF
-    except ImportError:  # pragma: no cover - optional extra
-        raise CaptureFormatError("reading MF4 needs the optional extra: pip install 'tcdiag[mf4]'") from None
-    path = Path(path)
-    try:
-        mdf = MDF(str(path))
-    except Exception as e:
-        raise CaptureFormatError(f"{path}: asammdf cannot open it: {e}") from None
-    parts = []
-    try:
-        for gi, grp in enumerate(mdf.groups):
-            names = [c.name for c in grp.channels]
-            if "CAN_DataFrame" not in names and "CAN_DataFrame.ID" not in names:
-                continue
-
-            def get(name, _gi=gi):
-                return mdf.get(name, group=_gi, raw=True)
-
-            idc = get("CAN_DataFrame.ID")
-            t = idc.timestamps.astype(float)
-            ids = np.asarray(idc.samples).astype(np.uint64)
-            n = t.size
-            try:
-                ide = np.asarray(get("CAN_DataFrame.IDE").samples).astype(bool)
-            except Exception:
-                ide = (ids & np.uint64(0x80000000)) != 0
-            dl = np.asarray(get("CAN_DataFrame.DataLength").samples).astype(np.int64) if "CAN_DataFrame.DataLength" in names else np.asarray(get("CAN_DataFrame.DLC").samples).astype(np.int64)
-            db = get("CAN_DataFrame.DataBytes").samples
-            if db.dtype.kind == "O":
-                width = max(8, max((len(x) for x in db), default=8))
-                data = np.zeros((n, width), np.uint8)
-                for i, x in enumerate(db):  # variable-length byte arrays stored as objects
-                    data[i, : len(x)] = np.frombuffer(bytes(x), np.uint8)
-            else:
-                data = np.asarray(db).reshape(n, -1).astype(np.uint8)
-            try:
-                bus = np.asarray(get("CAN_DataFrame.BusChannel").samples).astype(np.int64)
-            except Exception:
-                bus = np.zeros(n, np.int64)
-            try:
-                edl = np.asarray(get("CAN_DataFrame.EDL").samples).astype(bool)
-            except Exception:
-                edl = np.zeros(n, bool)
-            ubus = sorted(set(bus.tolist()))
-            codes = np.searchsorted(np.asarray(ubus), bus).astype(np.int16)
-            start = mdf.header.start_time.timestamp() if mdf.header.start_time else 0.0
-            parts.append(build_frames(t + start, codes, [str(b) for b in ubus], (ids & np.uint64(0x1FFFFFFF)).astype(np.uint32), ide,
-                                      edl, np.zeros(n, bool), np.zeros(n, bool), np.minimum(dl, data.shape[1]), data, lines_read=n,
-                                      source=str(path)))
-    finally:
-        mdf.close()
-    if not parts:
-        raise CaptureFormatError(f"{path}: no CAN_DataFrame bus-logging group in this MF4")
-    fr = Frames.concat(parts)
-    order = np.argsort(fr.timestamp_s, kind="stable")
-    fr2 = fr.take(order)
-    fr2.source = str(path)
-    return fr2

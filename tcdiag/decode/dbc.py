@@ -14,8 +14,8 @@ def _import_cantools():
     """cantools; in the ``tcdiag`` command's own process, without the 0.35 s of asammdf that
     python-can's MF4 module pulls in through cantools' tester.
 
-    The command reads MF4 through asammdf directly (capture.pycan.read_mf4), never through
-    python-can's MF4 reader, so there asammdf is hidden while cantools is imported (python-can then
+    The command reads MF4 with its own reader (capture.mf4), never through python-can's MF4
+    reader or asammdf, so there asammdf is hidden while cantools is imported (python-can then
     marks its MF4 reader and writer unavailable for that process). A library import never does
     this: a notebook's python-can keeps its MF4 support (the CLI entry point sets the flag)."""
     import sys

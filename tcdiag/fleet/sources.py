@@ -147,3 +147,37 @@ def file_digest(path: Path) -> str:
         while chunk := fh.read(1 << 20):
             h.update(chunk)
     return h.hexdigest()
+
+
+def capture_start_s(path) -> float | None:
+    """The absolute start time (s since 1970) a capture's header states, or None: an MF4's header
+    block (its start time, UTC or local as flagged) or a Vector ASC's first ``Begin Triggerblock``
+    date, else its ``date`` line (the time its frames' times count from, as python-can's ASC reader
+    takes it: local time, parsed by that reader, in this machine's zone). For captures whose
+    frames carry times from their file's start (an ASC's are relative), this dates the trip."""
+    p = Path(path)
+    suf = [x.lower() for x in p.suffixes]
+    if suf and suf[-1] in COMPRESSED:
+        suf = suf[:-1]
+    kind = suf[-1] if suf else ""
+    try:
+        if kind in (".mf4", ".mdf"):
+            from ..capture.mf4 import header_start_s
+
+            return header_start_s(p)
+        if kind == ".asc":
+            import re
+
+            from can.io.asc import ASCReader
+
+            from ..capture.candump import open_maybe_gzip
+
+            with open_maybe_gzip(p) as fh:
+                head = fh.read(4096).decode("utf-8", "replace")
+            # "Begin Triggerblock Thu Jan 02 03:04:05.250 2025", "date Thu Jan 2 03:04:05.250 pm 2025"
+            m = (re.search(r"^\s*begin\s+triggerblock\s+\w+\s+(.+?)\s*$", head, re.M | re.I)
+                 or re.search(r"^\s*date\s+\w+\s+(.+?)\s*$", head, re.M | re.I))
+            return ASCReader._datetime_to_timestamp(m.group(1)) if m else None
+    except (OSError, ValueError, EOFError):
+        return None
+    return None

@@ -161,7 +161,13 @@ def ingest_task(spec: dict) -> dict:
             raise ValueError("no frame decodes with the DBCs (wrong DBC, or not a J1939 / hybrid bus capture)")
         stage = "write"
         t = a.states.timestamp_s.to_numpy()
-        date, start = _date_of(float(t[0]) if t.size else None, spec.get("date"))
+        t0 = float(t[0]) if t.size else None
+        if t0 is not None and t0 < 1e9:  # times from the file's start (an ASC): its header dates it
+            from .sources import capture_start_s
+
+            hs = capture_start_s(spec["path"])
+            t0 = t0 + hs if hs else t0
+        date, start = _date_of(t0, spec.get("date"))
         row = trip_row(spec, a, frames, decoded, date, start, pack_energy_wh(decoded))
         tab = states_table(a, spec["path"])
         tab = tab.append_column("trip", pa.array(np.full(len(a.states), spec["key"])).dictionary_encode())
