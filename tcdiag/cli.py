@@ -637,6 +637,15 @@ def _dashboard(lc):
     t.add_row("frames", f"{st.received:,} ({st.received / el:,.0f}/s), recorded {st.recorded:,}")
     t.add_row("error frames / bus errors", f"{st.error_frames} / {st.bus_errors} (reconnects {st.reconnects})")
     t.add_row("kernel drops", str(st.kernel_drops))
+    ref = lc.reference_torque_nm
+    t.add_row("reference torque", f"{ref:.0f} N·m (EC1)" if ref else "vehicle preset (no EC1 yet)")
+    if lc.transport_messages:
+        t.add_row("J1939 transport", ", ".join(f"{k} {v}" for k, v in sorted(lc.transport_messages.items())))
+    dtcs = lc.active_dtcs
+    if dtcs:
+        t.add_row("[yellow]active DTCs (DM1)[/]", "; ".join(
+            f"SA 0x{d['source']:02X} SPN {d['spn']} FMI {d['fmi']}" + (f" ×{d['occurrences']}" if d["occurrences"] else "")
+            for d in dtcs[:6]) + (" ..." if len(dtcs) > 6 else ""))
     for k, v in lc.cumulative_wh.items():
         if v:
             t.add_row(f"loss in {k}", f"{v:,.1f} Wh")

@@ -6,6 +6,15 @@ A receive thread pulls frames from any python-can bus (``virtual``, ``socketcan`
 table, is appended losslessly to a candump ``-l`` record, decoded, and the converter states of the
 grid points the batch completed are computed with the same wide-table and analysis functions as
 ``tcdiag analyze`` — so live states equal the file analysis of the recorded frames.
+
+J1939 transport sessions (EC1, DM1: messages longer than 8 bytes, sent over a few hundred
+milliseconds as TP.CM/TP.DT frames) span many batches: the transport frames of the last
+:data:`TP_CARRY_S` seconds are carried from batch to batch and reassembled with the same function
+as a file's (:func:`tcdiag.decode.transport.reassemble`), each session taken once, in the batch
+its last packet arrives. EC1's engine reference torque (SPN 544) then scales the percent torques
+as in the file analysis (from the first EC1 on; before it, the vehicle preset's), and the active
+DM1 trouble codes of each source (its latest DM1, single frame or session) are kept for the
+dashboard and the summary.
 """
 
 from __future__ import annotations
@@ -27,6 +36,9 @@ from .capture.candump import write_candump_log
 from .capture.frames import Frames, build_frames
 from .decode.decoder import Decoder, SignalWindow
 from .vehicle.params import load_vehicle
+
+TP_CARRY_S = 30.0  # transport frames kept across batches: a 1785-byte DM1 at 100 ms a packet takes 25.5 s
+REF_TORQUE = "engine_reference_torque_nm"  # EC1, SPN 544: carried by transport sessions
 
 
 @dataclass
@@ -152,6 +164,12 @@ class LiveCapture:
         self.cumulative_wh = {s: 0.0 for s in STATES}
         self.engine_braking_wh = 0.0
         self._channel_names: list = []
+        # J1939 transport across batches (module notes)
+        self._tp_carry: Frames | None = None
+        self._tp_seen_t = -np.inf  # the newest transport frame already reassembled
+        self._ref_torque: list = []  # EC1 reference torques seen (N·m)
+        self._dm1: dict = {}  # source address -> (time, payload) of its latest DM1
+        self.transport_messages: dict = {}  # reassembled sessions by parameter group name
         self._kdrop0 = None
         self._sdrop0 = None
         self._rec = None  # opened (for appending) only once the bus is open: a failed start never touches it
@@ -262,6 +280,7 @@ class LiveCapture:
             self._rec.flush()
         self.stats.recorded += len(fr)
         dec = self.decoder.decode(fr, signals=ANALYSIS_SIGNALS)  # states need these; the record keeps all
+        self._transport(fr)
         t_last = float(fr.timestamp_s.max())
         # keep what the grid points not yet computed can still need: the window before the next one
         horizon = (self._next_grid if self._next_grid is not None else t_last) - self.window_s
@@ -295,6 +314,9 @@ class LiveCapture:
             # arrays, not DataFrames, on the per-batch path: pandas' fixed costs are most of a small batch
             wide = buf.wide(rate_hz=self.rate_hz, method="linear", t_start=self._next_grid, t_end=t_ready,
                             signals=ANALYSIS_SIGNALS, as_frame=False)
+            if self._ref_torque and len(wide["timestamp_s"]):
+                # the file analysis takes the median of the capture's EC1 values: here, of those seen so far
+                wide[REF_TORQUE] = np.full(len(wide["timestamp_s"]), float(np.median(self._ref_torque)))
             if len(wide["timestamp_s"]):
                 an = analyze_wide(wide, vehicle=self.vehicle, drive_model=self.models[0], overrun_model=self.models[1],
                                   geometry=self.geometry, ledger=False, as_frame=False)
@@ -303,6 +325,64 @@ class LiveCapture:
                 self._emit(states)
         self._account(fr, arrival, final)
         return states
+
+    def _transport(self, fr: Frames) -> None:
+        """Reassemble the J1939 transport sessions whose last packet is in this batch (with the
+        transport frames carried from the batches before), decode EC1's reference torque, keep each
+        source's latest DM1."""
+        from .decode.transport import DM1, KNOWN_PGNS, reassemble, tp_kind
+
+        kind = tp_kind(fr)
+        ids = fr.arbitration_id
+        single = np.flatnonzero(fr.is_extended & ~fr.is_error & ~fr.is_remote & (((ids >> 8) & 0x3FFFF) == DM1) & (kind == 0))
+        for i in single:
+            self._note_dm1(int(ids[i] & 0xFF), float(fr.timestamp_s[i]), bytes(fr.data[i, : fr.dlc[i]]))
+        tp = np.flatnonzero(kind > 0)
+        if tp.size == 0:
+            return
+        new = fr.take(tp)
+        carry = new if self._tp_carry is None else Frames.concat([self._tp_carry, new])
+        t_new = float(new.timestamp_s.max())
+        keep = carry.timestamp_s >= t_new - TP_CARRY_S
+        if not keep.all():
+            carry = carry.take(keep)
+        self._tp_carry = carry
+        k = tp_kind(carry)
+        msgs, _ = reassemble(carry, np.flatnonzero(k == 1), np.flatnonzero(k == 2), None)
+        done = msgs.timestamp_s > self._tp_seen_t  # timed at its last packet: new in this batch
+        self._tp_seen_t = max(self._tp_seen_t, t_new)
+        if not done.any():
+            return
+        msgs = msgs.take(done)
+        names = {m.pgn: m.name for m in self.decoder.dbcs.messages if m.j1939}
+        pg = ((msgs.arbitration_id >> 8) & 0x3FFFF).astype(np.int64)
+        for i, p in enumerate(pg.tolist()):
+            name = names.get(p) or KNOWN_PGNS.get(p) or f"PGN 0x{p:04X}"
+            self.transport_messages[name] = self.transport_messages.get(name, 0) + 1
+            if p == DM1:
+                self._note_dm1(int(msgs.arbitration_id[i] & 0xFF), float(msgs.timestamp_s[i]), bytes(msgs.data[i, : msgs.dlc[i]]))
+        sig = self.decoder.decode(msgs, signals=[REF_TORQUE]).signals.get(REF_TORQUE)
+        if sig is not None:
+            v = sig.value[np.isfinite(sig.value) & (sig.value >= 50.0) & (sig.value <= 64255.0)]  # as the file analysis takes it
+            self._ref_torque.extend(float(x) for x in v)
+
+    def _note_dm1(self, sa: int, t: float, payload: bytes) -> None:
+        old = self._dm1.get(sa)
+        if old is None or t >= old[0]:
+            self._dm1[sa] = (t, payload)
+
+    @property
+    def active_dtcs(self) -> list:
+        """The trouble codes each source reports active in its latest DM1 (SAE J1939-73; see
+        :func:`tcdiag.decode.transport.active_dtcs`)."""
+        from .decode.transport import active_dtcs
+
+        return active_dtcs([(sa, t, b) for sa, (t, b) in sorted(self._dm1.items())])
+
+    @property
+    def reference_torque_nm(self) -> float | None:
+        """The engine reference torque from EC1 (N·m, the median of those seen), None before one."""
+        return float(np.median(self._ref_torque)) if self._ref_torque else None
 
     def _account(self, fr: Frames, arrival: np.ndarray, final: bool) -> None:
         """Count a processed batch and the latency of every frame its states now include: from the
@@ -452,7 +532,8 @@ class LiveCapture:
         the latest values."""
         return {"stats": self.stats.as_dict(), "cumulative_converter_loss_wh": dict(self.cumulative_wh),
                 "engine_braking_wh": self.engine_braking_wh, "latest": self.latest,
-                "record": str(self.record) if self.record else None}
+                "transport_messages": dict(self.transport_messages), "engine_reference_torque_nm": self.reference_torque_nm,
+                "active_dtcs": self.active_dtcs, "record": str(self.record) if self.record else None}
 
     def states(self) -> pd.DataFrame:
         """Every state computed so far, as the states table of ``tcdiag analyze``."""
