@@ -1,0 +1,175 @@
+"""The distance to the physical floor: where the time of `tcdiag decode` goes, on one file, in one run.
+
+Run: ``python benchmarks/floor.py [--minutes 15] [--format candump|mf4] [--capture FILE]``
+
+On one capture (built as in analyze_throughput.py, ≈ 1M frames per 15 minutes, or the one given;
+``--format mf4`` writes the same frames as an MF4 bus log in python-can MF4Writer's layout,
+transposed + deflate as its default) it times, in one run, median of three each:
+
+* the floor: ``cat FILE > /dev/null`` (the bytes, from the page cache) and reading them in Python;
+* the interpreter: ``python -c pass``, ``python -c "import numpy, pyarrow.parquet"``, and the
+  imports `tcdiag decode` needs (its CLI module, the capture readers, the decoder, the jobs);
+* each stage of `tcdiag decode` in a child process as the command runs it (`decode_to`): DBCs
+  loaded, read/parse, decode (signals.parquet's row groups encoded meanwhile on a thread), the
+  Parquet outputs finished (wide table, metadata, the file hash);
+* the command itself as a process: ``tcdiag decode FILE -o DIR``.
+
+Printed: seconds per line and each stage's share of the command; the floor's ratio to the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+STAGES = r"""
+import json, sys, time
+t0 = time.perf_counter()
+from tcdiag import _tuning
+_tuning.FAST_CLI = True  # as the command's own process (tcdiag.cli.run sets it)
+import tcdiag.cli  # noqa: F401  (typer, rich: the command's own imports)
+from tcdiag.capture import read_capture
+from tcdiag.decode.dbc import load_dbcs
+from tcdiag.decode.decoder import Decoder
+from tcdiag.jobs.decode import SignalsWriter, hash_in_background, write_decoded
+import pyarrow as pa
+t1 = time.perf_counter()
+path, out = sys.argv[1], sys.argv[2]
+dbcs = load_dbcs(None)
+t2 = time.perf_counter()
+frames = read_capture(path, on_read=lambda: hash_in_background(path))
+t3 = time.perf_counter()
+w = SignalsWriter(out + "/signals.parquet", frames.channels, pa.int16())
+decoded = Decoder(dbcs).decode(frames, sink=w)
+t4 = time.perf_counter()
+write_decoded(out, path, frames, decoded, dbcs, signals_writer=w)
+t5 = time.perf_counter()
+print(json.dumps({"imports": t1 - t0, "dbc": t2 - t1, "read": t3 - t2, "decode": t4 - t3, "parquet": t5 - t4,
+                  "frames": len(frames)}))
+"""
+
+
+def _run(cmd, **kw) -> float:
+    t = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, **kw)
+    dt = time.perf_counter() - t
+    if r.returncode != 0:
+        raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{r.stderr[-2000:]}")
+    return dt
+
+
+def median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2]
+
+
+def write_mf4(frames, path, compression: int = 2) -> None:
+    """The frames as an MF4 bus log in python-can MF4Writer's layout (its CAN_DataFrame record:
+    BusChannel, ID, IDE, DLC, DataLength, 64 data bytes, Dir, EDL, BRS, ESI), written by asammdf
+    as python-can's writer does, but from whole arrays (MF4Writer appends one frame at a time)."""
+    import datetime as dt
+
+    import numpy as np
+    from asammdf import MDF, Signal
+    from asammdf.blocks.v4_blocks import SourceInformation
+    from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS
+
+    f = "CAN_DataFrame."
+    dtype = np.dtype([(f + "BusChannel", "<u1"), (f + "ID", "<u4"), (f + "IDE", "<u1"), (f + "DLC", "<u1"),
+                      (f + "DataLength", "<u1"), (f + "DataBytes", "(64,)u1"), (f + "Dir", "<u1"), (f + "EDL", "<u1"),
+                      (f + "BRS", "<u1"), (f + "ESI", "<u1")])
+    rec = np.zeros(len(frames), dtype)
+    bus_of = np.array([int("".join(ch for ch in c if ch.isdigit()) or 0) for c in frames.channels] or [0])  # can1 -> 1
+    rec[f + "BusChannel"] = bus_of[frames.channel]
+    rec[f + "ID"] = frames.arbitration_id
+    rec[f + "IDE"] = frames.is_extended
+    rec[f + "DLC"] = frames.dlc
+    rec[f + "DataLength"] = frames.dlc
+    rec[f + "DataBytes"][:, : frames.width] = frames.data
+    t0 = float(frames.timestamp_s[0])
+    mdf = MDF(version="4.10")
+    mdf.header.start_time = dt.datetime.fromtimestamp(t0, dt.timezone.utc)
+    src = SourceInformation(source_type=SOURCE_BUS, bus_type=BUS_TYPE_CAN)
+    mdf.append(Signal(name="CAN_DataFrame", samples=rec, timestamps=frames.timestamp_s - t0, source=src))
+    mdf.save(str(path), compression=compression, overwrite=True)
+    mdf.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--minutes", type=float, default=15.0)
+    ap.add_argument("--format", choices=["candump", "mf4"], default="candump")
+    ap.add_argument("--capture", type=Path, help="time this capture instead of building one")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    py = sys.executable
+    exe = str(Path(py).with_name("tcdiag"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        if args.capture:
+            cap = args.capture
+        else:
+            from analyze_throughput import build_capture
+
+            cap = tmp / f"bus_{args.minutes:g}min.log"
+            build_capture(cap, args.minutes)
+            if args.format == "mf4":
+                from tcdiag.capture import read_capture
+
+                mf = tmp / f"bus_{args.minutes:g}min.mf4"
+                write_mf4(read_capture(cap), mf)
+                cap = mf
+        size = cap.stat().st_size
+        subprocess.run(["cat", str(cap)], stdout=subprocess.DEVNULL)  # into the page cache
+        r = args.repeats
+        rows = []
+        rows.append(("cat FILE > /dev/null", median(_run(["sh", "-c", f"cat '{cap}' > /dev/null"]) for _ in range(r))))
+
+        def pyread():
+            t = time.perf_counter()
+            with open(cap, "rb") as fh:
+                while fh.read(1 << 24):
+                    pass
+            return time.perf_counter() - t
+
+        rows.append(("the bytes read in Python (this process)", median(pyread() for _ in range(r))))
+        rows.append(("python -c pass", median(_run([py, "-c", "pass"]) for _ in range(r))))
+        rows.append(("python -c 'import numpy, pyarrow.parquet'", median(_run([py, "-c", "import numpy, pyarrow.parquet"]) for _ in range(r))))
+        stage_runs = []
+        for i in range(r):
+            out = tmp / f"stages{i}"
+            out.mkdir()
+            res = subprocess.run([py, "-c", STAGES, str(cap), str(out)], capture_output=True, text=True)
+            if res.returncode:
+                raise SystemExit(res.stderr[-2000:])
+            stage_runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
+        st = {k: median(s[k] for s in stage_runs) for k in ("imports", "dbc", "read", "decode", "parquet")}
+        n = stage_runs[0]["frames"]
+        cmd = median(_run([exe, "decode", str(cap), "-o", str(tmp / f"cmd{i}")]) for i in range(r))
+        print(f"{cap.name}: {n:,} frames, {size / 1e6:.1f} MB (median of {r} runs each, page cache warm)")
+        for name, s in rows:
+            print(f"  {name:48s} {s:7.3f} s")
+        print("  `tcdiag decode` stages in one process (decode_to, as the command runs it):")
+        interp = rows[2][1]
+        print(f"    {'interpreter start (python -c pass)':46s} {interp:7.3f} s")
+        for k, label in (("imports", "imports the command needs"), ("dbc", "DBCs loaded (compiled cache)"),
+                         ("read", "read / parse"), ("decode", "decode (+ signals.parquet encoding meanwhile)"),
+                         ("parquet", "Parquet outputs finished, file hash")):
+            print(f"    {label:46s} {st[k]:7.3f} s  ({100 * st[k] / cmd:4.1f} % of the command)")
+        total = interp + sum(st.values())
+        print(f"    {'sum':46s} {total:7.3f} s")
+        print(f"  `tcdiag decode FILE -o DIR` (process)              {cmd:7.3f} s = {n / cmd / 1e6:.2f} M frames/s")
+        print(f"  floor (cat) / command: 1 : {cmd / rows[0][1]:.0f}; interpreter + numpy/pyarrow imports are "
+              f"{100 * rows[3][1] / cmd:.0f} % of the command; read/parse {st['read'] / rows[1][1]:.1f}x the bytes read in Python")
+
+
+if __name__ == "__main__":
+    main()

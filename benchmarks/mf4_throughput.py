@@ -1,0 +1,113 @@
+"""MF4 bus logs at candump speed: `tcdiag decode` of an MF4 file against asammdf's bus-logging
+decode of the same file and against its own candump time, as processes, in one run.
+
+Run: ``python benchmarks/mf4_throughput.py [--minutes 15 60]``
+
+For each capture length (15 min ≈ 1M frames, 60 min ≈ 4M frames, built as in
+analyze_throughput.py) the same frames are written as a candump log and as an MF4 bus log in
+python-can MF4Writer's layout with its default compression (transposed + deflate; written by
+asammdf from whole arrays, see floor.write_mf4). Timed as separate processes, page cache warm:
+
+* ``tcdiag decode CAPTURE.mf4 -o DIR`` and ``tcdiag decode CAPTURE.log -o DIR`` (median of 3);
+* the baseline asammdf users run: ``MDF(file).extract_bus_logging({"CAN": DBCs})`` then
+  ``.to_dataframe().to_parquet(...)`` in a process (the fastest of ``--baseline-runs``), and
+  ``extract_bus_logging`` alone in that process (its own timer: open + extract);
+* the per-frame baseline of cli_throughput.py (python-can LogReader + cantools per frame on the
+  first 400k frames of the candump log, extrapolated).
+
+Printed: seconds and the ratios. Goals (issue 27): MF4 decode ≥ 5× asammdf's extract_bus_logging
+and within 1.5× of the candump decode, at 1M and 4M frames; candump decode at 4M ≥ 15× the
+per-frame baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+ASAMMDF = r"""
+import json, sys, time
+t0 = time.perf_counter()
+from asammdf import MDF
+t1 = time.perf_counter()
+mdf = MDF(sys.argv[1])
+out = mdf.extract_bus_logging({"CAN": [(p, 0) for p in sys.argv[3:]]})
+t2 = time.perf_counter()
+out.to_dataframe().to_parquet(sys.argv[2])
+t3 = time.perf_counter()
+print(json.dumps({"import": t1 - t0, "extract": t2 - t1, "to_parquet": t3 - t2}))
+"""
+
+
+def _run(cmd):
+    t = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    dt = time.perf_counter() - t
+    if r.returncode != 0:
+        raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{r.stderr[-2000:]}")
+    return dt, r.stdout
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--minutes", type=float, nargs="+", default=[15.0, 60.0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--baseline-runs", type=int, default=2)
+    args = ap.parse_args()
+    from analyze_throughput import build_capture
+    from decode_throughput import run_baseline
+    from floor import write_mf4
+
+    from tcdiag.capture import read_capture
+    from tcdiag.decode import bundled_dbc_paths
+
+    py = sys.executable
+    exe = str(Path(py).with_name("tcdiag"))
+    dbcs = [str(p) for p in bundled_dbc_paths()]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for minutes in args.minutes:
+            log = tmp / f"bus_{minutes:g}min.log"
+            n = build_capture(log, minutes)
+            mf4 = log.with_suffix(".mf4")
+            write_mf4(read_capture(log), mf4, compression=2)
+            for p in (log, mf4):
+                subprocess.run(["cat", str(p)], stdout=subprocess.DEVNULL)
+            times = {}
+            for name, p in (("mf4", mf4), ("candump", log)):
+                runs = sorted(_run([exe, "decode", str(p), "-o", str(tmp / f"{name}{k}")])[0] for k in range(args.repeats))
+                times[name] = runs[len(runs) // 2]
+            base = []
+            for k in range(args.baseline_runs):
+                dt, outp = _run([py, "-c", ASAMMDF, str(mf4), str(tmp / f"asammdf{k}.parquet"), *dbcs])
+                base.append((dt, json.loads(outp.strip().splitlines()[-1])))
+            b_proc, b_parts = min(base, key=lambda x: x[0])
+            b_extract = min(x[1]["extract"] for x in base)
+            pf = run_baseline(str(log), min(n, 400_000))
+            pf_s = n / pf["frames_per_s"]
+            print(f"{minutes:g} min capture: {n:,} frames; candump {log.stat().st_size / 1e6:.0f} MB, "
+                  f"MF4 (python-can layout, transposed + deflate) {mf4.stat().st_size / 1e6:.0f} MB")
+            print(f"  tcdiag decode CAPTURE.mf4 (process, median of {args.repeats}): {times['mf4']:.2f} s = "
+                  f"{n / times['mf4'] / 1e6:.2f} M frames/s")
+            print(f"  tcdiag decode CAPTURE.log (process, median of {args.repeats}): {times['candump']:.2f} s = "
+                  f"{n / times['candump'] / 1e6:.2f} M frames/s")
+            print(f"  asammdf extract_bus_logging + to_dataframe().to_parquet (process, fastest of {args.baseline_runs}): "
+                  f"{b_proc:.2f} s (import {b_parts['import']:.2f}, extract {b_parts['extract']:.2f}, "
+                  f"to_parquet {b_parts['to_parquet']:.2f}); extract_bus_logging alone (open + extract): {b_extract:.2f} s")
+            print(f"  per-frame baseline (python-can LogReader + cantools): {pf['frames_per_s']:,.0f} frames/s -> {pf_s:.1f} s for the file")
+            print(f"  ratios: MF4 decode = {b_proc / times['mf4']:.1f}x asammdf's process, {b_extract / times['mf4']:.1f}x its "
+                  f"extract_bus_logging alone (goal >= 5x); MF4 / candump decode = {times['mf4'] / times['candump']:.2f} "
+                  f"(goal <= 1.5); candump decode = {pf_s / times['candump']:.1f}x the per-frame baseline"
+                  + (" (goal >= 15x at 4M)" if n > 3_000_000 else ""))
+
+
+if __name__ == "__main__":
+    main()
