@@ -35,7 +35,6 @@ from __future__ import annotations
 import mmap
 import struct
 import zlib
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -49,30 +48,29 @@ CAN_KINDS = ("CAN_DataFrame", "CAN_RemoteFrame", "CAN_ErrorFrame")
 FD_LEN = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64], np.int64)
 
 
-@dataclass
 class _Channel:
-    name: str
-    cn_type: int
-    sync_type: int
-    data_type: int
-    bit_offset: int
-    byte_offset: int
-    bit_count: int
-    conversion: tuple | None  # (a, b) of a linear conversion, None for identity
-    data_link: int  # a VLSD channel's signal data (SD/DZ/DL/HL) or VLSD CG
-    children: list = field(default_factory=list)
+    """A CN block: name, type, sync type, data type, bit offset, byte offset, bit count, a linear
+    conversion (a, b) or None, the signal-data link of a VLSD channel, its composition's children."""
+
+    __slots__ = ("name", "cn_type", "sync_type", "data_type", "bit_offset", "byte_offset", "bit_count", "conversion",
+                 "data_link", "children")
+
+    def __init__(self, name, cn_type, sync_type, data_type, bit_offset, byte_offset, bit_count, conversion, data_link):
+        self.name, self.cn_type, self.sync_type, self.data_type = name, cn_type, sync_type, data_type
+        self.bit_offset, self.byte_offset, self.bit_count = bit_offset, byte_offset, bit_count
+        self.conversion, self.data_link, self.children = conversion, data_link, []
 
 
-@dataclass
 class _Group:
-    record_id: int
-    cycles: int
-    flags: int
-    data_bytes: int
-    inval_bytes: int
-    channels: list
-    address: int
-    kind: str = ""  # CAN_DataFrame / CAN_RemoteFrame / CAN_ErrorFrame, else ""
+    """A CG block: record id, cycle count, flags, data and invalidation bytes per record, its
+    channels, its file offset, and which CAN frame kind it holds ("" for none)."""
+
+    __slots__ = ("record_id", "cycles", "flags", "data_bytes", "inval_bytes", "channels", "address", "kind")
+
+    def __init__(self, record_id, cycles, flags, data_bytes, inval_bytes, channels, address):
+        self.record_id, self.cycles, self.flags = record_id, cycles, flags
+        self.data_bytes, self.inval_bytes, self.channels, self.address = data_bytes, inval_bytes, channels, address
+        self.kind = ""
 
     @property
     def size(self) -> int:
