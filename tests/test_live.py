@@ -194,6 +194,15 @@ def test_live_reassembles_transport_across_batches_as_the_file_analysis(tmp_path
     assert {(d["source"], d["spn"], d["fmi"]) for d in capture_info(p)["active_dtcs"]} == set(got)
     s = lc.summary()
     assert s["engine_reference_torque_nm"] == 880.0 and len(s["active_dtcs"]) == 3
+    # the dashboard shows them
+    from rich.console import Console
+
+    from tcdiag.cli import _dashboard
+
+    con = Console(width=200, record=True, file=open(os.devnull, "w"))
+    con.print(_dashboard(lc))
+    text = con.export_text()
+    assert "880 N·m (EC1)" in text and "SA 0x00 SPN 3216 FMI 20 ×2" in text and "EC1 12" in text
     lc.close()
 
 
