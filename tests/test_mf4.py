@@ -18,6 +18,7 @@ from tcdiag.decode import Decoder, bundled_dbc_paths, load_dbcs
 from tcdiag.errors import CaptureFormatError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from mdf_writer import write_canedge_style  # noqa: E402
 
 RNG = np.random.default_rng(27)
@@ -344,3 +345,42 @@ def test_fleet_dates_mf4_and_asc_captures_from_their_headers(tmp_path):
     want = dt.date(2025, 1, 2).isoformat()
     assert sorted(r["date"] for r in rows) == [want, want]
     assert all(r["start_utc"].startswith("2025-01-02T03:0") for r in rows)
+
+
+def test_a_damaged_compressed_block_loses_only_its_own_frames(tmp_path):
+    """A corrupt DZ block inside a data list (bytes flipped, or a size no deflate stream can have):
+    its frames are lost and said so, the blocks before and after it read as usual."""
+    import struct
+
+    from tcdiag.capture.frames import build_frames
+    from floor import write_mf4  # noqa: F401  (benchmarks/ on the path below)
+
+    n = 120_000
+    rng = np.random.default_rng(5)
+    fr0 = build_frames(T0 + np.arange(n) * 1e-3, np.zeros(n), ["can0"], rng.integers(0, 1 << 29, n), np.ones(n, bool),
+                       np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.full(n, 8), rng.integers(0, 256, (n, 8)))
+    p = tmp_path / "big.mf4"
+    write_mf4(fr0, p, compression=1)  # asammdf: a data list of deflated blocks (about 50k records each)
+    whole = read_mf4(p)
+    assert len(whole) == n
+    raw = bytearray(p.read_bytes())
+    dz = [i for i in range(len(raw) - 4) if raw[i:i + 4] == b"##DZ"]
+    assert len(dz) >= 3
+    for how in ("flip", "claim"):
+        bad = bytearray(raw)
+        if how == "flip":
+            mid = dz[1] + 24 + 24 + 100
+            bad[mid: mid + 64] = bytes(64)
+        else:
+            struct.pack_into("<Q", bad, dz[1] + 24 + 8, 1 << 45)  # 32 TiB from a few hundred kB
+        q = tmp_path / f"{how}.mf4"
+        q.write_bytes(bytes(bad))
+        fr = read_capture(q)
+        assert "corrupt compressed" in fr.ended_early
+        lost = n - len(fr)
+        assert 0 < lost <= 60_000
+        # every frame read is the file's own, in order: the first block's and the last blocks'
+        keep = np.isin(whole.timestamp_s, fr.timestamp_s)
+        assert keep.sum() == len(fr)
+        np.testing.assert_array_equal(fr.data, whole.data[keep])
+        assert keep[0] and keep[-1]

@@ -83,8 +83,13 @@ class _File:
     def __init__(self, path: Path):
         self.path = path
         with open(path, "rb") as fh:
-            size = fh.seek(0, 2)
-            self.mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+            try:
+                size = fh.seek(0, 2)
+                self.mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+            except (OSError, ValueError):  # a pipe or a special file: its bytes read once
+                fh.seek(0) if fh.seekable() else None
+                self.mm = fh.read()
+                size = len(self.mm)
         self.size = size
         self.buf = np.frombuffer(self.mm, np.uint8) if size else np.zeros(0, np.uint8)
         self.cut = ""  # where the file ended before a block did
@@ -199,6 +204,14 @@ def _stream(f: _File, link: int, kinds=(b"##DT",), note: list | None = None) -> 
     return out
 
 
+def _dz_size(f: _File, d0: int, end: int) -> int:
+    """A DZ block's original size as it states it, or 0 when no deflate stream of its compressed
+    size can have that many bytes (at most 1032:1): a corrupt block, or a bomb."""
+    org_len, zip_len = struct.unpack_from("<QQ", f.mm, d0 + 8)
+    comp = min(int(zip_len), end - d0 - 24)
+    return int(org_len) if org_len <= 1032 * max(comp, 0) + 65536 else 0
+
+
 def _leaf_blocks(f, link, kinds, out, note, seen):
     while link and link not in seen:
         seen.add(link)
@@ -235,11 +248,17 @@ def _inflate(f: _File, d0: int, end: int, note: list, dst: np.ndarray | None = N
     if zip_type not in (0, 1):
         note.append(f"a compressed {org} block of unknown zip type {zip_type}")
         return empty
+    if org_len > 1032 * len(comp) + 65536:  # deflate expands at most 1032:1: a claim past it is no block
+        note.append(f"a corrupt compressed {org} block (it claims {org_len} bytes from {len(comp)})")
+        return empty
     try:
-        raw = zlib.decompress(comp, bufsize=max(int(org_len), 1)) if not cut else zlib.decompressobj().decompress(comp)
+        # (deflate's own bound caps what a bomb can give: 1032 x its compressed bytes)
+        raw = zlib.decompress(comp, bufsize=max(int(org_len), 1)) if not cut else zlib.decompressobj().decompress(comp, int(org_len))
     except zlib.error as e:
         note.append(f"a corrupt compressed {org} block ({e})")
         return empty
+    if len(raw) < org_len and not cut:
+        note.append(f"a corrupt compressed {org} block ({len(raw)} of {org_len} bytes)")
     if cut:
         note.append(f"the file ends inside a compressed block ({len(raw)} of {org_len} bytes recovered)")
     src = np.frombuffer(raw, np.uint8)[:org_len]
@@ -326,7 +345,8 @@ def _segments(f: _File, link: int, size: int, note: list) -> _Records | None:
     for i, (bid, d0, end) in enumerate(leaves):
         last = i == len(leaves) - 1
         if bid == b"##DZ":
-            zip_type, param, org_len = struct.unpack_from("<BxIQ", f.mm, d0 + 2)
+            zip_type, param = struct.unpack_from("<BxI", f.mm, d0 + 2)
+            org_len = _dz_size(f, d0, end)
             if org_len % size and not last:
                 return None
             plan.append(("dz", d0, end, zip_type == 1 and param == size and org_len % size == 0))
@@ -359,17 +379,16 @@ def _segments(f: _File, link: int, size: int, note: list) -> _Records | None:
     else:
         for i in range(len(plan)):
             fill(i)
-    # a block that came short (cut, corrupt) ends the group's records there: what follows it is not
-    # the records that follow
+    # a block that came short (corrupt, or cut at the file's end): its whole records are kept and the
+    # blocks after it still hold whole records of their own, read as usual
     out = []
     for i, (kind, d0, end, cols) in enumerate(plan):
         out.append(segs[i])
         a = segs[i][1]
         m = a.shape[0] if segs[i][0] == "rows" else a.shape[1]
-        full = (end - d0) // size if kind == "dt" else struct.unpack_from("<Q", f.mm, d0 + 8)[0] // size
+        full = (end - d0) // size if kind == "dt" else _dz_size(f, d0, end) // size
         if m < full and i < len(plan) - 1:
-            note.append(f"records after a damaged data block are not read ({len(plan) - 1 - i} blocks)")
-            break
+            note.append(f"{full - m} records of a damaged data block lost (the blocks after it are read)")
     return _Records(out, size)
 
 
