@@ -472,7 +472,7 @@ def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
         s[hit & (p + s > n)] = -1
         return s, r
 
-    starts, ids = [], []
+    runs = []  # (first record's start, period, count, record id), in file order
     p = 0
     m = 256
     stop = ""
@@ -484,15 +484,14 @@ def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
                     if p + idsz <= n and r0 not in set(known.tolist()) else f"a cut record at the end ({n - p} bytes)")
             break
         best = None
-        s1, _ = size_at([p + s0])
-        tmpl = [(0, s0, r0)]
-        if int(s1[0]) > 0:
-            tmpl2 = tmpl + [(s0, int(s1[0]), int(size_at([p + s0])[1][0]))]
-        else:
-            tmpl2 = None
-        for t in (tmpl, tmpl2):
-            if t is None:
-                continue
+        for width in (1, 2):
+            if width == 1:
+                t = [(0, s0, r0)]
+            else:
+                s1, r1 = size_at([p + s0])
+                if int(s1[0]) <= 0:
+                    break
+                t = [(0, s0, r0), (s0, int(s1[0]), int(r1[0]))]
             period = sum(x[1] for x in t)
             kmax = min(m, (n - p) // period)
             if kmax < 2:
@@ -500,29 +499,38 @@ def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
             q = p + period * np.arange(kmax, dtype=np.int64)
             good = np.ones(kmax, bool)
             for off, sz, rid in t:
-                s, r = size_at(q + off)
-                good &= (s == sz) & (r == rid)
+                if idsz == 1 and not isv[np.searchsorted(known, rid)]:
+                    good &= buf[q + off] == rid  # a fixed-size group's records: the id says the size
+                else:
+                    sv, rv = size_at(q + off)
+                    good &= (sv == sz) & (rv == rid)
             k = int(np.argmin(good)) if not good.all() else kmax
             if k >= 2 and (best is None or k * len(t) > best[0] * len(best[1])):
-                best = (k, t, q[:k], period)
+                best = (k, t, period)
+            if k == kmax:  # the whole stretch checked repeats: no need to try a longer period
+                break
         if best is None:
-            starts.append(np.array([p], np.int64))
-            ids.append(np.array([r0], np.int64))
+            runs.append((p, s0, 1, r0))
             p += s0
             m = 256
             continue
-        k, t, q, period = best
+        k, t, period = best
         for off, _, rid in t:
-            starts.append(q + off)
-            ids.append(np.full(k, rid, np.int64))
+            runs.append((p + off, period, k, rid))
         p += k * period
-        m = min(m * 4, 1 << 22) if k == min(m, k) and k >= m // 2 else max(256, 2 * k)
-    if not starts:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), stop
-    st = np.concatenate(starts)
-    rid = np.concatenate(ids)
-    o = np.argsort(st, kind="stable")
-    return st[o], rid[o], stop
+        m = min(m * 4, 1 << 20) if k >= m // 2 else max(256, 2 * k)
+    return runs, stop
+
+
+def _run_starts(runs, rid=None) -> np.ndarray:
+    """The record starts of ``runs`` (of one record id, or all) in file order."""
+    sel = [r for r in runs if rid is None or r[3] == rid]
+    if not sel:
+        return np.zeros(0, np.int64)
+    st = np.concatenate([r[0] + r[1] * np.arange(r[2], dtype=np.int64) for r in sel])
+    if rid is None:  # the records of a two-record period interleave
+        st.sort(kind="stable")
+    return st
 
 
 def _vlsd_bytes(stream: np.ndarray, offs: np.ndarray, width: int):
@@ -597,7 +605,8 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
     start = header_start_s(path) or 0.0
     _, hd_links, _, _ = f.block(64, (b"##HD",))
     parts, positions = [], []
-    base = 0  # record numbers across the file (1-based in skip reports)
+    base = 0  # file order of the records across data groups
+    can_groups = 0
     dg = hd_links[0]
     seen_dg = set()
     other_bus = 0
@@ -624,6 +633,7 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
             groups.append(g)
             cg = cl[0]
         wanted = [g for g in groups if g.kind]
+        can_groups += len(wanted)
         if not wanted:
             other_bus += sum(g.cycles for g in groups if g.flags & 2 and not g.flags & 1)
             dg = dl[0]
@@ -633,11 +643,12 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
             data = _stream(f, dl[2], (b"##DT",), note)
             fixed = {g.record_id: g.size for g in groups if not g.flags & 1}
             vl = {g.record_id for g in groups if g.flags & 1}
-            starts, rids, stop = _walk(data, idsz, fixed, vl)
+            runs, stop = _walk(data, idsz, fixed, vl)
             if stop:
                 note.append(stop)
-            by = {g.record_id: starts[rids == g.record_id] + idsz for g in groups}
-            order_of = {g.record_id: np.flatnonzero(rids == g.record_id) for g in groups}
+            runs_of = {g.record_id: [r for r in runs if r[3] == g.record_id] for g in groups}
+            by = {g.record_id: _run_starts(runs_of[g.record_id]) + idsz for g in groups}
+            order_of = {rid: base + st for rid, st in by.items()}  # file order: the byte position
             vlsd_stream = {g.address: _vlsd_records(data, by[g.record_id]) for g in groups if g.flags & 1}
             for g in groups:
                 if not g.kind and g.flags & 2 and not g.flags & 1:
@@ -655,16 +666,21 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
             elif nrec < g0.cycles and not unfin & 1:
                 note.append(f"{g0.cycles - nrec} of {g0.cycles} records of {g0.kind} missing (the data ends early)")
             recs.limit(nrec)
-            order_of = {g0.record_id: np.arange(nrec, dtype=np.int64)}
+            order_of = {g0.record_id: base + np.arange(nrec, dtype=np.int64)}
             vlsd_stream = {}
             wanted = [g0]
         for g in wanted:
             if idsz:
                 pos = by[g.record_id]
-
-                def take(o, k, _pos=pos, _data=data):
-                    return _data[_pos[:, None] + (o + np.arange(k))] if _pos.size else np.zeros((0, k), np.uint8)
                 n = pos.size
+                rr = runs_of[g.record_id]
+                if len(rr) <= max(64, n // 16):  # long runs: each a strided view of the stream, no gather
+                    take = _Records([("rows", np.lib.stride_tricks.as_strided(data[r[0] + idsz:], shape=(r[2], g.size),
+                                                                               strides=(r[1], 1))) for r in rr], g.size).take
+                else:
+
+                    def take(o, k, _pos=pos, _data=data):
+                        return _data[_pos[:, None] + (o + np.arange(k))] if _pos.size else np.zeros((0, k), np.uint8)
             else:
                 take, n = recs.take, recs.n
             try:
@@ -674,18 +690,22 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
             except ValueError as e:
                 raise CaptureFormatError(f"{path}: {g.kind}: cannot read its channels ({e})") from None
             fr, keep = fr
-            where = base + order_of[g.record_id]
+            if not len(fr):
+                continue
+            where = order_of[g.record_id]
             if keep is not None:
                 fr, where = fr.take(keep), where[keep]
             parts.append(fr)
             positions.append(where)
-        base += int(sum(v.size for v in order_of.values()))
+        base += int(data.size) if idsz else int(sum(v.size for v in order_of.values()))
         notes.extend(note)
         dg = dl[0]
     f_cut = f.cut
     if not parts:
         if notes or f_cut:
             raise CaptureFormatError(f"{path}: no CAN frame could be read ({'; '.join(notes) or f_cut})")
+        if can_groups:
+            raise CaptureFormatError(f"{path}: its CAN bus-logging groups hold no frame")
         raise CaptureFormatError(f"{path}: no CAN_DataFrame bus-logging group in this MDF file"
                                  + (f" ({other_bus} records of other bus events)" if other_bus else ""))
     if other_bus:
