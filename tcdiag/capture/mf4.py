@@ -472,7 +472,7 @@ def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
         s[hit & (p + s > n)] = -1
         return s, r
 
-    runs = []  # (first record's start, period, count, record id), in file order
+    runs = []  # (first record's start, period, count, record id, record size), in file order
     p = 0
     m = 256
     stop = ""
@@ -510,13 +510,13 @@ def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
             if k == kmax:  # the whole stretch checked repeats: no need to try a longer period
                 break
         if best is None:
-            runs.append((p, s0, 1, r0))
+            runs.append((p, s0, 1, r0, s0))
             p += s0
             m = 256
             continue
         k, t, period = best
-        for off, _, rid in t:
-            runs.append((p + off, period, k, rid))
+        for off, sz, rid in t:
+            runs.append((p + off, period, k, rid, sz))
         p += k * period
         m = min(m * 4, 1 << 20) if k >= m // 2 else max(256, 2 * k)
     return runs, stop
@@ -548,6 +548,10 @@ def _vlsd_bytes(stream: np.ndarray, offs: np.ndarray, width: int):
     ln = np.where(o + 4 + np.maximum(ln, 0) <= stream.size, ln, -1)  # a sample past a cut: missing
     w = min(width, int(ln.max()) if n and ln.max() > 0 else 0) or 0
     out = np.zeros((n, width), np.uint8)
+    if n > 1 and w and (ln == w).all() and (np.diff(offs) == 4 + w).all():
+        # one length, the samples back to back (as writers store them): a strided view, no gather
+        out[:, :w] = np.lib.stride_tricks.as_strided(stream[offs[0] + 4:], shape=(n, w), strides=(4 + w, 1))
+        return ln, out
     if w:
         col = np.arange(w)
         take = col[None, :] < np.maximum(ln, 0)[:, None]
@@ -649,7 +653,7 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
             runs_of = {g.record_id: [r for r in runs if r[3] == g.record_id] for g in groups}
             by = {g.record_id: _run_starts(runs_of[g.record_id]) + idsz for g in groups}
             order_of = {rid: base + st for rid, st in by.items()}  # file order: the byte position
-            vlsd_stream = {g.address: _vlsd_records(data, by[g.record_id]) for g in groups if g.flags & 1}
+            vlsd_stream = {g.address: _vlsd_records(data, runs_of[g.record_id], idsz) for g in groups if g.flags & 1}
             for g in groups:
                 if not g.kind and g.flags & 2 and not g.flags & 1:
                     other_bus += int(by[g.record_id].size)
@@ -726,19 +730,13 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
     return fr
 
 
-def _vlsd_records(data: np.ndarray, pos: np.ndarray) -> np.ndarray:
+def _vlsd_records(data: np.ndarray, runs: list, idsz: int) -> np.ndarray:
     """The records of a VLSD channel group (uint32 length + bytes, the id stripped) joined into a
-    signal-data stream, in whole arrays: a VLSD channel's offsets index this stream."""
-    if pos.size == 0:
-        return np.zeros(0, np.uint8)
-    ln = (data[pos].astype(np.int64) | (data[pos + 1].astype(np.int64) << 8) | (data[pos + 2].astype(np.int64) << 16)
-          | (data[pos + 3].astype(np.int64) << 24)) + 4
-    total = int(ln.sum())
-    out_start = np.concatenate([[0], np.cumsum(ln)[:-1]])
-    # every byte's source: its record's start + its place in the record
-    rec = np.repeat(np.arange(pos.size), ln)
-    src = pos[rec] + (np.arange(total) - out_start[rec])
-    return data[src]
+    signal-data stream: a VLSD channel's offsets index this stream. A run's records all have one
+    length (the walk checked it), so each run is one strided view, copied once."""
+    parts = [np.lib.stride_tricks.as_strided(data[r[0] + idsz:], shape=(r[2], r[4] - idsz), strides=(r[1], 1)).ravel()
+             for r in runs]
+    return np.concatenate(parts) if parts else np.zeros(0, np.uint8)
 
 
 def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tuple:
