@@ -127,7 +127,10 @@ def test_python_can_mf4writer_files_equal_asammdf_frame_for_frame(tmp_path, leve
     assert bytes(fr.data[i, : fr.dlc[i]]) == bytes(m.data) and not fr.data[i, fr.dlc[i]:].any()
 
 
-def _canedge_columns(n=3000, fd=False, seed=3):
+def _canedge_columns(n=3000, fd=False, seed=3, regular=False):
+    """Frames as a logger sees them: random ids, mostly 8 data bytes, remote and error frames
+    between them; ``regular``: every frame 8 bytes, none remote or error (long runs of equal
+    records, the walk's strided path; else its gathering path)."""
     rng = np.random.default_rng(seed)
     t = np.cumsum(rng.uniform(0, 0.002, n))
     bus = rng.integers(1, 3, n)
@@ -139,12 +142,17 @@ def _canedge_columns(n=3000, fd=False, seed=3):
     data = rng.integers(0, 256, (n, 64), dtype=np.uint8)
     rem = rng.random(n) < 0.02
     err = (rng.random(n) < 0.01) & ~rem
+    if regular:
+        dlc[:] = 8
+        rem[:] = err[:] = False
+        rem[n // 2] = True  # one break in the runs
     return t, bus, ids, ext, dlc, data, rem, err
 
 
-@pytest.mark.parametrize("vlsd,finalized", [(False, False), (True, False), (False, True), (True, True)])
-def test_canedge_style_unsorted_files_equal_asammdf(tmp_path, vlsd, finalized):
-    cols = _canedge_columns(fd=not vlsd)
+@pytest.mark.parametrize("vlsd,finalized,regular", [(False, False, False), (True, False, False), (False, True, False),
+                                                     (True, True, False), (False, False, True), (True, False, True)])
+def test_canedge_style_unsorted_files_equal_asammdf(tmp_path, vlsd, finalized, regular):
+    cols = _canedge_columns(n=20000 if regular else 3000, fd=not vlsd and not regular, regular=regular)
     p = write_canedge_style(tmp_path / "00000001.MF4", *cols, vlsd=vlsd, finalized=finalized)
     fr = read_capture(p)
     assert fr.skipped.total == 0 and not fr.ended_early, fr.ended_early

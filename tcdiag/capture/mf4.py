@@ -499,8 +499,13 @@ def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
             q = p + period * np.arange(kmax, dtype=np.int64)
             good = np.ones(kmax, bool)
             for off, sz, rid in t:
-                if idsz == 1 and not isv[np.searchsorted(known, rid)]:
+                vl = bool(isv[np.searchsorted(known, rid)])
+                if idsz == 1:
                     good &= buf[q + off] == rid  # a fixed-size group's records: the id says the size
+                    if vl:  # a VLSD record: its length too
+                        ln = np.ascontiguousarray(np.lib.stride_tricks.as_strided(
+                            buf[p + off + 1:], shape=(kmax, 4), strides=(period, 1))).view("<u4").ravel()
+                        good &= ln == sz - 5
                 else:
                     sv, rv = size_at(q + off)
                     good &= (sv == sz) & (rv == rid)
@@ -535,9 +540,24 @@ def _run_starts(runs, rid=None) -> np.ndarray:
 
 def _vlsd_bytes(stream: np.ndarray, offs: np.ndarray, width: int):
     """VLSD samples at ``offs`` in a signal-data stream (uint32 length + bytes each): (lengths,
-    (n, width) uint8 zero-padded), in whole arrays."""
+    (n, width) uint8 zero-padded; length -1 where a sample lies past the stream's end), in whole
+    arrays."""
     n = offs.size
     offs = offs.astype(np.int64)
+    out = np.zeros((n, width), np.uint8)
+    if n == 0:
+        return np.zeros(0, np.int64), out
+    # the usual layout first: samples of one length back to back, read as strided views
+    o0 = int(offs[0])
+    if 0 <= o0 and o0 + 4 <= stream.size:
+        w = int(stream[o0: o0 + 4].view("<u4")[0]) if stream[o0: o0 + 4].size == 4 else -1
+        step = 4 + w
+        if 0 < w <= width and o0 + step * n <= stream.size and (n == 1 or (np.diff(offs) == step).all()):
+            rows = np.lib.stride_tricks.as_strided(stream[o0:], shape=(n, step), strides=(step, 1))
+            ln = np.ascontiguousarray(rows[:, :4]).view("<u4").ravel()
+            if (ln == w).all():
+                out[:, :w] = rows[:, 4:]
+                return np.full(n, w, np.int64), out
     ok = (offs >= 0) & (offs + 4 <= stream.size)
     o = np.where(ok, offs, 0)
     ln = np.zeros(n, np.int64)
@@ -546,12 +566,7 @@ def _vlsd_bytes(stream: np.ndarray, offs: np.ndarray, width: int):
               | (stream[o + 3].astype(np.int64) << 24))
     ln = np.where(ok, ln, -1)
     ln = np.where(o + 4 + np.maximum(ln, 0) <= stream.size, ln, -1)  # a sample past a cut: missing
-    w = min(width, int(ln.max()) if n and ln.max() > 0 else 0) or 0
-    out = np.zeros((n, width), np.uint8)
-    if n > 1 and w and (ln == w).all() and (np.diff(offs) == 4 + w).all():
-        # one length, the samples back to back (as writers store them): a strided view, no gather
-        out[:, :w] = np.lib.stride_tricks.as_strided(stream[offs[0] + 4:], shape=(n, w), strides=(4 + w, 1))
-        return ln, out
+    w = min(width, int(ln.max()) if ln.max() > 0 else 0)
     if w:
         col = np.arange(w)
         take = col[None, :] < np.maximum(ln, 0)[:, None]
