@@ -15,7 +15,7 @@ asammdf from whole arrays, see floor.write_mf4). Timed as separate processes, pa
 * the per-frame baseline of cli_throughput.py (python-can LogReader + cantools per frame on the
   first 400k frames of the candump log, extrapolated).
 
-Printed: seconds and the ratios. Goals (issue 27): MF4 decode ≥ 5× asammdf's extract_bus_logging
+Printed: seconds (wall, and CPU summed over each process's threads and children) and the ratios. Goals (issue 27): MF4 decode ≥ 5× asammdf's extract_bus_logging
 and within 1.5× of the candump decode, at 1M and 4M frames; candump decode at 4M ≥ 15× the
 per-frame baseline.
 """
@@ -48,12 +48,17 @@ print(json.dumps({"import": t1 - t0, "extract": t2 - t1, "to_parquet": t3 - t2})
 
 
 def _run(cmd):
+    """(wall s, CPU s of the process and its threads and children, stdout)."""
+    import resource
+
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     dt = time.perf_counter() - t
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{r.stderr[-2000:]}")
-    return dt, r.stdout
+    return dt, (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime), r.stdout
 
 
 def main() -> None:
@@ -81,32 +86,34 @@ def main() -> None:
             write_mf4(read_capture(log), mf4, compression=2)
             for p in (log, mf4):
                 subprocess.run(["cat", str(p)], stdout=subprocess.DEVNULL)
-            times = {}
+            times, cpu = {}, {}
             for name, p in (("mf4", mf4), ("candump", log)):
-                runs = sorted(_run([exe, "decode", str(p), "-o", str(tmp / f"{name}{k}")])[0] for k in range(args.repeats))
-                times[name] = runs[len(runs) // 2]
+                runs = sorted(_run([exe, "decode", str(p), "-o", str(tmp / f"{name}{k}")])[:2] for k in range(args.repeats))
+                times[name], cpu[name] = runs[len(runs) // 2]
             base = []
             for k in range(args.baseline_runs):
-                dt, outp = _run([py, "-c", ASAMMDF, str(mf4), str(tmp / f"asammdf{k}.parquet"), *dbcs])
-                base.append((dt, json.loads(outp.strip().splitlines()[-1])))
-            b_proc, b_parts = min(base, key=lambda x: x[0])
+                dt, c, outp = _run([py, "-c", ASAMMDF, str(mf4), str(tmp / f"asammdf{k}.parquet"), *dbcs])
+                base.append((dt, json.loads(outp.strip().splitlines()[-1]), c))
+            b_proc, b_parts, b_cpu = min(base, key=lambda x: x[0])
             b_extract = min(x[1]["extract"] for x in base)
             pf = run_baseline(str(log), min(n, 400_000))
             pf_s = n / pf["frames_per_s"]
             print(f"{minutes:g} min capture: {n:,} frames; candump {log.stat().st_size / 1e6:.0f} MB, "
                   f"MF4 (python-can layout, transposed + deflate) {mf4.stat().st_size / 1e6:.0f} MB")
             print(f"  tcdiag decode CAPTURE.mf4 (process, median of {args.repeats}): {times['mf4']:.2f} s = "
-                  f"{n / times['mf4'] / 1e6:.2f} M frames/s")
+                  f"{n / times['mf4'] / 1e6:.2f} M frames/s (CPU {cpu['mf4']:.2f} s)")
             print(f"  tcdiag decode CAPTURE.log (process, median of {args.repeats}): {times['candump']:.2f} s = "
-                  f"{n / times['candump'] / 1e6:.2f} M frames/s")
+                  f"{n / times['candump'] / 1e6:.2f} M frames/s (CPU {cpu['candump']:.2f} s)")
             print(f"  asammdf extract_bus_logging + to_dataframe().to_parquet (process, fastest of {args.baseline_runs}): "
-                  f"{b_proc:.2f} s (import {b_parts['import']:.2f}, extract {b_parts['extract']:.2f}, "
+                  f"{b_proc:.2f} s, CPU {b_cpu:.2f} s (import {b_parts['import']:.2f}, extract {b_parts['extract']:.2f}, "
                   f"to_parquet {b_parts['to_parquet']:.2f}); extract_bus_logging alone (open + extract): {b_extract:.2f} s")
             print(f"  per-frame baseline (python-can LogReader + cantools): {pf['frames_per_s']:,.0f} frames/s -> {pf_s:.1f} s for the file")
             print(f"  ratios: MF4 decode = {b_proc / times['mf4']:.1f}x asammdf's process, {b_extract / times['mf4']:.1f}x its "
                   f"extract_bus_logging alone (goal >= 5x); MF4 / candump decode = {times['mf4'] / times['candump']:.2f} "
                   f"(goal <= 1.5); candump decode = {pf_s / times['candump']:.1f}x the per-frame baseline"
                   + (" (goal >= 15x at 4M)" if n > 3_000_000 else ""))
+            print(f"  by CPU time (what a shared machine's load does not change): MF4 decode = {b_cpu / cpu['mf4']:.1f}x asammdf's "
+                  f"process; MF4 / candump = {cpu['mf4'] / cpu['candump']:.2f}")
 
 
 if __name__ == "__main__":

@@ -121,6 +121,7 @@ def test_python_can_mf4writer_files_equal_asammdf_frame_for_frame(tmp_path, leve
     np.testing.assert_allclose(fr.timestamp_s, [m.timestamp for m in msgs], rtol=0, atol=2e-6)
     assert fr.is_fd.sum() == sum(m.is_fd for m in msgs) and fr.width == 64
     assert fr.is_remote.sum() == 10 and fr.is_error.sum() == 10
+    assert fr.dlc[fr.is_remote].tolist() == [m.dlc for m in msgs if m.is_remote_frame]  # the length asked for
     assert set(fr.channels) == {"CAN0", "CAN1"}
     i = int(np.flatnonzero(fr.is_fd)[-1])
     m = [x for x in msgs if x.is_fd][-1]

@@ -839,10 +839,10 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tu
         dlen = np.where(lost, 0, dlen)
     remote = g.kind == "CAN_RemoteFrame"
     err = g.kind == "CAN_ErrorFrame"
-    if remote:
+    if remote:  # no data; its length is the one it asks for (DLC: python-can's writer leaves DataLength 0)
         payload[:] = 0
-        if dlen is None or leaves.get("DataLength") is None:
-            dlen = np.minimum(dlc_code.astype(np.int64), 8) if dlc_code is not None else np.zeros(n, np.int64)
+        if dlc_code is not None:
+            dlen = np.minimum(dlc_code.astype(np.int64), 8)
     if n and 0 <= bus.min() and bus.max() < 4096:
         ubus = np.flatnonzero(np.bincount(bus))
     else:
