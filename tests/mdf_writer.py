@@ -44,9 +44,11 @@ def _chain(b: _Blocks, offs: list) -> int:
 
 
 def write_canedge_style(path, t_s, bus, ids, ext, dlc, data, remote=None, error=None, start_ns=1_760_000_000_000_000_000,
-                        vlsd=False, tick_s=1e-5, finalized=False):
+                        vlsd=False, tick_s=1e-5, finalized=False, group_per_bus=False):
     """Write frames (relative times ``t_s``, bus channel numbers, 29/11-bit ids, extended flags,
-    payload lengths, (n, w) payload rows; optional remote/error masks) as a CANedge-style MF4."""
+    payload lengths, (n, w) payload rows; optional remote/error masks) as a CANedge-style MF4.
+    ``group_per_bus``: bus 2's data frames in a CAN_DataFrame group of their own (record id 5)."""
+    assert not (vlsd and group_per_bus)
     n = len(t_s)
     remote = np.zeros(n, bool) if remote is None else np.asarray(remote, bool)
     error = np.zeros(n, bool) if error is None else np.asarray(error, bool)
@@ -58,7 +60,8 @@ def write_canedge_style(path, t_s, bus, ids, ext, dlc, data, remote=None, error=
     # DLC 4 bits @13 + Dir/EDL/BRS/ESI bits 4-7, DataLength u8 @14, DataBytes @15 (64 bytes, or a
     # uint64 offset into the VLSD group's records)
     specs = []
-    for rid, kind in ((1, "CAN_DataFrame"), (2, "CAN_RemoteFrame"), (3, "CAN_ErrorFrame")):
+    kinds = [(1, "CAN_DataFrame"), (2, "CAN_RemoteFrame"), (3, "CAN_ErrorFrame")] + ([(5, "CAN_DataFrame")] if group_per_bus else [])
+    for rid, kind in kinds:
         subs = [_cn(b, f"{kind}.BusChannel", 8, 0, 8), _cn(b, f"{kind}.ID", 9, 0, 29), _cn(b, f"{kind}.IDE", 9, 29, 1),
                 _cn(b, f"{kind}.DLC", 13, 0, 4), _cn(b, f"{kind}.Dir", 13, 4, 1), _cn(b, f"{kind}.EDL", 13, 5, 1),
                 _cn(b, f"{kind}.BRS", 13, 6, 1), _cn(b, f"{kind}.ESI", 13, 7, 1), _cn(b, f"{kind}.DataLength", 14, 0, 8)]
@@ -76,7 +79,10 @@ def write_canedge_style(path, t_s, bus, ids, ext, dlc, data, remote=None, error=
         tcn = _cn(b, "Timestamp", 0, 0, 64, cn_type=2, sync=1, conv=cc)
         first = _chain(b, [tcn, parent])
         specs.append((rid, kind, size, first, db))
+    bus = np.asarray(bus)
     sel = [~remote & ~error, remote, error]
+    if group_per_bus:
+        sel = [sel[0] & (bus != 2), remote, error, sel[0] & (bus == 2)]
     cgs = []
     for (rid, kind, size, first, db), m in zip(specs, sel):
         cgs.append(b.add(b"##CG", [0, first, b.text(kind), si, 0, 0], struct.pack("<QQHH4xII", rid, int(m.sum()), 2, ord("."), size, 0)))
@@ -93,7 +99,7 @@ def write_canedge_style(path, t_s, bus, ids, ext, dlc, data, remote=None, error=
     vl_off = 0
     data = np.asarray(data, np.uint8)
     for i in range(n):
-        kind = 1 if sel[0][i] else 2 if remote[i] else 3
+        kind = 1 if sel[0][i] else 2 if remote[i] else 3 if error[i] else 5
         d = bytes(data[i, : dlc[i]]) if kind != 2 else b""
         ident = (int(ids[i]) & 0x1FFFFFFF) | (int(bool(ext[i])) << 29)
         code = int(dlc[i]) if int(dlc[i]) <= 8 else int(np.searchsorted([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64], dlc[i]))

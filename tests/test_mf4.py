@@ -97,13 +97,14 @@ def _ours(fr):
 
 
 def _assert_same_frames(fr, ref, atol=1e-6):
-    """Frame for frame (each kind in its own order, as asammdf keeps each group), times to 1 µs."""
+    """Frame for frame (each kind and bus in its own order, as asammdf keeps each group, ours in
+    time order across groups), times to 1 µs."""
     ours = _ours(fr)
     assert len(ours) == len(ref)
-    for kind in ("CAN_DataFrame", "CAN_RemoteFrame", "CAN_ErrorFrame"):
-        a = [r for r in ours if r[0] == kind]
-        b = [r for r in ref if r[0] == kind]
-        assert [r[2:] for r in a] == [r[2:] for r in b], kind
+    for kind, bus in {(r[0], r[2]) for r in ref} | {(r[0], r[2]) for r in ours}:
+        a = [r for r in ours if r[0] == kind and r[2] == bus]
+        b = [r for r in ref if r[0] == kind and r[2] == bus]
+        assert [r[2:] for r in a] == [r[2:] for r in b], (kind, bus)
         if a:
             np.testing.assert_allclose([r[1] for r in a], [r[1] for r in b], rtol=0, atol=atol)
     assert np.all(np.diff(fr.timestamp_s) >= 0)
@@ -150,11 +151,12 @@ def _canedge_columns(n=3000, fd=False, seed=3, regular=False):
     return t, bus, ids, ext, dlc, data, rem, err
 
 
-@pytest.mark.parametrize("vlsd,finalized,regular", [(False, False, False), (True, False, False), (False, True, False),
-                                                     (True, True, False), (False, False, True), (True, False, True)])
-def test_canedge_style_unsorted_files_equal_asammdf(tmp_path, vlsd, finalized, regular):
+@pytest.mark.parametrize("vlsd,finalized,regular,per_bus", [
+    (False, False, False, False), (True, False, False, False), (False, True, False, False), (True, True, False, False),
+    (False, False, True, False), (True, False, True, False), (False, False, False, True), (False, False, True, True)])
+def test_canedge_style_unsorted_files_equal_asammdf(tmp_path, vlsd, finalized, regular, per_bus):
     cols = _canedge_columns(n=20000 if regular else 3000, fd=not vlsd and not regular, regular=regular)
-    p = write_canedge_style(tmp_path / "00000001.MF4", *cols, vlsd=vlsd, finalized=finalized)
+    p = write_canedge_style(tmp_path / "00000001.MF4", *cols, vlsd=vlsd, finalized=finalized, group_per_bus=per_bus)
     fr = read_capture(p)
     assert fr.skipped.total == 0 and not fr.ended_early, fr.ended_early
     _assert_same_frames(fr, _asammdf_frames(p))
