@@ -395,3 +395,12 @@ def test_a_damaged_compressed_block_loses_only_its_own_frames(tmp_path):
         assert keep.sum() == len(fr)
         np.testing.assert_array_equal(fr.data, whole.data[keep])
         assert keep[0] and keep[-1]
+
+
+def test_an_unfinalized_logger_file_is_known_by_its_content(tmp_path):
+    cols = _canedge_columns(n=100)
+    p = write_canedge_style(tmp_path / "00000001.bin", *cols)
+    from tcdiag.capture import detect_format
+
+    assert detect_format(p) == "mf4"
+    assert len(read_capture(p)) == 100

@@ -44,7 +44,7 @@ def detect_format(path: str | Path) -> str:
         head = fh.read(8192)
     if head[:4] == b"LOGG":
         return "blf"
-    if head[:3] == b"MDF":
+    if head[:3] == b"MDF" or head[:8] == b"UnFinMF ":  # an unfinalized MDF 4 (as CANedge loggers write)
         return "mf4"
     kind = sniff_candump(head)
     if kind:
