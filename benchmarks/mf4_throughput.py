@@ -8,7 +8,8 @@ analyze_throughput.py) the same frames are written as a candump log and as an MF
 python-can MF4Writer's layout with its default compression (transposed + deflate; written by
 asammdf from whole arrays, see floor.write_mf4). Timed as separate processes, page cache warm:
 
-* ``tcdiag decode CAPTURE.mf4 -o DIR`` and ``tcdiag decode CAPTURE.log -o DIR`` (median of 3);
+* ``tcdiag decode CAPTURE.mf4 -o DIR`` and ``tcdiag decode CAPTURE.log -o DIR`` (median of 3),
+  interleaved with the baseline's runs so that on a shared machine each sees the same load;
 * the baseline asammdf users run: ``MDF(file).extract_bus_logging({"CAN": DBCs})`` then
   ``.to_dataframe().to_parquet(...)`` in a process (the fastest of ``--baseline-runs``), and
   ``extract_bus_logging`` alone in that process (its own timer: open + extract);
@@ -86,14 +87,20 @@ def main() -> None:
             write_mf4(read_capture(log), mf4, compression=2)
             for p in (log, mf4):
                 subprocess.run(["cat", str(p)], stdout=subprocess.DEVNULL)
-            times, cpu = {}, {}
-            for name, p in (("mf4", mf4), ("candump", log)):
-                runs = sorted(_run([exe, "decode", str(p), "-o", str(tmp / f"{name}{k}")])[:2] for k in range(args.repeats))
-                times[name], cpu[name] = runs[len(runs) // 2]
+            # interleaved (mf4, candump, asammdf, mf4, ...): on a shared machine each sees the same load
+            got = {"mf4": [], "candump": []}
             base = []
-            for k in range(args.baseline_runs):
-                dt, c, outp = _run([py, "-c", ASAMMDF, str(mf4), str(tmp / f"asammdf{k}.parquet"), *dbcs])
-                base.append((dt, json.loads(outp.strip().splitlines()[-1]), c))
+            for k in range(max(args.repeats, args.baseline_runs)):
+                for name, p in (("mf4", mf4), ("candump", log)):
+                    if k < args.repeats:
+                        got[name].append(_run([exe, "decode", str(p), "-o", str(tmp / f"{name}{k}")])[:2])
+                if k < args.baseline_runs:
+                    dt, c, outp = _run([py, "-c", ASAMMDF, str(mf4), str(tmp / f"asammdf{k}.parquet"), *dbcs])
+                    base.append((dt, json.loads(outp.strip().splitlines()[-1]), c))
+            times, cpu = {}, {}
+            for name, runs in got.items():
+                runs.sort()
+                times[name], cpu[name] = runs[len(runs) // 2]
             b_proc, b_parts, b_cpu = min(base, key=lambda x: x[0])
             b_extract = min(x[1]["extract"] for x in base)
             pf = run_baseline(str(log), min(n, 400_000))
