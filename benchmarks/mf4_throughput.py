@@ -67,6 +67,9 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, nargs="+", default=[15.0, 60.0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--baseline-runs", type=int, default=2)
+    ap.add_argument("--canedge", action="store_true",
+                    help="also time a CANedge-style file of the same frames (unsorted, unfinalized, VLSD data bytes; "
+                         "tests/mdf_writer.py writes it frame by frame: slow to build)")
     args = ap.parse_args()
     from analyze_throughput import build_capture
     from decode_throughput import run_baseline
@@ -119,6 +122,25 @@ def main() -> None:
                   f"extract_bus_logging alone (goal >= 5x); MF4 / candump decode = {times['mf4'] / times['candump']:.2f} "
                   f"(goal <= 1.5); candump decode = {pf_s / times['candump']:.1f}x the per-frame baseline"
                   + (" (goal >= 15x at 4M)" if n > 3_000_000 else ""))
+            if args.canedge:
+                import numpy as np
+
+                sys.path.insert(0, str(HERE.parent / "tests"))
+                from mdf_writer import write_canedge_style
+
+                fr = read_capture(log)
+                ce = tmp / f"ce_{minutes:g}min.mf4"
+                data = np.zeros((len(fr), 64), np.uint8)
+                data[:, : fr.width] = fr.data
+                bus_of = np.array([int("".join(ch for ch in c if ch.isdigit()) or 0) + 1 for c in fr.channels])
+                write_canedge_style(ce, fr.timestamp_s - fr.timestamp_s[0], bus_of[fr.channel], fr.arbitration_id, fr.is_extended,
+                                    fr.dlc, data, vlsd=True, tick_s=1e-6, start_ns=int(fr.timestamp_s[0] * 1e9))
+                del fr, data
+                runs = sorted(_run([exe, "decode", str(ce), "-o", str(tmp / f"ce{k}")])[:2] for k in range(args.repeats))
+                ce_s, ce_cpu = runs[len(runs) // 2]
+                print(f"  tcdiag decode of the CANedge-style file ({ce.stat().st_size / 1e6:.0f} MB, median of {args.repeats}): "
+                      f"{ce_s:.2f} s (CPU {ce_cpu:.2f} s) = {b_proc / ce_s:.1f}x asammdf's process on the python-can file, "
+                      f"{ce_s / times['candump']:.2f} of the candump decode")
             print(f"  by CPU time (what a shared machine's load does not change): MF4 decode = {b_cpu / cpu['mf4']:.1f}x asammdf's "
                   f"process; MF4 / candump = {cpu['mf4'] / cpu['candump']:.2f}")
 
