@@ -795,7 +795,7 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tu
         if master.cn_type == 3:  # virtual master: the record index
             t = np.arange(n, dtype=np.float64)
         else:
-            t = _field_ints(take, master).astype(np.float64)
+            t = _field_ints(take, master).astype(np.float64, copy=False)
         cv = master.conversion
         if cv is not None:
             if cv[0] == "unsupported":
@@ -803,14 +803,16 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tu
             t = cv[0] + cv[1] * t
     else:
         t = np.zeros(n)
-    raw_id = ints("ID").astype(np.uint64)
+    raw_id = ints("ID")
+    raw_id = raw_id.astype(np.uint32) if raw_id.dtype.itemsize > 4 else raw_id.astype(np.uint32, copy=False)  # 32 bits at most
     ide = ints("IDE")
-    ide = (raw_id & np.uint64(0x80000000)) != 0 if ide is None else ide.astype(bool)
-    ids = (raw_id & np.uint64(0x1FFFFFFF)).astype(np.uint32)
-    bus = ints("BusChannel", np.zeros(n, np.uint64)).astype(np.int64)
-    edl = ints("EDL", np.zeros(n, np.uint64)).astype(bool)
-    dlc_code = ints("DLC")
+    ide = (raw_id & np.uint32(0x80000000)) != 0 if ide is None else ide.astype(bool)
+    ids = raw_id & np.uint32(0x1FFFFFFF)
+    bus = ints("BusChannel", np.zeros(n, np.uint8))
+    edl = ints("EDL", np.zeros(n, np.uint8)).astype(bool)
+    remote = g.kind == "CAN_RemoteFrame"
     dlen = ints("DataLength")
+    dlc_code = ints("DLC") if dlen is None or remote else None  # the code only where the length is not given
     if dlen is None and dlc_code is not None:
         code = np.minimum(dlc_code.astype(np.int64), 15)
         dlen = np.where(edl, FD_LEN[code], np.minimum(code, 8))
@@ -836,7 +838,7 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tu
         nb = db.bit_count // 8
         if dlen is None:
             dlen = np.full(n, nb)
-        dl = np.minimum(dlen.astype(np.int64), nb)
+        dl = np.minimum(dlen, np.array(nb, dlen.dtype)) if dlen.dtype.kind == "u" and nb < 256 else np.minimum(dlen.astype(np.int64), nb)
         width = 64 if (edl.any() or (dl > 8).any()) else 8
         k = min(width, nb)
         payload = take(db.byte_offset, k)
@@ -851,22 +853,26 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tu
         payload = np.zeros((n, 8), np.uint8)
         if dlen is None:
             dlen = np.zeros(n)
-    dlen = np.asarray(dlen, np.int64)
+    dlen = np.asarray(dlen)
     if lost is not None:
         dlen = np.where(lost, 0, dlen)
-    remote = g.kind == "CAN_RemoteFrame"
     err = g.kind == "CAN_ErrorFrame"
     if remote:  # no data; its length is the one it asks for (DLC: python-can's writer leaves DataLength 0)
         payload[:] = 0
         if dlc_code is not None:
             dlen = np.minimum(dlc_code.astype(np.int64), 8)
-    if n and 0 <= bus.min() and bus.max() < 4096:
-        ubus = np.flatnonzero(np.bincount(bus))
+    if n and bus.dtype.kind == "u" and bus.max() < 4096:  # bus numbers: a table, not a search
+        cnt = np.bincount(bus)
+        ubus = np.flatnonzero(cnt)
+        lut = np.zeros(cnt.size, np.int16)
+        lut[ubus] = np.arange(ubus.size, dtype=np.int16)
+        codes = lut[bus] if ubus.size > 1 else np.zeros(n, np.int16)
     else:
         ubus = np.unique(bus)
-    codes = np.searchsorted(ubus, bus).astype(np.int16) if ubus.size > 1 else np.zeros(n, np.int16)
+        codes = np.searchsorted(ubus, bus).astype(np.int16) if ubus.size > 1 else np.zeros(n, np.int16)
     fr = build_frames(t + start, codes, [f"CAN{int(b)}" for b in ubus], ids, ide, edl, np.full(n, err), np.full(n, remote),
-                      np.minimum(dlen, 255).astype(np.uint8), payload, lines_read=n, source=str(f.path))
+                      dlen if dlen.dtype == np.uint8 else np.clip(dlen, 0, 255).astype(np.uint8), payload, lines_read=n,
+                      source=str(f.path))
     return fr, (None if lost is None else ~lost)
 
 
