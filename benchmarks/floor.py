@@ -14,7 +14,9 @@ transposed + deflate as its default) it times, in one run, median of three each:
   Parquet outputs finished (wide table, metadata, the file hash);
 * the command itself as a process: ``tcdiag decode FILE -o DIR``.
 
-Printed: seconds per line and each stage's share of the command; the floor's ratio to the command.
+Printed: seconds per line and each stage's share of the command (and its CPU time, all threads:
+on a shared machine the wall time varies with the load, the CPU time much less); the floor's
+ratio to the command.
 """
 
 from __future__ import annotations
@@ -32,7 +34,9 @@ sys.path.insert(0, str(HERE))
 
 STAGES = r"""
 import json, sys, time
-t0 = time.perf_counter()
+def now():
+    return time.perf_counter(), time.process_time()  # wall, and CPU of every thread of this process
+c = [now()]
 from tcdiag import _tuning
 _tuning.FAST_CLI = True  # as the command's own process (tcdiag.cli.run sets it)
 import tcdiag.cli  # noqa: F401  (typer, rich: the command's own imports)
@@ -41,19 +45,22 @@ from tcdiag.decode.dbc import load_dbcs
 from tcdiag.decode.decoder import Decoder
 from tcdiag.jobs.decode import SignalsWriter, hash_in_background, write_decoded
 import pyarrow as pa
-t1 = time.perf_counter()
+c.append(now())
 path, out = sys.argv[1], sys.argv[2]
 dbcs = load_dbcs(None)
-t2 = time.perf_counter()
+c.append(now())
 frames = read_capture(path, on_read=lambda: hash_in_background(path))
-t3 = time.perf_counter()
+c.append(now())
 w = SignalsWriter(out + "/signals.parquet", frames.channels, pa.int16())
 decoded = Decoder(dbcs).decode(frames, sink=w)
-t4 = time.perf_counter()
+c.append(now())
 write_decoded(out, path, frames, decoded, dbcs, signals_writer=w)
-t5 = time.perf_counter()
-print(json.dumps({"imports": t1 - t0, "dbc": t2 - t1, "read": t3 - t2, "decode": t4 - t3, "parquet": t5 - t4,
-                  "frames": len(frames)}))
+c.append(now())
+names = ["imports", "dbc", "read", "decode", "parquet"]
+res = {k: b[0] - a[0] for k, a, b in zip(names, c, c[1:])}
+res.update({k + "_cpu": b[1] - a[1] for k, a, b in zip(names, c, c[1:])})
+res["frames"] = len(frames)
+print(json.dumps(res))
 """
 
 
@@ -152,6 +159,7 @@ def main() -> None:
                 raise SystemExit(res.stderr[-2000:])
             stage_runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
         st = {k: median(s[k] for s in stage_runs) for k in ("imports", "dbc", "read", "decode", "parquet")}
+        cpu = {k: median(s[k + "_cpu"] for s in stage_runs) for k in ("imports", "dbc", "read", "decode", "parquet")}
         n = stage_runs[0]["frames"]
         cmd = median(_run([exe, "decode", str(cap), "-o", str(tmp / f"cmd{i}")]) for i in range(r))
         print(f"{cap.name}: {n:,} frames, {size / 1e6:.1f} MB (median of {r} runs each, page cache warm)")
@@ -163,7 +171,7 @@ def main() -> None:
         for k, label in (("imports", "imports the command needs"), ("dbc", "DBCs loaded (compiled cache)"),
                          ("read", "read / parse"), ("decode", "decode (+ signals.parquet encoding meanwhile)"),
                          ("parquet", "Parquet outputs finished, file hash")):
-            print(f"    {label:46s} {st[k]:7.3f} s  ({100 * st[k] / cmd:4.1f} % of the command)")
+            print(f"    {label:46s} {st[k]:7.3f} s  ({100 * st[k] / cmd:4.1f} % of the command; CPU {cpu[k]:.3f} s)")
         total = interp + sum(st.values())
         print(f"    {'sum':46s} {total:7.3f} s")
         print(f"  `tcdiag decode FILE -o DIR` (process)              {cmd:7.3f} s = {n / cmd / 1e6:.2f} M frames/s")
