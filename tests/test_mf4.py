@@ -404,3 +404,26 @@ def test_an_unfinalized_logger_file_is_known_by_its_content(tmp_path):
 
     assert detect_format(p) == "mf4"
     assert len(read_capture(p)) == 100
+
+
+def test_a_damaged_stretch_of_a_logger_file_loses_only_its_records(tmp_path):
+    """Bytes overwritten in the middle of a CANedge-style data block (an SD card's bad sector): the
+    records before and after it are read, the stretch is said."""
+    cols = _canedge_columns(n=6000, regular=True)
+    for vlsd in (False, True):
+        p = write_canedge_style(tmp_path / f"ok{vlsd}.mf4", *cols, vlsd=vlsd)
+        whole = read_mf4(p)
+        raw = bytearray(p.read_bytes())
+        dt = raw.rfind(b"##DT")
+        mid = dt + 24 + (len(raw) - dt - 24) // 2
+        raw[mid: mid + 300] = b"\xee" * 300
+        q = tmp_path / f"bad{vlsd}.mf4"
+        q.write_bytes(bytes(raw))
+        fr = read_capture(q)
+        assert "damaged stretches of the data skipped" in fr.ended_early
+        lost = len(whole) - len(fr)
+        assert 1 <= lost <= 300 // 23 + 2
+        keep = np.isin(whole.timestamp_s, fr.timestamp_s)
+        assert keep.sum() == len(fr) and keep[0] and keep[-1]
+        np.testing.assert_array_equal(fr.data, whole.data[keep])
+        np.testing.assert_array_equal(fr.arbitration_id, whole.arbitration_id[keep])

@@ -489,16 +489,51 @@ def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
         s[hit & (p + s > n)] = -1
         return s, r
 
+    def resync(p0):
+        """The first position at or after ``p0`` from which 16 records chain whole (an id of this
+        data group, a size that lands on the next one): where the records go on after a damaged
+        stretch. Random bytes pass that 16 times in a row with odds below 1e-20."""
+        steps = 16
+        span = steps * (int(max(fsz.max(initial=0), 0)) + idsz + 4 + 2048)
+        w = 1 << 16
+        while p0 < n:
+            pos = np.arange(p0, min(n, p0 + w + span), dtype=np.int64)
+            sz, _ = size_at(pos)
+            nxt = np.where(sz > 0, pos + sz - p0, -1)  # index of the next record in this window
+            nxt = np.where(nxt < pos.size, nxt, -2)  # -2: past the window (the stream's end: a whole record)
+            alive = sz > 0
+            cur = np.arange(min(w, pos.size))
+            ok = alive[cur]
+            for _ in range(steps - 1):
+                cur = np.where(ok & (cur >= 0), nxt[np.maximum(cur, 0)], cur)
+                ok &= (cur == -2) | ((cur >= 0) & alive[np.maximum(cur, 0)])
+            hit = np.flatnonzero(ok)
+            if hit.size:
+                return p0 + int(hit[0])
+            p0 += w
+        return None
+
     runs = []  # (first record's start, period, count, record id, record size), in file order
     p = 0
     m = 256
     stop = ""
+    damaged = []
     while p < n:
         s0, r0 = size_at([p])
         s0, r0 = int(s0[0]), int(r0[0])
         if s0 <= 0:
-            stop = (f"an unknown record id {r0} at byte {p} of the data (the rest, {n - p} bytes, is not read)"
-                    if p + idsz <= n and r0 not in set(known.tolist()) else f"a cut record at the end ({n - p} bytes)")
+            # an unknown id, or a size past the end with more data left than a record can hold
+            # (a length field overwritten): a damaged record, go on where the records do
+            damaged_here = p + idsz <= n and (r0 not in set(known.tolist()) or n - p > int(fsz.max(initial=0)) + idsz + 4 + 65536)
+            if damaged_here:
+                q = resync(p + 1)
+                if q is not None:
+                    damaged.append((p, q - p))
+                    p, m = q, 256
+                    continue
+                stop = f"an unknown record id {r0} at byte {p} of the data (the rest, {n - p} bytes, is not read)"
+            else:
+                stop = f"a cut record at the end ({n - p} bytes)"
             break
         best = None
         for width in (1, 2):
@@ -541,7 +576,10 @@ def _walk(buf: np.ndarray, idsz: int, fixed: dict, vlsd: set):
             runs.append((p + off, period, k, rid, sz))
         p += k * period
         m = min(m * 4, 1 << 20) if k >= m // 2 else max(256, 2 * k)
-    return runs, stop
+    if damaged:
+        where = ", ".join(f"{ln} bytes at {at}" for at, ln in damaged[:3]) + (" ..." if len(damaged) > 3 else "")
+        stop = "; ".join(x for x in (f"{len(damaged)} damaged stretches of the data skipped ({where})", stop) if x)
+    return runs, stop, [at for at, _ in damaged]
 
 
 def _run_starts(runs, rid=None) -> np.ndarray:
@@ -679,13 +717,13 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
             data = _stream(f, dl[2], (b"##DT",), note)
             fixed = {g.record_id: g.size for g in groups if not g.flags & 1}
             vl = {g.record_id for g in groups if g.flags & 1}
-            runs, stop = _walk(data, idsz, fixed, vl)
+            runs, stop, damaged = _walk(data, idsz, fixed, vl)
             if stop:
                 note.append(stop)
             runs_of = {g.record_id: [r for r in runs if r[3] == g.record_id] for g in groups}
             by = {g.record_id: _run_starts(runs_of[g.record_id]) + idsz for g in groups}
             order_of = {rid: base + st for rid, st in by.items()}  # file order: the byte position
-            vlsd_stream = {g.address: _vlsd_records(data, runs_of[g.record_id], idsz) for g in groups if g.flags & 1}
+            vlsd_stream = {g.address: _vlsd_records(data, runs_of[g.record_id], idsz, damaged) for g in groups if g.flags & 1}
             for g in groups:
                 if not g.kind and g.flags & 2 and not g.flags & 1:
                     other_bus += int(by[g.record_id].size)
@@ -720,7 +758,7 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
             else:
                 take, n = recs.take, recs.n
             try:
-                fr = _group_frames(f, g, take, n, groups, vlsd_stream, start, note)
+                fr = _group_frames(f, g, take, n, groups, vlsd_stream, start, note, pos if idsz else None)
             except CaptureFormatError:
                 raise
             except ValueError as e:
@@ -762,16 +800,72 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
     return fr
 
 
-def _vlsd_records(data: np.ndarray, runs: list, idsz: int) -> np.ndarray:
+def _vlsd_records(data: np.ndarray, runs: list, idsz: int, damaged=()):
     """The records of a VLSD channel group (uint32 length + bytes, the id stripped) joined into a
     signal-data stream: a VLSD channel's offsets index this stream. A run's records all have one
-    length (the walk checked it), so each run is one strided view, copied once."""
+    length (the walk checked it), so each run is one strided view, copied once. After a damaged
+    stretch (``damaged``: where the walk skipped one) the offsets no longer count from this
+    stream's start: a :class:`_Regions` then places each undamaged stretch."""
     parts = [np.lib.stride_tricks.as_strided(data[r[0] + idsz:], shape=(r[2], r[4] - idsz), strides=(r[1], 1)).ravel()
              for r in runs]
-    return np.concatenate(parts) if parts else np.zeros(0, np.uint8)
+    stream = np.concatenate(parts) if parts else np.zeros(0, np.uint8)
+    if not len(damaged) or not runs:
+        return stream
+    # each record's start in the stream, and the region (stretch between damages) it lies in
+    starts = np.concatenate([r[0] + r[1] * np.arange(r[2], dtype=np.int64) for r in runs])
+    sizes = np.concatenate([np.full(r[2], r[4] - idsz, np.int64) for r in runs])
+    within = np.concatenate([[0], np.cumsum(sizes)[:-1]])  # each record's position in the stream
+    dam = np.asarray(damaged, np.int64)
+    return _Regions(stream, starts, within, np.searchsorted(dam, starts), dam)
 
 
-def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tuple:
+class _Regions:
+    """A VLSD stream whose records come from several undamaged stretches of an unsorted data
+    block: within a stretch the records lie back to back as the writer counted them, between two
+    stretches some are lost. ``locate`` places each stretch where the frames' own offsets say: a
+    frame's VLSD record is written beside it (loggers write each frame's two records together), so
+    the offset most frames of the stretch give for their nearest VLSD record is the stretch's."""
+
+    def __init__(self, stream, starts, within, region, damaged):
+        self.stream, self.starts, self.within, self.region, self.damaged = stream, starts, within, region, damaged
+
+    def locate(self, offs: np.ndarray, frame_pos: np.ndarray):
+        """(the stream, each frame's position in it or -1) for frames at ``frame_pos`` (bytes of
+        the data block) with VLSD offsets ``offs``. The first stretch starts the stream (offset 0);
+        its frames show whether a frame's VLSD record follows or precedes it, and each later
+        stretch is placed by the offset most of its frames give for that neighbour."""
+        out = np.full(offs.size, -1, np.int64)
+        fr_region = np.searchsorted(self.damaged, frame_pos)
+        after = True
+        for r in np.unique(self.region):
+            rec = self.within[self.region == r]  # stream positions of this stretch's records
+            rel = rec - rec[0]
+            st = self.starts[self.region == r]
+            sel = np.flatnonzero(fr_region == r)
+            if sel.size == 0:
+                continue
+            fp = frame_pos[sel]
+            if r == self.region[0] and rec[0] == 0:
+                best = 0  # the stream's first stretch: its offsets count from 0
+                hit = np.isin(offs[sel], rel)
+                if hit.any():
+                    k = np.searchsorted(rel, offs[sel][hit])
+                    after = bool(np.mean(st[k] > fp[hit]) >= 0.5)
+            else:
+                j = np.searchsorted(st, fp)
+                near = j if after else j - 1
+                okn = (near >= 0) & (near < st.size)
+                base = offs[sel][okn] - rel[near[okn]]
+                if base.size == 0:
+                    continue
+                vals, counts = np.unique(base, return_counts=True)
+                best = int(vals[np.argmax(counts)])
+                hit = np.isin(offs[sel] - best, rel)
+            out[sel[hit]] = rec[0] + offs[sel[hit]] - best
+        return self.stream, out
+
+
+def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note, take_pos=None) -> tuple:
     """The frames of one CAN group, and which of them are whole (None: all)."""
     leaves = {}
     master = None
@@ -822,6 +916,8 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tu
     if db is not None and db.cn_type == 1:  # variable-length: offsets into the signal data
         offs = take(db.byte_offset, 8).view("<u8").ravel().astype(np.int64)
         stream = _vlsd_source(f, db, groups, vlsd_stream, note)
+        if isinstance(stream, _Regions):  # a damaged unsorted stream: offsets re-based region by region
+            stream, offs = stream.locate(offs, take_pos)
         width = 64 if edl.any() else 8
         ln, payload = _vlsd_bytes(stream, offs, 64)
         if (ln > 8).any() and width == 8:
@@ -833,7 +929,7 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note) -> tu
             dlen = np.where(ln >= 0, np.minimum(dlen.astype(np.int64), ln), 0)
         if (ln < 0).any():  # its data bytes lie past a cut: the frame is not whole
             lost = ln < 0
-            note.append(f"{int(lost.sum())} frames whose data bytes lie past the file's end are not read")
+            note.append(f"{int(lost.sum())} frames whose data bytes are missing (past the file's end, or in a damaged stretch) are not read")
     elif db is not None:
         nb = db.bit_count // 8
         if dlen is None:
