@@ -898,7 +898,27 @@ def _print_ingest(s: dict) -> None:
     for u in s["unassigned_sources"]:
         out.print(f"  [yellow]no bus[/] {u['source']}: {u['why']}")
     for d in s["duplicates"]:
-        out.print(f"  [yellow]duplicate[/] {d['source']} (same content as {d['same_as']})")
+        other = (f"; [red]assigned to {d['district']}/{d['bus']} here, to {d['same_as_district']}/{d['same_as_bus']} there[/]"
+                 if (d.get("bus"), d.get("district")) != (d.get("same_as_bus"), d.get("same_as_district")) else "")
+        out.print(f"  [yellow]duplicate[/] {d['source']} (same content as {d['same_as']}"
+                  + (", already in the store" if d.get("stored") else "") + f"; not analyzed again{other})")
+    for p in s.get("dangling_links", []):
+        out.print(f"  [yellow]skipped[/] {p}: a symbolic link to nothing")
+    h = s.get("healed") or {}
+    for q in h.get("quarantined", []):
+        out.print(f"  [red]unreadable[/] {q['path']} ({q['error']}): set aside in {q['moved_to']}")
+    if h.get("states_redone"):
+        out.print(f"  healed: {len(h['states_redone'])} trips whose states were missing or unreadable redone")
+    if h.get("states_missing"):
+        out.print(f"  [yellow]{len(h['states_missing'])} trips have no states[/] and their captures were not among the sources "
+                  f"(first: {h['states_missing'][0]}); ingest them again to redo")
+    if h.get("orphan_states_removed"):
+        out.print(f"  healed: {h['orphan_states_removed']} states parts without a trip (an interrupted run's) removed")
+    lk = s.get("lock") or {}
+    if lk.get("stale"):
+        st = lk["stale"]
+        out.print(f"  [yellow]stale lock[/]: the run of pid {st.get('pid')} on {st.get('host')} (started {st.get('started_utc')}) "
+                  "ended without releasing the store; taken over, its leftovers healed")
     if s.get("gap"):
         g = s["gap"]
         out.print(f"  gap diagnosis: {g['done']} buses diagnosed, {g['skipped']} unchanged, {g['failed']} failed")
@@ -918,6 +938,7 @@ def fleet_ingest(
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
     rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz"),
     signal_map: Optional[Path] = typer.Option(None, "--signal-map", help="TOML: canonical name = DBC signal (J1939 maps by SPN without it)"),
+    wait: bool = typer.Option(False, "--wait", help="when another ingest holds the store, wait for it instead of stopping"),
     as_json: bool = typer.Option(False, "--json", help="print the run summary as JSON"),
 ):
     """Decode and analyze every capture once into a Parquet store (skips what is done, redoes what
@@ -930,6 +951,8 @@ def fleet_ingest(
       tcdiag fleet ingest day1/ day2/ --store fleet-store --manifest fleet.csv --gap
 
       tcdiag fleet ingest /data/loggers --store /shared/store --scheduler tcp://10.0.0.5:8786
+
+      tcdiag fleet ingest /data/loggers --store fleet-store --wait   # a cron job: queue behind a running ingest
     """
     from .fleet.ingest import default_settings, ingest
 
@@ -937,7 +960,8 @@ def fleet_ingest(
     try:
         with _fleet_progress() as prog:
             s = ingest([str(p) for p in src], store, manifest=manifest, workers=workers, scheduler=scheduler, gap=gap,
-                       settings=settings, progress=_RichProgress(prog))
+                       settings=settings, progress=_RichProgress(prog), wait=wait,
+                       on_wait=lambda who: console.print(f"waiting for the ingest running on {store} ({who})"))
     except (TcdiagError, FileNotFoundError, OSError) as e:
         _fail(e)
     except KeyboardInterrupt:
@@ -969,16 +993,24 @@ def fleet_report(
     from .fleet.report import report
 
     try:
-        r = report(store, out_dir, districts=district or None)
+        with _fleet_progress() as prog:
+            r = report(store, out_dir, districts=district or None, progress=_RichProgress(prog))
     except (TcdiagError, FileNotFoundError, OSError) as e:
         _fail(e)
+    for p in r.get("unreadable", []):
+        console.print(f"[red]unreadable[/] {p['path']} ({p['error']}): left out; the next ingest sets it aside and redoes its captures")
     if as_json:
         out.print_json(json.dumps({"index": r["index"], "districts": [{k: v for k, v in d.items()} for d in r["districts"]]},
                                   default=float))
         return
+    from .fleet.report import TOP, _names
+
     for d in r["districts"]:
-        out.print(f"[bold]{d['district']}[/]: {d['buses']} buses, {d['trips']} trips; ranked "
-                  + ", ".join(d["ranking"]) + (f"; stand out: {', '.join(d['stand_out_buses'])}" if d["stand_out_buses"] else ""))
+        top = ", ".join(f"{b['bus']} {b['pack_kwh_per_mile']:.3f}" if b["pack_kwh_per_mile"] is not None else b["bus"]
+                        for b in d["buses_table"][:TOP])
+        out.print(f"[bold]{d['district']}[/]: {d['buses']} buses, {d['trips']:,} trips; highest kWh/mi: {top}"
+                  + (" …" if d["buses"] > TOP else "")
+                  + (f"; stand out ({d['stand_out']}): {_names(d['stand_out_buses'])}" if d["stand_out_buses"] else "; none stands out"))
     out.print(f"  wrote {r['index']} and {len(r['files']) - 1} more files")
 
 
@@ -1002,10 +1034,21 @@ def fleet_status(
     if as_json:
         out.print_json(json.dumps(s, default=float))
         return
-    out.print(f"[bold]{s['store']}[/]: {s['trips']} trips of {s['buses']} buses; {s['failed']} captures failed; "
+    out.print(f"[bold]{s['store']}[/]: {s['trips']:,} trips of {s['buses']} buses; {s['failed']} captures failed; "
               f"{s['gap_diagnoses']} gap diagnoses ({s['gap_failed']} failed); {s['runs']} ingest runs")
+    if s.get("ingest_running"):
+        h = s["ingest_running"]
+        out.print(f"  [yellow]an ingest is running[/] (pid {h.get('pid')} on {h.get('host')}, since {h.get('started_utc')}); "
+                  "this is the store as it was when read")
     for k, d in s["districts"].items():
-        out.print(f"  {k}: {d['buses']} buses, {d['trips']} trips, {d['miles']:.1f} mi, {d['hours']:.1f} h")
+        out.print(f"  {k}: {d['buses']} buses, {d['trips']:,} trips, {d['miles']:,.1f} mi, {d['hours']:,.1f} h")
+    for p in s.get("unreadable", []):
+        out.print(f"  [red]unreadable[/] {p['path']} ({p['error']}): the next ingest sets it aside and redoes its captures")
+    if s.get("states_missing"):
+        out.print(f"  [yellow]{s['states_missing']} trips have no states[/] (a part deleted or unreadable): the next ingest of "
+                  "their captures redoes them")
+    for q in s.get("quarantined", [])[-10:]:
+        out.print(f"  set aside {q['utc']}: {q['path']} ({q['error']}) -> {q['moved_to']}; {q['consequence']}")
     if s["last_run"]:
         lr = s["last_run"]
         out.print(f"  last run {lr['started_utc']}: done {lr['done']}, skipped {lr['skipped']}, failed {lr['failed']}, "

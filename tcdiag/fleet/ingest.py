@@ -1,10 +1,17 @@
-"""`tcdiag fleet ingest`: every capture analyzed once into the store, resumable, failures recorded."""
+"""`tcdiag fleet ingest`: every capture analyzed once into the store, resumable, failures recorded.
+
+One ingest at a time holds the store's lock (:class:`tcdiag.fleet.store.StoreLock`); under it a run
+heals the store (temporaries and interrupted compactions finished, unreadable files set aside,
+states without a trip removed, trips without states redone), analyzes what is new, and compacts.
+Readers (`fleet report`, `fleet status`, pyarrow, DuckDB) never take the lock.
+"""
 
 from __future__ import annotations
 
 import datetime as _dt
 import hashlib
 import json
+import os
 import time
 from pathlib import Path
 
@@ -12,8 +19,10 @@ from .. import __version__
 from ..defaults import DEFAULT_GEOMETRY
 from . import executor
 from .sources import FleetError, assign, discover, file_digest, load_manifest
-from .store import Store, atomic_write_text
-from .tasks import gap_task, ingest_task, settings_key, write_error
+from .store import Store, StoreLock, atomic_write_text, iso_week
+from .tasks import error_id, gap_task, ingest_task, settings_key, write_error
+
+TRIP_INDEX_COLS = ["source", "content_hash", "bus", "district", "date"]
 
 
 def default_settings(vehicle=None, dbc=None, rate_hz: float = 20.0, drive_model="physics", overrun_model="physics",
@@ -37,26 +46,85 @@ def _key(*parts) -> str:
     return hashlib.blake2b("|".join(str(p) for p in parts).encode(), digest_size=16).hexdigest()
 
 
+CONSEQUENCE = {
+    "trips": "the captures behind it are redone by this ingest when among its sources",
+    "states": "the captures behind it are redone by this ingest when among its sources",
+    "gap": "the bus is diagnosed again by the next ingest with --gap",
+    "errors": "the failures it recorded are found again when those captures are ingested",
+}
+
+
+def heal(store: Store, progress=None) -> dict:
+    """Bring a store back to a whole state (under the lock): temporaries removed, interrupted
+    compactions finished, unreadable files set aside (``quarantine/``), states without a trip
+    removed. Returns the trips index (TRIP_INDEX_COLS + key, _file), the states index, the trips
+    whose states are missing, and what was done."""
+    done = {"temporaries": store.sweep_temporaries(), "superseded": 0, "quarantined": [], "orphan_states": 0}
+    stats: dict = {}
+    trips = store.read_rows("trips", TRIP_INDEX_COLS, with_file=True, stats=stats)
+    for t in ("errors", "gap"):
+        st: dict = {}
+        store.read_rows(t, ["source"] if t == "errors" else ["bus"], stats=st)
+        stats.setdefault("superseded", []).extend(st.get("superseded", []))
+    sidx = store.states_index()
+    for p in list(stats.get("superseded", [])) + list(sidx["superseded"]):
+        p.unlink(missing_ok=True)
+        done["superseded"] += 1
+    for prob in store.problems:
+        dst = store.quarantine(prob, CONSEQUENCE[prob["table"]])
+        if dst:
+            done["quarantined"].append({**prob, "moved_to": dst})
+    store.problems = []
+    index = sidx["index"]
+    keys = set(trips.column("key").to_pylist())
+    orphans = set(index) - keys
+    if orphans:  # a crash between a trip's two writes, or the trip row set aside above
+        done["orphan_states"] = store.remove_states(orphans, index)
+        for k in orphans:
+            index.pop(k, None)
+    missing = keys - set(index)
+    return {"trips": trips, "states": index, "states_missing": missing, "done": done}
+
+
 def ingest(srcs, store_path, manifest=None, workers: int | None = None, scheduler: str | None = None, gap: bool = False,
-           settings: dict | None = None, progress=None) -> dict:
-    """Ingest captures into a store; returns what was done, skipped, failed and left unassigned."""
+           settings: dict | None = None, progress=None, wait: bool = False, on_wait=None) -> dict:
+    """Ingest captures into a store (one run at a time: a second raises :class:`FleetError` naming the
+    running one, or waits with ``wait``); returns what was done, skipped, failed, left unassigned and
+    healed."""
     progress = progress or _NoProgress()
     t_start = time.time()
     settings = settings or default_settings()
-    store = Store(store_path, create=True)
-    swept = store.sweep_temporaries()
     rows = load_manifest(manifest) if manifest else None
-    sources, ignored = discover(srcs, exclude=[manifest, store_path])
+    sources, ignored, dangling = discover(srcs, exclude=[manifest], skip_dirs=[store_path])
     if not sources:
         raise FleetError("no captures found in " + ", ".join(map(str, srcs)) +
                          (f" ({len(ignored)} files ignored by name: captures end in .log, .asc, .blf, .trc, .csv, .mf4, "
                           ".gz/.xz/.bz2 of those)" if ignored else ""))
+    store = Store(store_path, create=True)
+    lock = StoreLock(store)
+    t_wait = time.time()
+    lock.acquire(wait=wait, on_wait=on_wait)
+    waited = time.time() - t_wait
+    try:
+        return _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, workers, scheduler, gap, settings,
+                              progress, t_start)
+    finally:
+        lock.release()
+
+
+def _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, workers, scheduler, gap, settings, progress, t_start):
+    migrated = migrate(store, progress) if store.format == 1 else 0
+    h = heal(store, progress)
+    trips, sindex, missing = h["trips"], h["states"], h["states_missing"]
     assign(sources, rows)
     sjson = settings_key(settings)
     unassigned = []
     progress.start("hashing", len(sources))
+    digests: dict[str, str] = {}
     for s in sources:
-        s.digest = file_digest(s.path)
+        real = os.path.realpath(s.path)
+        s.digest = digests.get(real) or file_digest(s.path)
+        digests[real] = s.digest
         progress.advance()
         if not s.bus:
             why = ("not in the manifest" if rows else "not under DISTRICT/BUS/ in its source folder") + \
@@ -64,32 +132,65 @@ def ingest(srcs, store_path, manifest=None, workers: int | None = None, schedule
             unassigned.append({"source": str(s.path), "why": why})
             write_error(store, str(s.path), s.digest, "assign", f"bus and district unknown: {why}")
 
-    existing = {r["key"]: r for r in store.trips().to_pylist()}
+    col = {c: trips.column(c).to_pylist() for c in ["key", "source", "content_hash", "bus", "district", "_file"]}
+    row_of = {k: i for i, k in enumerate(col["key"])}
     by_source: dict[str, list] = {}
-    for r in existing.values():
-        by_source.setdefault(r["source"], []).append(r)
-    todo, skipped, duplicates, replaced, seen = [], [], [], [], {}
+    by_hash: dict[str, list] = {}
+    for i, (src, h_) in enumerate(zip(col["source"], col["content_hash"])):
+        by_source.setdefault(src, []).append(i)
+        by_hash.setdefault(h_, []).append(i)
+    run_paths = {str(s.path) for s in sources}
+    todo, skipped, duplicates, replaced, redone = [], [], [], [], []
+    remove: set = set()
+    seen: dict[str, tuple] = {}  # content -> (path, bus, district) of its first capture in this run
     for s in sources:
         if not s.bus:
             continue
+        path = str(s.path)
         key = _key(s.digest, s.bus, s.district, s.date or "", sjson)
-        old = [r for r in by_source.get(str(s.path), []) if r["key"] != key]
-        for r in old:  # the file changed or was reassigned: its earlier rows go
-            store.remove_trip(r)
-            existing.pop(r["key"], None)
-            replaced.append(str(s.path))
-        if key in existing:
-            skipped.append(str(s.path))
+        for i in by_source.get(path, []):  # the file changed, was reassigned or the settings did: its earlier rows go
+            if col["key"][i] != key and col["key"][i] not in remove:
+                remove.add(col["key"][i])
+                replaced.append(path)
+        if s.digest in seen:  # the same content twice in this run (a copy, a link): analyzed once
+            p0, b0, d0 = seen[s.digest]
+            duplicates.append({"source": path, "same_as": p0, "bus": s.bus, "district": s.district,
+                               "same_as_bus": b0, "same_as_district": d0, "stored": False})
             continue
-        if key in seen:
-            duplicates.append({"source": str(s.path), "same_as": seen[key]})
+        if key in row_of and key not in missing and key not in remove:
+            i = row_of[key]
+            stored = col["source"][i]
+            if stored != path and os.path.exists(stored):
+                duplicates.append({"source": path, "same_as": stored, "bus": s.bus, "district": s.district,
+                                   "same_as_bus": col["bus"][i], "same_as_district": col["district"][i], "stored": True})
+            else:
+                skipped.append(path)
+            seen[s.digest] = (stored, col["bus"][i], col["district"][i])
             continue
-        seen[key] = str(s.path)
-        todo.append({"path": str(s.path), "rel": s.rel, "size": s.size, "digest": s.digest, "key": key, "bus": s.bus,
+        other = [i for i in by_hash.get(s.digest, []) if col["source"][i] != path and col["source"][i] not in run_paths
+                 and col["key"][i] not in remove]
+        live = [i for i in other if os.path.exists(col["source"][i])]
+        if live:  # the same content is in the store from a capture that still exists elsewhere
+            i = live[0]
+            duplicates.append({"source": path, "same_as": col["source"][i], "bus": s.bus, "district": s.district,
+                               "same_as_bus": col["bus"][i], "same_as_district": col["district"][i], "stored": True})
+            seen[s.digest] = (col["source"][i], col["bus"][i], col["district"][i])
+            continue
+        for i in other:  # its earlier path is gone: the capture moved; its row follows it
+            remove.add(col["key"][i])
+            replaced.append(col["source"][i])
+        if key in row_of and key in missing:
+            remove.add(key)
+            redone.append(path)
+        seen[s.digest] = (path, s.bus, s.district)
+        todo.append({"path": path, "rel": s.rel, "size": s.size, "digest": s.digest, "key": key, "bus": s.bus,
                      "district": s.district, "date": s.date, "how": s.how, "store": str(store.root),
                      "settings": settings, "settings_json": sjson})
-    for p in store.orphan_states(set(existing) | set(seen)):
-        p.unlink(missing_ok=True)
+    if remove:
+        files = {k: col["_file"][row_of[k]] for k in remove if k in row_of}
+        store.remove_rows("trips", remove, files=files)
+        store.remove_states(remove, sindex)
+    missing_left = sorted(col["source"][row_of[k]] for k in missing - remove)
 
     todo.sort(key=lambda t: -t["size"])  # largest first: the last task to finish is a short one
     progress.start("analyzing", len(todo))
@@ -98,10 +199,19 @@ def ingest(srcs, store_path, manifest=None, workers: int | None = None, schedule
     t_ingest = time.time() - t0
     done = [r for r in results if r["status"] == "done"]
     failed = [r for r in results if r["status"] != "done"]
+    store.remove_rows("errors", {error_id(r["source"]) for r in done})  # an earlier failure of a capture now done
 
     gap_results, gap_skipped = [], 0
     if gap:
         gap_results, gap_skipped = _run_gap(store, settings, sjson, workers, scheduler, progress)
+    t1 = time.time()
+    comp = store.compact(progress=progress)
+    comp["seconds"] = time.time() - t1
+    for prob in store.problems:  # found unreadable while compacting: set aside now
+        dst = store.quarantine(prob, CONSEQUENCE[prob["table"]])
+        if dst:
+            h["done"]["quarantined"].append({**prob, "moved_to": dst})
+    store.problems = []
 
     summary = {
         "started_utc": _dt.datetime.fromtimestamp(t_start, tz=_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -109,9 +219,16 @@ def ingest(srcs, store_path, manifest=None, workers: int | None = None, schedule
         "executor": ("dask " + scheduler) if scheduler else f"pool ({workers or executor.default_workers()} workers)",
         "sources": len(sources), "ignored_files": len(ignored), "done": len(done), "skipped": len(skipped),
         "failed": len(failed), "unassigned": len(unassigned), "duplicates": duplicates, "replaced": sorted(set(replaced)),
-        "bytes_ingested": int(sum(r.get("bytes", 0) for r in done)), "temporaries_swept": swept,
+        "bytes_ingested": int(sum(r.get("bytes", 0) for r in done)), "temporaries_swept": h["done"]["temporaries"],
+        "dangling_links": [str(p) for p in dangling],
         "failures": [{k: r.get(k) for k in ("source", "stage", "message")} for r in failed],
         "unassigned_sources": unassigned,
+        "healed": {"quarantined": h["done"]["quarantined"], "orphan_states_removed": h["done"]["orphan_states"],
+                   "superseded_removed": h["done"]["superseded"], "states_redone": redone,
+                   "states_missing": missing_left},
+        "lock": {"waited_seconds": waited, "stale": lock.stale},
+        "migrated_parts": migrated,
+        "compaction": comp,
         "gap": {"done": sum(r["status"] == "done" for r in gap_results), "failed": sum(r["status"] != "done" for r in gap_results),
                 "skipped": gap_skipped, "buses": [{k: r.get(k) for k in ("district", "bus", "effects", "error")} for r in gap_results]}
         if gap else None,
@@ -123,11 +240,11 @@ def ingest(srcs, store_path, manifest=None, workers: int | None = None, schedule
 
 
 def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progress):
-    trips = store.trips().to_pylist()
+    trips = store.trips(["bus", "district", "date", "start_utc", "source"]).to_pylist()
     by_bus: dict[tuple, list] = {}
     for r in trips:
         by_bus.setdefault((r["district"], r["bus"]), []).append(r)
-    have = {r["key"]: r for r in store.gaps().to_pylist()}
+    have = {r["key"]: r for r in store.read_rows("gap", ["bus", "district"]).to_pylist()}
     specs, skipped = [], 0
     for (district, bus), rs in sorted(by_bus.items()):
         rs = [r for r in sorted(rs, key=lambda r: (r["date"], r["start_utc"] or "", r["key"])) if Path(r["source"]).exists()]
@@ -143,36 +260,100 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
     progress.start("gap diagnosis", len(specs))
     res = executor.run(gap_task, specs, workers=workers, scheduler=scheduler, on_result=progress.advance)
     new = {(s["district"], s["bus"]): s["key"] for s in specs}
-    for k, r in have.items():  # a bus diagnosed again: its earlier diagnosis goes
-        if (r["district"], r["bus"]) in new and new[(r["district"], r["bus"])] != k:
-            store.gap_path(k).unlink(missing_ok=True)
+    old = {k for k, r in have.items() if (r["district"], r["bus"]) in new and new[(r["district"], r["bus"])] != k}
+    store.remove_rows("gap", old)  # a bus diagnosed again: its earlier diagnosis goes
     return res, skipped
 
 
-def status(store_path) -> dict:
-    """What a store holds: trips, buses and miles per district, failed captures, gap diagnoses, the
-    last run's counts."""
+def migrate(store: Store, progress=None) -> int:
+    """Bring a format-1 store (states under ``district=D/bus=B/date=X/``) to format 2 (``district=D/
+    week=W/``, bus and date as columns): part by part, each written whole before the old one goes, so
+    an interrupted migration goes on at the next ingest. Returns the parts moved."""
+    from urllib.parse import unquote
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .store import STATES_ROW_GROUP, atomic_write_table
+
+    old = sorted((store.root / "states").glob("district=*/bus=*/date=*/part-*.parquet"))
+    if progress:
+        progress.start("migrating", len(old))
+    n = 0
+    for p in old:
+        district, bus, date = (unquote(x.name.partition("=")[2]) for x in (p.parent.parent.parent, p.parent.parent, p.parent))
+        key = p.name[5:-8]
+        try:
+            t = pq.read_table(p)
+        except Exception as e:  # unreadable: the heal sets it aside below
+            store.problems.append({"table": "states", "path": str(p), "error": f"{type(e).__name__}: {e}"[:300]})
+            continue
+        for name, value in (("bus", bus), ("date", date)):
+            if name not in t.column_names:
+                t = t.append_column(name, pa.DictionaryArray.from_arrays(pa.array([0] * t.num_rows, pa.int32()), pa.array([value])))
+        atomic_write_table(t, store.states_path(district, date, key), row_group_size=STATES_ROW_GROUP)
+        p.unlink()
+        n += 1
+        if progress:
+            progress.advance()
+    for prob in store.problems:
+        store.quarantine(prob, CONSEQUENCE["states"])
+    store.problems = []
+    for d in sorted((store.root / "states").glob("district=*/bus=*/date=*"), reverse=True) + \
+            sorted((store.root / "states").glob("district=*/bus=*"), reverse=True):
+        try:
+            d.rmdir()
+        except OSError:
+            pass
+    m = json.loads((store.root / "fleet.json").read_text(encoding="utf-8"))
+    m["format"] = 2
+    atomic_write_text(json.dumps(m, indent=2), store.root / "fleet.json")
+    store.format = 2
+    return n
+
+
+def status(store_path, verify: bool = False) -> dict:
+    """What a store holds, read from the few columns it needs: trips, buses, miles and hours per
+    district, failed captures, gap diagnoses, the last run's counts; whether an ingest is running;
+    unreadable files met (and set aside by earlier ingests); trips whose states are missing."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
     store = Store(store_path)
-    trips = store.trips()
+    running = StoreLock(store).held_by_other()
+    sidx = store.states_index(check_parts=verify)  # before the trips: a trip lands after its states
+    trips = store.trips(["bus", "district", "distance_mi", "duration_s"])
+    by_district = {}
+    if trips.num_rows:
+        g = trips.group_by("district").aggregate([("bus", "count_distinct"), ("key", "count"), ("distance_mi", "sum"),
+                                                  ("duration_s", "sum")])
+        for r in g.to_pylist():
+            by_district[r["district"]] = {"buses": r["bus_count_distinct"], "trips": r["key_count"],
+                                          "miles": r["distance_mi_sum"] or 0.0, "hours": (r["duration_s_sum"] or 0.0) / 3600}
+        buses = pc.count_distinct(pc.binary_join_element_wise(trips.column("district"), trips.column("bus"),
+                                                              pa.scalar("\x1f"))).as_py()
+    else:
+        buses = 0
     errs = store.errors().to_pylist()
-    gaps = store.gaps().to_pylist()
-    runs = store.runs()
-    tp = trips.to_pylist()
-    by_district: dict = {}
-    for r in tp:
-        d = by_district.setdefault(r["district"], {"buses": set(), "trips": 0, "miles": 0.0, "hours": 0.0})
-        d["buses"].add(r["bus"])
-        d["trips"] += 1
-        d["miles"] += r["distance_mi"] or 0.0
-        d["hours"] += (r["duration_s"] or 0.0) / 3600
+    gaps = store.read_rows("gap", ["error"])
+    runs = store.runs(last=1)
+    keys = set(trips.column("key").to_pylist())
+    missing = keys - set(sidx["index"])
     last = runs[-1] if runs else None
     return {
-        "store": str(store.root), "trips": len(tp), "buses": len({(r["district"], r["bus"]) for r in tp}),
-        "districts": {k: {"buses": len(v["buses"]), "trips": v["trips"], "miles": v["miles"], "hours": v["hours"]}
-                      for k, v in sorted(by_district.items())},
-        "failed": len(errs), "errors": errs, "gap_diagnoses": len(gaps),
-        "gap_failed": sum(1 for g in gaps if g["error"]),
-        "runs": len(runs),
-        "last_run": {k: last[k] for k in ("started_utc", "done", "skipped", "failed", "unassigned", "executor", "seconds")}
+        "store": str(store.root), "format": store.format, "trips": trips.num_rows, "buses": buses,
+        "districts": dict(sorted(by_district.items())),
+        "failed": len(errs), "errors": errs, "gap_diagnoses": gaps.num_rows,
+        "gap_failed": int(gaps.num_rows - gaps.column("error").null_count) if gaps.num_rows else 0,
+        "runs": store.run_count(),
+        "ingest_running": running,
+        "unreadable": store.problems,
+        "quarantined": store.quarantined(),
+        "states_missing": len(missing),
+        "states_orphans": None if running else len(set(sidx["index"]) - keys),
+        "last_run": {k: last.get(k) for k in ("started_utc", "done", "skipped", "failed", "unassigned", "executor", "seconds")}
         if last else None,
     }
+
+
+__all__ = ["default_settings", "ingest", "status", "heal", "migrate", "iso_week"]

@@ -17,8 +17,11 @@ A capture that neither assigns is *listed* (``unassigned``) and recorded, never 
 from __future__ import annotations
 
 import csv
+import datetime as _dt
 import fnmatch
 import hashlib
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,32 +58,62 @@ def is_capture_name(p: Path) -> bool:
     return bool(suf) and suf[-1] in CAPTURE_SUFFIXES
 
 
-def discover(srcs, exclude=()) -> tuple[list[Source], list[Path]]:
-    """Captures under the given files/folders (recursive); also the files ignored by name."""
-    excl = {Path(e).resolve() for e in exclude if e}
-    found, ignored, seen = [], [], set()
-    cwd = Path.cwd().resolve()
+def _walk(root: Path, skip: set):
+    """Files under ``root`` as found (symbolic links kept as the path they are found at; a linked
+    folder followed once: a link loop is not walked twice), sorted; also the dangling links."""
+    files, dangling, seen_dirs = [], [], set()
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        real = os.path.realpath(dirpath)
+        if real in seen_dirs or real in skip:
+            dirnames[:] = []
+            continue
+        seen_dirs.add(real)
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and os.path.realpath(os.path.join(dirpath, d)) not in skip)
+        for f in sorted(filenames):
+            if f.startswith("."):
+                continue
+            p = os.path.join(dirpath, f)
+            if os.path.isfile(p):
+                files.append(Path(p))
+            elif os.path.islink(p):
+                dangling.append(Path(p))
+    return sorted(files), dangling
+
+
+def discover(srcs, exclude=(), skip_dirs=()) -> tuple[list[Source], list[Path], list[Path]]:
+    """Captures under the given files/folders (recursive), the files ignored by name, and the
+    dangling symbolic links met. A capture's path is where it was found, a symbolic link not resolved
+    (its bus is where the link is); what it points at is its content, and the same content found
+    twice is one capture (listed as a duplicate by :func:`tcdiag.fleet.ingest.ingest`)."""
+    excl = {os.path.realpath(e) for e in exclude if e}
+    skip = {os.path.realpath(d) for d in skip_dirs if d}
+    found, ignored, dangling, seen = [], [], [], set()
+    cwd = Path(os.path.abspath(os.getcwd()))
     for s in srcs:
         s = Path(s)
         if not s.exists():
+            if s.is_symlink():
+                dangling.append(Path(os.path.abspath(s)))
+                continue
             raise FleetError(f"source not found: {s}")
         if s.is_dir():
-            root = s.resolve()
-            files = sorted(p for p in root.rglob("*") if p.is_file())
+            root = Path(os.path.abspath(s))
+            files, dl = _walk(root, skip)
+            dangling += dl
         else:
-            p = s.resolve()
+            p = Path(os.path.abspath(s))
             root = cwd if p.is_relative_to(cwd) else p.parent
             files = [p]
         for p in files:
-            p = p.resolve()
-            if p in excl or p in seen or any(part.startswith(".") for part in p.relative_to(root).parts):
+            p = Path(os.path.abspath(p))
+            if p in seen or os.path.realpath(p) in excl:
                 continue
             seen.add(p)
             if not is_capture_name(p) or p.name.endswith((".truth.json", ".meta.json")):
                 ignored.append(p)
                 continue
             found.append(Source(path=p, rel=p.relative_to(root).as_posix(), size=p.stat().st_size))
-    return found, ignored
+    return found, ignored, dangling
 
 
 @dataclass
@@ -110,9 +143,22 @@ def load_manifest(path) -> list[ManifestRow]:
             r = {k.strip().lower(): (v or "").strip() for k, v in r.items() if k}
             if not r.get("bus") or not r.get("district") or not (r.get("pattern") or r.get("serial")):
                 raise FleetError(f"{p}:{i}: bus, district and a pattern or serial are required")
-            rows.append(ManifestRow(r["bus"], r["district"], r.get("pattern") or None, r.get("serial") or None,
-                                    r.get("date") or None))
+            date = r.get("date") or None
+            if date is not None:
+                date = _check_date(date, f"{p}:{i}")
+            rows.append(ManifestRow(r["bus"], r["district"], r.get("pattern") or None, r.get("serial") or None, date))
     return rows
+
+
+def _check_date(text: str, where: str) -> str:
+    """A manifest date: a real calendar day written ``YYYY-MM-DD``, else an error naming the line."""
+    if not re.fullmatch(r"\d{4}-\d{2}-\d{2}", text):
+        raise FleetError(f"{where}: date {text!r} is not written YYYY-MM-DD")
+    try:
+        _dt.date.fromisoformat(text)
+    except ValueError as e:
+        raise FleetError(f"{where}: date {text!r} is not a calendar day ({e})") from None
+    return text
 
 
 def _match(row: ManifestRow, src: Source) -> bool:

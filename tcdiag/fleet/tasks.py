@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from .. import __version__
-from .store import STATE_KEYS, TRIP_SCHEMA, ERROR_SCHEMA, GAP_SCHEMA, Store, atomic_write_table
+from .store import ERROR_SCHEMA, GAP_SCHEMA, STATE_KEYS, STATES_ROW_GROUP, TRIP_SCHEMA, Store, atomic_write_table
 
 MOVING_KPH = 1.0
 
@@ -36,12 +36,15 @@ def write_error(store: Store, source: str, digest, stage: str, message: str, bus
 
 
 def _date_of(t0: float | None, override: str | None) -> tuple[str, str | None]:
-    if override:
-        return override, None
+    """The trip's date (the manifest's when it says, else the clock's UTC date) and its start (UTC, from
+    the clock whenever the clock is absolute, whatever the date's source)."""
+    start = None
     if t0 is not None and np.isfinite(t0) and t0 > 1e9:  # an absolute clock (after 2001-09-09)
         d = _dt.datetime.fromtimestamp(t0, tz=_dt.timezone.utc)
-        return d.date().isoformat(), d.isoformat(timespec="seconds")
-    return "unknown", None
+        start = d.isoformat(timespec="seconds")
+        if not override:
+            return d.date().isoformat(), start
+    return (override or "unknown"), start
 
 
 def _week(date: str) -> str | None:
@@ -170,8 +173,10 @@ def ingest_task(spec: dict) -> dict:
         date, start = _date_of(t0, spec.get("date"))
         row = trip_row(spec, a, frames, decoded, date, start, pack_energy_wh(decoded))
         tab = states_table(a, spec["path"])
-        tab = tab.append_column("trip", pa.array(np.full(len(a.states), spec["key"])).dictionary_encode())
-        atomic_write_table(tab, store.states_path(spec["district"], spec["bus"], date, spec["key"]))
+        n = len(a.states)
+        for name, value in (("bus", spec["bus"]), ("date", date), ("trip", spec["key"])):
+            tab = tab.append_column(name, pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, np.int32)), pa.array([value])))
+        atomic_write_table(tab, store.states_path(spec["district"], date, spec["key"]), row_group_size=STATES_ROW_GROUP)
         atomic_write_table(pa.Table.from_pylist([row], schema=TRIP_SCHEMA), store.trip_path(spec["key"]))
     except Exception as e:  # recorded, the batch goes on
         msg = f"{type(e).__name__}: {e}"
