@@ -330,15 +330,14 @@ def status(store_path, verify: bool = False) -> dict:
         for r in g.to_pylist():
             by_district[r["district"]] = {"buses": r["bus_count_distinct"], "trips": r["key_count"],
                                           "miles": r["distance_mi_sum"] or 0.0, "hours": (r["duration_s_sum"] or 0.0) / 3600}
-        buses = pc.count_distinct(pc.binary_join_element_wise(trips.column("district"), trips.column("bus"),
-                                                              pa.scalar("\x1f"))).as_py()
+        buses = sum(d["buses"] for d in by_district.values())
     else:
         buses = 0
     errs = store.errors().to_pylist()
     gaps = store.read_rows("gap", ["error"])
     runs = store.runs(last=1)
-    keys = set(trips.column("key").to_pylist())
-    missing = keys - set(sidx["index"])
+    have = pa.array(list(sidx["index"]), pa.string())
+    with_states = pc.sum(pc.is_in(trips.column("key"), value_set=have)).as_py() or 0 if trips.num_rows else 0
     last = runs[-1] if runs else None
     return {
         "store": str(store.root), "format": store.format, "trips": trips.num_rows, "buses": buses,
@@ -349,8 +348,8 @@ def status(store_path, verify: bool = False) -> dict:
         "ingest_running": running,
         "unreadable": store.problems,
         "quarantined": store.quarantined(),
-        "states_missing": len(missing),
-        "states_orphans": None if running else len(set(sidx["index"]) - keys),
+        "states_missing": trips.num_rows - with_states,
+        "states_orphans": None if running else len(have) - with_states,
         "last_run": {k: last.get(k) for k in ("started_utc", "done", "skipped", "failed", "unassigned", "executor", "seconds")}
         if last else None,
     }

@@ -369,7 +369,8 @@ class Store:
             import pyarrow.compute as pc
 
             res = res.filter(pc.is_in(res.column("district"), pa.array(sorted(dset))))
-        res = _unique(res, keycol)
+        if len(tabs) > 1:  # keys are unique within a file: only across files can one repeat
+            res = _unique(res, keycol)
         self._note(problems)
         return res
 
@@ -492,7 +493,8 @@ class Store:
             replaced, comp = set(), []
             for path, _, _ in fs.compacted:
                 try:
-                    meta = _meta(pq.ParquetFile(path))
+                    kv = pq.read_metadata(path).metadata or {}
+                    meta = {"keys": json.loads(kv[b"tcdiag.keys"]), "replaces": json.loads(kv.get(b"tcdiag.replaces", b"[]"))}
                     keys = meta["keys"]
                 except FileNotFoundError:
                     raise
@@ -507,8 +509,7 @@ class Store:
                 if path.name in replaced:
                     superseded.append(path)
                     continue
-                for k in keys:
-                    index[k] = path
+                index.update(dict.fromkeys(keys, path))
             for k, path in fs.parts.items():
                 if check_parts:
                     try:
@@ -638,6 +639,7 @@ class Store:
         t = t.sort_by([(c, "ascending") for c in sort])
         meta = {b"tcdiag.replaces": json.dumps(sorted(replaces)).encode(), b"tcdiag.table": table.encode()}
         t = t.replace_schema_metadata(meta)
+        d.mkdir(parents=True, exist_ok=True)
         path = d / compact_name(t.num_rows, t.num_rows)
         tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
         try:
@@ -697,6 +699,7 @@ class Store:
                                                    if any(k in gs for k in v)}).encode(),
                     b"tcdiag.table": b"states"}
             sub = sub.replace_schema_metadata(meta)
+            d.mkdir(parents=True, exist_ok=True)
             path = d / compact_name(len(gk), sub.num_rows)
             tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
             try:
@@ -837,21 +840,19 @@ def _trips_of(t: pa.Table):
 
 
 def _unique(t: pa.Table, keycol: str, keep: str = "first") -> pa.Table:
-    """Rows with a key seen before dropped (``keep='last'``: the last occurrence kept)."""
+    """Rows with a key seen before dropped (``keep='last'``: the last occurrence kept). Hash-based; a
+    table without repeated keys (the usual case) costs one distinct count."""
     if not t.num_rows or keycol not in t.column_names:
         return t
-    import numpy as np
+    import pyarrow.compute as pc
 
-    k = t.column(keycol).to_numpy(zero_copy_only=False)
-    if keep == "last":
-        _, idx = np.unique(k[::-1], return_index=True)
-        idx = np.sort(len(k) - 1 - idx)
-    else:
-        _, idx = np.unique(k, return_index=True)
-        idx = np.sort(idx)
-    if len(idx) == t.num_rows:
+    k = t.column(keycol)
+    if pc.count_distinct(k, mode="all").as_py() == t.num_rows:
         return t
-    return t.take(pa.array(idx))
+    pos = pa.array(range(t.num_rows), pa.int64())
+    g = pa.table({"k": k, "i": pos}).group_by("k", use_threads=False).aggregate([("i", "max" if keep == "last" else "min")])
+    idx = pc.sort_indices(g.column(1))
+    return t.take(pc.take(g.column(1), idx))
 
 
 def _may_hold(pf: pq.ParquetFile, rg: int, col: str, values: set) -> bool:
