@@ -733,14 +733,40 @@ class Store:
                 self._compact_dir(self.root / table, table, res)
         return res
 
+    def _shadowed(self, fs: FileSet, table: str) -> list[Path]:
+        """Compacted files holding a key a landed part also has (a crash after a compaction's rename,
+        before its deletes; or a row written again): merged with the parts, so the part's row wins
+        and no key stays in two files."""
+        if not fs.parts or not fs.compacted:
+            return []
+        keys = set(fs.parts)
+        out = []
+        for path, _, _ in fs.compacted:
+            try:
+                if table == "states":
+                    kv = pq.read_metadata(path).metadata or {}
+                    have = set(json.loads(kv.get(b"tcdiag.keys", b"[]")))
+                else:
+                    have = set(pq.read_table(path, columns=[TABLES[table][0]]).column(0).to_pylist())
+            except FileNotFoundError:
+                continue
+            except Exception as e:
+                if not _bad(e):
+                    raise
+                continue  # unreadable: the heal sets it aside
+            if have & keys:
+                out.append(path)
+        return out
+
     def _plan(self, fs: FileSet, table: str) -> list[list[Path]]:
         groups = []
-        if len(fs.parts) >= 2:
-            groups.append(sorted(fs.parts.values()))
+        shadowed = self._shadowed(fs, table)
+        if len(fs.parts) >= 2 or shadowed:
+            groups.append(sorted(fs.parts.values()) + shadowed)
         full = STATES_TARGET_ROWS // 2 if table == "states" else None
         by_level: dict[int, list[Path]] = {}
         for path, n, rows in fs.compacted:
-            if full is not None and rows >= full:
+            if (full is not None and rows >= full) or path in shadowed:
                 continue
             by_level.setdefault(level(n), []).append(path)
         for lv, paths in sorted(by_level.items()):

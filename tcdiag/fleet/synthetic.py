@@ -93,11 +93,14 @@ def states_table(trips: pa.Table, samples: int, rng) -> pa.Table:
     """``samples`` states rows per trip of ``trips`` (whole trips one after the other)."""
     n = trips.num_rows * samples
     idx = np.repeat(np.arange(trips.num_rows, dtype=np.int32), samples)
-    code = rng.integers(0, len(STATE_NAMES), n).astype(np.int8)
-    cols = {"timestamp_s": np.tile(np.arange(samples) * 0.05, trips.num_rows),
+    # each trip's values are a function of its key and the sample (the same in either layout)
+    base = np.array([int(k[:8], 16) % 100003 for k in trips.column("key").to_pylist()], float)[idx]
+    j = np.tile(np.arange(samples, dtype=float), trips.num_rows)
+    code = ((base + j) % len(STATE_NAMES)).astype(np.int8)
+    cols = {"timestamp_s": j * 0.05,
             "state": pa.array(np.array(STATE_NAMES, dtype=object)[code], pa.large_string()), "state_code": code}
-    for c in FLOAT_STATES:
-        cols[c] = rng.normal(0, 1, n)
+    for m, c in enumerate(FLOAT_STATES):
+        cols[c] = 1000 * np.sin(base * 1e-3 + j * 0.37 + m)
     cols["shifting"] = np.zeros(n, bool)
     cols["locked"] = code == 4
     t = pa.table(cols)
@@ -112,6 +115,7 @@ def synthetic_store(root, buses: int = 1000, days: int = 250, districts: int = 5
     """Write a synthetic store of ``buses`` × ``days`` trips into a new folder ``root``; returns what
     it holds (trips, the districts, the outlier buses)."""
     rng = np.random.default_rng(seed)
+    srng = np.random.default_rng(seed + 1)  # the states' own draws: the trips are the same in either layout
     store = Store(root, create=True)
     pairs = fleet_buses(buses, districts)
     bus_mean = {p: float(rng.normal(1.1, 0.04)) for p in pairs}
@@ -133,7 +137,7 @@ def synthetic_store(root, buses: int = 1000, days: int = 250, districts: int = 5
                 r = t.slice(i, 1)
                 k = r.column("key")[0].as_py()
                 atomic_write_table(r, store.trip_path(k))
-                st = states_table(r, samples, rng)
+                st = states_table(r, samples, srng)
                 atomic_write_table(st, store.states_path(r.column("district")[0].as_py(), r.column("date")[0].as_py(), k))
         else:
             store._write_rows(store.root / "trips", t, "trips")
@@ -142,7 +146,7 @@ def synthetic_store(root, buses: int = 1000, days: int = 250, districts: int = 5
             for dname in sorted(set(t.column("district").to_pylist())):
                 sub = t.filter(pc.equal(t.column("district"), dname))
                 sub = sub.sort_by([("bus", "ascending"), ("date", "ascending")])
-                st = states_table(sub, samples, rng)
+                st = states_table(sub, samples, srng)
                 store._write_states(store.states_dir(dname, wd[0]), [st], sub.column("key").to_pylist(), {})
         if progress:
             progress.advance()
