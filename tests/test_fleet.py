@@ -19,6 +19,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
@@ -45,11 +47,15 @@ def pool_store(fleet, tmp_path_factory):
 
 
 def store_snapshot(store: Path) -> dict:
-    """Everything a reader of the store sees: the trips rows and every states part's content."""
+    """Everything a reader of the store sees: the trips rows, and each trip's states rows (whichever
+    file holds them)."""
     trips = pq.read_table(store / "trips").sort_by("key")
+    st = ds.dataset(store / "states", partitioning="hive").to_table()
+    st = pa.table({c: (st.column(c).cast(pa.string()) if pa.types.is_dictionary(st.column(c).type) else st.column(c))
+                   for c in st.column_names})
     parts = {}
-    for p in sorted((store / "states").rglob("part-*.parquet")):
-        parts[p.relative_to(store).as_posix()] = pq.read_table(p)
+    for k in sorted(set(st.column("trip").to_pylist())):
+        parts[k] = st.filter(pc.equal(st.column("trip"), k)).sort_by("timestamp_s")
     return {"trips": trips, "parts": parts}
 
 
@@ -57,9 +63,11 @@ def assert_same_store(a: Path, b: Path):
     sa, sb = store_snapshot(a), store_snapshot(b)
     assert sa["trips"].num_rows == sb["trips"].num_rows
     assert sa["trips"].equals(sb["trips"])
-    assert sorted(sa["parts"]) == sorted(sb["parts"])
+    assert sorted(sa["parts"]) == sorted(sb["parts"]) == sorted(sa["trips"].column("key").to_pylist())
     for k in sa["parts"]:
         assert sa["parts"][k].equals(sb["parts"][k]), k
+    for s in (a, b):  # no key twice, in any file, for any reader
+        assert len(ds.dataset(s / "trips").to_table(columns=["key"])) == sa["trips"].num_rows
 
 
 def test_demo_fleet_ranked_and_diagnosed(fleet, pool_store, tmp_path):
@@ -88,7 +96,7 @@ def test_demo_fleet_ranked_and_diagnosed(fleet, pool_store, tmp_path):
 def test_store_readable_without_tcdiag(pool_store):
     store, _ = pool_store
     d = ds.dataset(store / "states", format="parquet", partitioning="hive")
-    assert {"district", "bus", "date", "trip", "converter_loss_w", "state"} <= set(d.schema.names)
+    assert {"district", "week", "bus", "date", "trip", "converter_loss_w", "state"} <= set(d.schema.names)
     t = d.to_table(filter=ds.field("bus") == "M-201", columns=["trip", "date"])
     trips = pq.read_table(store / "trips").to_pandas()
     m201 = trips[trips.bus == "M-201"]
@@ -139,8 +147,10 @@ def test_changed_file_replaces_its_rows(fleet, tmp_path):
     assert len(rows) == 9
     new = {r["source"]: r for r in rows}
     assert new[str(f.resolve())]["key"] != before[str(f.resolve())]
-    parts = list((store / "states").rglob("part-*.parquet"))
-    assert len(parts) == 9 and not any(before[str(f.resolve())] in p.name for p in parts)
+    from tcdiag.fleet.store import Store
+
+    have = Store(store).states_index()["index"]
+    assert len(have) == 9 and before[str(f.resolve())] not in have and new[str(f.resolve())]["key"] in have
 
 
 def test_faults_recorded_and_batch_goes_on(fleet, tmp_path):
@@ -269,3 +279,193 @@ def test_fleet_cli_help_and_errors(tmp_path):
     r = subprocess.run(TCDIAG + ["fleet", "ingest", str(tmp_path / "nope"), "--store", str(tmp_path / "s")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "source not found" in r.stderr
+
+
+# -- at scale: the lock, a real cluster, healing, bad input (issue 23) -------------------------------
+
+ENV = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+
+
+@pytest.fixture(scope="module")
+def small(fleet, tmp_path_factory):
+    """One district's 9 captures and the store an uninterrupted pool run makes of them."""
+    root = tmp_path_factory.mktemp("small")
+    src = _small_tree(fleet, root / "src")
+    ref = root / "ref"
+    ingest([src], ref, workers=2)
+    return src, ref
+
+
+def _lock_state(store: Path):
+    try:
+        return json.loads((store / ".lock").read_text()).get("state")
+    except (OSError, ValueError):
+        return None
+
+
+def test_two_ingests_at_once_serialize_and_a_report_reads_snapshots(small, tmp_path):
+    """A cron job and a person: the second ingest says who runs and stops, a third waits for it; a
+    reader meanwhile always sees whole trips, each once; no states part is lost."""
+    src, ref = small
+    store = tmp_path / "store"
+    p1 = subprocess.Popen(TCDIAG + ["fleet", "ingest", str(src), "--store", str(store), "--workers", "2", "--json"], env=ENV,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while _lock_state(store) != "held" and time.time() - t0 < 60:
+        time.sleep(0.02)
+    assert _lock_state(store) == "held"
+    r2 = subprocess.run(TCDIAG + ["fleet", "ingest", str(src), "--store", str(store)], env=ENV, capture_output=True, text=True,
+                        timeout=60)
+    assert r2.returncode == 2 and "another ingest is running on this store" in r2.stderr and f"pid {p1.pid}" in r2.stderr
+    assert "Traceback" not in r2.stderr
+    p3 = subprocess.Popen(TCDIAG + ["fleet", "ingest", str(src), "--store", str(store), "--wait", "--json"], env=ENV,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    from tcdiag.fleet.store import Store
+
+    counts, reports = [], 0
+    while p1.poll() is None:
+        t = Store(store).trips(["bus", "samples"])
+        keys = t.column("key").to_pylist()
+        assert len(keys) == len(set(keys)) and all(n and n > 0 for n in t.column("samples").to_pylist())
+        counts.append(len(keys))
+        if keys and reports < 2:
+            rep = report(store, tmp_path / f"rep{reports}")
+            assert sum(d["trips"] for d in rep["districts"]) >= len(keys)
+            reports += 1
+    assert counts == sorted(counts)  # trips only ever arrive
+    o1, e1 = p1.communicate(timeout=300)
+    o3, e3 = p3.communicate(timeout=300)
+    assert p1.returncode == 0 and p3.returncode == 0, (e1, e3)
+    s1, s3 = json.loads(o1), json.loads(o3)
+    assert s1["done"] == 9 and s3["done"] == 0 and s3["skipped"] == 9 and s3["lock"]["waited_seconds"] > 0
+    assert "waiting for the ingest running" in e3
+    assert_same_store(ref, store)
+    assert not Store(store).states_index()["superseded"] and status(store)["states_missing"] == 0
+
+
+def test_dask_scheduler_and_two_worker_processes(small, tmp_path):
+    """`dask scheduler` and two `dask worker` processes, the ingest through --scheduler tcp://...: the
+    store equals the pool's."""
+    src, ref = small
+    dask = str(Path(sys.executable).parent / "dask")
+    sf = tmp_path / "scheduler.json"
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", str(sf)],
+                              env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        t0 = time.time()
+        while not sf.exists() and time.time() - t0 < 60:
+            time.sleep(0.1)
+        addr = json.loads(sf.read_text())["address"]
+        assert addr.startswith("tcp://127.0.0.1:")
+        for i in range(2):
+            procs.append(subprocess.Popen([dask, "worker", addr, "--nworkers", "1", "--nthreads", "1", "--no-dashboard",
+                                           "--name", f"bus-depot-{i}", "--local-directory", str(tmp_path / f"w{i}")],
+                                          env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        from distributed import Client
+
+        with Client(addr, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=120)
+            assert sorted(w["name"] for w in c.scheduler_info(n_workers=-1)["workers"].values()) == ["bus-depot-0", "bus-depot-1"]
+        store = tmp_path / "store"
+        r = subprocess.run(TCDIAG + ["fleet", "ingest", str(src), "--store", str(store), "--scheduler", addr, "--json"], env=ENV,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        s = json.loads(r.stdout)
+        assert s["done"] == 9 and s["failed"] == 0 and s["executor"] == f"dask {addr}"
+        assert_same_store(ref, store)
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_store_heals_truncated_and_deleted_parts(small, pool_store, tmp_path):
+    src, ref = small
+    from tcdiag.fleet.ingest import heal
+    from tcdiag.fleet.store import FileSet, Store
+
+    store = tmp_path / "store"
+    shutil.copytree(ref, store)
+    weeks = sorted((store / "states").rglob("c-*.parquet"))
+    assert len(weeks) == 3  # the district's three weeks, three trips each
+    weeks[0].write_bytes(weeks[0].read_bytes()[:1000])  # truncated
+    weeks[1].unlink()  # deleted behind its trips rows
+    st = status(store)
+    assert [p["path"] for p in st["unreadable"]] == [str(weeks[0])] and st["states_missing"] == 6
+    r = subprocess.run(TCDIAG + ["fleet", "status", str(store)], env=ENV, capture_output=True, text=True, timeout=60)
+    assert str(weeks[0]) in r.stdout and "6 trips have no states" in r.stdout
+    s = ingest([src], store, workers=2)
+    assert s["done"] == 6 and s["skipped"] == 3 and s["failed"] == 0
+    assert [q["path"] for q in s["healed"]["quarantined"]] == [str(weeks[0])] and len(s["healed"]["states_redone"]) == 6
+    assert (store / "quarantine" / weeks[0].relative_to(store)).exists()
+    assert_same_store(ref, store)
+    st = status(store)
+    assert st["states_missing"] == 0 and not st["unreadable"] and st["quarantined"][0]["path"] == str(weeks[0])
+    # the trips file cut short: every trip in it is redone; its states (now without a trip) replaced
+    tf, n_tf, _ = FileSet(store / "trips").compacted[0]
+    tf.write_bytes(tf.read_bytes()[: tf.stat().st_size // 2])
+    r = subprocess.run(TCDIAG + ["fleet", "ingest", str(src), "--store", str(store), "--json"], env=ENV, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["done"] == n_tf and s["skipped"] == 9 - n_tf and [q["path"] for q in s["healed"]["quarantined"]] == [str(tf)]
+    assert s["healed"]["orphan_states_removed"] == n_tf
+    assert_same_store(ref, store)
+    # a gap diagnosis file cut short: reported, set aside; the buses are diagnosed again by the next --gap
+    gstore = tmp_path / "gstore"
+    shutil.copytree(pool_store[0], gstore)
+    gf = FileSet(gstore / "gap").compacted[0][0]
+    gf.write_bytes(gf.read_bytes()[:300])
+    assert [p["path"] for p in status(gstore)["unreadable"]] == [str(gf)]
+    h = heal(Store(gstore))
+    assert [q["path"] for q in h["done"]["quarantined"]] == [str(gf)] and Store(gstore).gaps().num_rows == 0
+
+
+def test_symlinks_copies_and_dangling_links(fleet, tmp_path):
+    """Decided (docs/fleet.md): a capture is where it is found, links not resolved (its bus is the
+    link's folder); the same content found twice is analyzed once, the other listed as a duplicate,
+    said loudly when it sits under another bus; a link to nothing is a counted skip."""
+    good = sorted((Path(fleet["captures"]) / "lincoln" / "L-101").glob("*.log.gz"))
+    src = tmp_path / "src" / "lincoln"
+    for b in ("L-101", "L-102", "L-103"):
+        (src / b).mkdir(parents=True)
+    (tmp_path / "elsewhere").mkdir()
+    shutil.copy(good[0], tmp_path / "elsewhere" / "a.log.gz")
+    os.symlink(tmp_path / "elsewhere" / "a.log.gz", src / "L-101" / "a.log.gz")       # outside the source folder
+    os.symlink(src / "L-101" / "a.log.gz", src / "L-102" / "a-too.log.gz")             # inside a second bus folder
+    shutil.copy(good[1], src / "L-101" / "b.log.gz")
+    shutil.copy(good[1], src / "L-103" / "b-copy.log.gz")                             # byte-identical under another bus
+    os.symlink(tmp_path / "nowhere.log.gz", src / "L-101" / "gone.log.gz")             # dangling
+    store = tmp_path / "store"
+    r = subprocess.run(TCDIAG + ["fleet", "ingest", str(tmp_path / "src"), "--store", str(store), "--json"], env=ENV,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    s = json.loads(r.stdout)
+    assert s["sources"] == 4 and s["done"] == 2 and s["failed"] == 0
+    assert s["dangling_links"] == [str(src / "L-101" / "gone.log.gz")]
+    dup = {Path(d["source"]).name: d for d in s["duplicates"]}
+    assert set(dup) == {"a-too.log.gz", "b-copy.log.gz"}
+    assert dup["a-too.log.gz"]["same_as"] == str(src / "L-101" / "a.log.gz") and dup["a-too.log.gz"]["bus"] == "L-102"
+    assert dup["b-copy.log.gz"]["same_as"] == str(src / "L-101" / "b.log.gz") and dup["b-copy.log.gz"]["same_as_bus"] == "L-101"
+    rows = {Path(t["source"]).name: t for t in pq.read_table(store / "trips").to_pylist()}
+    assert set(rows) == {"a.log.gz", "b.log.gz"} and {t["bus"] for t in rows.values()} == {"L-101"}
+    assert rows["a.log.gz"]["source"] == str(src / "L-101" / "a.log.gz") and rows["a.log.gz"]["source_rel"] == "lincoln/L-101/a.log.gz"
+    r = subprocess.run(TCDIAG + ["fleet", "ingest", str(tmp_path / "src"), "--store", str(store)], env=ENV, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "2 already in the store" in r.stdout
+    assert "b-copy.log.gz (same content as" in r.stdout and "assigned to lincoln/L-103 here, to lincoln/L-101 there" in r.stdout
+    assert "gone.log.gz: a symbolic link to nothing" in r.stdout
+    # a manifest date sets the trip's date (and its week's partition), the clock still its start
+    man = tmp_path / "m.csv"
+    man.write_text("pattern,bus,district,date\n*/L-101/b.log.gz,L-101,lincoln,2025-11-03\n")
+    s = ingest([src / "L-101" / "b.log.gz"], tmp_path / "mstore", manifest=man, workers=1)
+    assert s["done"] == 1
+    row = pq.read_table(tmp_path / "mstore" / "trips").to_pylist()[0]
+    assert row["date"] == "2025-11-03" and row["week"] == "2025-W45"
+    assert row["start_utc"] == rows["b.log.gz"]["start_utc"] and row["start_utc"].startswith(rows["b.log.gz"]["date"])
+    assert list((tmp_path / "mstore" / "states" / "district=lincoln").iterdir())[0].name == "week=2025-W45"
