@@ -248,7 +248,7 @@ def test_assignment_layout_manifest_serial(tmp_path):
         p = tmp_path / rel
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_bytes(b"x")
-    found, ignored = discover([tmp_path])
+    found, ignored, _ = discover([tmp_path])
     rels = sorted(s.rel for s in found)
     assert rels == ["CE-1234ABCD/00000001/00000001.MF4", "loose.log", "north/B1/a.log", "north/B1/sub/b.asc.gz", "south/B2/c.blf"]
     assert [p.name for p in ignored] == ["a.truth.json"]
@@ -258,7 +258,7 @@ def test_assignment_layout_manifest_serial(tmp_path):
     assert by["loose.log"] == (None, None)  # not guessed
     man = tmp_path / "m.csv"
     man.write_text("serial,bus,district,date\nCE-1234ABCD,bus-7,east,2025-01-02\n")
-    found, _ = discover([tmp_path], exclude=[man])
+    found, _, _ = discover([tmp_path], exclude=[man])
     assign(found, load_manifest(man))
     by = {s.rel: (s.district, s.bus, s.date) for s in found}
     assert by["CE-1234ABCD/00000001/00000001.MF4"] == ("east", "bus-7", "2025-01-02")
