@@ -76,13 +76,18 @@ def heal(store: Store, progress=None) -> dict:
             done["quarantined"].append({**prob, "moved_to": dst})
     store.problems = []
     index = sidx["index"]
-    keys = set(trips.column("key").to_pylist())
-    orphans = set(index) - keys
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    have = pa.array(list(index), pa.string())
+    tk = trips.column("key")
+    orphans = set(have.filter(pc.invert(pc.is_in(have, value_set=tk))).to_pylist()) if len(have) else set()
     if orphans:  # a crash between a trip's two writes, or the trip row set aside above
         done["orphan_states"] = store.remove_states(orphans, index)
         for k in orphans:
             index.pop(k, None)
-    missing = keys - set(index)
+        have = pa.array(list(index), pa.string())
+    missing = set(tk.filter(pc.invert(pc.is_in(tk, value_set=have))).to_pylist()) if len(tk) else set()
     return {"trips": trips, "states": index, "states_missing": missing, "done": done}
 
 
@@ -132,6 +137,17 @@ def _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, worker
             unassigned.append({"source": str(s.path), "why": why})
             write_error(store, str(s.path), s.digest, "assign", f"bus and district unknown: {why}")
 
+    # only the rows that concern this run's captures (same path, same content, or states missing) go
+    # to Python: a store of 250,000 trips is never walked row by row
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if trips.num_rows:
+        mask = pc.or_(pc.is_in(trips.column("source"), value_set=pa.array(sorted({str(s.path) for s in sources}), pa.string())),
+                      pc.is_in(trips.column("content_hash"), value_set=pa.array(sorted({s.digest for s in sources}), pa.string())))
+        if missing:
+            mask = pc.or_(mask, pc.is_in(trips.column("key"), value_set=pa.array(sorted(missing), pa.string())))
+        trips = trips.filter(mask)
     col = {c: trips.column(c).to_pylist() for c in ["key", "source", "content_hash", "bus", "district", "_file"]}
     row_of = {k: i for i, k in enumerate(col["key"])}
     by_source: dict[str, list] = {}
