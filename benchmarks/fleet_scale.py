@@ -34,17 +34,27 @@ from pathlib import Path
 GOALS = {"status": 2.0, "report": 60.0, "report_district": 5.0}
 
 
+TIME = shutil.which("time") if Path("/usr/bin/time").exists() else None
+
+
 def run(cmd, env) -> dict:
-    """Run a command; its wall time, CPU time (user + system, its children included) and peak RSS."""
+    """Run a command; its wall time, CPU time (user + system, its children included) and peak RSS.
+    The peak is measured by /usr/bin/time (a small parent: a child forked from this process would
+    count this process's own memory at the fork in its peak)."""
+    rep = Path(tempfile.mkstemp(prefix="fleet-scale-time-")[1])
+    full = ([TIME, "-f", "%e %U %S %M", "-o", str(rep)] if TIME else []) + [str(c) for c in cmd]
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    out = p.stdout.read()
-    err = p.stderr.read()
-    _, status, ru = os.wait4(p.pid, 0)
+    p = subprocess.Popen(full, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out, err = p.communicate()
     wall = time.perf_counter() - t0
-    if os.waitstatus_to_exitcode(status) != 0:
+    if p.returncode != 0:
         raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{err.decode()[-2000:]}")
-    return {"wall": wall, "cpu": ru.ru_utime + ru.ru_stime, "rss_mb": ru.ru_maxrss / 1024, "out": out.decode()}
+    res = {"wall": wall, "out": out.decode(), "cpu": float("nan"), "rss_mb": float("nan")}
+    if TIME:
+        e, u, sy, m = rep.read_text().split()[-4:]
+        res.update(cpu=float(u) + float(sy), rss_mb=int(m) / 1024)
+    rep.unlink(missing_ok=True)
+    return res
 
 
 def timed(f):

@@ -340,15 +340,27 @@ def status(store_path, verify: bool = False) -> dict:
     sidx = store.states_index(check_parts=verify)  # before the trips: a trip lands after its states
     trips = store.trips(["bus", "district", "distance_mi", "duration_s"])
     by_district = {}
+    buses = 0
     if trips.num_rows:
-        g = trips.group_by("district").aggregate([("bus", "count_distinct"), ("key", "count"), ("distance_mi", "sum"),
-                                                  ("duration_s", "sum")])
-        for r in g.to_pylist():
-            by_district[r["district"]] = {"buses": r["bus_count_distinct"], "trips": r["key_count"],
-                                          "miles": r["distance_mi_sum"] or 0.0, "hours": (r["duration_s_sum"] or 0.0) / 3600}
-        buses = sum(d["buses"] for d in by_district.values())
-    else:
-        buses = 0
+        import numpy as np
+
+        # per-district counts and sums in whole columns (Arrow's group_by would import its query
+        # engine, half a second of a status)
+        def col(name, fill):  # as numpy without a copy (a conversion with nulls would import pandas)
+            return pc.fill_null(trips.column(name).combine_chunks(), fill).to_numpy(zero_copy_only=True)
+
+        d = pc.fill_null(trips.column("district").combine_chunks(), "").dictionary_encode()
+        b = pc.fill_null(trips.column("bus").combine_chunks(), "").dictionary_encode()
+        di, bi = d.indices.to_numpy(zero_copy_only=True), b.indices.to_numpy(zero_copy_only=True)
+        nd = len(d.dictionary)
+        miles = np.bincount(di, np.nan_to_num(col("distance_mi", 0.0)), nd)
+        secs = np.bincount(di, np.nan_to_num(col("duration_s", 0.0)), nd)
+        pairs = np.unique(di.astype(np.int64) * (len(b.dictionary) + 1) + bi)
+        nbus = np.bincount(pairs // (len(b.dictionary) + 1), minlength=nd)
+        n = np.bincount(di, minlength=nd)
+        for j, name in enumerate(d.dictionary.to_pylist()):
+            by_district[name] = {"buses": int(nbus[j]), "trips": int(n[j]), "miles": float(miles[j]), "hours": float(secs[j]) / 3600}
+        buses = int(len(pairs))
     errs = store.errors().to_pylist()
     gaps = store.read_rows("gap", ["error"])
     runs = store.runs(last=1)

@@ -129,7 +129,15 @@ def _csv(rows: list[dict], cols=None) -> str:
 
 
 def _trips_csv(df, cols) -> str:
-    return df[cols].to_csv(index=False, float_format="%.6g", lineterminator="\n")
+    """A district's trips as CSV, written by Arrow (50,000 trips in a fraction of a second; numbers at
+    full precision)."""
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    buf = pa.BufferOutputStream()
+    pcsv.write_csv(pa.Table.from_pandas(df[cols], preserve_index=False), buf,
+                   write_options=pcsv.WriteOptions(quoting_style="needed"))
+    return buf.getvalue().to_pybytes().decode("utf-8")
 
 
 def _figures(trips, buses, stats, wk):
