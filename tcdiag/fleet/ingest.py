@@ -328,17 +328,57 @@ def migrate(store: Store, progress=None) -> int:
     return n
 
 
+def _states_check(store: Store, trips, counts: dict, verify: bool) -> tuple[int, int]:
+    """Trips without states and states without a trip: counted per partition from the file names;
+    where a partition's counts differ (or with ``verify``), its files' keys are compared."""
+    from collections import Counter
+
+    weeks = [w if w else "unknown" for w in trips.column("week").to_pylist()]
+    dists = trips.column("district").to_pylist()
+    have = Counter(zip(dists, weeks))
+    missing = orphans = 0
+    odd = [p for p in set(have) | set(counts) if verify or have.get(p, 0) != counts.get(p, (0, []))[0]]
+    if not odd:
+        return 0, 0
+    keys = trips.column("key").to_pylist()
+    by_part: dict = {}
+    for k, d, w in zip(keys, dists, weeks):
+        if (d, w) in odd:
+            by_part.setdefault((d, w), set()).add(k)
+    for p in odd:
+        files = counts.get(p, (0, []))[1]
+        got, replaced = {}, set()
+        for f in files:
+            if f.name.startswith("part-"):
+                got[f.name[5:-8]] = f
+                continue
+            try:
+                import pyarrow.parquet as pq
+
+                kv = pq.read_metadata(f).metadata or {}
+            except Exception as e:  # unreadable: reported, its trips count as missing
+                store.problems.append({"table": "states", "path": str(f), "error": f"{type(e).__name__}: {e}"[:300]})
+                continue
+            replaced.update(json.loads(kv.get(b"tcdiag.replaces", b"[]")))
+            for k in json.loads(kv.get(b"tcdiag.keys", b"[]")):
+                got.setdefault(k, f)
+        live = {k for k, f in got.items() if f.name not in replaced}
+        want = by_part.get(p, set())
+        missing += len(want - live)
+        orphans += len(live - want)
+    return missing, orphans
+
+
 def status(store_path, verify: bool = False) -> dict:
     """What a store holds, read from the few columns it needs: trips, buses, miles and hours per
     district, failed captures, gap diagnoses, the last run's counts; whether an ingest is running;
     unreadable files met (and set aside by earlier ingests); trips whose states are missing."""
-    import pyarrow as pa
     import pyarrow.compute as pc
 
     store = Store(store_path)
     running = StoreLock(store).held_by_other()
-    sidx = store.states_index(check_parts=verify)  # before the trips: a trip lands after its states
-    trips = store.trips(["bus", "district", "distance_mi", "duration_s"])
+    counts = store.states_counts()  # before the trips: a trip lands after its states
+    trips = store.trips(["bus", "district", "week", "distance_mi", "duration_s"])
     by_district = {}
     buses = 0
     if trips.num_rows:
@@ -364,8 +404,7 @@ def status(store_path, verify: bool = False) -> dict:
     errs = store.errors().to_pylist()
     gaps = store.read_rows("gap", ["error"])
     runs = store.runs(last=1)
-    have = pa.array(list(sidx["index"]), pa.string())
-    with_states = pc.sum(pc.is_in(trips.column("key"), value_set=have)).as_py() or 0 if trips.num_rows else 0
+    missing, orphans = _states_check(store, trips, counts, verify)
     last = runs[-1] if runs else None
     return {
         "store": str(store.root), "format": store.format, "trips": trips.num_rows, "buses": buses,
@@ -376,8 +415,8 @@ def status(store_path, verify: bool = False) -> dict:
         "ingest_running": running,
         "unreadable": store.problems,
         "quarantined": store.quarantined(),
-        "states_missing": trips.num_rows - with_states,
-        "states_orphans": None if running else len(have) - with_states,
+        "states_missing": missing,
+        "states_orphans": None if running else orphans,
         "last_run": {k: last.get(k) for k in ("started_utc", "done", "skipped", "failed", "unassigned", "executor", "seconds")}
         if last else None,
     }

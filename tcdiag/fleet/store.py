@@ -525,6 +525,37 @@ class Store:
         self._note(problems)
         return {"index": index, "superseded": superseded}
 
+    def states_counts(self) -> dict:
+        """Trips with states per partition, from the file names alone (a compacted file's name says how
+        many trips it holds), each file's Parquet tail checked (a truncated file has lost it; unreadable
+        ones go to ``self.problems``): ``{(district, week): (trips, [files])}``. What `fleet status`
+        compares with the trips table; the ingest's heal reads every footer instead."""
+        out, problems = {}, []
+        for part in self.states_partitions():
+            pv = partition_values(part)
+            fs = FileSet(part)
+            n, files = 0, []
+            for path, k in [(p, c) for p, c, _ in fs.compacted] + [(p, 1) for p in fs.parts.values()]:
+                try:
+                    with open(path, "rb") as fh:
+                        size = fh.seek(0, 2)
+                        if size < 12:
+                            raise ValueError(f"{size} bytes: not a Parquet file")
+                        fh.seek(size - 8)
+                        tail = fh.read(8)
+                        if tail[4:] != b"PAR1" or int.from_bytes(tail[:4], "little") > size - 12:
+                            raise ValueError("no Parquet footer at the end (cut short?)")
+                except FileNotFoundError:
+                    continue  # compacted away since the listing
+                except (OSError, ValueError) as e:
+                    problems.append({"table": "states", "path": str(path), "error": _why(e)})
+                    continue
+                n += k
+                files.append(path)
+            out[(pv.get("district"), pv.get("week"))] = (n, files)
+        self._note(problems)
+        return out
+
     # -- housekeeping (under the lock) ------------------------------------------------------------
     def sweep_temporaries(self) -> int:
         """Remove temporaries a crashed run left (they were never visible to readers)."""
