@@ -897,6 +897,10 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     if calib is not None and ch in ALL_CHANNELS:
         cal_e = _energy(calib["R"], d, ch, test_obs)
         cal_pct = 100 * cal_e / logged_e if logged_e else None
+        # the calibration minimizes the objective, not the energy gap: where it leaves a larger
+        # energy gap than the preset, the preset's is what the bus's own variation can reach
+        if cal_pct is not None and gap_pct is not None and abs(cal_pct) > abs(gap_pct):
+            cal_e, cal_pct = before, gap_pct
         calibration = {"nuisance": {n: {"param": SPECS[n].param, "value": v, "unit": SPECS[n].unit,
                                         "preset": float(SPECS[n].null(veh))} for n, v in calib["nuisance"].items()},
                        "gap_wh": cal_e, "gap_pct": cal_pct}
