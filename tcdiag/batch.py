@@ -31,17 +31,32 @@ def expand(paths) -> list[Path]:
     return out
 
 
+RESERVED = ("batch.json", "tcdiag-run.json")
+
+
+def _safe(name: str) -> str:
+    """A folder name that stays inside the batch folder: no separator, no leading dot (never ``..``,
+    ``.`` or a hidden name), not one of the batch's own files."""
+    s = re.sub(r"[/\\\x00-\x1f]", "_", name).strip().lstrip(".").strip()
+    if not s or s.lower() in RESERVED:
+        s = f"capture_{s}" if s else "capture"
+    return s
+
+
 def names(paths: list[Path]) -> list[str]:
-    """A distinct output folder name per capture: its stem, with its parent's name (or a number) on a clash."""
-    stem = [re.sub(r"(\.(log|candump|asc|blf|trc|csv|mf4|mdf))?(\.(gz|xz|bz2))?$", "", p.name, flags=re.I) or p.name for p in paths]
+    """A distinct output folder name per capture: its stem, with its parent's name (or a number) on a
+    clash; always one plain name inside the batch folder (a capture named ``...log`` writes to
+    ``capture/``, never to ``DIR/..``)."""
+    stem = [_safe(re.sub(r"(\.(log|candump|asc|blf|trc|csv|mf4|mdf))?(\.(gz|xz|bz2))?$", "", p.name, flags=re.I) or p.name)
+            for p in paths]
     from collections import Counter
 
-    count = Counter(stem)
+    count = Counter(s.lower() for s in stem)
     out, seen = [], {}
     for p, s in zip(paths, stem):
-        n = s if count[s] == 1 else f"{p.parent.name}_{s}"
-        k = seen.get(n, 0)
-        seen[n] = k + 1
+        n = s if count[s.lower()] == 1 else _safe(f"{p.parent.name}_{s}")
+        k = seen.get(n.lower(), 0)
+        seen[n.lower()] = k + 1
         out.append(n if k == 0 else f"{n}_{k + 1}")
     return out
 
@@ -91,14 +106,16 @@ def _decode_job(spec: dict) -> dict:
 def run_many(kind: str, captures: list[Path], out_dir, kw: dict, force: bool = False, workers: int | None = None,
              command: str = "", on_result=None) -> dict:
     """Run ``analyze`` or ``decode`` over captures; results in input order and in DIR/batch.json."""
-    from .fleet import executor
+    from .outdir import BatchDir
 
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        from .outdir import OutputDirError
+    with BatchDir(out, force, command, expect=("batch.json",)) as bd:
+        return _run_many(bd, kind, captures, out, kw, force, workers, command, on_result)
 
-        raise OutputDirError(f"-o {out}: is a file; give a folder (it is created if new)")
-    out.mkdir(parents=True, exist_ok=True)
+
+def _run_many(bd, kind, captures, out, kw, force, workers, command, on_result) -> dict:
+    from .fleet import executor
+
     specs = [{"capture": str(c), "out": str(out / n), "force": force, "command": command, "kw": kw, "i": i}
              for i, (c, n) in enumerate(zip(captures, names(captures)))]
     job = _analyze_job if kind == "analyze" else _decode_job
@@ -117,5 +134,5 @@ def run_many(kind: str, captures: list[Path], out_dir, kw: dict, force: bool = F
         results.sort(key=lambda r: order.get(r["capture"], 0))
     summary = {"kind": kind, "captures": len(specs), "ok": sum(r["ok"] for r in results),
                "failed": sum(not r["ok"] for r in results), "workers": workers, "results": results}
-    (out / "batch.json").write_text(json.dumps(summary, indent=2, default=float))
+    bd.write("batch.json", json.dumps(summary, indent=2, default=float), folders=[Path(s["out"]).name for s in specs])
     return summary

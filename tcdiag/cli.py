@@ -13,6 +13,7 @@ from typing import List, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from . import __version__
@@ -43,21 +44,82 @@ console = Console(stderr=True, soft_wrap=True, width=None if sys.stderr.isatty()
 out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else _WIDE)  # one line per line, never wrapped
 
 
-def _fail(e: Exception) -> None:
-    console.print(f"[bold red]error:[/] {e}")
+def _fail_write(e: OSError, out_dir) -> None:
+    """An OSError while a command wrote into ``-o DIR``: one line that names the folder."""
+    line = os_error_line(e)
+    if not e.filename or ".tcdiag-tmp-" in str(e.filename):
+        line = line.split(";")[0] + f" (writing into {out_dir}; nothing of this run was kept there, what an earlier run left is unchanged)"
+    console.print(f"[bold red]error:[/] {escape(line)}")
     raise typer.Exit(2)
 
 
-_SAID = {"interrupted": False}
+def _fail(e: Exception) -> None:
+    console.print(f"[bold red]error:[/] {escape(os_error_line(e) if isinstance(e, OSError) else str(e))}")
+    raise typer.Exit(2)
+
+
+def os_error_line(e: OSError) -> str:
+    """An OSError as one line: what the system said, about which file (a path inside an output
+    folder's temporary folder named by the output folder)."""
+    import errno
+
+    text = str(e).splitlines()[0] if str(e) else type(e).__name__
+    num = e.errno
+    if num is None:  # pyarrow: "Error writing bytes to file. Detail: [errno 28] No space left on device"
+        m = re.search(r"\[errno (\d+)\]", str(e), re.I)
+        num = int(m.group(1)) if m else None
+    what = {errno.ENOSPC: "no space left on the device", errno.EFBIG: "file too large (a file-size limit: ulimit -f)",
+            errno.EACCES: "permission denied", errno.EROFS: "read-only file system", errno.EDQUOT: "disk quota exceeded",
+            errno.EPERM: "operation not permitted"}.get(num, e.strerror or text)
+    fn = str(e.filename or "")
+    staged = ".tcdiag-tmp-" in fn
+    if staged:
+        fn = re.sub(r"/\.tcdiag-tmp-[^/]+", "", fn)
+    return what + (f": {fn}" if fn else "") + ("; nothing of this run was kept in its output folder" if staged else "")
+
+
+_SAID = {"interrupted": False, "signal": None}
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread like Ctrl-C's KeyboardInterrupt, so that every
+    command stops the same way: children stopped, shared memory and temporary folders removed."""
+
+
+def _on_signal(signum, frame):
+    if _SAID["signal"] is not None:
+        return  # once: the clean-up the first one started runs undisturbed
+    _SAID["signal"] = signum
+    raise Terminated(signum)
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM (what timeout, systemd and docker send) and SIGHUP (the terminal closed) handled as
+    Ctrl-C is: see :class:`Terminated`. Exit status 128 + the signal's number."""
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _on_signal)
+
+
+def _stop_word() -> tuple[str, int]:
+    """("interrupted", 130) for Ctrl-C, ("terminated (SIGTERM)", 143) for SIGTERM, ..."""
+    import signal
+
+    num = _SAID["signal"]
+    if num is None:
+        return "interrupted", 130
+    return f"terminated ({signal.Signals(num).name})", 128 + num
 
 
 def _interrupted(out_dir=None, what: str | None = None) -> None:
-    """Say in one line what an interrupt (Ctrl-C) left, and exit with status 130."""
+    """Say in one line what an interrupt (Ctrl-C, SIGTERM) left, and exit with 130 (143 for SIGTERM)."""
     if what is None and out_dir is not None:
         what = f"nothing of this run was written to {out_dir}; what an earlier run left there is unchanged"
-    console.print("[yellow]interrupted[/]" + (f": {what}" if what else ""))
+    word, code = _stop_word()
+    console.print(f"[yellow]{word}[/]" + (f": {what}" if what else ""))
     _SAID["interrupted"] = True
-    raise typer.Exit(130)
+    raise typer.Exit(code)
 
 
 def _version(value: bool) -> None:
@@ -72,6 +134,31 @@ def _main(version: bool = typer.Option(False, "--version", is_eager=True, callba
     """CAN captures of hybrid school buses turned into torque-converter and engine-braking diagnoses."""
 
 
+# -- numeric options: every one checked before a command starts ---------------------------
+
+def _num(lo=None, hi=None, above=None, below=None, what=""):
+    """A typer callback: the value (or each of a list) finite and within the bounds; a usage error
+    (one line, exit 2) otherwise."""
+    rule = " and ".join(x for x in (
+        f"above {above:g}" if above is not None else "", f"at least {lo:g}" if lo is not None else "",
+        f"below {below:g}" if below is not None else "", f"at most {hi:g}" if hi is not None else "") if x)
+
+    def check(value):
+        for v in (value if isinstance(value, (list, tuple)) else [value]):
+            if v is None:
+                continue
+            if not math.isfinite(v) or (above is not None and v <= above) or (lo is not None and v < lo) \
+                    or (below is not None and v >= below) or (hi is not None and v > hi):
+                raise typer.BadParameter(f"{v:g}: give a number {rule}{what}")
+        return value
+
+    return check
+
+
+RATE_HZ = _num(above=0, hi=1000, what=" Hz")
+WORKERS = _num(lo=1, hi=256)
+
+
 # -- converter ---------------------------------------------------------------------------
 
 _SPEED = re.compile(r"^\s*([-+]?\d*\.?\d+(?:[eE][-+]?\d+)?)\s*(rpm|rad/s|rads|rad_s)\s*$", re.I)
@@ -84,6 +171,8 @@ def parse_speed(text: str, name: str) -> float:
     if not m:
         raise typer.BadParameter(f"{text!r}: give a speed with its unit, e.g. 1000rpm or 104.7rad/s", param_hint=name)
     v = float(m.group(1))
+    if not math.isfinite(v):
+        raise typer.BadParameter(f"{text!r}: give a finite speed", param_hint=name)
     return v * math.pi / 30.0 if m.group(2).lower() == "rpm" else v
 
 
@@ -91,6 +180,8 @@ def parse_torque(text: str, name: str) -> float:
     m = _TORQUE.match(text)
     if not m:
         raise typer.BadParameter(f"{text!r}: give a torque in N·m, e.g. 250 or 250Nm", param_hint=name)
+    if not math.isfinite(float(m.group(1))):
+        raise typer.BadParameter(f"{text!r}: give a finite torque", param_hint=name)
     return float(m.group(1))
 
 
@@ -154,7 +245,9 @@ def converter_solve(
 def converter_curves(
     out_dir: Path = typer.Option(Path("converter-curves"), "-o", "--out", help="output folder"),
     geometry: str = typer.Option(DEFAULT_GEOMETRY, "--geometry", "-g", help="preset name or TOML file"),
-    speeds: List[float] = typer.Option([800.0, 1200.0, 1600.0, 2000.0], "--speed", help="impeller speeds (rpm); repeat"),
+    speeds: List[float] = typer.Option([800.0, 1200.0, 1600.0, 2000.0], "--speed", help="impeller speeds (rpm); repeat",
+                                       callback=_num(above=0, hi=10000, what=" rpm")),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
 ):
     """Characteristic curves (TR, K-factor, Q, efficiency, loss vs SR 0–2.5), regenerated vs
@@ -169,10 +262,19 @@ def converter_curves(
     from .converter.tables import coefficient_comparison
     from .jobs.converter import write_curves
 
+    from .outdir import RunDir
+
     try:
-        summary = write_curves(out_dir, geometry, speeds_rpm=tuple(speeds))
+        rd = RunDir(out_dir, force, "tcdiag converter curves " + " ".join(sys.argv[3:]))
+        with rd as tmp:
+            summary = write_curves(tmp, geometry, speeds_rpm=tuple(speeds))
+        summary["files"] = {k: rd.final(v) for k, v in summary["files"].items()}
     except TcdiagError as e:
         _fail(e)
+    except OSError as e:
+        _fail_write(e, out_dir)
+    except KeyboardInterrupt:
+        _interrupted(out_dir)
     if as_json:
         out.print_json(json.dumps(summary))
         return
@@ -205,9 +307,11 @@ def decode(
     captures: List[Path] = typer.Argument(..., help="capture file(s): candump log or screen output (.gz too), .asc, .blf, .trc, .csv, .mf4; or folders"),
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat for several (default: the bundled J1939 and hybrid DBCs)"),
     out_dir: Path = typer.Option(..., "-o", "--out", help="output folder for signals.parquet, wide.parquet (and frames.parquet); several captures: one subfolder each"),
-    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="several captures: processes (default: one per core from 8 captures)"),
-    rate: float = typer.Option(10.0, "--rate", help="wide table rate, Hz"),
-    staleness: Optional[float] = typer.Option(None, "--staleness", help="zero-order-hold limit, s (default: 3 periods of each signal)"),
+    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="several captures: processes (default: one per core from 8 captures)",
+                                         callback=WORKERS),
+    rate: float = typer.Option(10.0, "--rate", help="wide table rate, Hz (above 0, at most 1000)", callback=RATE_HZ),
+    staleness: Optional[float] = typer.Option(None, "--staleness", help="zero-order-hold limit, s (default: 3 periods of each signal)",
+                                             callback=_num(above=0, what=" s")),
     frames_out: bool = typer.Option(False, "--frames", help="also write frames.parquet"),
     fmt: Optional[str] = typer.Option(None, "--format", help="force the capture format (candump-log, candump-screen, asc, blf, trc, csv, mf4)"),
     source: Optional[str] = typer.Option(None, "--source", help="J1939 source addresses to keep, e.g. 0x00,0x03"),
@@ -241,7 +345,8 @@ def decode(
     capture = captures[0]
     try:
         with console.status(f"decoding {capture} ..."):
-            rd = RunDir(out_dir, force, "tcdiag decode " + " ".join(sys.argv[2:]))
+            rd = RunDir(out_dir, force, "tcdiag decode " + " ".join(sys.argv[2:]),
+                        expect=("signals.parquet", "wide.parquet") + (("frames.parquet",) if frames_out else ()))
             with rd as tmp:
                 frames, decoded, dbcs, summary = decode_to(tmp, capture, dbc or None, fmt=fmt, strict=strict,
                                                            source_filter=_source_filter(source), signal_map=signal_map,
@@ -249,6 +354,8 @@ def decode(
             summary["files"] = {k: rd.final(v) for k, v in summary["files"].items()}
     except TcdiagError as e:
         _fail(e)
+    except OSError as e:
+        _fail_write(e, out_dir)
     except KeyboardInterrupt:
         _interrupted(out_dir)
     summary.update(frames=len(frames), skipped=frames.skipped.as_dict(), stats=decoded.stats)
@@ -265,6 +372,10 @@ def decode(
               + tp_txt)
     if frames.skipped.total:
         out.print(f"[yellow]{frames.skipped.describe()}[/]")
+    if st.get("clock_problem"):
+        console.print(f"[bold yellow]warning: clock:[/] {escape(st['clock_problem'])}; wide.parquet has no time axis to speak of")
+    if frames.ended_early:
+        out.print(f"[yellow]file ended early: {escape(frames.ended_early)}[/]")
     for w in dbcs.warnings:
         out.print(f"[yellow]DBC: {w}[/]")
     if st.get("undecodable_frames"):
@@ -294,8 +405,10 @@ def info(
 
     try:
         i = capture_info(capture, dbc or None, fmt=fmt, strict=strict, signal_map=signal_map)
-    except TcdiagError as e:
+    except (TcdiagError, OSError) as e:
         _fail(e)
+    except KeyboardInterrupt:
+        _interrupted()
     if as_json:
         out.print_json(json.dumps(i, default=str))
         return
@@ -327,6 +440,8 @@ def info(
             out.print(f"    gap of {g['seconds']:.1f} s before line {g.get('line', g['frame'] + 1)}")
     if i["ended_early"]:
         out.print(f"  [yellow]file ended early:[/] {i['ended_early']}")
+    if i.get("clock_problem"):
+        out.print(f"  [bold yellow]clock:[/] {escape(i['clock_problem'])}")
     for w in i.get("dbc_warnings", []):
         out.print(f"  [yellow]DBC:[/] {w}")
     cs = i.get("canonical_signals", {})
@@ -344,6 +459,7 @@ def info(
 @app.command()
 def demo(
     out_dir: Path = typer.Option(Path("demo-output"), "-o", "--out", help="output folder"),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
 ):
     """Run the main job on the bundled sample capture and write its outputs.
 
@@ -352,11 +468,21 @@ def demo(
       tcdiag demo --out demo-output
     """
     from .demo import run_demo
+    from .outdir import RunDir
+
+    class _Final:  # what the demo prints names the output folder, not its temporary one
+        def print(self, *a, **k):
+            out.print(*(x.replace(str(tmp), str(out_dir)) if isinstance(x, str) else x for x in a), **k)
 
     try:
-        run_demo(out_dir, console=out)
+        with RunDir(out_dir, force, "tcdiag demo " + " ".join(sys.argv[2:]), expect=("info.json",)) as tmp:
+            run_demo(tmp, console=_Final())
     except TcdiagError as e:
         _fail(e)
+    except OSError as e:
+        _fail_write(e, out_dir)
+    except KeyboardInterrupt:
+        _interrupted(out_dir)
 
 
 def _run_batch(kind, captures, out_dir, kw, force, workers, as_json):
@@ -379,7 +505,8 @@ def _run_batch(kind, captures, out_dir, kw, force, workers, as_json):
     except (TcdiagError, OSError) as e:
         _fail(e)
     except KeyboardInterrupt:
-        _interrupted()
+        _interrupted(what=f"the captures finished before it are in {out_dir}, each in its own folder; {out_dir}/batch.json "
+                          "is not written")
     if as_json:
         out.print_json(json.dumps(s, default=float))
     else:
@@ -399,6 +526,8 @@ def _run_batch(kind, captures, out_dir, kw, force, workers, as_json):
         out.print(t)
         out.print(f"  wrote {Path(out_dir) / 'batch.json'}")
     if s["failed"]:
+        console.print(f"[bold red]error:[/] {s['failed']} of {s['captures']} captures failed "
+                      f"(each one's error in {escape(str(Path(out_dir) / 'batch.json'))}); the others are done")
         raise typer.Exit(1)
 
 
@@ -408,14 +537,15 @@ def _run_batch(kind, captures, out_dir, kw, force, workers, as_json):
 def analyze(
     captures: List[Path] = typer.Argument(..., help="capture file(s) (any supported format) or folders of them"),
     out_dir: Path = typer.Option(Path("analysis"), "-o", "--out", help="output folder (several captures: one subfolder each)"),
-    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="several captures: processes (default: one per core from 8 captures)"),
+    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="several captures: processes (default: one per core from 8 captures)",
+                                         callback=WORKERS),
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML (gear ratios, final drive, reference torque)"),
     model: str = typer.Option("physics", "--model", help="converter model for all regimes: physics, curvefit, seed-curvefit, advisor-lookup"),
     drive_model: Optional[str] = typer.Option(None, "--drive-model", help="override the model for regimes 1-2"),
     overrun_model: Optional[str] = typer.Option(None, "--overrun-model", help="override the model for regime 3"),
     geometry: str = typer.Option(DEFAULT_GEOMETRY, "--geometry", "-g", help="converter geometry preset or TOML"),
-    rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz"),
+    rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz (above 0, at most 1000)", callback=RATE_HZ),
     fmt: Optional[str] = typer.Option(None, "--format", help="force the capture format"),
     png: bool = typer.Option(False, "--png", help="also write PNG figures (needs a static renderer: pip install kaleido)"),
     strict: bool = typer.Option(False, "--strict", help="fail on bad input lines"),
@@ -447,7 +577,7 @@ def analyze(
     capture = captures[0]
     try:
         with console.status(f"analyzing {capture} ..."):
-            rd = RunDir(out_dir, force, "tcdiag analyze " + " ".join(sys.argv[2:]))
+            rd = RunDir(out_dir, force, "tcdiag analyze " + " ".join(sys.argv[2:]), expect=("states.parquet", "ledger.json", "report.html"))
             with rd as tmp:
                 a, paths = run_analyze(capture, tmp, dbc=dbc or None, vehicle=vehicle, rate_hz=rate, drive_model=drive_model or model,
                                        overrun_model=overrun_model or model, geometry=geometry, fmt=fmt, strict=strict, png=png,
@@ -455,6 +585,8 @@ def analyze(
             paths = {k: rd.final(v) for k, v in paths.items()}
     except (TcdiagError, FileNotFoundError, ValueError) as e:
         _fail(e)
+    except OSError as e:
+        _fail_write(e, out_dir)
     except KeyboardInterrupt:
         _interrupted(out_dir)
     L = a.ledger
@@ -491,6 +623,7 @@ def simulate(
     formulation: str = typer.Option("physical", "--formulation", help="physical (engine-converter balance) or seed (ADVISOR known-turbine)"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML file"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write trace.parquet and ledger.json here"),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     as_json: bool = typer.Option(False, "--json", help="print the ledger(s) as JSON"),
 ):
     """Run the hybrid bus on a drive cycle (backward-facing, 0.1 s) and print its energy ledger.
@@ -516,8 +649,7 @@ def simulate(
         if compare_effect:
             res = run_compare(cycle, compare_effect, base_effects=effect, vehicle=vehicle)
             if out_dir is not None:
-                out_dir.mkdir(parents=True, exist_ok=True)
-                (out_dir / "compare.json").write_text(json.dumps(res, indent=2, default=float))
+                _write_folder(out_dir, force, "simulate", {"compare.json": json.dumps(res, indent=2, default=float)})
                 console.print(f"wrote {out_dir / 'compare.json'} (both formulations, baseline and + {compare_effect}, full ledgers)")
             if as_json:
                 out.print_json(json.dumps(res, default=float))
@@ -525,16 +657,32 @@ def simulate(
             _print_compare(res)
             return
         r = run_sim(cycle, vehicle, effects=effect, formulation=formulation)
+        if out_dir is not None:
+            _write_folder(out_dir, force, "simulate", {"trace.parquet": lambda p: r.trace.to_parquet(p, index=False),
+                                                       "ledger.json": json.dumps(r.ledger, indent=2, default=float)})
     except (TcdiagError, FileNotFoundError, ValueError) as e:
         _fail(e)
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        r.trace.to_parquet(out_dir / "trace.parquet", index=False)
-        (out_dir / "ledger.json").write_text(json.dumps(r.ledger, indent=2, default=float))
+    except OSError as e:
+        _fail_write(e, out_dir)
+    except KeyboardInterrupt:
+        _interrupted(out_dir)
     if as_json:
         out.print_json(json.dumps(r.ledger, default=float))
         return
     _print_ledger(r.ledger)
+
+
+def _write_folder(out_dir, force: bool, command: str, files: dict) -> None:
+    """Write a few files into an output folder under the output-folder rule (tcdiag.outdir):
+    ``files`` maps a name to its text or to a function that writes the path it is given."""
+    from .outdir import RunDir
+
+    with RunDir(out_dir, force, f"tcdiag {command} " + " ".join(sys.argv[2:]), expect=tuple(files)) as tmp:
+        for name, what in files.items():
+            if callable(what):
+                what(tmp / name)
+            else:
+                (tmp / name).write_text(what)
 
 
 def _print_ledger(L: dict) -> None:
@@ -592,9 +740,9 @@ def synth(
     formulation: str = typer.Option("physical", "--formulation", help="physical or seed"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML"),
     seed: int = typer.Option(0, "--seed", help="random seed (jitter, noise, drops)"),
-    jitter_ms: float = typer.Option(0.3, "--jitter-ms", help="send-time jitter (standard deviation)"),
-    drop_rate: float = typer.Option(0.0005, "--drop-rate", help="probability a frame is lost"),
-    na_rate: float = typer.Option(0.0, "--na-rate", help="probability a J1939 frame carries not-available codes"),
+    jitter_ms: float = typer.Option(0.3, "--jitter-ms", help="send-time jitter (standard deviation)", callback=_num(lo=0, hi=1000, what=" ms")),
+    drop_rate: float = typer.Option(0.0005, "--drop-rate", help="probability a frame is lost", callback=_num(lo=0, below=1)),
+    na_rate: float = typer.Option(0.0, "--na-rate", help="probability a J1939 frame carries not-available codes", callback=_num(lo=0, hi=1)),
     bus: str = typer.Option("bus-001", "--bus", help="bus id (ground-truth metadata)"),
     district: str = typer.Option("demo-district", "--district", help="school district (ground-truth metadata)"),
     date: str = typer.Option("2025-10-09", "--date", help="capture date YYYY-MM-DD; timestamps start at 07:00 UTC that day"),
@@ -660,13 +808,13 @@ def live(
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
     record: Optional[Path] = typer.Option(None, "--record", help="append every frame to this candump -l file"),
     out_dir: Optional[Path] = typer.Option(None, "--out", "-o", help="rolling Parquet segments of states and live.json"),
-    duration: Optional[float] = typer.Option(None, "--duration", help="stop after this many seconds"),
+    duration: Optional[float] = typer.Option(None, "--duration", help="stop after this many seconds", callback=_num(above=0, what=" s")),
     model: str = typer.Option("physics", "--model", help="converter model for all regimes (as analyze)"),
     drive_model: Optional[str] = typer.Option(None, "--drive-model", help="override the model for regimes 1-2"),
     overrun_model: Optional[str] = typer.Option(None, "--overrun-model", help="override the model for regime 3"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML (as analyze)"),
     geometry: str = typer.Option(DEFAULT_GEOMETRY, "--geometry", "-g", help="converter geometry preset or TOML (as analyze)"),
-    rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz (as analyze)"),
+    rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz (as analyze)", callback=RATE_HZ),
     ready_file: Optional[Path] = typer.Option(None, "--ready-file", help="touch this file once the bus is open"),
     quiet: bool = typer.Option(False, "--quiet", help="no dashboard"),
 ):
@@ -704,7 +852,8 @@ def replay(
     capture: Path = typer.Argument(..., help="capture to play"),
     interface: str = typer.Option("socketcan", "--interface", "-i", help="python-can interface"),
     channel: str = typer.Option("vcan0", "--channel", "-c", help="bus channel"),
-    rate: float = typer.Option(1.0, "--rate", help="1 = original timing, 2 = twice as fast, 0 = as fast as possible"),
+    rate: float = typer.Option(1.0, "--rate", help="1 = original timing, 2 = twice as fast, 0 = as fast as possible",
+                              callback=_num(lo=0, hi=1e6)),
 ):
     """Play a capture onto a bus with its original timing (or faster), for benches and tests.
 
@@ -734,7 +883,8 @@ def gap_diagnose(
     metric: str = typer.Option("battery_energy", "--metric", help="headline quantity: battery_energy or motor_energy"),
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write gap.json, residuals.parquet and report.html here"),
-    workers: Optional[int] = typer.Option(None, "--workers", help="simulation processes (default: one per core, at most 2)"),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
+    workers: Optional[int] = typer.Option(None, "--workers", help="simulation processes (default: one per core, at most 2)", callback=WORKERS),
     as_json: bool = typer.Option(False, "--json", help="print gap.json"),
 ):
     """Simulate each trip on its logged speed (gear and lockup as logged), compare every logged
@@ -754,15 +904,29 @@ def gap_diagnose(
     ho = holdout[0] if len(holdout) == 1 and holdout[0] in ("auto", "leave-one-out", "blocks") else [h for h in holdout if h != "auto"]
     try:
         with console.status(f"diagnosing {len(trips)} trip(s) ..."):
-            g = diagnose([str(t) for t in trips], vehicle=vehicle, effects=effects, holdout=ho, metric=metric,
-                         dbc_paths=dbc or None, workers=workers)
-            paths = None
-            if out_dir is not None:
-                from .jobs.gap import write_gap
+            from contextlib import nullcontext
 
-                paths = write_gap(out_dir, g)
+            from .outdir import RunDir
+
+            # the folder checked and locked before the diagnosis runs, its files moved in after it
+            rd = RunDir(out_dir, force, "tcdiag gap diagnose " + " ".join(sys.argv[3:]),
+                        expect=("gap.json", "residuals.parquet", "report.html")) if out_dir is not None else nullcontext()
+            paths = None
+            with rd as tmp:
+                g = diagnose([str(t) for t in trips], vehicle=vehicle, effects=effects, holdout=ho, metric=metric,
+                             dbc_paths=dbc or None, workers=workers)
+                if tmp is not None:
+                    from .jobs.gap import write_gap
+
+                    paths = write_gap(tmp, g)
+            if paths:
+                paths = {k: rd.final(v) for k, v in paths.items()}
     except (TcdiagError, FileNotFoundError) as e:
         _fail(e)
+    except OSError as e:
+        _fail_write(e, out_dir)
+    except KeyboardInterrupt:
+        _interrupted(out_dir)
     s = g.summary
     if as_json:
         out.print_json(json.dumps(s, default=float))
@@ -794,14 +958,15 @@ def gap_diagnose(
 
 @gap_app.command("validate")
 def gap_validate(
-    cases: int = typer.Option(10, "--cases", help="withheld cases to make and diagnose"),
+    cases: int = typer.Option(10, "--cases", help="withheld cases to make and diagnose", callback=_num(lo=1, hi=100000)),
     seed: int = typer.Option(0, "--seed", help="random seed of the cases"),
     cycle: List[str] = typer.Option([], "--cycle", "-c", help="cycles to draw trips from; repeat (default: the six bundled bus cycles)"),
-    noise: float = typer.Option(1.0, "--noise", help="sensor-noise level (1 = typical; 0 = none)"),
+    noise: float = typer.Option(1.0, "--noise", help="sensor-noise level (1 = typical; 0 = none)", callback=_num(lo=0, hi=100)),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset the cases vary around"),
     plant: str = typer.Option("model", "--plant", help="model: tcdiag's own vehicle model, varied per bus; independent: "
                               "a bus simulator written apart from it (tcdiag.plant, docs/plant.md)"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write validation.json here"),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     as_json: bool = typer.Option(False, "--json", help="print the validation summary as JSON"),
 ):
     """The blind check: synthesize buses with a hidden effect (or none, or two), their own mass,
@@ -838,8 +1003,15 @@ def gap_validate(
                             plant=plant)
     except (TcdiagError, FileNotFoundError) as e:
         _fail(e)
+    except KeyboardInterrupt:
+        _interrupted(out_dir)
     if out_dir is not None:
-        write_validation(summ, out_dir)
+        try:
+            _write_folder(out_dir, force, "gap validate", {"validation.json": lambda p: write_validation(summ, p.parent)})
+        except TcdiagError as e:
+            _fail(e)
+        except OSError as e:
+            _fail_write(e, out_dir)
     if as_json:
         out.print_json(json.dumps({k: v for k, v in summ.items()}, default=float))
         return
@@ -931,12 +1103,12 @@ def fleet_ingest(
     src: List[Path] = typer.Argument(..., help="capture files or folders (recursive); DISTRICT/BUS/... unless --manifest"),
     store: Path = typer.Option(..., "--store", "-s", help="the store folder (created if new)"),
     manifest: Optional[Path] = typer.Option(None, "--manifest", "-m", help="CSV: pattern or serial -> bus, district (date optional)"),
-    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="worker processes (default: one per core)"),
+    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="worker processes (default: one per core)", callback=WORKERS),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask: tcp://host:8786, or 'local' for a LocalCluster"),
     gap: bool = typer.Option(False, "--gap", help="also run the gap diagnosis per bus over its trips"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML"),
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
-    rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz"),
+    rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz (above 0, at most 1000)", callback=RATE_HZ),
     signal_map: Optional[Path] = typer.Option(None, "--signal-map", help="TOML: canonical name = DBC signal (J1939 maps by SPN without it)"),
     wait: bool = typer.Option(False, "--wait", help="when another ingest holds the store, wait for it instead of stopping"),
     as_json: bool = typer.Option(False, "--json", help="print the run summary as JSON"),
@@ -969,8 +1141,14 @@ def fleet_ingest(
                           "the same command again goes on from there")
     if as_json:
         out.print_json(json.dumps(s, default=float))
-        return
-    _print_ingest(s)
+    else:
+        _print_ingest(s)
+    g = s.get("gap") or {}
+    if s["failed"] or g.get("failed"):
+        console.print(f"[bold red]error:[/] {s['failed']} of {s['sources']} captures failed"
+                      + (f", {g['failed']} gap diagnoses failed" if g.get("failed") else "")
+                      + f" (recorded in {escape(str(store))}: tcdiag fleet status lists them); the others are in the store")
+        raise typer.Exit(1)
 
 
 @fleet_app.command("report")
@@ -978,6 +1156,7 @@ def fleet_report(
     store: Path = typer.Argument(..., help="the store folder"),
     out_dir: Path = typer.Option(Path("fleet-report"), "-o", "--out", help="output folder"),
     district: List[str] = typer.Option([], "--district", "-d", help="only this district; repeat"),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     as_json: bool = typer.Option(False, "--json", help="print the rankings as JSON"),
 ):
     """One self-contained HTML per district (buses ranked by kWh/mi, converter-loss and engine-braking
@@ -992,11 +1171,19 @@ def fleet_report(
     """
     from .fleet.report import report
 
+    from .outdir import RunDir
+
     try:
-        with _fleet_progress() as prog:
-            r = report(store, out_dir, districts=district or None, progress=_RichProgress(prog))
-    except (TcdiagError, FileNotFoundError, OSError) as e:
+        rd = RunDir(out_dir, force, "tcdiag fleet report " + " ".join(sys.argv[3:]), expect=("index.html", "districts.csv"))
+        with rd as tmp, _fleet_progress() as prog:
+            r = report(store, tmp, districts=district or None, progress=_RichProgress(prog))
+        r["index"], r["files"] = rd.final(r["index"]), [rd.final(f) for f in r["files"]]
+    except (TcdiagError, FileNotFoundError) as e:
         _fail(e)
+    except OSError as e:
+        _fail_write(e, out_dir)
+    except KeyboardInterrupt:
+        _interrupted(out_dir)
     for p in r.get("unreadable", []):
         console.print(f"[red]unreadable[/] {p['path']} ({p['error']}): left out; the next ingest sets it aside and redoes its captures")
     if as_json:
@@ -1061,7 +1248,7 @@ def fleet_status(
 def fleet_demo(
     out_dir: Path = typer.Option(Path("fleet-demo"), "-o", "--out", help="output folder (captures/, store/, report/)"),
     gap: bool = typer.Option(True, "--gap/--no-gap", help="run the gap diagnosis per bus"),
-    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="worker processes (default: one per core)"),
+    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="worker processes (default: one per core)", callback=WORKERS),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask: tcp://host:8786, or 'local'"),
     seed: int = typer.Option(11, "--seed", help="random seed of the synthetic fleet"),
 ):
@@ -1078,9 +1265,14 @@ def fleet_demo(
     from .fleet.ingest import ingest
     from .fleet.report import report
 
+    from .outdir import OutputDirError
+
     out_dir = Path(out_dir)
     if (out_dir / "store").exists():
         _fail(TcdiagError(f"{out_dir / 'store'} exists: remove {out_dir} or choose another -o"))
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):  # it makes a store: a new or empty folder only
+        _fail(OutputDirError(f"-o {out_dir}: " + ("is a file" if not out_dir.is_dir() else "is not empty")
+                             + "; fleet demo writes captures/, store/ and report/ into a new or empty folder"))
     try:
         with _fleet_progress() as prog:
             p = _RichProgress(prog)
@@ -1106,25 +1298,52 @@ def main():
 
     _tuning.FAST_CLI = True  # this process is the command's own: see decode.dbc._import_cantools
     _tuning.tune_malloc()  # the command's own process (never a library caller's): see tcdiag._tuning
+    install_signal_handlers()
     try:
-        app()
-    except TcdiagError as e:
-        console.print(f"[bold red]error:[/] {e}")
-        sys.exit(2)
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted[/]")
-        sys.exit(130)
-    except SystemExit as e:
-        # typer turns an interrupt inside a command into exit status 130 without a word: say it once
-        if e.code == 130 and not _SAID["interrupted"]:
-            console.print("[yellow]interrupted[/]")
-        raise
+        _run_app()
     finally:
         # the command has finished (its outputs moved in, or its error said): an interrupt during the
         # interpreter's exit (joining threads, closing the worker pool) can no longer change the result
         import signal
 
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, signal.SIG_IGN)
+
+
+def _run_app() -> None:
+    """typer's app in non-standalone mode: every way a command ends becomes one line and a status."""
+    cx = sys.modules[typer.BadParameter.__module__]  # the click typer runs on (its own copy since typer 0.22)
+    try:
+        rc = app(standalone_mode=False)
+    except cx.NoArgsIsHelpError as e:  # `tcdiag` alone: its help (printed already)
+        sys.exit(e.exit_code)
+    except cx.ClickException as e:  # a usage error: one line, like every other error
+        ctx = getattr(e, "ctx", None)
+        hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+        console.print("[bold red]error:[/] " + escape(" ".join(e.format_message().split())) + escape(hint))
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        word, code = _stop_word()
+        console.print(f"[yellow]{word}[/]")
+        sys.exit(code)
+    except TcdiagError as e:
+        console.print(f"[bold red]error:[/] {escape(str(e))}")
+        sys.exit(2)
+    except KeyboardInterrupt:
+        word, code = _stop_word()
+        console.print(f"[yellow]{word}[/]")
+        sys.exit(code)
+    except OSError as e:  # the system refused: permission, a full disk, a file-size limit, ...
+        console.print(f"[bold red]error:[/] {escape(os_error_line(e))}")
+        sys.exit(2)
+    except MemoryError:
+        console.print("[bold red]error:[/] out of memory (a smaller capture, a lower --rate, or more memory)")
+        sys.exit(2)
+    # typer turns an interrupt inside a command into exit status 130 without a word: say it once
+    if rc == 130 and not _SAID["interrupted"]:
+        word, rc = _stop_word()
+        console.print(f"[yellow]{word}[/]")
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 _EXIT = {"code": 0}

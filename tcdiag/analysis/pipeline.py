@@ -417,8 +417,18 @@ def analyze_capture(path, dbc_paths=None, vehicle=None, rate_hz: float = 20.0, d
     """Read, decode and analyze a capture. Returns (Analysis, frames, decoded)."""
     from ..decode import decode_capture
 
+    from ..capture.clock import check_grid, time_axis_problem
+
+    check_grid(0.0, 0.0, rate_hz)
     frames, decoded, dbcs = decode_capture(path, dbc_paths, fmt=fmt, strict=strict, source_filter=source_filter,
                                            signal_map=signal_map)
+    problem = time_axis_problem(frames.timestamp_s, len(frames.channels)) if len(frames) else None
+    if problem:  # energies integrated over no time would be zeros that look like a result
+        from ..errors import CaptureFormatError
+
+        raise CaptureFormatError(f"{path}: {problem}; nothing to analyze")
+    if len(frames):
+        check_grid(float(frames.timestamp_s[0]), float(frames.timestamp_s[-1]), rate_hz, len(decoded.signals) + 40)
     wide = decoded.wide(rate_hz=rate_hz, method="linear")
     extra_notes = [f"DBC: {w}" for w in dbcs.warnings]
     if decoded.stats.get("undecodable_frames"):

@@ -6,6 +6,9 @@
 
 from __future__ import annotations
 
+import os
+import stat
+from contextlib import contextmanager
 from pathlib import Path
 
 from ..errors import CaptureFormatError
@@ -24,6 +27,49 @@ FORMATS = {
     "mf4": read_mf4,
 }
 SUFFIXES = {".asc": "asc", ".blf": "blf", ".trc": "trc", ".csv": "csv", ".mf4": "mf4", ".mdf": "mf4"}
+
+
+def is_stream(path) -> bool:
+    """True for ``-`` (stdin) and for what is not a regular file or a folder: a pipe, a FIFO, a
+    character device (``/dev/stdin`` of ``cat x | tcdiag info /dev/stdin``)."""
+    if str(path) == "-":
+        return True
+    try:
+        m = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(m) or stat.S_ISDIR(m))
+
+
+@contextmanager
+def materialized(path):
+    """A capture as a regular file: the file itself, or for a stream (:func:`is_stream`) every one
+    of its bytes copied to a temporary file first (removed afterwards, also on an interrupt).
+
+    A stream can be read once: sniffing its format and then reading it would lose the bytes the
+    sniffing took (a pipe's first 4096 bytes), and the split reader, the hash of the capture and
+    the binary formats need a file they can seek in. Memory stays bounded (1 MiB at a time); a
+    compressed stream is copied compressed, its suffix kept for the format."""
+    if not is_stream(path):
+        yield Path(path)
+        return
+    import shutil
+    import sys
+    import tempfile
+
+    name = str(path)
+    suffix = "".join(Path(name).suffixes[-2:]) if name != "-" else ""
+    fd, tmp = tempfile.mkstemp(prefix="tcdiag-stream-", suffix=suffix)
+    try:
+        with os.fdopen(fd, "wb") as dst:
+            if name == "-":
+                shutil.copyfileobj(sys.stdin.buffer, dst, 1 << 20)
+            else:
+                with open(name, "rb") as src:
+                    shutil.copyfileobj(src, dst, 1 << 20)
+        yield Path(tmp)
+    finally:
+        os.unlink(tmp)
 
 
 def detect_format(path: str | Path) -> str:
@@ -63,7 +109,12 @@ def read_capture(path: str | Path, fmt: str | None = None, strict: bool = False,
     """Read any supported capture into a :class:`Frames` table. ``on_read()``, when given, is
     called as soon as this process has read its share of the file's bytes, before the frames are
     joined and their clock checked (the decode job starts hashing the file there, on a core the
-    reader no longer needs)."""
+    reader no longer needs). ``-`` reads stdin; a pipe or FIFO is read whole (:func:`materialized`)."""
+    if is_stream(path):
+        with materialized(path) as real:
+            fr = read_capture(real, fmt, strict, on_read)
+        fr.source = str(path)
+        return fr
     if fmt and Path(path).is_dir():
         detect_format(path)  # the folder error
     fmt = fmt or detect_format(path)
@@ -77,4 +128,4 @@ def read_capture(path: str | Path, fmt: str | None = None, strict: bool = False,
     return fr
 
 
-__all__ = ["Frames", "SkipReport", "read_capture", "detect_format", "FORMATS"]
+__all__ = ["Frames", "SkipReport", "read_capture", "detect_format", "materialized", "is_stream", "FORMATS"]

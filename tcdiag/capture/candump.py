@@ -148,34 +148,65 @@ def _words(buf: np.ndarray) -> np.ndarray:
     return np.ndarray(shape=(max(buf.size - 7, 0),), dtype="<u8", buffer=buf, offset=0, strides=(1,))
 
 
+MAX_LINE_BYTES = 1 << 16  # a candump line is at most ~200 bytes (CAN FD, a long channel name); beyond this it is no line
+
+
 def _iter_buffers(fh, chunk_bytes: int):
     """Yield (text, padded, final): chunks ending at a newline, read into one reused buffer.
 
     The text is a view; ``padded`` is the same view with the 32 zero bytes that follow it, so
     8-byte words can be read at any offset inside the text. Nothing is copied but the partial
     line carried to the next chunk. A view is valid until the next iteration.
+
+    A run of more than :data:`MAX_LINE_BYTES` without a newline (a block of NUL bytes, a binary
+    file, a decompression bomb) is no line: it is read past without being kept, and yielded as
+    ``(None, its length in bytes, final)``, one line to count as skipped. Time stays linear in the
+    file and memory bounded, whatever the file holds.
     """
     pad = 32
-    store = np.zeros(chunk_bytes + 65536 + pad, dtype=np.uint8)
+    store = np.zeros(chunk_bytes + MAX_LINE_BYTES + pad, dtype=np.uint8)
     mv = memoryview(store)
     rest = 0
+    skipping = 0  # > 0: the bytes of an overlong line read past so far
     while True:
-        if rest + chunk_bytes + pad > store.size:  # a line longer than the spare room: grow
-            bigger = np.zeros(rest + chunk_bytes + 65536 + pad, dtype=np.uint8)
-            bigger[:rest] = store[:rest]
-            store, mv = bigger, memoryview(bigger)
+        if skipping:
+            n = fh.readinto(mv[: chunk_bytes])
+            if not n:
+                yield None, skipping, True
+                return
+            nl = bytes(mv[:n]).find(b"\n")
+            if nl < 0:
+                skipping += n
+                continue
+            yield None, skipping + nl, False
+            skipping = 0
+            rest = n - nl - 1
+            store[:rest] = store[nl + 1: n].copy()
+            continue
         n = fh.readinto(mv[rest: rest + chunk_bytes])
         if not n:
-            if rest:
+            if rest > MAX_LINE_BYTES:
+                yield None, rest, True
+            elif rest:
                 store[rest: rest + pad] = 0
                 yield store[:rest], store[: rest + pad], True
             return
         total = rest + n
-        cut = bytes(mv[max(0, total - 65536): total]).rfind(b"\n")
-        cut = -1 if cut < 0 else cut + max(0, total - 65536)
+        lo = max(0, total - MAX_LINE_BYTES)
+        cut = bytes(mv[lo: total]).rfind(b"\n")
         if cut < 0:
-            rest = total
+            if total <= MAX_LINE_BYTES:  # a short read (a pipe): wait for more
+                rest = total
+                continue
+            # no newline in the last MAX_LINE_BYTES: what follows the last newline is no line
+            cut = bytes(mv[:lo]).rfind(b"\n")
+            skipping = total - cut - 1
+            rest = 0
+            if cut >= 0:
+                store[cut + 1: cut + 1 + pad] = 0
+                yield store[: cut + 1], store[: cut + 1 + pad], False
             continue
+        cut += lo
         remainder = bytes(mv[cut + 1: total])
         store[cut + 1: cut + 1 + pad] = 0
         yield store[: cut + 1], store[: cut + 1 + pad], False
@@ -451,11 +482,34 @@ class TolerantStream(_Stream):
     decompressor produced; the error is kept in :attr:`ended_early` for the report.
     """
 
-    def __init__(self, fh, path):
-        self.fh, self.path = fh, path
+    def __init__(self, fh, path, raw=None):
+        self.fh, self.path, self.raw = fh, path, raw
         self.ended_early = ""
         self.pos = 0
         self._read1 = getattr(fh, "read1", None)
+
+    def close(self):
+        """Close the decompressor and the compressed file under it."""
+        self.fh.close()
+        if self.raw is not None:
+            self.raw.close()
+
+    def _bomb(self, out_bytes: int) -> bool:
+        """True (and the reason kept) once the text is over MAX_RATIO times the compressed bytes
+        read, past RATIO_MIN_BYTES: no capture compresses like that (a log of one frame repeated
+        every millisecond: 108:1 with xz -9, 20:1 gzip), a decompression bomb does (1,000:1 gzip of
+        NUL bytes, far more with xz)."""
+        if self.raw is None or out_bytes < RATIO_MIN_BYTES:
+            return False
+        try:
+            cin = self.raw.tell()
+        except (OSError, ValueError):
+            return False
+        if out_bytes <= MAX_RATIO * max(cin, 1):
+            return False
+        self.ended_early = (f"reading stopped after {out_bytes:,} bytes of text from {cin:,} compressed bytes: a decompression "
+                            f"ratio over {MAX_RATIO}:1 is no capture (a decompression bomb?)")
+        return True
 
     def readinto(self, mv) -> int:
         """Fill ``mv`` with decompressed bytes; 0 at the end of the stream or where it was cut."""
@@ -472,6 +526,8 @@ class TolerantStream(_Stream):
                 break
             mv[n: n + len(b)] = b
             n += len(b)
+            if self._bomb(self.pos + n):
+                break
         self.pos += n
         return n
 
@@ -504,9 +560,32 @@ class _Plain(_Stream):
         self.readinto, self.read = self.fh.readinto, self.fh.read
 
 
+MAX_RATIO = 500  # text bytes per compressed byte beyond which reading stops (see TolerantStream._bomb)
+RATIO_MIN_BYTES = 64 << 20  # ... checked once this much text has come out
+
+
 def open_tolerant(path: Path):
-    """A compressed capture in a :class:`TolerantStream`; a plain one as it is."""
-    return TolerantStream(open_maybe_gzip(path), path) if is_compressed(path) else _Plain(path)
+    """A compressed capture in a :class:`TolerantStream` (its compressed bytes counted, for the
+    ratio check); a plain one as it is."""
+    codec = _codec(path)
+    if codec is None:
+        return _Plain(path)
+    raw = open(path, "rb")
+    try:
+        if codec == "gzip":
+            dec = gzip.GzipFile(fileobj=raw, mode="rb")
+        elif codec == "xz":
+            import lzma
+
+            dec = lzma.LZMAFile(raw)
+        else:
+            import bz2
+
+            dec = bz2.BZ2File(raw)
+    except BaseException:
+        raw.close()
+        raise
+    return TolerantStream(dec, path, raw)
 
 
 def _codec(path) -> str | None:
@@ -590,8 +669,9 @@ def _split_workers(path: Path, workers: int | None) -> int:
     return max(1, min(workers, size // (SPLIT_MIN_BYTES // 2)))
 
 
-def _range_worker(path, lo: int, hi: int, chunk_bytes: int) -> dict:
-    """A child process's range of the log: its frames shipped back (see tcdiag._procs.ship)."""
+def _range_worker(path, lo: int, hi: int, chunk_bytes: int, shm: str | None = None) -> dict:
+    """A child process's range of the log: its frames shipped back (see tcdiag._procs.ship) in the
+    /dev/shm file ``shm`` the parent named."""
     from .._procs import ship
 
     r = _ByteRange(path, lo, hi)
@@ -616,14 +696,15 @@ def _range_worker(path, lo: int, hi: int, chunk_bytes: int) -> dict:
     skipped = SkipReport()
     for p in parts:
         skipped.merge(p.skipped)
-    return {"arrays": ship(arrays), "channels": names, "lines_read": sum(p.lines_read for p in parts),
+    return {"arrays": ship(arrays, shm), "channels": names, "lines_read": sum(p.lines_read for p in parts),
             "first_line": int(ln[0][0]) if n else 1, "skipped": (dict(skipped.counts), dict(skipped.first_lines))}
 
 
 def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     """Parts of the whole log in file order, ranges 1..n-1 parsed by child processes meanwhile."""
-    from .._procs import discard, fork_pool, unship
+    from .._procs import discard, fork_pool, kill_pool, shm_name, sweep_shm, unship
 
+    sweep_shm()  # what a killed command's workers left
     size = path.stat().st_size
     # this process's range is the larger: a forked worker was measured 10-30 % slower on the same
     # bytes (copy-on-write of the memory it shares with this process, most likely), and then ships
@@ -631,7 +712,9 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     # (`tcdiag decode` as a process, nine alternating runs: median 1.28 s equal, 1.21 s at 1.25)
     w = [MAIN_SHARE] + [1.0] * (n - 1)
     cuts = [0] + [newline_after(path, int(size * sum(w[:k]) / sum(w))) for k in range(1, n)] + [size]
-    futures = [fork_pool(n - 1).submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes) for k in range(1, n)]
+    pool = fork_pool(n - 1)
+    shm = [shm_name() for _ in range(1, n)]
+    futures = [pool.submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes, shm[k - 1]) for k in range(1, n)]
     try:
         r = _ByteRange(path, cuts[0], cuts[1])
         try:
@@ -653,12 +736,14 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
             parts.append(part)
             offset += res["lines_read"]
     except BaseException:
-        for f in futures:  # no /dev/shm file left behind, whatever failed
-            f.cancel()
-            try:
+        # an interrupt (Ctrl-C, SIGTERM) or a failure: the workers are stopped now, not waited for,
+        # and every /dev/shm file they were given is removed, written or not
+        kill_pool(pool)
+        for f in futures:
+            if f.done() and not f.cancelled() and f.exception() is None:
                 discard(f.result()["arrays"])
-            except BaseException:
-                pass
+        for name in shm:
+            discard({"file": name})
         raise
     return parts
 
@@ -667,6 +752,14 @@ def parse_log_stream(fh, chunk_bytes: int = CHUNK_BYTES) -> list:
     """Parse a binary stream of candump -l text chunk by chunk: a list of Frames parts."""
     parts, line0 = [], 0
     for c, padded, final in _iter_buffers(fh, chunk_bytes):
+        if c is None:  # an overlong run without a newline: one line, skipped and counted
+            line0 += 1
+            fr = Frames.empty()
+            fr.lines_read = 1
+            fr.skipped.add(f"overlong line (over {MAX_LINE_BYTES // 1024} KiB without a newline)", [line0])
+            fr._line_numbers = np.zeros(0, np.int64)
+            parts.append(fr)
+            continue
         fr, n = parse_log_chunk(c, line0, final, padded=padded)
         line0 += n
         if fr is not None:

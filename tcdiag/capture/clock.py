@@ -155,3 +155,54 @@ def describe(rep: dict, n_frames: int | None = None) -> str:
     if n_frames and rep.get("sorted"):
         share = f" [{100 * rep['sorted'] / n_frames:.1f} % of frames moved]"
     return "clock: " + "; ".join(parts) + share + "; no frame dropped"
+
+
+# -- can the clock give a time axis? ---------------------------------------------------------
+
+MAX_FRAMES_PER_S = 40_000  # per channel: CAN at 1 Mbit/s carries at most ~21,000 frames/s (CAN FD's arbitration ~33,000)
+MIN_DISTINCT = 0.01  # a clock that ticks for fewer than 1 in 100 frames has no usable resolution
+MAX_GRID_CELLS = 250_000_000  # a wide table of more cells (2 GB of float64) is refused, not attempted
+
+
+def time_axis_problem(t, n_channels: int = 1, distinct: bool = True) -> str | None:
+    """Why these (repaired, ordered) timestamps cannot serve as a time axis, or None.
+
+    Every frame at one timestamp (a logger without a clock: ``(0.000000)`` throughout, candump's
+    screen output without ``-t``), more frames per second than the bus can carry, or (with
+    ``distinct``, O(n)) a clock that ticks for fewer than one frame in a hundred."""
+    t = np.asarray(t, float)
+    n = t.size
+    if n < 2:
+        return None
+    t0, t1 = float(np.min(t)), float(np.max(t))
+    span = t1 - t0
+    if not np.isfinite(span) or span <= 0:
+        return (f"all {n:,} frames carry the same timestamp ({t0:.6f}): the capture's clock gives no time axis "
+                "(record with timestamps: candump -l, or candump -ta for screen output)")
+    rate = n / span
+    cap = MAX_FRAMES_PER_S * max(int(n_channels), 1)
+    if n >= 1000 and rate > cap:
+        return (f"{n:,} frames in {span:.6g} s is {rate:,.0f} frames/s, more than {max(int(n_channels), 1)} CAN channel(s) "
+                f"can carry (about {MAX_FRAMES_PER_S:,} per channel): the capture's clock gives no time axis")
+    if distinct and n >= 1000:
+        ticks = int(np.count_nonzero(np.diff(t))) + 1
+        if ticks < MIN_DISTINCT * n:
+            return (f"only {ticks:,} distinct timestamps among {n:,} frames (one tick per {n / ticks:,.0f} frames, "
+                    f"about every {span / max(ticks - 1, 1):.3g} s): the capture's clock is too coarse for a time axis")
+    return None
+
+
+def check_grid(t0: float, t1: float, rate_hz: float, columns: int = 1) -> None:
+    """Raise (a :class:`~tcdiag.errors.CaptureFormatError`, a ValueError) unless a grid of
+    ``rate_hz`` over [t0, t1] with ``columns`` columns is sane."""
+    import math
+
+    from ..errors import CaptureFormatError  # typed, and a ValueError
+
+    if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
+        raise CaptureFormatError(f"rate {rate_hz!r} Hz: give a rate above 0 Hz (e.g. 10)")
+    rows = (t1 - t0) * rate_hz + 1 if math.isfinite(t1 - t0) else float("inf")
+    cells = rows * max(columns, 1)
+    if cells > MAX_GRID_CELLS:
+        raise CaptureFormatError(f"a table at {rate_hz:g} Hz over {t1 - t0:,.0f} s would have {rows:,.0f} rows x {columns} columns "
+                         f"({cells:,.0f} values, more than {MAX_GRID_CELLS:,}): lower --rate")

@@ -51,30 +51,36 @@ def run_pool(fn, specs, workers: int, on_result=None):
     results = []
     while pending:
         ctx = mp.get_context("spawn")
-        ex = ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx)
-        futs = {}
-        for s in pending:
-            attempts[id(s)] += 1
-            futs[ex.submit(fn, s)] = s
-        pending = []
-        broken = False
-        remaining = set(futs)
-        while remaining:
-            done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
-            for f in done:
-                s = futs[f]
-                try:
-                    r = f.result()
-                except BrokenProcessPool:
-                    broken = True
-                    pending.append(s)
-                    continue
-                except Exception as e:  # a task that raised past its own handler (should not happen)
-                    r = {"status": "failed", "key": s.get("key"), "source": s.get("path"), "stage": "task",
-                         "message": f"{type(e).__name__}: {e}"}
-                results.append(r)
-                if on_result:
-                    on_result(r)
+        from .._procs import kill_pool, spawned_init
+
+        ex = ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx, initializer=spawned_init)
+        try:
+            futs = {}
+            for s in pending:
+                attempts[id(s)] += 1
+                futs[ex.submit(fn, s)] = s
+            pending = []
+            broken = False
+            remaining = set(futs)
+            while remaining:
+                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+                for f in done:
+                    s = futs[f]
+                    try:
+                        r = f.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        pending.append(s)
+                        continue
+                    except Exception as e:  # a task that raised past its own handler (should not happen)
+                        r = {"status": "failed", "key": s.get("key"), "source": s.get("path"), "stage": "task",
+                             "message": f"{type(e).__name__}: {e}"}
+                    results.append(r)
+                    if on_result:
+                        on_result(r)
+        except BaseException:  # an interrupt (Ctrl-C, SIGTERM): no worker goes on writing into the store
+            kill_pool(ex)
+            raise
         ex.shutdown(wait=True, cancel_futures=True)
         if broken:
             keep = []

@@ -50,11 +50,11 @@ def file_sha256(path: str | Path) -> str:
     return fut.result() if fut is not None else _sha256(path)
 
 
-def _meta(path, dbcs, extra=None) -> dict:
+def _meta(path, dbcs, extra=None, hash_path=None) -> dict:
     m = {
         "tcdiag_version": __version__,
         "capture": str(path),
-        "capture_sha256": file_sha256(path),
+        "capture_sha256": file_sha256(hash_path or path),
         "dbc": json.dumps([{"name": n, "sha256": h} for n, h in dbcs.files]),
     }
     if extra:
@@ -167,14 +167,15 @@ class SignalsWriter:
 
 
 def write_decoded(out_dir, path, frames: Frames, decoded: DecodedCapture, dbcs, rate_hz=10.0, staleness_s=None,
-                  write_frames=False, signals_writer: SignalsWriter | None = None) -> dict:
+                  write_frames=False, signals_writer: SignalsWriter | None = None, hash_path=None) -> dict:
     """Write signals.parquet (long), wide.parquet (fixed rate) and, with ``write_frames``,
     frames.parquet into ``out_dir``, each with provenance metadata; returns a summary with the
     paths. ``signals_writer``: the :class:`SignalsWriter` the decode fed (signals.parquet is then
-    only closed with its metadata)."""
+    only closed with its metadata). ``hash_path``: the file whose bytes are the capture's, when
+    ``path`` is a stream that was copied (:func:`tcdiag.capture.materialized`)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    meta = _meta(path, dbcs, {"skipped": frames.skipped.as_dict(), "stats": decoded.stats})
+    meta = _meta(path, dbcs, {"skipped": frames.skipped.as_dict(), "stats": decoded.stats}, hash_path=hash_path)
     paths = {}
     # encodings chosen by measurement (benchmarks/parquet_encodings.py: 4M-frame capture, 5.17M samples,
     # two runs): dictionary pages for the repeated strings, byte-stream-split for the two float columns
@@ -213,27 +214,51 @@ def decode_to(out_dir, path, dbc_paths=None, fmt=None, strict=False, source_filt
               staleness_s=None, write_frames=False):
     """Read and decode a capture and write its outputs into ``out_dir`` (what `tcdiag decode`
     does): signals.parquet is written while the decode runs, the capture's hash computed beside
-    them. Returns (frames, decoded, dbcs, summary) as :func:`write_decoded`'s summary."""
+    them. Returns (frames, decoded, dbcs, summary) as :func:`write_decoded`'s summary.
+
+    A clock that gives no time axis (every frame at one timestamp, more frames per second than
+    CAN carries) is no error here (signals.parquet keeps every value in order) but a loud note:
+    ``decoded.stats["clock_problem"]``. A rate or staleness that is not a positive number, or a
+    wide table too large to build, is an error before anything is decoded or written."""
+    from ..capture import materialized
+    from ..capture.clock import check_grid, time_axis_problem
+
+    check_grid(0.0, 0.0, rate_hz)
+    if staleness_s is not None and not (np.isfinite(staleness_s) and staleness_s > 0):
+        from ..errors import TcdiagError
+
+        raise TcdiagError(f"staleness {staleness_s!r} s: give a positive number of seconds (or leave it out: automatic)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dbcs = load_dbcs(dbc_paths, signal_map)
-    frames = read_capture(path, fmt=fmt, strict=strict, on_read=lambda: hash_in_background(path))
-    n_sig = sum(len(m.signals) for m in dbcs.messages)
-    w = SignalsWriter(out / "signals.parquet", frames.channels, pa.int16() if n_sig < 32768 else pa.int32())
-    try:
-        decoded = Decoder(dbcs, source_filter=source_filter).decode(frames, sink=w)
-        summary = write_decoded(out, path, frames, decoded, dbcs, rate_hz=rate_hz, staleness_s=staleness_s,
-                                write_frames=write_frames, signals_writer=w)
-    except BaseException:
-        w.abort()  # its thread stopped and its partial file gone before the caller cleans up
-        raise
+    with materialized(path) as real:
+        frames = read_capture(real, fmt=fmt, strict=strict, on_read=lambda: hash_in_background(real))
+        frames.source = str(path)
+        n_sig = sum(len(m.signals) for m in dbcs.messages)
+        w = SignalsWriter(out / "signals.parquet", frames.channels, pa.int16() if n_sig < 32768 else pa.int32())
+        try:
+            decoded = Decoder(dbcs, source_filter=source_filter).decode(frames, sink=w)
+            problem = time_axis_problem(frames.timestamp_s, len(frames.channels), distinct=False) if len(frames) else None
+            if problem:
+                decoded.stats["clock_problem"] = problem
+            elif len(frames):
+                check_grid(float(frames.timestamp_s[0]), float(frames.timestamp_s[-1]), rate_hz, len(decoded.signals) + 1)
+            summary = write_decoded(out, path, frames, decoded, dbcs, rate_hz=rate_hz, staleness_s=staleness_s,
+                                    write_frames=write_frames, signals_writer=w, hash_path=real)
+        except BaseException:
+            w.abort()  # its thread stopped and its partial file gone before the caller cleans up
+            raise
     return frames, decoded, dbcs, summary
 
 
 def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) -> dict:
     """Summary of a capture: duration, frames, ids with rates, bus load, errors, unknown ids, skips."""
-    fmt = fmt or detect_format(path)
-    frames = read_capture(path, fmt=fmt, strict=strict)
+    from ..capture import materialized
+
+    with materialized(path) as real:
+        fmt = fmt or detect_format(real)
+        frames = read_capture(real, fmt=fmt, strict=strict)
+    frames.source = str(path)
     dbcs = load_dbcs(dbc_paths, signal_map)
     dec = Decoder(dbcs)
     midx = dec.match(frames)
@@ -280,6 +305,7 @@ def capture_info(path, dbc_paths=None, fmt=None, strict=False, signal_map=None) 
         "transport": transport, "active_dtcs": dtcs,
         "skipped": frames.skipped.as_dict(), "lines_read": frames.lines_read,
         "clock": dict(frames.clock, summary=_clock_line(frames)), "ended_early": frames.ended_early or None,
+        "clock_problem": _time_axis_problem(frames),
         "dbc": [n for n, _ in dbcs.files], "dbc_warnings": list(dbcs.warnings),
         # the canonical signals this capture carries (a message of theirs is in it, as a frame or a
         # complete transport session), not every name the DBCs map
@@ -326,6 +352,12 @@ def _transport_summary(frames, dbcs):
     for i in single:
         payloads.append((int(ids[i] & 0xFF), float(frames.timestamp_s[i]), bytes(frames.data[i, : frames.dlc[i]])))
     return summary, active_dtcs(payloads)
+
+
+def _time_axis_problem(frames):
+    from ..capture.clock import time_axis_problem
+
+    return time_axis_problem(frames.timestamp_s, len(frames.channels)) if len(frames) else None
 
 
 def _clock_line(frames) -> str:
