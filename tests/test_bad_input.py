@@ -234,3 +234,584 @@ def test_property_intact_frames_kept(lines, data, tmp_path_factory):
     fr = read_capture(p)
     assert len(fr) == intact
     assert np.all(np.diff(fr.timestamp_s) >= 0)
+
+
+# == issue 24: nothing lost, nothing leaked, nothing outside its folder ===========================
+#
+# Every case: the input made here, the command run as a process, its exit status and one line, no
+# traceback, nothing outside the output folder touched, and no process or /dev/shm file left.
+
+TAG_ENV = "TCDIAG_TEST_TAG"
+
+
+def _env(tag=None, **extra):
+    import os
+
+    env = dict(os.environ, TCDIAG_CACHE_DIR="off", **extra)
+    if tag:
+        env[TAG_ENV] = tag
+    return env
+
+
+def tagged(tag: str) -> list[int]:
+    """Live processes whose environment carries the tag (the command and every child it made)."""
+    key = f"{TAG_ENV}={tag}".encode()
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                env = (d / "environ").read_bytes()
+            except OSError:
+                continue
+            if key in env.split(b"\0"):
+                pids.append(int(d.name))
+    return pids
+
+
+def shm_of(pid: int) -> list[str]:
+    return sorted(p.name for p in Path("/dev/shm").glob(f"tcdiag-{pid}-*"))
+
+
+def snapshot(root: Path, skip: Path | None = None) -> dict:
+    """Every entry under root (symbolic links not followed): kind, size and content hash."""
+    import hashlib
+    import os
+    import stat as st_
+
+    out = {}
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        for name in dirnames + filenames:
+            p = Path(dirpath) / name
+            if skip is not None and (p == skip or skip in p.parents):
+                continue
+            s = os.lstat(p)
+            kind = "link" if st_.S_ISLNK(s.st_mode) else "dir" if st_.S_ISDIR(s.st_mode) else "file"
+            h = hashlib.sha256(p.read_bytes()).hexdigest() if kind == "file" else (os.readlink(p) if kind == "link" else "")
+            out[p.relative_to(root).as_posix()] = (kind, s.st_size if kind == "file" else 0, h)
+    return out
+
+
+def one_line(r, code, pattern):
+    err = r.stderr.strip()
+    assert r.returncode == code, (r.returncode, r.stderr[-3000:])
+    assert "Traceback" not in r.stderr and err.count("\n") == 0, err
+    assert pattern.lower() in err.lower(), err
+
+
+def run_env(*args, env=None, timeout=300, **kw):
+    return subprocess.run(TCDIAG + [str(a) for a in args], capture_output=True, text=True, timeout=timeout,
+                          env=env or _env(), **kw)
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory, lines):
+    p = tmp_path_factory.mktemp("small") / "small.log"
+    p.write_bytes(b"".join(lines[:3000]))
+    return p
+
+
+@pytest.fixture(scope="module")
+def big_log(tmp_path_factory, lines):
+    """120 MB of plain candump log: read by the split reader (forked workers, /dev/shm)."""
+    p = tmp_path_factory.mktemp("big") / "big.log"
+    text = b"".join(lines)
+    with open(p, "wb") as f:
+        for _ in range(4):
+            f.write(text)
+    return p
+
+
+# -- output folders: one rule for every command ----------------------------------------------------
+
+def _manifest(d: Path, files: dict):
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "tcdiag-run.json").write_text(json.dumps({"command": "x", "files": files}))
+
+
+def _listing(rel, size=5):
+    return {rel: {"bytes": size, "sha256": "0" * 64}}
+
+
+def test_output_folder_never_reaches_outside(tmp_path, small_log):
+    """The previous run's manifest, a user's folder or link named like an output, a batch name of
+    dots, a user's batch.json, index.html, report.html, ledger.json: refused (exit 2, one line) or
+    kept inside the folder, and nothing outside it changes."""
+    import os
+
+    log = small_log
+    cases = []
+
+    def case(name, setup, args, code, msg, check=None):
+        cases.append((name, setup, args, code, msg, check))
+
+    def victim(root):
+        (root / "victim.txt").write_text("the user's file")
+        return root / "victim.txt"
+
+    def dotdot(o, root):
+        victim(root)
+        _manifest(o, _listing("../victim.txt", 15))
+    case("manifest lists ../", dotdot, ["decode", log, "-o", "{o}"], 2, "not a tcdiag run manifest")
+
+    def absolute(o, root):
+        v = victim(root)
+        _manifest(o, _listing(str(v), 15))
+    case("manifest lists an absolute path", absolute, ["analyze", log, "-o", "{o}"], 2, "not a tcdiag run manifest")
+
+    def through_link(o, root):
+        victim(root)
+        o.mkdir()
+        os.symlink(root, o / "sub")
+        _manifest(o, _listing("sub/victim.txt", 15))
+    case("manifest path through a link", through_link, ["decode", log, "-o", "{o}"], 2, "symbolic link")
+
+    def garbage(o, root):
+        o.mkdir()
+        (o / "tcdiag-run.json").write_text("{not json")
+    case("manifest not JSON", garbage, ["decode", log, "-o", "{o}"], 2, "not a tcdiag run manifest")
+
+    def foreign_json(o, root):
+        o.mkdir()
+        (o / "tcdiag-run.json").write_text(json.dumps({"files": ["../victim.txt"]}))
+    case("manifest of another layout", foreign_json, ["decode", log, "-o", "{o}"], 2, "not a tcdiag run manifest")
+
+    def user_dir(o, root):
+        (o / "signals.parquet").mkdir(parents=True)
+        (o / "signals.parquet" / "part-0.parquet").write_text("a user's dataset")
+    case("--force and a user's folder named signals.parquet", user_dir, ["decode", log, "-o", "{o}", "--force"], 2,
+         "never replaces a folder")
+
+    def user_dir_in_ours(o, root):
+        _manifest(o, {})
+        (o / "report.html").mkdir()
+        (o / "report.html" / "mine").write_text("x")
+    case("a folder named report.html in a tcdiag folder", user_dir_in_ours, ["analyze", log, "-o", "{o}"], 2, "is a folder")
+
+    def link_output(o, root):
+        v = victim(root)
+        _manifest(o, {})
+        os.symlink(v, o / "wide.parquet")
+    case("a symbolic link named wide.parquet", link_output, ["decode", log, "-o", "{o}", "--force"], 2, "symbolic link")
+
+    def unlisted(o, root):
+        _manifest(o, {})
+        (o / "wide.parquet").write_text("the user's, not tcdiag's")
+    case("a file tcdiag did not write", unlisted, ["decode", log, "-o", "{o}"], 2, "no tcdiag run wrote it")
+
+    def user_batch(o, root):
+        o.mkdir()
+        (o / "batch.json").write_text("the user's batch.json")
+    case("a user's batch.json", user_batch, ["decode", log, log, "-o", "{o}"], 2, "--force")
+
+    def user_index(o, root):
+        _manifest(o, {})
+        (o / "index.html").write_text("the user's index.html")
+    case("fleet report over a user's index.html", user_index, ["fleet", "report", "{root}/nostore", "-o", "{o}"], 2,
+         "no tcdiag run wrote it")
+
+    def user_report(o, root):
+        o.mkdir()
+        (o / "report.html").write_text("the user's report.html")
+    case("gap diagnose over a user's report.html", user_report, ["gap", "diagnose", log, "-o", "{o}"], 2, "--force")
+
+    def user_ledger(o, root):
+        _manifest(o, {})
+        (o / "ledger.json").write_text("the user's ledger.json")
+    case("simulate over a user's ledger.json", user_ledger, ["simulate", "--cycle", "cbd_bus", "-o", "{o}"], 2,
+         "no tcdiag run wrote it")
+
+    def dots(o, root):
+        (root / "caps").mkdir()
+        (root / "caps" / "...log").write_bytes(log.read_bytes())
+        (root / "caps" / "batch.json.log").write_bytes(log.read_bytes())
+
+    def dots_check(o, root):
+        names = sorted(p.name for p in o.iterdir())
+        assert names == ["batch.json", "capture", "capture_batch.json", "tcdiag-run.json"], names
+        assert (o / "capture" / "signals.parquet").exists()
+    case("batch captures named ...log and batch.json.log", dots, ["decode", "{root}/caps/...log", "{root}/caps/batch.json.log", "-o", "{o}"], 0, "",
+         dots_check)
+
+    for name, setup, args, code, msg, check in cases:
+        root = tmp_path / name.replace(" ", "_").replace("/", "_")
+        root.mkdir()
+        o = root / "out"
+        setup(o, root)
+        before_out = snapshot(root)
+        outside = {k: v for k, v in before_out.items() if not (k == "out" or k.startswith("out/"))}
+        args = [str(a).replace("{o}", str(o)).replace("{root}", str(root)) for a in args]
+        r = run_env(*args)
+        if code:
+            one_line(r, code, msg)
+            assert snapshot(root) == before_out, name  # refused: nothing anywhere changed
+        else:
+            assert r.returncode == 0, (name, r.stderr)
+            check(o, root)
+        after = snapshot(root)
+        assert {k: v for k, v in after.items() if not (k == "out" or k.startswith("out/"))} == outside, name
+        assert not list(o.glob(".tcdiag-tmp-*")) if o.exists() else True, name
+
+
+def test_force_replaces_tcdiag_files_and_keeps_the_users(tmp_path, small_log):
+    o = tmp_path / "out"
+    o.mkdir()
+    (o / "notes.txt").write_text("mine")
+    assert run_env("decode", small_log, "-o", o, "--force").returncode == 0
+    first = json.loads((o / "tcdiag-run.json").read_text())
+    assert set(first["files"]) == {"signals.parquet", "wide.parquet"} and first["tcdiag_manifest"] == 1
+    r = run_env("decode", small_log, "-o", o, "--frames")  # a tcdiag folder now: no --force needed
+    assert r.returncode == 0, r.stderr
+    assert (o / "notes.txt").read_text() == "mine" and (o / "frames.parquet").exists()
+
+
+def test_two_runs_into_one_folder(tmp_path, big_log):
+    """The second run is refused while the first holds the folder; the first is unharmed."""
+    o = tmp_path / "out"
+    p = subprocess.Popen(TCDIAG + ["decode", str(big_log), "-o", str(o)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=_env())
+    t0 = time.time()
+    while not list(o.glob(".tcdiag-tmp-*")) and p.poll() is None and time.time() - t0 < 60:
+        time.sleep(0.02)
+    r = run_env("decode", big_log, "-o", o)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    one_line(r, 2, "another tcdiag run is writing into this folder")
+    assert sorted(x.name for x in o.iterdir()) == ["signals.parquet", "tcdiag-run.json", "wide.parquet"]
+
+
+# -- SIGTERM (and a parent killed outright): no child, no /dev/shm file, one line, exit 143 ---------
+
+def _start_and_term(args, tag, min_procs, tmp_path, timeout=120):
+    p = subprocess.Popen(TCDIAG + [str(a) for a in args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=_env(tag))
+    t0 = time.time()
+    while len(tagged(tag)) < min_procs and p.poll() is None and time.time() - t0 < timeout:
+        time.sleep(0.02)
+    seen = len(tagged(tag))
+    shm_seen = shm_of(p.pid)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    return p, seen, shm_seen, out, err
+
+
+def _gone(tag, pid, wait=10.0):
+    t0 = time.time()
+    while (tagged(tag) or shm_of(pid)) and time.time() - t0 < wait:
+        time.sleep(0.05)
+    return tagged(tag), shm_of(pid)
+
+
+@pytest.mark.parametrize("cmd", ["decode", "analyze", "info"])
+def test_sigterm_stops_the_split_readers_workers(tmp_path, big_log, cmd):
+    import uuid
+
+    tag = uuid.uuid4().hex
+    o = tmp_path / "out"
+    args = [cmd, big_log] + (["-o", o] if cmd != "info" else [])
+    p, seen, _, out, err = _start_and_term(args, tag, 2, tmp_path)  # the command and its forked reader
+    assert seen >= 2, "the reader's worker never started"
+    assert p.returncode == 143, err
+    assert err.strip().count("\n") == 0 and "terminated (SIGTERM)" in err and "Traceback" not in err, err
+    procs, shm = _gone(tag, p.pid)
+    assert procs == [] and shm == [], (procs, shm)
+    assert not o.exists()  # a run stopped leaves no folder it created
+
+
+def test_killed_parent_takes_its_workers_and_the_next_run_sweeps_shm(tmp_path, big_log):
+    import uuid
+
+    tag = uuid.uuid4().hex
+    p = subprocess.Popen(TCDIAG + ["info", str(big_log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(tag))
+    t0 = time.time()
+    while len(tagged(tag)) < 2 and p.poll() is None and time.time() - t0 < 60:
+        time.sleep(0.02)
+    p.kill()
+    p.communicate(timeout=60)
+    t0 = time.time()
+    while tagged(tag) and time.time() - t0 < 10:
+        time.sleep(0.05)
+    assert tagged(tag) == []  # PR_SET_PDEATHSIG: the worker died with its parent
+    fake = Path(f"/dev/shm/tcdiag-{p.pid}-deadbeef0000")  # what a worker killed mid-write would leave
+    fake.write_bytes(b"x")
+    r = run_env("info", big_log, "--json")
+    assert r.returncode == 0, r.stderr
+    assert shm_of(p.pid) == []
+
+
+def test_sigterm_stops_fleet_ingest_workers(tmp_path):
+    import uuid
+
+    src = tmp_path / "src"
+    raw = lzma.decompress(BASE.read_bytes())
+    for k in range(4):
+        d = src / "d1" / f"bus{k}"
+        d.mkdir(parents=True)
+        (d / "trip.log").write_bytes(raw)
+    store = tmp_path / "store"
+    tag = uuid.uuid4().hex
+    p, seen, _, out, err = _start_and_term(["fleet", "ingest", src, "--store", store, "--workers", "2"], tag, 3, tmp_path)
+    assert seen >= 3, "the pool's workers never started"
+    assert p.returncode == 143, err
+    assert err.strip().count("\n") == 0 and "terminated (SIGTERM)" in err and "Traceback" not in err, err
+    procs, _ = _gone(tag, p.pid)
+    assert procs == []
+    before = snapshot(store)
+    time.sleep(2.0)
+    assert snapshot(store) == before  # nothing goes on writing into the store after the command has ended
+    r = run_env("fleet", "ingest", src, "--store", store, "--workers", "2", "--json")  # and it resumes
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["done"] + s["skipped"] == 4 and s["failed"] == 0
+
+
+# -- streams: every byte of a pipe, a FIFO, stdin ----------------------------------------------------
+
+def test_pipes_fifos_and_stdin_read_every_byte(tmp_path, small_log):
+    import os
+    import threading
+
+    text = small_log.read_bytes()
+    n = text.count(b"\n")
+    gz = gzip.compress(text)
+    fifo = tmp_path / "cap.fifo"
+    os.mkfifo(fifo)
+    fifo_gz = tmp_path / "cap.log.gz"
+    os.mkfifo(fifo_gz)
+    cases = [  # (arguments, bytes on stdin or into the FIFO, the FIFO)
+        (["info", "/dev/stdin", "--format", "candump-log", "--json"], text, None),
+        (["info", "/dev/stdin", "--json"], text, None),
+        (["info", "-", "--json"], text, None),
+        (["info", "-", "--json"], gz, None),
+        (["info", str(fifo), "--json"], text, fifo),
+        (["info", str(fifo_gz), "--json"], gz, fifo_gz),
+    ]
+    for args, data, f in cases:
+        if f is None:
+            r = subprocess.run(TCDIAG + args, input=data, capture_output=True, timeout=120, env=_env())
+        else:
+            t = threading.Thread(target=lambda: Path(f).write_bytes(data))
+            t.start()
+            r = subprocess.run(TCDIAG + args, capture_output=True, timeout=120, env=_env())
+            t.join(10)
+        assert r.returncode == 0, (args, r.stderr)
+        i = json.loads(r.stdout)
+        assert i["frames"] == n and i["skipped"]["total"] == 0, (args, i["frames"], i["skipped"])
+    o = tmp_path / "dec"
+    r = subprocess.run(TCDIAG + ["decode", "-", "-o", str(o), "--json"], input=text, capture_output=True, timeout=120, env=_env())
+    assert r.returncode == 0, r.stderr
+    import hashlib
+
+    import pyarrow.parquet as pq
+
+    md = pq.read_schema(o / "signals.parquet").metadata
+    assert md[b"tcdiag.capture_sha256"].decode() == hashlib.sha256(text).hexdigest()  # the bytes that came through the pipe
+    assert json.loads(r.stdout)["frames"] == n
+
+
+# -- bombs: linear time, bounded memory, the good data around them kept -------------------------------
+
+def _peak_rss_mb(args) -> tuple[subprocess.CompletedProcess, float]:
+    """Run the command in a fresh process of its own and return its peak resident memory."""
+    code = ("import resource, subprocess, sys, json; r = subprocess.run(sys.argv[1:], capture_output=True, text=True); "
+            "print(json.dumps([r.returncode, r.stdout, r.stderr, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss]))")
+    w = subprocess.run([sys.executable, "-c", code] + TCDIAG + [str(a) for a in args], capture_output=True, text=True,
+                       timeout=600, env=_env())
+    rc, out, err, kb = json.loads(w.stdout)
+    return subprocess.CompletedProcess(args, rc, out, err), kb / 1024
+
+
+def test_bombs_are_reported_not_ground_through(tmp_path, lines):
+    good = b"".join(lines[:1000])
+    after = b"".join(lines[1000:1500])
+    nul = bytes(1 << 24)
+    # 1,000 lines, then 512 MB of NUL bytes without a newline, compressed (~0.5 MB of gzip)
+    gzb = tmp_path / "bomb.log.gz"
+    with gzip.open(gzb, "wb", compresslevel=1) as f:
+        f.write(good)
+        for _ in range(32):
+            f.write(nul)
+    # plain: 1,000 lines, 48 MB without a newline, 500 more lines (the split reader's size)
+    plain = tmp_path / "nul.log"
+    with open(plain, "wb") as f:
+        f.write(good)
+        for _ in range(3):
+            f.write(nul)
+        f.write(b"\n" + after)
+    xzb = tmp_path / "bomb.log.xz"
+    with lzma.open(xzb, "wb", preset=0) as f:
+        f.write(good)
+        for _ in range(32):
+            f.write(nul)
+    cases = [(gzb, 1000, "decompression ratio"), (xzb, 1000, "decompression ratio"), (plain, 1500, None)]
+    for p, frames, ended in cases:
+        r, mb = _peak_rss_mb(["info", p, "--json"])
+        assert r.returncode == 0, r.stderr
+        i = json.loads(r.stdout)
+        assert i["frames"] == frames, (p.name, i["frames"])
+        over = [k for k in i["skipped"]["counts"] if k.startswith("overlong line")]
+        assert over and i["skipped"]["counts"][over[0]] == 1 and i["skipped"]["first_lines"][over[0]] == [1001], i["skipped"]
+        if ended:
+            assert ended in (i["ended_early"] or ""), i["ended_early"]
+        assert mb < 1000, (p.name, mb)
+    # the split reader counts the run as one process does (one line, the same line numbers)
+    fr1 = read_capture(plain)
+    from tcdiag.capture.candump import read_candump_log
+
+    fr4 = read_candump_log(plain, workers=4)
+    assert len(fr4) == len(fr1) == 1500 and fr4.skipped.as_dict() == fr1.skipped.as_dict()
+    assert np.array_equal(fr4.timestamp_s, fr1.timestamp_s)
+
+
+# -- clocks that cannot give a time axis --------------------------------------------------------------
+
+def test_clock_without_a_time_axis(tmp_path, lines):
+    a = lines[:6000]
+    zero = tmp_path / "zero.log"
+    zero.write_bytes(b"".join(_with_ts(x, 0.0) for x in a))
+    burst = tmp_path / "burst.log"  # 6,000 frames within 1 ms
+    burst.write_bytes(b"".join(_with_ts(x, 1.6e9 + k * 1e-7) for k, x in enumerate(a)))
+    coarse = tmp_path / "coarse.log"  # a clock that ticks every 100 s
+    coarse.write_bytes(b"".join(_with_ts(x, 1.6e9 + 100 * (k // 3000)) for k, x in enumerate(a)))
+    screen = tmp_path / "screen.txt"  # candump's screen output without -t
+    screen.write_text("".join(f"  can0  {x.split(b' ')[2].split(b'#')[0].decode():>8}   [8]  "
+                              + " ".join("00" for _ in range(8)) + "\n" for x in a))
+    for p, why in ((zero, "same timestamp"), (burst, "frames/s"), (coarse, "too coarse"), (screen, "same timestamp")):
+        one_line(run_env("analyze", p, "-o", tmp_path / "o"), 2, why)
+        assert not (tmp_path / "o").exists()
+        r = run_env("info", p, "--json")
+        assert r.returncode == 0, r.stderr
+        assert why in json.loads(r.stdout)["clock_problem"]
+    r = run_env("decode", zero, "-o", tmp_path / "d")
+    assert r.returncode == 0 and "warning: clock:" in r.stderr and "same timestamp" in r.stderr, r.stderr
+    r = run_env("info", zero)
+    assert "clock: all 6,000 frames carry the same timestamp" in r.stdout
+
+
+# -- numeric options ---------------------------------------------------------------------------------
+
+def test_every_numeric_option_is_checked(tmp_path, small_log):
+    o = tmp_path / "o"
+    cases = [
+        (["decode", small_log, "-o", o, "--rate", "0"], "--rate"), (["decode", small_log, "-o", o, "--rate", "-5"], "--rate"),
+        (["decode", small_log, "-o", o, "--rate", "1e6"], "--rate"), (["decode", small_log, "-o", o, "--rate", "nan"], "--rate"),
+        (["decode", small_log, "-o", o, "--staleness", "0"], "--staleness"),
+        (["decode", small_log, "-o", o, "--staleness", "inf"], "--staleness"),
+        (["decode", small_log, small_log, "-o", o, "--workers", "0"], "--workers"),
+        (["analyze", small_log, "-o", o, "--rate", "0"], "--rate"), (["analyze", small_log, "-o", o, "--rate", "-1"], "--rate"),
+        (["analyze", small_log, "-o", o, "--rate", "abc"], "--rate"),
+        (["converter", "curves", "-o", o, "--speed", "-800"], "--speed"),
+        (["converter", "solve", "--mode", "known-speeds", "--wi", "1e999rpm", "--wt", "1000rpm"], "--wi"),
+        (["synth", "-o", tmp_path / "s.log", "--drop-rate", "1.5"], "--drop-rate"),
+        (["synth", "-o", tmp_path / "s.log", "--jitter-ms", "-1"], "--jitter-ms"),
+        (["synth", "-o", tmp_path / "s.log", "--na-rate", "2"], "--na-rate"),
+        (["live", "-i", "virtual", "-c", "x", "--duration", "-1"], "--duration"),
+        (["live", "-i", "virtual", "-c", "x", "--rate", "0"], "--rate"),
+        (["replay", small_log, "-i", "virtual", "-c", "x", "--rate", "-2"], "--rate"),
+        (["gap", "validate", "--cases", "0"], "--cases"), (["gap", "validate", "--noise", "-1"], "--noise"),
+        (["gap", "diagnose", small_log, "--workers", "-1"], "--workers"),
+        (["fleet", "ingest", small_log, "--store", tmp_path / "st", "--rate", "0"], "--rate"),
+        (["fleet", "ingest", small_log, "--store", tmp_path / "st", "--workers", "0"], "--workers"),
+    ]
+    for args, opt in cases:
+        r = run_env(*args)
+        one_line(r, 2, opt)
+    assert not o.exists() and not (tmp_path / "st").exists() and not (tmp_path / "s.log").exists()
+    # a rate that passes the option check but makes an absurd table: refused before it is built
+    from tcdiag.capture.clock import check_grid
+    from tcdiag.errors import CaptureFormatError
+
+    with pytest.raises(CaptureFormatError, match="lower --rate"):
+        check_grid(0.0, 36000.0, 1000.0, 40)
+
+
+# -- the system says no: permission, a full disk, a file-size limit ----------------------------------
+
+def _unshare_ok() -> bool:
+    import shutil as sh
+
+    if not sh.which("unshare"):
+        return False
+    r = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=64k none /mnt && umount /mnt"],
+                       capture_output=True)
+    return r.returncode == 0
+
+
+def test_system_errors_are_one_line(tmp_path, small_log):
+    import os
+    import resource
+    import tempfile
+
+    big = tmp_path / "base.log"
+    big.write_bytes(lzma.decompress(BASE.read_bytes()))  # its signals.parquet is 1.2 MB
+    # EFBIG: a file-size limit of 512 KB in the command's process (Python ignores SIGXFSZ: write() fails)
+    limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (512 << 10, 512 << 10))  # noqa: E731
+    for cmd in ("decode", "analyze"):
+        o = tmp_path / f"efbig_{cmd}"
+        r = run_env(cmd, big, "-o", o, preexec_fn=limit)
+        one_line(r, 2, "file too large")
+        assert not o.exists()
+        # into a folder a run wrote before: that run's files unchanged, no temporary folder left
+        assert run_env(cmd, small_log, "-o", o).returncode == 0
+        before = snapshot(o)
+        one_line(run_env(cmd, big, "-o", o, preexec_fn=limit), 2, "file too large")
+        assert snapshot(o) == before
+    # EACCES: as an unprivileged user, a folder it may not write into (root passes every permission check)
+    shared = Path(tempfile.mkdtemp(dir="/tmp", prefix="tcdiag-ro-"))
+    try:
+        os.chmod(shared, 0o755)
+        cap = shared / "small.log"
+        cap.write_bytes(small_log.read_bytes())
+        os.chmod(cap, 0o644)
+        ro = shared / "ro"
+        ro.mkdir(mode=0o555)
+
+        def nobody():
+            os.setgid(65534)
+            os.setuid(65534)
+        for args in (["decode", cap, "-o", ro], ["analyze", cap, "-o", ro / "new"], ["decode", cap, cap, "-o", ro / "b"]):
+            r = run_env(*args, preexec_fn=nobody, env=_env(HOME=str(shared)))
+            one_line(r, 2, "permission denied")
+        assert sorted(p.name for p in shared.iterdir()) == ["ro", "small.log"] and not list(ro.iterdir())
+    finally:
+        import shutil as sh
+
+        sh.rmtree(shared, ignore_errors=True)
+    # ENOSPC: a real full disk, a 256 KB tmpfs mounted in a mount namespace of the command's own
+    if not _unshare_ok():
+        pytest.skip("no mount namespace here (unshare -m): ENOSPC not exercised")
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    script = (f"mount -t tmpfs -o size=256k none {mnt} || exit 99; "
+              f"{' '.join(TCDIAG)} decode {small_log} -o {mnt}/out >/dev/null 2>&1 || exit 98; "
+              f"sha256sum {mnt}/out/* > {tmp_path}/before.txt; "
+              f"{' '.join(TCDIAG)} decode {big} -o {mnt}/out 2> {tmp_path}/err.txt; echo $? > {tmp_path}/rc.txt; "
+              f"{' '.join(TCDIAG)} analyze {big} -o {mnt}/new 2> {tmp_path}/err2.txt; echo $? > {tmp_path}/rc2.txt; "
+              f"sha256sum {mnt}/out/* > {tmp_path}/after.txt; ls -A {mnt} > {tmp_path}/ls.txt; ls -A {mnt}/out > {tmp_path}/ls2.txt")
+    w = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=600, env=_env())
+    assert w.returncode == 0, (w.returncode, w.stderr)
+    for rc, err in (("rc.txt", "err.txt"), ("rc2.txt", "err2.txt")):
+        r = subprocess.CompletedProcess([], int((tmp_path / rc).read_text()), "", (tmp_path / err).read_text())
+        one_line(r, 2, "no space left on the device")
+    assert (tmp_path / "before.txt").read_text() == (tmp_path / "after.txt").read_text()
+    assert (tmp_path / "ls.txt").read_text().split() == ["out"]  # no folder of the failed analyze, no temporary folder
+    assert sorted((tmp_path / "ls2.txt").read_text().split()) == ["signals.parquet", "tcdiag-run.json", "wide.parquet"]
+
+
+def test_batches_with_failures_exit_1_and_say_how_many(tmp_path, small_log):
+    import resource
+
+    junk = tmp_path / "junk.log"
+    junk.write_bytes(np.random.default_rng(1).bytes(30000))
+    o = tmp_path / "o"
+    r = run_env("decode", small_log, junk, "-o", o)
+    one_line(r, 1, "1 of 2 captures failed")
+    b = json.loads((o / "batch.json").read_text())
+    assert b["ok"] == 1 and b["failed"] == 1
+    # fleet ingest: every capture fails to be written (a file-size limit), the failures are recorded, exit 1
+    src = tmp_path / "src" / "d1" / "bus1"
+    src.mkdir(parents=True)
+    (src / "trip.log").write_bytes(lzma.decompress(BASE.read_bytes()))
+    limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (200 << 10, 200 << 10))  # noqa: E731
+    r = run_env("fleet", "ingest", tmp_path / "src", "--store", tmp_path / "store", "--workers", "1", preexec_fn=limit)
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr and "1 of 1 captures failed" in r.stderr, r.stderr

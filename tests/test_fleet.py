@@ -170,7 +170,8 @@ def test_faults_recorded_and_batch_goes_on(fleet, tmp_path):
     store = tmp_path / "store"
     r = subprocess.run(TCDIAG + ["fleet", "ingest", str(src), "--store", str(store), "--manifest", str(man), "--json"],
                        capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 1, r.stderr  # a batch with failures exits non-zero and says how many (issue 24)
+    assert "captures failed" in r.stderr and "Traceback" not in r.stderr
     s = json.loads(r.stdout)
     assert s["sources"] == 4 and s["ignored_files"] == 1 and s["unassigned"] == 1
     assert s["unassigned_sources"][0]["source"].endswith("stray.log.gz")

@@ -821,12 +821,20 @@ def line_time_at(path, offset: int) -> float | None:
 
 
 def newline_after(path, offset: int) -> int:
-    """Offset just after the first newline at or after ``offset`` (a line boundary to split at)."""
+    """Offset just after the first newline at or after ``offset`` (a line boundary to split at; the
+    file's end if none follows: a run without newlines is never cut in two, so it is one skipped
+    line, as one process counts it)."""
     with open(path, "rb") as f:
         f.seek(offset)
-        block = f.read(1 << 16)
-    nl = block.find(b"\n")
-    return offset + nl + 1 if nl >= 0 else offset
+        pos = offset
+        while True:
+            block = f.read(1 << 16)
+            if not block:
+                return pos
+            nl = block.find(b"\n")
+            if nl >= 0:
+                return pos + nl + 1
+            pos += len(block)
 
 
 class _ByteRange:
