@@ -712,10 +712,12 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     # (`tcdiag decode` as a process, nine alternating runs: median 1.28 s equal, 1.21 s at 1.25)
     w = [MAIN_SHARE] + [1.0] * (n - 1)
     cuts = [0] + [newline_after(path, int(size * sum(w[:k]) / sum(w))) for k in range(1, n)] + [size]
-    pool = fork_pool(n - 1)
     shm = [shm_name() for _ in range(1, n)]
-    futures = [pool.submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes, shm[k - 1]) for k in range(1, n)]
+    pool, futures = None, []
     try:
+        pool = fork_pool(n - 1)
+        for k in range(1, n):
+            futures.append(pool.submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes, shm[k - 1]))
         r = _ByteRange(path, cuts[0], cuts[1])
         try:
             parts = parse_log_stream(r, chunk_bytes)
@@ -738,7 +740,8 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     except BaseException:
         # an interrupt (Ctrl-C, SIGTERM) or a failure: the workers are stopped now, not waited for,
         # and every /dev/shm file they were given is removed, written or not
-        kill_pool(pool)
+        if pool is not None:
+            kill_pool(pool)
         for f in futures:
             if f.done() and not f.cancelled() and f.exception() is None:
                 discard(f.result()["arrays"])
