@@ -642,7 +642,9 @@ def test_bombs_are_reported_not_ground_through(tmp_path, lines):
         f.write(good)
         for _ in range(32):
             f.write(nul)
-    cases = [(gzb, 1000, "decompression ratio"), (xzb, 1000, "decompression ratio"), (plain, 1500, None)]
+    # the bomb (gzip -1 of NUL bytes: 230:1, below any ratio a limit could take without refusing real
+    # logs, up to 108:1) stops at 64 MiB without a newline; xz's 7,000:1 at the ratio
+    cases = [(gzb, 1000, "without a newline"), (xzb, 1000, "decompression ratio"), (plain, 1500, None)]
     for p, frames, ended in cases:
         r, mb = _peak_rss_mb(["info", p, "--json"])
         assert r.returncode == 0, r.stderr

@@ -161,8 +161,11 @@ def _iter_buffers(fh, chunk_bytes: int):
     A run of more than :data:`MAX_LINE_BYTES` without a newline (a block of NUL bytes, a binary
     file, a decompression bomb) is no line: it is read past without being kept, and yielded as
     ``(None, its length in bytes, final)``, one line to count as skipped. Time stays linear in the
-    file and memory bounded, whatever the file holds.
+    file and memory bounded, whatever the file holds. A stream with a ``max_skip`` (a decompressing
+    one: each byte costs decompression) stops at a run longer than that, and says so in its
+    ``ended_early`` (plain files are read past at the disk's speed: what follows is kept).
     """
+    max_skip = getattr(fh, "max_skip", None)
     pad = 32
     store = np.zeros(chunk_bytes + MAX_LINE_BYTES + pad, dtype=np.uint8)
     mv = memoryview(store)
@@ -177,6 +180,12 @@ def _iter_buffers(fh, chunk_bytes: int):
             nl = bytes(mv[:n]).find(b"\n")
             if nl < 0:
                 skipping += n
+                if max_skip is not None and skipping > max_skip:
+                    fh.ended_early = fh.ended_early or (
+                        f"reading stopped after {fh.pos:,} bytes of text: over {max_skip >> 20} MiB of decompressed text "
+                        "without a newline (a decompression bomb, or not a capture)")
+                    yield None, skipping, True
+                    return
                 continue
             yield None, skipping + nl, False
             skipping = 0
@@ -487,6 +496,7 @@ class TolerantStream(_Stream):
         self.ended_early = ""
         self.pos = 0
         self._read1 = getattr(fh, "read1", None)
+        self.max_skip = MAX_SKIP_DECOMPRESSED
 
     def close(self):
         """Close the decompressor and the compressed file under it."""
@@ -560,6 +570,7 @@ class _Plain(_Stream):
         self.readinto, self.read = self.fh.readinto, self.fh.read
 
 
+MAX_SKIP_DECOMPRESSED = 64 << 20  # a decompressed run without a newline this long ends the reading (see _iter_buffers)
 MAX_RATIO = 500  # text bytes per compressed byte beyond which reading stops (see TolerantStream._bomb)
 RATIO_MIN_BYTES = 64 << 20  # ... checked once this much text has come out
 
