@@ -741,7 +741,6 @@ def _unshare_ok() -> bool:
 def test_system_errors_are_one_line(tmp_path, small_log):
     import os
     import resource
-    import tempfile
 
     big = tmp_path / "base.log"
     big.write_bytes(lzma.decompress(BASE.read_bytes()))  # its signals.parquet is 1.2 MB
@@ -757,27 +756,31 @@ def test_system_errors_are_one_line(tmp_path, small_log):
         before = snapshot(o)
         one_line(run_env(cmd, big, "-o", o, preexec_fn=limit), 2, "file too large")
         assert snapshot(o) == before
-    # EACCES: as an unprivileged user, a folder it may not write into (root passes every permission check)
-    shared = Path(tempfile.mkdtemp(dir="/tmp", prefix="tcdiag-ro-"))
+    # EACCES: a folder the command may not write into. Root passes every permission check, so the
+    # command runs without the capabilities that let it (CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH
+    # dropped from its bounding set before exec): the permission bits apply as to any user
+    def no_override():
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        for cap in (1, 2):
+            libc.prctl(24, cap, 0, 0, 0)  # PR_CAPBSET_DROP
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    (ro / "kept").mkdir()
+    os.chmod(ro, 0o555)
     try:
-        os.chmod(shared, 0o755)
-        cap = shared / "small.log"
-        cap.write_bytes(small_log.read_bytes())
-        os.chmod(cap, 0o644)
-        ro = shared / "ro"
-        ro.mkdir(mode=0o555)
-
-        def nobody():
-            os.setgid(65534)
-            os.setuid(65534)
-        for args in (["decode", cap, "-o", ro], ["analyze", cap, "-o", ro / "new"], ["decode", cap, cap, "-o", ro / "b"]):
-            r = run_env(*args, preexec_fn=nobody, env=_env(HOME=str(shared)))
+        probe = run_env("decode", small_log, "-o", ro / "x", preexec_fn=no_override)
+        if probe.returncode == 0:
+            pytest.fail("the permission bits did not apply: " + probe.stderr)
+        for args in (["decode", small_log, "-o", ro / "new"], ["analyze", small_log, "-o", ro / "new"],
+                     ["decode", small_log, small_log, "-o", ro / "b"], ["decode", small_log, "-o", ro, "--force"],
+                     ["converter", "curves", "-o", ro / "c"]):
+            r = run_env(*args, preexec_fn=no_override)
             one_line(r, 2, "permission denied")
-        assert sorted(p.name for p in shared.iterdir()) == ["ro", "small.log"] and not list(ro.iterdir())
+        assert sorted(p.name for p in ro.iterdir()) == ["kept"]
     finally:
-        import shutil as sh
-
-        sh.rmtree(shared, ignore_errors=True)
+        os.chmod(ro, 0o755)
     # ENOSPC: a real full disk, a 256 KB tmpfs mounted in a mount namespace of the command's own
     if not _unshare_ok():
         pytest.skip("no mount namespace here (unshare -m): ENOSPC not exercised")
