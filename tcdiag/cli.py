@@ -828,6 +828,13 @@ def live(
     """
     from .live import LiveCapture
 
+    if out_dir is not None:  # written as it comes (no staging), into a new folder or one of live's own
+        from .outdir import refuse_foreign
+
+        try:
+            refuse_foreign(out_dir, allow=("states-*.parquet", "live.json", ".*"))
+        except TcdiagError as e:
+            _fail(e)
     lc = LiveCapture({"interface": interface, "channel": channel}, dbcs=dbc or None, record=record, out_dir=out_dir,
                      drive_model=drive_model or model, overrun_model=overrun_model or model, vehicle=vehicle,
                      geometry=geometry, rate_hz=rate)
