@@ -644,6 +644,16 @@ def test_bombs_are_reported_not_ground_through(tmp_path, lines):
             f.write(nul)
     # the bomb (gzip -1 of NUL bytes: 230:1, below any ratio a limit could take without refusing real
     # logs, up to 108:1) stops at 64 MiB without a newline; xz's 7,000:1 at the ratio
+    scr = tmp_path / "screen.txt.gz"  # candump's screen output (read whole, not streamed): the same limit
+    with gzip.open(scr, "wb", compresslevel=1) as f:
+        f.write(b"".join(b"(%.6f)  can0  18F00E00   [8]  82 16 39 C4 FF FF FF FF\n" % (1.6e9 + k / 100) for k in range(1000)))
+        for _ in range(32):
+            f.write(nul)
+    r, mb = _peak_rss_mb(["info", scr, "--json"])
+    assert r.returncode == 0, r.stderr
+    i = json.loads(r.stdout)
+    assert i["format"] == "candump-screen" and i["frames"] == 1000 and "without a newline" in i["ended_early"], i
+    assert mb < 1000, mb
     cases = [(gzb, 1000, "without a newline"), (xzb, 1000, "decompression ratio"), (plain, 1500, None)]
     for p, frames, ended in cases:
         r, mb = _peak_rss_mb(["info", p, "--json"])

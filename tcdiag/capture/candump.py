@@ -541,6 +541,29 @@ class TolerantStream(_Stream):
         self.pos += n
         return n
 
+    def read_text(self) -> bytes:
+        """All the decompressed text, as :meth:`read`, but a run of more than ``max_skip`` bytes
+        without a newline ends it (kept up to the last newline, said in ``ended_early``)."""
+        chunks, since_nl = [], 0
+        while True:
+            buf = bytearray(1 << 20)
+            k = self.readinto(memoryview(buf))
+            if not k:
+                break
+            b = bytes(buf[:k])
+            nl = b.rfind(b"\n")
+            since_nl = k - nl - 1 if nl >= 0 else since_nl + k
+            if since_nl > self.max_skip:
+                chunks.append(b[: nl + 1] if nl >= 0 else b"")
+                text = b"".join(chunks)
+                cut = text.rfind(b"\n") + 1
+                self.ended_early = self.ended_early or (
+                    f"reading stopped after {self.pos:,} bytes of text: over {self.max_skip >> 20} MiB of decompressed text "
+                    "without a newline (a decompression bomb, or not a capture)")
+                return text[:cut]
+            chunks.append(b)
+        return b"".join(chunks)
+
     def read(self, size: int = -1) -> bytes:
         """Up to ``size`` decompressed bytes (all with -1), stopping quietly where the stream was cut."""
         if size is not None and size >= 0:
@@ -897,7 +920,7 @@ def read_candump_screen(path: str | Path, strict: bool = False, time_mode: str =
 
     path = Path(path)
     with open_tolerant(path) as fh:
-        raw = fh.read()
+        raw = fh.read_text() if hasattr(fh, "read_text") else fh.read()
         ended = fh.ended_early
     rep = SkipReport()
     truncated = bool(raw) and not raw.endswith(b"\n")

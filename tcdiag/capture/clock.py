@@ -165,7 +165,8 @@ MAX_GRID_CELLS = 250_000_000  # a wide table of more cells (2 GB of float64) is 
 
 
 def time_axis_problem(t, n_channels: int = 1, distinct: bool = True) -> str | None:
-    """Why these (repaired, ordered) timestamps cannot serve as a time axis, or None.
+    """Why these (repaired, in order) timestamps cannot serve as a time axis, or None: O(1) unless
+    ``distinct``.
 
     Every frame at one timestamp (a logger without a clock: ``(0.000000)`` throughout, candump's
     screen output without ``-t``), more frames per second than the bus can carry, or (with
@@ -174,7 +175,7 @@ def time_axis_problem(t, n_channels: int = 1, distinct: bool = True) -> str | No
     n = t.size
     if n < 2:
         return None
-    t0, t1 = float(np.min(t)), float(np.max(t))
+    t0, t1 = float(t[0]), float(t[-1])  # in order: every reader's clock repair sorts
     span = t1 - t0
     if not np.isfinite(span) or span <= 0:
         return (f"all {n:,} frames carry the same timestamp ({t0:.6f}): the capture's clock gives no time axis "
