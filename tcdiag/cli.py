@@ -677,7 +677,7 @@ def _write_folder(out_dir, force: bool, command: str, files: dict) -> None:
     ``files`` maps a name to its text or to a function that writes the path it is given."""
     from .outdir import RunDir
 
-    with RunDir(out_dir, force, f"tcdiag {command} " + " ".join(sys.argv[2:]), expect=tuple(files)) as tmp:
+    with RunDir(out_dir, force, " ".join(["tcdiag"] + sys.argv[1:]), expect=tuple(files)) as tmp:
         for name, what in files.items():
             if callable(what):
                 what(tmp / name)
@@ -999,8 +999,13 @@ def gap_validate(
         _fail(TcdiagError(f"--plant {plant!r}: choose model or independent"))
     if cases < 1:
         _fail(TcdiagError(f"--cases {cases}: at least 1"))
-    try:
-        with Progress(console=console, transient=True) as prog:
+    from contextlib import nullcontext
+
+    from .outdir import RunDir
+
+    try:  # the folder checked and locked before the cases run, validation.json moved in after them
+        rd = RunDir(out_dir, force, " ".join(["tcdiag"] + sys.argv[1:]), expect=("validation.json",)) if out_dir else nullcontext()
+        with rd as tmp, Progress(console=console, transient=True) as prog:
             task = prog.add_task("validating", total=cases)
 
             def tick(k, n, r):
@@ -1008,17 +1013,14 @@ def gap_validate(
 
             summ = validate(cases=cases, seed=seed, cycles=tuple(cycle) or CYCLES, noise=noise, vehicle=vehicle, progress=tick,
                             plant=plant)
+            if tmp is not None:
+                write_validation(summ, tmp)
     except (TcdiagError, FileNotFoundError) as e:
         _fail(e)
+    except OSError as e:
+        _fail_write(e, out_dir)
     except KeyboardInterrupt:
         _interrupted(out_dir)
-    if out_dir is not None:
-        try:
-            _write_folder(out_dir, force, "gap validate", {"validation.json": lambda p: write_validation(summ, p.parent)})
-        except TcdiagError as e:
-            _fail(e)
-        except OSError as e:
-            _fail_write(e, out_dir)
     if as_json:
         out.print_json(json.dumps({k: v for k, v in summ.items()}, default=float))
         return
