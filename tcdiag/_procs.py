@@ -24,6 +24,25 @@ import numpy as np
 
 _POOLS: dict = {}
 SHM = "/dev/shm"
+HOLD = {"depth": 0, "pending": None}  # see held()
+
+
+class held:
+    """``with held():`` a stretch an interrupt must not cut in two (processes being started, files
+    being moved in): the command's signal handler (tcdiag.cli) notes a SIGINT, SIGTERM or SIGHUP
+    that arrives meanwhile and it is raised again when the stretch ends. A thread-proof deferral
+    (a signal mask would hold only this thread's share of the process's signals)."""
+
+    def __enter__(self):
+        HOLD["depth"] += 1
+        return self
+
+    def __exit__(self, *exc):
+        HOLD["depth"] -= 1
+        if HOLD["depth"] == 0 and HOLD["pending"] is not None:
+            sig, HOLD["pending"] = HOLD["pending"], None
+            signal.raise_signal(sig)
+        return False
 
 
 def fork_pool(workers: int):

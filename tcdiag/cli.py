@@ -87,6 +87,15 @@ class Terminated(KeyboardInterrupt):
 
 
 def _on_signal(signum, frame):
+    import signal
+
+    from ._procs import HOLD
+
+    if HOLD["depth"]:  # processes being started or files moved in: raised when that is done (tcdiag._procs.held)
+        HOLD["pending"] = HOLD["pending"] or signum
+        return
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
     if _SAID["signal"] is not None:
         return  # once: the clean-up the first one started runs undisturbed
     _SAID["signal"] = signum
@@ -95,10 +104,11 @@ def _on_signal(signum, frame):
 
 def install_signal_handlers() -> None:
     """SIGTERM (what timeout, systemd and docker send) and SIGHUP (the terminal closed) handled as
-    Ctrl-C is: see :class:`Terminated`. Exit status 128 + the signal's number."""
+    Ctrl-C is: see :class:`Terminated`. Exit status 128 + the signal's number. Any of them, Ctrl-C
+    too, waits while processes are being started or outputs moved in (tcdiag._procs.held)."""
     import signal
 
-    for sig in (signal.SIGTERM, signal.SIGHUP):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _on_signal)
 
 
@@ -114,7 +124,11 @@ def _stop_word() -> tuple[str, int]:
 
 def _interrupted(out_dir=None, what: str | None = None) -> None:
     """Say in one line what an interrupt (Ctrl-C, SIGTERM) left, and exit with 130 (143 for SIGTERM)."""
-    if what is None and out_dir is not None:
+    from .outdir import COMMITTED
+
+    if what is None and out_dir is not None and str(out_dir) in COMMITTED:  # it came while the outputs moved in
+        what = f"after the run had completed: its outputs are in {out_dir}"
+    elif what is None and out_dir is not None:
         what = f"nothing of this run was written to {out_dir}; what an earlier run left there is unchanged"
     word, code = _stop_word()
     console.print(f"[yellow]{word}[/]" + (f": {what}" if what else ""))

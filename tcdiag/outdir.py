@@ -34,6 +34,7 @@ MANIFEST = "tcdiag-run.json"
 TMP_PREFIX = ".tcdiag-tmp-"
 MANIFEST_MAX_BYTES = 16 << 20
 _LOCK_FDS: set = set()  # lock descriptors this process holds (a forked worker closes its copies)
+COMMITTED: set = set()  # output folders whose run this process completed (an interrupt after that changes nothing)
 
 
 class OutputDirError(TcdiagError, ValueError):
@@ -267,15 +268,20 @@ class RunDir(_Folder):
         for rel in new:  # every destination checked before anything moves: a refused run changes nothing
             self._check_dst(rel)
         # the manifest first lists both runs' files (a crash while moving leaves none unaccounted for),
-        # then the files move in (each rename atomic), then what only the previous run wrote goes
-        self._write_manifest({**{k: v for k, v in self.prev.items() if k not in new}, **new}, complete=False)
-        for rel in new:
-            dst = self.out / rel
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(self.tmp / rel, dst)
-        self._remove_stale(new)
-        self._write_manifest(new)
-        self.files = list(new)
+        # then the files move in (each rename atomic), then what only the previous run wrote goes;
+        # an interrupt meanwhile waits until the folder is whole (it is a few renames)
+        from ._procs import held
+
+        with held():
+            self._write_manifest({**{k: v for k, v in self.prev.items() if k not in new}, **new}, complete=False)
+            for rel in new:
+                dst = self.out / rel
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(self.tmp / rel, dst)
+            self._remove_stale(new)
+            self._write_manifest(new)
+            self.files = list(new)
+            COMMITTED.add(str(self.out))
 
 
 class BatchDir(_Folder):

@@ -736,7 +736,7 @@ def _range_worker(path, lo: int, hi: int, chunk_bytes: int, shm: str | None = No
 
 def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     """Parts of the whole log in file order, ranges 1..n-1 parsed by child processes meanwhile."""
-    from .._procs import discard, fork_pool, kill_pool, shm_name, sweep_shm, unship
+    from .._procs import discard, fork_pool, held, kill_pool, shm_name, sweep_shm, unship
 
     sweep_shm()  # what a killed command's workers left
     size = path.stat().st_size
@@ -749,9 +749,10 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     shm = [shm_name() for _ in range(1, n)]
     pool, futures = None, []
     try:
-        pool = fork_pool(n - 1)
-        for k in range(1, n):
-            futures.append(pool.submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes, shm[k - 1]))
+        with held():  # the workers forked and registered before an interrupt is let through
+            pool = fork_pool(n - 1)
+            for k in range(1, n):
+                futures.append(pool.submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes, shm[k - 1]))
         r = _ByteRange(path, cuts[0], cuts[1])
         try:
             parts = parse_log_stream(r, chunk_bytes)

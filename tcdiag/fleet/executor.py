@@ -51,14 +51,15 @@ def run_pool(fn, specs, workers: int, on_result=None):
     results = []
     while pending:
         ctx = mp.get_context("spawn")
-        from .._procs import kill_pool, spawned_init
+        from .._procs import held, kill_pool, spawned_init
 
         ex = ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx, initializer=spawned_init)
         try:
             futs = {}
-            for s in pending:
-                attempts[id(s)] += 1
-                futs[ex.submit(fn, s)] = s
+            with held():  # a worker half started when an interrupt came would die with a traceback
+                for s in pending:
+                    attempts[id(s)] += 1
+                    futs[ex.submit(fn, s)] = s
             pending = []
             broken = False
             remaining = set(futs)
