@@ -542,11 +542,11 @@ def test_sigterm_stops_fleet_ingest_workers(tmp_path):
     import uuid
 
     src = tmp_path / "src"
-    raw = lzma.decompress(BASE.read_bytes())
-    for k in range(4):
+    raw = lzma.decompress(BASE.read_bytes()).splitlines(keepends=True)
+    for k in range(4):  # four different captures (the same content twice is analyzed once)
         d = src / "d1" / f"bus{k}"
         d.mkdir(parents=True)
-        (d / "trip.log").write_bytes(raw)
+        (d / "trip.log").write_bytes(b"".join(raw[: len(raw) - 1000 * k]))
     store = tmp_path / "store"
     tag = uuid.uuid4().hex
     p, seen, _, out, err = _start_and_term(["fleet", "ingest", src, "--store", store, "--workers", "2"], tag, 3, tmp_path)
