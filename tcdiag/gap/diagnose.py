@@ -919,10 +919,14 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     # accepted model that leaves most of the held-out objective is not the cause, only its shadow
     partial = []
     if chosen and heldout_shrink_total < EXPLAINS_MOST:
-        partial, effects = list(chosen), ["unexplained"]
+        # not the cause; and the gap is `none` when what the bus's own variation reaches covers it
+        small = cal_pct is None or abs(cal_pct) <= UNEXPLAINED_PCT
+        partial, effects = list(chosen), (["none"] if small else ["unexplained"])
         notes.append(f"the best the library has ({' + '.join(chosen)}) removes only {100 * heldout_shrink_total:.0f} % of the "
-                     f"held-out objective (a cause needs {100 * EXPLAINS_MOST:.0f} %): the gap is unexplained by the library; "
-                     "where_after shows where the remainder lies")
+                     f"held-out objective (a cause needs {100 * EXPLAINS_MOST:.0f} %): "
+                     + (f"not a diagnosis, and the gap that remains within the null bands ({cal_pct if cal_pct is not None else float('nan'):+.1f} %) "
+                        f"is under the {UNEXPLAINED_PCT:.0f} % that `unexplained` needs" if small else
+                        "the gap is unexplained by the library; where_after shows where the remainder lies"))
     unexplained = effects == ["unexplained"]
     fitted = {}
     for name, v in final_items:
