@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tcdiag.capture import read_capture
 from tcdiag.capture.candump import write_candump_log
@@ -132,3 +133,27 @@ def test_burst_figure_axes_have_one_unit_each_and_a_title():
         assert lay[k].title.text, k
     names = [tr.name for tr in fig.data]
     assert not any("100 rpm" in n for n in names)
+
+
+def test_fleet_shares_are_of_the_motors_traction_work():
+    """A short city trip whose regeneration refills most of what the pack gave: of the net battery
+    energy its shares read 74 % + 30 %; of the motor's traction work they stay a split of it."""
+    import pandas as pd
+
+    from tcdiag.fleet.report import bus_table
+
+    trips = pd.DataFrame({
+        "bus": ["B1", "B1"], "date": ["2025-10-06", "2025-10-07"], "distance_mi": [1.0, 1.2], "duration_s": [900.0, 950.0],
+        "pack_kwh_per_mile": [1.2, 1.3], "kwh_per_mile": [0.3, 0.35], "battery_energy_wh": [300.0, 420.0],
+        "converter_loss_wh": [222.0, 311.0], "engine_braking_wh": [90.0, 126.0], "time_regime_3_s": [100.0, 120.0],
+        "motor_traction_wh": [1500.0, 1800.0], "converter_loss_while_motor_drives_wh": [150.0, 200.0],
+        "engine_braking_while_motor_drives_wh": [80.0, 110.0]})
+    rows, _ = bus_table(trips, {})
+    b = rows[0]
+    assert b["converter_loss_share_of_traction_pct"] == pytest.approx(100 * 350 / 3300)
+    assert b["engine_braking_share_of_traction_pct"] == pytest.approx(100 * 190 / 3300)
+    assert b["converter_loss_share_of_traction_pct"] + b["engine_braking_share_of_traction_pct"] < 100
+    # an older store without the traction columns: not computed, never a share of something else
+    old = trips.drop(columns=["converter_loss_while_motor_drives_wh", "engine_braking_while_motor_drives_wh"])
+    rows, _ = bus_table(old, {})
+    assert rows[0]["converter_loss_share_of_traction_pct"] is None or np.isnan(rows[0]["converter_loss_share_of_traction_pct"])

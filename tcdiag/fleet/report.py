@@ -60,6 +60,15 @@ def _none(x):
     return None if x is None or (isinstance(x, float) and not np.isfinite(x)) else x
 
 
+def _col(df, g, name):
+    """A per-bus sum of a trips column an older store may lack (NaN then: not computed)."""
+    import pandas as pd
+
+    if name not in df.columns:
+        return pd.Series(np.nan, index=g.size().index)
+    return g[name].sum(min_count=1)
+
+
 def bus_table(trips, gaps: dict) -> tuple[list[dict], dict]:
     """One row per bus of a district (a DataFrame of its trips): medians over its trips, the outlier
     rule, the gap answer."""
@@ -67,13 +76,15 @@ def bus_table(trips, gaps: dict) -> tuple[list[dict], dict]:
 
     df = trips.replace([np.inf, -np.inf], np.nan)
     g = df.groupby("bus", sort=True)
-    batt = g.battery_energy_wh.sum()
+    trac = g.motor_traction_wh.sum(min_count=1)
     dur = g.duration_s.sum()
     t = pd.DataFrame({
         "trips": g.size(), "miles": g.distance_mi.sum(), "hours": dur / 3600,
         "pack_kwh_per_mile": g.pack_kwh_per_mile.median(), "kwh_per_mile": g.kwh_per_mile.median(),
-        "converter_loss_share_pct": (100 * g.converter_loss_wh.sum() / batt).where(batt != 0),
-        "engine_braking_share_pct": (100 * g.engine_braking_wh.sum() / batt).where(batt != 0),
+        # shares of the motor's traction work (tcdiag.trace: never above 100 % together); the shares of
+        # the net battery energy reached 74 % + 30 % on short city cycles whose regeneration refills the pack
+        "converter_loss_share_of_traction_pct": (100 * _col(df, g, "converter_loss_while_motor_drives_wh") / trac).where(trac > 0),
+        "engine_braking_share_of_traction_pct": (100 * _col(df, g, "engine_braking_while_motor_drives_wh") / trac).where(trac > 0),
         "overrun_time_share_pct": 100 * g.time_regime_3_s.sum() / dur.clip(lower=1e-9),
         "first_date": g.date.min(), "last_date": g.date.max(),
     })
@@ -171,9 +182,9 @@ def _figures(trips, buses, stats, wk):
                     xaxis=dict(categoryorder="array", categoryarray=order), height=420)
     figs["ranking"] = f
     f = go.Figure()
-    f.add_bar(x=order, y=[b["converter_loss_share_pct"] for b in buses], name="converter loss")
-    f.add_bar(x=order, y=[b["engine_braking_share_pct"] for b in buses], name="engine braking")
-    f.update_layout(barmode="group", title="Converter loss and engine braking, share of battery energy",
+    f.add_bar(x=order, y=[b["converter_loss_share_of_traction_pct"] for b in buses], name="converter loss")
+    f.add_bar(x=order, y=[b["engine_braking_share_of_traction_pct"] for b in buses], name="engine braking")
+    f.update_layout(barmode="group", title="Converter loss and engine braking while the motor drives, share of the motor's traction work",
                     yaxis_title="% of battery energy", height=380)
     figs["shares"] = f
     f = go.Figure()
@@ -220,7 +231,7 @@ def render_district(name, trips, buses, stats, wk, figs, files) -> str:
         rows.append(f"<tr class='{'out' if b['stands_out'] else ''}'><td>{b['rank']}</td><td class='l'>{e(b['bus'])}</td>"
                     f"<td>{b['trips']}</td><td>{_f(b['miles'], 1)}</td><td>{_f(b['pack_kwh_per_mile'], 3)}</td>"
                     f"<td>{_f(b['kwh_per_mile'], 3)}</td><td>{_f(b['vs_district_pct'], 1, ' %')}</td>"
-                    f"<td>{_f(b['converter_loss_share_pct'], 1, ' %')}</td><td>{_f(b['engine_braking_share_pct'], 1, ' %')}</td>"
+                    f"<td>{_f(b['converter_loss_share_of_traction_pct'], 1, ' %')}</td><td>{_f(b['engine_braking_share_of_traction_pct'], 1, ' %')}</td>"
                     f"<td>{_f(b['overrun_time_share_pct'], 1, ' %')}</td><td class='l'>{e(b['stands_out'] or '')}</td>"
                     f"<td class='l'>{e(b['gap_answer'] or '—')}</td></tr>")
     out = [b for b in buses if b["stands_out"]]
@@ -247,7 +258,8 @@ names an effect the model lacks. The shrink is the share of the held-out objecti
 <table><tr><th>#</th><th class='l'>bus</th><th>trips</th><th>mi</th><th>kWh/mi (cells)</th><th>kWh/mi (terminals)</th>
 <th>vs district</th><th>converter loss</th><th>engine braking</th><th>overrun time</th><th class='l'>stands out</th><th class='l'>gap diagnosis</th></tr>
 {''.join(rows)}</table>
-<p class="note">Converter loss and engine braking as shares of the battery energy (terminals); overrun time: share of the trip time
+<p class="note">Converter loss and engine braking while the motor drives, as shares of the motor's traction work (together never
+above 100 %; of the net battery energy they reached 74 % + 30 % on short city cycles whose regeneration refills the pack); overrun time: share of the trip time
 in regime 3. Tables: {', '.join(f'<a href="{e(quote(Path(p).name))}">{e(Path(p).name)}</a>' for p in files)}.</p>
 {''.join(fig_html)}
 </body></html>"""
@@ -267,7 +279,7 @@ Table: <a href="districts.csv">districts.csv</a>.</p>
 
 
 BUS_COLS = ["rank", "bus", "trips", "miles", "hours", "pack_kwh_per_mile", "kwh_per_mile", "vs_district_pct", "robust_z",
-            "converter_loss_share_pct", "engine_braking_share_pct", "overrun_time_share_pct", "stands_out", "gap_effects",
+            "converter_loss_share_of_traction_pct", "engine_braking_share_of_traction_pct", "overrun_time_share_pct", "stands_out", "gap_effects",
             "gap_shrink_pct", "gap_before_pct", "gap_answer", "first_date", "last_date"]
 TRIP_COLS = ["bus", "date", "week", "start_utc", "source_rel", "duration_s", "distance_mi", "pack_kwh_per_mile", "kwh_per_mile",
              "battery_energy_wh", "pack_energy_wh", "converter_loss_wh", "engine_braking_wh", "overrun_time_share", "frames",
@@ -282,7 +294,8 @@ def _names(names, k: int = 10) -> str:
 
 
 REPORT_COLS = list(dict.fromkeys(TRIP_COLS + ["district", "battery_energy_wh", "converter_loss_wh", "engine_braking_wh",
-                                              "time_regime_3_s", "duration_s", "distance_mi", "kwh_per_mile"]))
+                                              "time_regime_3_s", "duration_s", "distance_mi", "kwh_per_mile", "motor_traction_wh",
+                                              "converter_loss_while_motor_drives_wh", "engine_braking_while_motor_drives_wh"]))
 
 
 def report(store_path, out_dir, districts=None, progress=None) -> dict:

@@ -74,6 +74,7 @@ TRIP_SCHEMA = pa.schema([
     *[(f"converter_loss_{k}_wh", pa.float64()) for k in STATE_KEYS],
     *[(f"time_{k}_s", pa.float64()) for k in STATE_KEYS],
     ("engine_braking_wh", pa.float64()), ("engine_braking_locked_wh", pa.float64()),
+    ("converter_loss_while_motor_drives_wh", pa.float64()), ("engine_braking_while_motor_drives_wh", pa.float64()),
     ("overrun_time_share", pa.float64()),
     ("converter_loss_share_pct", pa.float64()), ("engine_braking_share_pct", pa.float64()),
     ("fuel_l", pa.float64()), ("missing_signals", pa.string()), ("notes", pa.string()),

@@ -78,7 +78,8 @@ def trips_table(pairs, dates, rng, bus_mean) -> pa.Table:
         "pack_energy_method": ["rest voltage"] * n, "motor_traction_wh": batt * 1.1, "motor_regen_wh": batt * 0.2,
         "converter_loss_wh": conv, "engine_braking_wh": eb, "engine_braking_locked_wh": eb * 0.3,
         "overrun_time_share": rng.uniform(0.05, 0.3, n), "converter_loss_share_pct": 100 * conv / batt,
-        "engine_braking_share_pct": 100 * eb / batt, "fuel_l": np.full(n, np.nan), "missing_signals": [""] * n,
+        "engine_braking_share_pct": 100 * eb / batt,
+        "converter_loss_while_motor_drives_wh": 0.6 * conv, "engine_braking_while_motor_drives_wh": 0.8 * eb, "fuel_l": np.full(n, np.nan), "missing_signals": [""] * n,
         "notes": [""] * n, "settings": [SETTINGS] * n, "tcdiag_version": ["synthetic"] * n,
     }
     share = rng.dirichlet(np.ones(len(STATE_KEYS)), n)

@@ -107,6 +107,8 @@ def trip_row(spec: dict, a, frames, decoded, date: str, start_utc, pack=(None, "
         "motor_traction_wh": L.get("motor_traction_wh"), "motor_regen_wh": L.get("motor_regen_wh"),
         "converter_loss_wh": L["converter_loss_wh"],
         "engine_braking_wh": L["engine_braking_wh"], "engine_braking_locked_wh": by["locked"]["engine_braking_wh"],
+        "converter_loss_while_motor_drives_wh": L.get("converter_loss_while_motor_drives_wh"),
+        "engine_braking_while_motor_drives_wh": L.get("engine_braking_while_motor_drives_wh"),
         "overrun_time_share": by["regime-3"]["time_s"] / L["duration_s"] if L["duration_s"] else None,
         "converter_loss_share_pct": 100 * L["converter_loss_wh"] / batt if batt and L["converter_loss_wh"] is not None else None,
         "engine_braking_share_pct": 100 * L["engine_braking_wh"] / batt if batt and L["engine_braking_wh"] is not None else None,
