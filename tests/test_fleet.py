@@ -62,7 +62,9 @@ def store_snapshot(store: Path) -> dict:
 def assert_same_store(a: Path, b: Path):
     sa, sb = store_snapshot(a), store_snapshot(b)
     assert sa["trips"].num_rows == sb["trips"].num_rows
-    assert sa["trips"].equals(sb["trips"])
+    diff = [c for c in sa["trips"].column_names if c not in sb["trips"].column_names
+            or not sa["trips"].column(c).equals(sb["trips"].column(c))]
+    assert not diff and sa["trips"].equals(sb["trips"]), diff
     assert sorted(sa["parts"]) == sorted(sb["parts"]) == sorted(sa["trips"].column("key").to_pylist())
     for k in sa["parts"]:
         assert sa["parts"][k].equals(sb["parts"][k]), k
