@@ -665,10 +665,7 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     after_b = np.zeros(J0b.size)
     fold_p2 = []
     for (train, test), sh in zip(folds, shifts):
-        if sh is None or spec2.param is None:
-            Jb = cm.Jb if sh is None else np.stack([_J_blocks(cm.at(p) + sh, d) for p in cm.fine])
-        else:
-            Jb = np.stack([_J_blocks(cm.at(p) + sh, d) for p in cm.fine])
+        Jb = cm.Jb if sh is None else np.stack([_J_blocks(cm.at(p) + sh, d) for p in cm.fine])
         k = _fit_idx(Jb, train)
         fold_p2.append(float(cm.fine[k]) if spec2.param else None)
         after_b[test] = Jb[k, test]
