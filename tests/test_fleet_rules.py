@@ -2,6 +2,7 @@
 against medians and MADs computed by hand, pack energy against an independent OCV × I integral, and
 the idempotence key changing with every setting that changes an output."""
 
+import json
 import statistics
 from pathlib import Path
 from types import SimpleNamespace
@@ -91,3 +92,52 @@ def test_idempotence_key_changes_with_every_setting(tmp_path):
     (moved / "a.dbc").write_text('VERSION ""\n')
     assert settings_key({**base, "dbc": [str(moved / "a.dbc")]}) == k0  # same content, same key
     assert Path(base["dbc"][0]).exists()
+
+
+def _one_capture(tmp_path) -> Path:
+    """A 90 s drive of one bus, synthesized through the DBCs (a third of a second to write)."""
+    from tcdiag.synth.capture import synth_capture
+
+    t = np.arange(0.0, 91.0)
+    cycle = pd.DataFrame({"time_s": t, "speed_mph": np.clip(np.minimum(t, 90.0 - t) * 0.8, 0.0, 25.0)})
+    p = tmp_path / "src" / "lincoln" / "L-101" / "2025-10-09_short.log"
+    synth_capture(cycle, p, seed=1)
+    return p
+
+
+def test_reingest_with_other_settings_redoes_the_capture_and_the_same_settings_skip_it(tmp_path, monkeypatch):
+    """One capture ingested into one store three times: again with the same settings it is skipped
+    (idempotent, its row and key unchanged); with another analysis setting (the resampling rate) it is
+    analyzed again and its row replaced by one under a new key whose numbers are the new setting's.
+    The tasks run in this process (the executors are tests/test_fleet.py's business; the rows are
+    written by the same ingest_task)."""
+    import pyarrow.parquet as pq
+
+    from tcdiag.fleet import executor
+    from tcdiag.fleet.ingest import ingest
+    from tcdiag.fleet.store import Store
+
+    monkeypatch.setattr(executor, "run", lambda fn, specs, on_result=None, **kw: [fn(s) for s in specs])
+    cap = _one_capture(tmp_path)
+    store = tmp_path / "store"
+
+    def rows():
+        return pq.read_table(store / "trips").to_pylist()
+
+    s1 = ingest([tmp_path / "src"], store)
+    assert (s1["done"], s1["skipped"]) == (1, 0)
+    (r1,) = rows()
+    s2 = ingest([tmp_path / "src"], store)
+    assert (s2["done"], s2["skipped"], s2["replaced"]) == (0, 1, [])
+    assert rows() == [r1]
+    s3 = ingest([tmp_path / "src"], store, settings=default_settings(rate_hz=10.0))
+    assert (s3["done"], s3["skipped"], s3["replaced"]) == (1, 0, [str(cap.resolve())])
+    (r3,) = rows()
+    assert r3["key"] != r1["key"] and r3["source"] == r1["source"]
+    assert json.loads(r3["settings"])["rate_hz"] == 10.0 and json.loads(r1["settings"])["rate_hz"] == 20.0
+    # resampled at half the rate: half the samples (to the sample either way)
+    assert abs(r3["samples"] - r1["samples"] / 2) <= 1, (r1["samples"], r3["samples"])
+    assert set(Store(store).states_index()["index"]) == {r3["key"]}
+    # back to the first settings: analyzed again, under the first key
+    s4 = ingest([tmp_path / "src"], store)
+    assert s4["done"] == 1 and [r["key"] for r in rows()] == [r1["key"]]
