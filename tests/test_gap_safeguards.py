@@ -1,0 +1,335 @@
+"""The gap diagnosis's newer safeguards on data built by hand (no simulation of the bus): the pair
+stage's held-out score (the first effect refitted per fold on the training trip only, the second
+fitted on the training trip only), the backward check of a pair, the rule that an accepted model
+explaining less than half the held-out objective is not a diagnosis, the `unexplained` threshold,
+the nuisance fit staying within the null bands, duplicate trips, and the minimum driving.
+
+Where the pair stage asks for simulations of both effects on, a "world" answers: the residual of
+each observation as an explicit function of the two parameters (linear, so that the response maps'
+interpolation is exact and every fit can be re-done here by brute force on the world itself)."""
+
+import numpy as np
+import pytest
+
+from tcdiag.gap import diagnose as D
+from tcdiag.gap.trips import Trip
+from tcdiag.vehicle.params import load_vehicle
+
+VEH = load_vehicle(None)
+CH = D.ALL_CHANNELS.index("battery_terminal_power_w")
+SC = D.OBJECTIVE["battery_terminal_power_w"]
+PER_BLOCK = int(D.BLOCK_S / D.OBS_S)
+K_CRR = 4e6  # W per unit crr (a 12 t bus at ~10 m/s: m g v)
+CRR0 = VEH.body.crr
+
+
+def _data(blocks_per_trip=(6, 6), trips=None):
+    n_obs = [b * PER_BLOCK for b in blocks_per_trip]
+    trip_of = np.concatenate([np.full(n, i) for i, n in enumerate(n_obs)])
+    block_of = np.arange(sum(n_obs)) // PER_BLOCK
+    block_trip = np.concatenate([np.full(b, i) for i, b in enumerate(blocks_per_trip)])
+    w = np.zeros((sum(n_obs), len(D.ALL_CHANNELS)))
+    w[:, CH] = 1.0 / SC
+    return D._Data(trips or [None] * len(n_obs), n_obs, trip_of, block_of, block_trip, w, None)
+
+
+def _R(per_obs):
+    R = np.full((per_obs.size, len(D.ALL_CHANNELS)), np.nan)
+    R[:, CH] = per_obs
+    return R
+
+
+def _folds(d):
+    return [(d.block_trip != i, d.block_trip == i) for i in range(len(d.n_obs))]
+
+
+def _fine(name):
+    sp = D.SPECS[name]
+    return np.unique(np.concatenate([np.linspace(sp.lo, sp.hi, D.FINE), sp.grid]))
+
+
+class World:
+    """Battery-power residual (W) of every observation for rolling resistance ``crr`` and an
+    accessory load ``kw`` in the model: crr acts through a speed-like shape, the accessories as a
+    constant draw; the bus's own values (per trip) are ``crr_true`` and ``kw_true``."""
+
+    def __init__(self, d, crr_true, kw_true, noise, seed, offset=0.3):
+        self.d = d
+        self.trip_of = d.trip_of
+        j = np.arange(d.trip_of.size)
+        # ten periods a trip: with offset 0, orthogonal to the accessories' constant on every trip
+        self.shape = np.sin(2 * np.pi * j / 36.0) + offset
+        self.crr_true = np.asarray(crr_true, float)[d.trip_of]
+        self.kw_true = np.asarray(kw_true, float)[d.trip_of]
+        self.noise = np.random.default_rng(seed).normal(0.0, noise, d.trip_of.size)
+
+    def __call__(self, crr=CRR0, kw=0.0):
+        return K_CRR * self.shape * (self.crr_true - crr) + 1000.0 * (self.kw_true - kw) + self.noise
+
+    def J(self, mask, **p):
+        """The objective over the observations of ``mask``, by its definition."""
+        return float(np.sum((self(**p)[mask] / SC) ** 2))
+
+    def map(self, name):
+        key = {"rolling_resistance": "crr", "accessory_load": "kw"}[name]
+        grid = D.SPECS[name].grid
+        return D._build_map(name, list(grid), np.stack([_R(self(**{key: v})) for v in grid]), self.d)
+
+    def run_tasks(self, tasks, workers):
+        """Stands in for D._run_tasks: each (trip, ((effect, value), ...)) answered from the world."""
+        key = {"rolling_resistance": "crr", "accessory_load": "kw"}
+        out = []
+        for ti, items in tasks:
+            r = self(**{key[n]: v for n, v in items})[self.trip_of == ti]
+            out.append((ti, items, (_R(r), None), None))
+        return out
+
+
+def _scored(world, names, d):
+    J0b = D._J_blocks(_R(world()), d)
+    maps, dbs, rows = {}, {}, []
+    for n in names:
+        m = world.map(n)
+        row, d_b, after_b, fidx = D._score_single(m, d, J0b, _folds(d), np.random.default_rng(0), VEH)
+        maps[n], dbs[n] = m, (d_b, after_b, fidx)
+        rows.append(row)
+    return maps, dbs, D._rank(rows), J0b
+
+
+def test_pair_heldout_refits_the_first_per_fold_and_fits_the_second_on_training_trips_only(monkeypatch):
+    """The second effect's held-out score on trip A is the objective on A of the model whose first
+    effect was fitted on trip B alone, and whose second was then fitted on trip B alone with that
+    first on: brute force on the world over the same fine grids gives the same blocks. Built so that
+    the all-trips value of the first, or the second fitted on the test trip, each give another score."""
+    d = _data()
+    w = World(d, crr_true=[0.011, 0.015], kw_true=[2.0, 5.0], noise=150.0, seed=5)
+    monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
+    m1 = w.map("rolling_resistance")
+    J0b = D._J_blocks(_R(w()), d)
+    folds = _folds(d)
+    _, after1_b, _ = D._heldout(m1.Jb, J0b, folds)
+    v1 = float(m1.fine[D._fit_idx(m1.Jb, np.ones(J0b.size, bool))])
+    test_all = np.ones(J0b.size, bool)
+    c = D._with_first(m1, v1, "rolling_resistance", "accessory_load", d, J0b, folds, test_all, [None, None], 1,
+                      np.random.default_rng(0), VEH, after1_b)
+    crr_f, kw_f = _fine("rolling_resistance"), _fine("accessory_load")
+
+    def fit_kw(on, crr):
+        return kw_f[np.argmin([w.J(on, crr=crr, kw=k) for k in kw_f])]
+
+    p2 = []
+    for test in (0, 1):
+        te, tr = d.trip_of == test, d.trip_of != test
+        crr_b = crr_f[np.argmin([w.J(tr, crr=q) for q in crr_f])]  # the first, on the training trip alone
+        kw_b = fit_kw(tr, crr_b)
+        p2.append(kw_b)
+        honest = w.J(te, crr=crr_b, kw=kw_b)
+        got = c["after_b"][d.block_trip == test]
+        np.testing.assert_allclose(got, [w.J(te & (d.block_of == b), crr=crr_b, kw=kw_b) for b in np.flatnonzero(d.block_trip == test)],
+                                   rtol=1e-9)
+        # the first at its all-trips value, or the second fitted on the test trip: other (better) scores
+        first_all = w.J(te, crr=v1, kw=fit_kw(tr, v1))
+        second_on_test = w.J(te, crr=crr_b, kw=fit_kw(te, crr_b))
+        assert honest > 1.2 * first_all and honest > 1.2 * second_on_test, (honest, first_all, second_on_test)
+    assert c["fold_params"] == pytest.approx(p2)
+    gain = after1_b - c["after_b"]
+    assert c["remainder_shrink"] == pytest.approx(gain.sum() / after1_b.sum())
+
+
+@pytest.mark.parametrize("crr_true, noise, why", [
+    (0.00825, 300.0, "in its null band"),
+    (0.0090625, 7000.0, "a sliver of the remainder"),
+])
+def test_a_pair_whose_first_is_not_needed_given_the_second_is_not_kept(monkeypatch, crr_true, noise, why):
+    """An 8 kW accessory load on both trips and a rolling resistance that either lies inside its null
+    band or, outside it, explains under MIN_SHRINK of what the accessories leave. Forward from rolling
+    resistance the accessories earn their place; backward, rolling resistance given the accessories
+    does not. The pair scores better held out than the accessories alone, so only the backward check
+    keeps it out: the answer is the accessories alone. (crr values on the fine grid.)"""
+    d = _data()
+    w = World(d, crr_true=[crr_true] * 2, kw_true=[8.0, 8.0], noise=noise, seed=7, offset=0.0)
+    monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    by = {r["effect"]: r for r in ranking}
+    assert by["accessory_load"]["accepted"] and by["rolling_resistance"]["heldout_shrink"] > 0
+    assert [r["effect"] for r in ranking] == ["accessory_load", "rolling_resistance"]  # by held-out shrink
+    folds, test_all = _folds(d), np.ones(J0b.size, bool)
+    m1, m2 = maps["rolling_resistance"], maps["accessory_load"]
+    v1 = float(m1.fine[D._fit_idx(m1.Jb, test_all)])
+    fwd = D._with_first(m1, v1, "rolling_resistance", "accessory_load", d, J0b, folds, test_all, [None, None], 1,
+                        np.random.default_rng(0), VEH, dbs["rolling_resistance"][1])
+    assert fwd["accepted"]
+    assert fwd["after_b"].sum() < dbs["accessory_load"][1].sum()  # the pair would win on the held-out score
+    v2 = float(m2.fine[D._fit_idx(m2.Jb, test_all)])
+    back = D._with_first(m2, v2, "accessory_load", "rolling_resistance", d, J0b, folds, test_all, [None, None], 1,
+                         np.random.default_rng(0), VEH, dbs["accessory_load"][1])
+    assert not back["accepted"]
+    if why == "in its null band":
+        lo, hi = D.SPECS["rolling_resistance"].band(VEH)
+        assert lo <= back["v2"] <= hi and back["remainder_shrink"] > D.MIN_SHRINK, back["remainder_shrink"]
+    else:
+        assert 0 < back["remainder_shrink"] < D.MIN_SHRINK, back["remainder_shrink"]
+    notes = []
+    pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
+    chosen, second, refined = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1,
+                                        np.random.default_rng(0), VEH, notes, pair_rows)
+    assert chosen == ["accessory_load"] and second is None, (chosen, notes)
+    assert any("first not needed" in n for n in notes), notes
+
+
+def test_a_pair_that_each_effect_needs_is_kept(monkeypatch):
+    """Both effects real and transferring (crr 0.013, 6 kW on both trips): forward and backward each
+    earn their place, and the pair is the answer, listed in the single ranking's order."""
+    d = _data()
+    w = World(d, crr_true=[0.013, 0.013], kw_true=[6.0, 6.0], noise=300.0, seed=8, offset=0.0)
+    monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    folds, test_all = _folds(d), np.ones(J0b.size, bool)
+    pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
+    chosen, second, refined = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1,
+                                        np.random.default_rng(0), VEH, [], pair_rows)
+    assert chosen == [r["effect"] for r in ranking] and second is not None
+    assert refined["rolling_resistance"] == pytest.approx(0.013, abs=3e-4)
+    assert refined["accessory_load"] == pytest.approx(6.0, abs=0.3)
+
+
+# -- the answer: EXPLAINS_MOST and UNEXPLAINED_PCT (tcdiag/gap/diagnose.py: _summary) ---------------
+
+def _trip(name, v, dt=1.0, p_w=20000.0):
+    """A trip at road speeds ``v`` (m/s, one per node, ``dt`` apart) drawing ``p_w`` from the battery."""
+    v = np.asarray(v, float)
+    n = v.size - 1
+    return Trip(name, f"/captures/{name}.log", np.arange(v.size) * dt, v, {"battery_terminal_power_w": np.full(n, p_w)},
+                None, None, np.zeros(n, int), np.zeros(n), 1.76e9)
+
+
+def _answer(chosen, heldout, r0=3000.0, r_cal=None):
+    """The summary of two 6-minute trips (2000 Wh logged each) whose baseline leaves ``r0`` W of battery
+    power unexplained, an accepted model ``chosen`` removing ``heldout`` of the held-out objective, and a
+    calibration within the null bands leaving ``r_cal`` W: the gap is r0 / 200 % (r0 = 3000: 15 %)."""
+    trips = [_trip("a", np.full(361, 8.0)), _trip("b", np.full(361, 8.0))]
+    d = _data(trips=trips)
+    R0 = _R(np.full(d.trip_of.size, r0))
+    R1 = _R(np.full(d.trip_of.size, r0 * (1 - heldout)))
+    J0b, J1b = D._J_blocks(R0, d), D._J_blocks(R1, d)
+    ranking = [{"effect": "accessory_load", "params": {"kw": 3.0}, "param_interval": {"kw": [2.5, 3.5]},
+                "heldout_shrink": heldout, "train_shrink": heldout, "accepted": True}]
+    calib = None if r_cal is None else {"nuisance": {}, "R": _R(np.full(d.trip_of.size, r_cal))}
+    final = (("accessory_load", 3.0),) if chosen else ()
+    return D._summary(trips=trips, d=d, R0=R0, R1=R1, J0b=J0b, J1b=J1b, after_b=J1b, test_all=np.ones(J0b.size, bool),
+                      ranking=ranking, pair_rows=[], chosen=list(chosen), final_items=final, metric="battery_energy",
+                      heldout_shrink_total=heldout, fold_kind="leave-one-trip-out", notes=[], failed=[], veh=VEH,
+                      cands=["accessory_load"], second=None, calib=calib)
+
+
+def test_the_gap_is_what_the_sketch_says():
+    s = _answer([], 0.0)
+    assert s["gap"]["before_pct"] == pytest.approx(15.0) and s["gap"]["logged_wh"] == pytest.approx(4000.0)
+
+
+@pytest.mark.parametrize("heldout, r_cal, effects, partial", [
+    (0.50, None, ["accessory_load"], []),                  # half the held-out objective: a diagnosis
+    (0.90, None, ["accessory_load"], []),
+    (0.49, None, ["unexplained"], ["accessory_load"]),     # less: not the cause; 15 % left: unexplained
+    (0.49, 2380.0, ["none"], ["accessory_load"]),          # ... and the null bands reach 11.9 %: none
+    (0.49, 2420.0, ["unexplained"], ["accessory_load"]),   # ... they reach 12.1 % only: unexplained
+])
+def test_an_accepted_model_explaining_under_half_is_not_a_diagnosis(heldout, r_cal, effects, partial):
+    s = _answer(["accessory_load"], heldout, r_cal=r_cal)
+    assert s["effects"] == effects and s["partial_effects"] == partial, (s["effects"], s["notes"])
+    assert s["unexplained"] == (effects == ["unexplained"])
+
+
+@pytest.mark.parametrize("r0, r_cal, effects", [
+    (3000.0, None, ["unexplained"]),     # 15 %, no calibration: the preset's gap decides
+    (3000.0, 2420.0, ["unexplained"]),   # the bands take it to 12.1 %: still beyond 12 %
+    (3000.0, 2380.0, ["none"]),          # to 11.9 %: within
+    (3000.0, -2420.0, ["unexplained"]),  # a gap of either sign
+    (-3000.0, -2380.0, ["none"]),
+    (2200.0, 2600.0, ["none"]),          # a calibration leaving a larger energy gap (13 %) than the preset's
+                                         # (11 %): the preset's is what the bus's own variation reaches
+])
+def test_no_effect_accepted_none_or_unexplained_by_the_gap_the_null_bands_leave(r0, r_cal, effects):
+    s = _answer([], 0.0, r0=r0, r_cal=r_cal)
+    assert s["effects"] == effects and s["partial_effects"] == [], (s["effects"], s["notes"])
+
+
+# -- the nuisance fit stays within the null bands ---------------------------------------------------
+
+@pytest.mark.parametrize("crr_true, kw_true", [(0.013, 3.0), (0.0086, 0.0), (0.004, -2.0)])
+def test_nuisance_fit_stays_within_the_null_bands(crr_true, kw_true):
+    """The bus's own calibration: each null-band parameter fitted within its band, never beyond it —
+    a value outside lands on the band's nearest edge (to the fine grid; the accessories' band reaches
+    below 0 kW, their range does not), one inside is found; a parameter left at its preset is not
+    reported."""
+    d = _data()
+    w = World(d, crr_true=[crr_true] * 2, kw_true=[kw_true] * 2, noise=100.0, seed=3, offset=0.0)
+    maps = {n: w.map(n) for n in ("rolling_resistance", "accessory_load")}
+    got = D._nuisance_fit(maps, _R(w()), d, VEH)
+    assert set(got) <= set(maps)
+    for name, truth, key in (("rolling_resistance", crr_true, "crr"), ("accessory_load", kw_true, "kw")):
+        lo, hi = D.SPECS[name].band(VEH)
+        v = got.get(name, float(D.SPECS[name].null(VEH)))
+        assert lo <= v <= hi, (name, v, (lo, hi))
+        step = float(np.max(np.diff(_fine(name))))
+        sp = D.SPECS[name]
+        want = min(max(truth, lo, sp.lo), hi, sp.hi)  # the band, within the effect's own range
+        assert abs(v - want) <= step, (name, v, want)
+    assert ("accessory_load" in got) == (kw_true > 0)  # at 0 kW (the preset, and its range's floor): not reported
+
+
+# -- refused and left-out input -------------------------------------------------------------------
+
+def test_the_same_trip_twice_is_refused_by_content_not_name(tmp_path):
+    a, b, c = tmp_path / "a.log", tmp_path / "copy_of_a.log", tmp_path / "other" / "a.log"
+    a.write_bytes(b"(1.0) can0 0CF00400#FF7D7DC0120000FF\n")
+    b.write_bytes(a.read_bytes())
+    c.parent.mkdir()
+    c.write_bytes(b"(2.0) can0 0CF00400#FF7D7DC0120000FF\n")
+    with pytest.raises(D.GapError, match="same trip given twice"):
+        D._refuse_duplicates([str(a), str(b)])
+    D._refuse_duplicates([str(a), str(c)])  # same name, other content: two trips
+    D._refuse_duplicates([str(a), str(tmp_path / "missing.log")])  # load_trip says what is wrong with it
+    t = _trip("x", np.full(10, 5.0))
+    D._refuse_duplicates([t, t, str(a)])  # Trip objects are the caller's business
+
+
+def _cruise(s, v):
+    """A trip at ``v`` m/s for ``s`` seconds (1-s steps)."""
+    return np.full(int(s) + 1, float(v))
+
+
+@pytest.mark.parametrize("speeds, ok", [
+    ([_cruise(125, 10.0)], True),                                      # 125 s, 0.78 mi
+    ([_cruise(115, 10.0)], False),                                     # 115 s: too little time
+    ([_cruise(280, 1.5)], True),                                       # 0.261 mi
+    ([_cruise(250, 1.5)], False),                                      # 0.233 mi: too little distance
+    ([np.concatenate([np.full(200, 0.8), _cruise(100, 10.0)])], False),  # creeping at 0.8 m/s is not driving
+    ([_cruise(70, 10.0), _cruise(70, 10.0)], True),                    # enough in all
+])
+def test_a_diagnosis_needs_enough_driving_in_all(speeds, ok):
+    trips = [_trip(f"t{i}", v) for i, v in enumerate(speeds)]
+    notes = []
+    if ok:
+        assert D._enough_driving(trips, notes) == trips and notes == []
+    else:
+        with pytest.raises(D.GapError, match="cannot decide"):
+            D._enough_driving(trips, notes)
+
+
+def test_a_trip_with_too_little_driving_is_left_out_and_noted():
+    """Under a quarter of either minimum (30 s, 0.0625 mi), a trip is left out; at a quarter it stays."""
+    long = _trip("long", _cruise(300, 10.0))
+    short_t = _trip("short_time", _cruise(29, 10.0))      # 29 s, 0.18 mi
+    short_mi = _trip("short_mi", _cruise(60, 1.6))        # 60 s, 0.06 mi
+    kept_t = _trip("quarter_time", _cruise(31, 10.0))
+    kept_mi = _trip("quarter_mi", _cruise(70, 1.6))       # 0.0696 mi
+    notes = []
+    keep = D._enough_driving([long, short_t, short_mi, kept_t, kept_mi], notes)
+    assert [t.name for t in keep] == ["long", "quarter_time", "quarter_mi"]
+    assert len(notes) == 2 and notes[0].startswith("short_time: ") and notes[1].startswith("short_mi: ")
+    # the totals are of the trips kept: two left-out trips do not make up the minimum
+    with pytest.raises(D.GapError, match="cannot decide"):
+        D._enough_driving([_trip("a", _cruise(100, 10.0)), short_t], [])
