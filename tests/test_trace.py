@@ -105,3 +105,64 @@ def test_one_name_one_quantity(pair):
     for name in COLUMNS:
         if "analysis" in COLUMNS[name].sides and name not in ("turbine_torque_nm", "impeller_torque_nm"):
             assert name in a.states.columns, name
+
+
+def test_every_entry_by_its_definition_on_irregular_steps_with_gaps():
+    """Every entry of LEDGER_ENTRIES against its definition written out sample by sample, on steps of
+    0.05–0.3 s with a 5-s logger pause, missing samples in every column, both power bases present
+    (the ledger's battery energy is the terminals', never the cells'), and motor powers exactly at,
+    just inside and just beyond ±MOTOR_ACTIVE_W (strictly beyond counts as driving / regenerating)."""
+    from tcdiag.trace import MOTOR_ACTIVE_W
+
+    assert MOTOR_ACTIVE_W == 1000.0  # the documented 1 kW
+    rng = np.random.default_rng(9)
+    n = 800
+    dt = rng.uniform(0.05, 0.3, n)
+    dt[400] = 5.0
+    pm = rng.normal(0, 20e3, n)
+    pm[:8] = [1000.0, -1000.0, 999.0, -999.0, 1001.0, -1001.0, 0.0, 1000.0]
+    tr = {"vehicle_speed_kph": rng.uniform(0, 60, n), "motor_power_w": pm,
+          "battery_terminal_power_w": rng.normal(5e3, 10e3, n), "converter_loss_w": rng.uniform(0, 3e3, n),
+          "engine_braking_w": rng.uniform(0, 5e3, n), "state_code": rng.integers(0, len(STATE_NAMES), n).astype(np.int8)}
+    tr["battery_cell_power_w"] = tr["battery_terminal_power_w"] + 800.0
+    for k in ("vehicle_speed_kph", "motor_power_w", "battery_terminal_power_w", "converter_loss_w", "engine_braking_w"):
+        tr[k][rng.choice(np.arange(8, n), 20, replace=False)] = np.nan
+    L = trip_ledger(tr, dt)
+
+    def wh(p, keep=None):
+        s = 0.0
+        for i in range(n):
+            x = float(p[i])
+            if x == x and (keep is None or keep[i]):
+                s += x * float(dt[i])
+        return s / 3600.0
+
+    pm_ = [0.0 if p != p else float(p) for p in pm]
+    drives = [p > 1000.0 for p in pm_]
+    regen = [p < -1000.0 for p in pm_]
+    miles = sum(float(v) / 3.6 * float(d) for v, d in zip(tr["vehicle_speed_kph"], dt) if v == v) / 1609.344
+    batt = wh(tr["battery_terminal_power_w"])
+    trac = wh([max(p, 0.0) for p in pm_])
+    cl, eb = wh(tr["converter_loss_w"]), wh(tr["engine_braking_w"])
+    cl_d, eb_d = wh(tr["converter_loss_w"], drives), wh(tr["engine_braking_w"], drives)
+    want = {
+        "duration_s": float(sum(dt)), "distance_mi": miles, "battery_energy_wh": batt, "kwh_per_mile": batt / 1000 / miles,
+        "motor_traction_wh": trac, "motor_regen_wh": wh([max(-p, 0.0) for p in pm_]),
+        "converter_loss_wh": cl, "engine_braking_wh": eb,
+        "converter_loss_while_motor_drives_wh": cl_d, "engine_braking_while_motor_drives_wh": eb_d,
+        "engine_braking_while_motor_regenerates_wh": wh(tr["engine_braking_w"], regen),
+        "converter_loss_share_of_battery_pct": 100 * cl / batt,
+        "converter_loss_share_of_traction_pct": 100 * cl_d / trac,
+        "engine_braking_share_of_traction_pct": 100 * eb_d / trac,
+    }
+    assert set(want) == set(LEDGER_ENTRIES)
+    for k, v in want.items():
+        assert L[k] == pytest.approx(v, rel=1e-9), (k, L[k], v)
+    for i, name in enumerate(STATE_NAMES):
+        m = tr["state_code"] == i
+        assert L["by_state"][name]["time_s"] == pytest.approx(float(dt[m].sum()), rel=1e-12, abs=1e-12)
+        assert L["by_state"][name]["converter_loss_wh"] == pytest.approx(wh(tr["converter_loss_w"], m), rel=1e-9, abs=1e-12)
+        assert L["by_state"][name]["engine_braking_wh"] == pytest.approx(wh(tr["engine_braking_w"], m), rel=1e-9, abs=1e-12)
+    # a column with no finite sample: not computed, never a zero
+    L2 = trip_ledger({**tr, "converter_loss_w": np.full(n, np.nan)}, dt)
+    assert L2["converter_loss_wh"] is None and L2["converter_loss_share_of_battery_pct"] is None
