@@ -22,7 +22,7 @@ HERE = Path(__file__).resolve().parent
 EDGE = HERE / "data" / "edge_cases.dbc"
 SHARED = HERE.parents[1] / "shared"
 REAL = SHARED / "real"
-needs_shared = _needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"shared data not found at {REAL}")
+needs_shared = _needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"the real truck capture is not at {REAL / 'j1939_truck_1.log'} (the shared data beside the checkout)")
 
 
 def _frames_for(msg, payloads, dlc=None, ids=None):

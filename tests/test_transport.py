@@ -264,7 +264,7 @@ REAL = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "r
 def _needs_real():
     from conftest import needs_shared
 
-    return needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"shared data not found at {REAL}")
+    return needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"the real truck capture is not at {REAL / 'j1939_truck_1.log'} (the shared data beside the checkout)")
 
 
 @_needs_real()

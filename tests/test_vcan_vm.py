@@ -40,13 +40,13 @@ def _missing():
     miss = []
     k, ver = _kernel()
     if not k or not Path(f"/lib/modules/{ver}/modules.dep").exists():
-        miss.append("linux-image-amd64 (kernel and modules)")
+        miss.append(f"linux-image-amd64 ({'no /boot/vmlinuz-*' if not k else f'no /lib/modules/{ver}/modules.dep'})")
     if not shutil.which("qemu-system-x86_64"):
-        miss.append("qemu-system-x86")
+        miss.append("qemu-system-x86 (qemu-system-x86_64 not on PATH)")
     if not Path("/bin/busybox").exists() and not shutil.which("busybox"):
-        miss.append("busybox-static")
+        miss.append("busybox-static (neither /bin/busybox nor busybox on PATH)")
     if not shutil.which("canplayer") or not shutil.which("candump"):
-        miss.append("can-utils")
+        miss.append("can-utils (canplayer and candump not on PATH)")
     return miss
 
 
