@@ -333,3 +333,54 @@ def test_a_trip_with_too_little_driving_is_left_out_and_noted():
     # the totals are of the trips kept: two left-out trips do not make up the minimum
     with pytest.raises(D.GapError, match="cannot decide"):
         D._enough_driving([_trip("a", _cruise(100, 10.0)), short_t], [])
+
+
+# -- the folds, the singles' choice, one bus ------------------------------------------------------
+
+def test_folds_never_train_on_what_they_test():
+    """Leave-one-trip-out: each trip tested once, trained on the others only; one trip: four contiguous
+    time folds (neighbouring minutes are alike: an interleaved fold would score on its own neighbours);
+    named held-out files: those trips tested, the rest trained."""
+    trips = [_trip(n, np.full(10, 5.0)) for n in ("a", "b", "c")]
+    d = _data((3, 4, 5), trips=trips)
+    folds, kind = D._folds(d, "auto", trips)
+    assert kind == "leave-one-trip-out" and len(folds) == 3
+    for i, (train, test) in enumerate(folds):
+        assert not (train & test).any() and (train | test).all()
+        assert (test == (d.block_trip == i)).all()
+    one = [trips[0]]
+    d1 = _data((8,), trips=one)
+    folds, kind = D._folds(d1, "auto", one)
+    assert kind == "four contiguous time folds" and len(folds) == 4
+    tests = [np.flatnonzero(te).tolist() for _, te in folds]
+    assert tests == [[0, 1], [2, 3], [4, 5], [6, 7]]
+    for train, test in folds:
+        assert not (train & test).any() and (train | test).all()
+    (train, test), = D._folds(d, ["/captures/b.log"], trips)[0]
+    assert (test == (d.block_trip == 1)).all() and (train == (d.block_trip != 1)).all()
+    with pytest.raises(D.GapError, match="some but not all"):
+        D._folds(d, ["/captures/a.log", "/captures/b.log", "/captures/c.log"], trips)
+
+
+def test_a_rejected_single_is_never_the_answer_however_much_it_explains():
+    """Rolling resistance explains most of the gap but its value lies inside the null band (ordinary
+    unit variation); the accessory load explains less and is accepted: with pairs off the answer is
+    the accessories."""
+    d = _data()
+    w = World(d, crr_true=[0.00895] * 2, kw_true=[2.0] * 2, noise=100.0, seed=11, offset=0.0)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    by = {r["effect"]: r for r in ranking}
+    assert ranking[0]["effect"] == "rolling_resistance" and not by["rolling_resistance"]["accepted"]
+    assert by["accessory_load"]["accepted"]
+    chosen, second, _ = D._select(maps, dbs, ranking, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
+                                  np.random.default_rng(0), VEH, [], None)
+    assert chosen == ["accessory_load"] and second is None
+
+
+def test_trips_of_two_buses_are_refused():
+    a, b, c = (_trip(n, np.full(10, 5.0)) for n in "abc")
+    a.bus, b.bus, c.bus = "bus-1", "bus-1", "bus-2"
+    D._check_one_bus([a, b])
+    with pytest.raises(D.GapError, match="different buses"):
+        D._check_one_bus([a, b, c])
