@@ -42,17 +42,19 @@ from ..errors import TcdiagError
 from ..units import J_PER_WH
 from ..vehicle.effects import EFFECTS, SPECS, RunConfig, apply_effects
 from ..vehicle.params import Vehicle, load_vehicle
-from .trips import CHANNELS, Trip, TripError, load_trip
+from .trips import CHANNELS, Trip, TripError, advance_speed, load_trip
 
 ALL_CHANNELS = tuple(CHANNELS)
 OBJECTIVE = {"battery_terminal_power_w": 1500.0, "battery_voltage_v": 1.5, "motor_torque_nm": 15.0, "engine_speed_rpm": 40.0,
              "motor_speed_ratio": 0.005}  # scales; the ratio's is relative to its median
+RELATIVE = {"motor_torque_nm": 0.0, "battery_terminal_power_w": 0.0}  # proportional part of the scales (see _weights)
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
 EXPLAINS_MOST = 0.5  # an answer naming effects must remove at least half the held-out objective
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
+RATIO_CALIBRATION = 0.03  # a tyre's rolling radius varies this much (wear 2-3 %, pressure, load): not an effect
 FINE = 81
 METRICS = {"battery_energy": "battery_terminal_power_w", "motor_energy": "motor_power_w", "motor_power": "motor_power_w",
            "battery_power": "battery_terminal_power_w"}
@@ -87,10 +89,11 @@ def _trip_vehicle(veh: Vehicle, trip: Trip) -> Vehicle:
 
 
 def _effect_args(items) -> list:
+    """(name, value) pairs as :func:`apply_effects` takes them: the values themselves, never text."""
     out = []
     for name, value in items:
         spec = SPECS[name]
-        out.append(name if spec.param is None or value is None else f"{name}:{spec.param}={value:.10g}")
+        out.append((name, {} if spec.param is None or value is None else {spec.param: float(value)}))
     return out
 
 
@@ -138,6 +141,16 @@ def residual_obs(trip: Trip, sim: dict) -> np.ndarray:
     for j, c in enumerate(ALL_CHANNELS):
         if c in trip.logged:
             out[:, j] = _obs_mean(trip.logged[c] - sim[c], ob, n)
+    # a tyre's rolling radius is not an effect: the motor/vehicle speed ratio's per-trip offset goes
+    # when it is within what wear, pressure and load do to the radius (RATIO_CALIBRATION); beyond
+    # it the axle ratio differs and the offset stays, the final drive's signature
+    j = ALL_CHANNELS.index("motor_speed_ratio")
+    y = out[:, j]
+    if RATIO_CALIBRATION > 0 and np.isfinite(y).sum() > 10 and "motor_speed_ratio" in trip.logged:
+        off = float(np.nanmedian(y))
+        ref = float(np.nanmedian(trip.logged["motor_speed_ratio"]))
+        if np.isfinite(ref) and ref > 0 and abs(off) <= RATIO_CALIBRATION * ref:
+            out[:, j] = y - off
     # the pack's OCV calibration is not an effect: the voltage residual's offset and drift go
     j = ALL_CHANNELS.index("battery_voltage_v")
     y = out[:, j]
@@ -182,17 +195,30 @@ class _Data:
 
 
 def _weights(trips, n_obs):
+    """1/scale per observation and channel: the channel's scale of ordinary disagreement, widened
+    where the logged value is large by the sensor's proportional error (:data:`RELATIVE`): a torque
+    estimate 3 % off at 500 N·m is 15 N·m of residual no effect is responsible for. The widening
+    is taken from the *logged* value, so every simulation is scored on the same weights."""
     rows = []
     for tr, n in zip(trips, n_obs):
-        w = np.zeros(len(ALL_CHANNELS))
+        w = np.zeros((n, len(ALL_CHANNELS)))
+        ob = None
         for c, sc in OBJECTIVE.items():
             if c in tr.logged:
                 if c == "motor_speed_ratio":
                     med = np.nanmedian(tr.logged[c]) if np.isfinite(tr.logged[c]).any() else np.nan
                     sc = sc * med if np.isfinite(med) and med > 0 else np.nan
-                if np.isfinite(sc):
-                    w[ALL_CHANNELS.index(c)] = 1.0 / sc
-        rows.append(np.broadcast_to(w, (n, w.size)))
+                if not np.isfinite(sc):
+                    continue
+                rel = RELATIVE.get(c, 0.0)
+                if rel > 0:
+                    if ob is None:
+                        ob, nn = _obs_index(tr)
+                    x = np.nan_to_num(_obs_mean(tr.logged[c], ob, nn))[:n]
+                    w[:, ALL_CHANNELS.index(c)] = 1.0 / np.sqrt(sc ** 2 + (rel * x) ** 2)
+                else:
+                    w[:, ALL_CHANNELS.index(c)] = 1.0 / sc
+        rows.append(w)
     return np.concatenate(rows)
 
 
@@ -425,6 +451,32 @@ def _enough_driving(trips, notes) -> list:
     return keep
 
 
+# -- the speed signal's own lag --------------------------------------------------------------------
+
+LAG_MAX_S = 1.0  # the longest lag of the logged road speed behind the motion that is looked for (s)
+
+
+def _speed_lag(trip: Trip, veh: Vehicle) -> float:
+    """How far the logged road speed lags the bus's motion (s, ≥ 0): the shift of the baseline
+    simulation (driven by that speed) that best matches the logged torques, power and speeds. A
+    speed computed from filtered wheel pulses, or sent after the ECU's own averaging, lags; no
+    effect of the library moves a residual in time, so this is the sensor's, not the bus's. The
+    motor/vehicle speed ratio is left out (it is the speed signal itself)."""
+    sim = sim_channels(trip, veh, ())
+    dt = float(np.median(trip.dt))
+    w = _weights([trip], [1])[0].copy()
+    w[ALL_CHANNELS.index("motor_speed_ratio")] = 0.0
+    best, best_J = 0, np.inf
+    for n in range(int(round(LAG_MAX_S / dt)) + 1):
+        sh = {c: (np.concatenate([a[n:], np.repeat(a[-1:], n)]) if isinstance(a, np.ndarray) and a.size == trip.n_steps else a)
+              for c, a in sim.items()}
+        R = residual_obs(trip, sh)
+        J = float((np.nan_to_num(R * w) ** 2).sum())
+        if J < best_J * (1 - 1e-3):  # the shortest lag unless a longer one is clearly better
+            best, best_J = n, J
+    return best * dt
+
+
 # -- the bus's own calibration: nuisance parameters within their null bands ----------------------
 
 NUISANCE_ROUNDS = 3
@@ -460,12 +512,14 @@ def _nuisance_fit(maps, R0, d, veh) -> dict:
 
 
 def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery_energy", dbc_paths=None,
-             workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None, calibrate: bool = True) -> GapResult:
+             workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None, calibrate: bool = True, align: bool = True) -> GapResult:
     """Diagnose the gap between the model and the logged trips of one bus.
 
     ``trips``: capture paths or :class:`Trip` objects; ``effects``: "all" or names; ``holdout``:
     "auto", "leave-one-out", "blocks" or a list of trip files to hold out; ``metric``: the headline
-    quantity (battery_energy, motor_energy); ``workers``: simulation processes (default: cores).
+    quantity (battery_energy, motor_energy); ``workers``: simulation processes (default: cores);
+    ``align``: move each trip's logged speed earlier by the lag it shows against the baseline
+    simulation (:func:`_speed_lag`).
     """
     veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
     if metric not in METRICS:
@@ -482,6 +536,8 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         raise GapError("no trips given")
     loaded = _enough_driving(loaded, notes)
     _check_one_bus(loaded)
+    if align:
+        loaded = [advance_speed(t, _speed_lag(t, veh)) for t in loaded]
     if len(loaded) == 1:
         notes.append("one trip only: parameters are fitted and scored on contiguous time folds of it (no trip held out)")
     cands = _candidates(effects)

@@ -247,4 +247,24 @@ def _grade(col, v, tt, grid_s, notes):
     return None
 
 
-__all__ = ["Trip", "TripError", "load_trip", "CHANNELS"]
+def advance_speed(trip: Trip, lag_s: float) -> Trip:
+    """The trip with its logged road speed moved ``lag_s`` earlier (a speed signal that lags the
+    motion: a filtered wheel-speed or CCVS1 computation), the acceleration and the logged
+    motor/vehicle speed ratio recomputed from it; everything else as logged."""
+    import dataclasses
+
+    n = int(round(lag_s / float(np.median(trip.dt)))) if trip.t.size > 2 else 0
+    if n <= 0:
+        return trip
+    v = np.concatenate([trip.v[n:], np.full(n, trip.v[-1])])
+    logged = dict(trip.logged)
+    if "motor_speed_ratio" in logged and "motor_speed_rpm" in logged:
+        vmid = 0.5 * (v[1:] + v[:-1]) / KPH
+        with np.errstate(divide="ignore", invalid="ignore"):
+            logged["motor_speed_ratio"] = np.where(vmid > RATIO_MIN_KPH, logged["motor_speed_rpm"] / vmid, np.nan)
+    return dataclasses.replace(trip, v=v, accel=np.diff(v) / np.diff(trip.t), logged=logged,
+                               notes=list(trip.notes) + [f"logged road speed lags the motion by {n * float(np.median(trip.dt)):.2f} s "
+                                                         "(estimated against the baseline simulation): moved earlier"])
+
+
+__all__ = ["Trip", "TripError", "load_trip", "advance_speed", "CHANNELS"]

@@ -185,14 +185,42 @@ MIX = {"model": ("none", "single", "single", "pair", "single"),
 independent plant causes outside the library."""
 
 
+def district_vehicle(buses: int, seed: int, base: Path, plant: str = "model", cycles=CYCLES, noise: float = 1.0,
+                     vehicle=None, workers=None):
+    """``buses`` clean buses of the plant (two trips each, a random stream of their own so the cases do
+    not change), and the preset calibrated on them (:mod:`tcdiag.gap.calibrate`): (vehicle, report)."""
+    from .calibrate import calibrate
+
+    rng = np.random.default_rng([seed, 1])
+    trips = {}
+    for k in range(buses):
+        crng = np.random.default_rng(rng.integers(1 << 32))
+        if plant == "independent":
+            case = make_case_independent(900 + k, crng, base, cycles=cycles, noise=noise, kind="none")
+        else:
+            case = make_case(900 + k, crng, base, cycles=cycles, noise=noise, kind="none", vehicle=vehicle)
+        trips[f"district-{k:02d}"] = case["trips"]
+    veh, report = calibrate(trips, vehicle=vehicle, workers=workers)
+    report["cycles"] = {b: [Path(p).name for p in t] for b, t in trips.items()}
+    return veh, report
+
+
 def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, out_dir=None, vehicle=None,
-             workers=None, progress=None, keep_files: bool = False, plant: str = "model") -> dict:
+             workers=None, progress=None, keep_files: bool = False, plant: str = "model", district: int = 0) -> dict:
     """Run ``cases`` withheld cases and score the diagnosis on them (see module doc). ``plant``:
-    "model" (tcdiag's own vehicle model, varied per bus) or "independent" (:mod:`tcdiag.plant`)."""
+    "model" (tcdiag's own vehicle model, varied per bus) or "independent" (:mod:`tcdiag.plant`).
+    ``district``: that many clean buses of the plant calibrate the preset first (a district's clean
+    majority, :func:`district_vehicle`) and every case is diagnosed against the calibrated vehicle."""
     from .diagnose import diagnose
 
     if plant not in MIX:
         raise ValueError(f"plant {plant!r}: choose model or independent")
+    calibration = None
+    diag_vehicle = vehicle
+    if district:
+        with tempfile.TemporaryDirectory(prefix="tcdiag-district-") as dtmp:
+            diag_vehicle, calibration = district_vehicle(district, seed, Path(dtmp), plant=plant, cycles=cycles, noise=noise,
+                                                         vehicle=vehicle, workers=workers)
     rng = np.random.default_rng(seed)
     # the mix: a clean control, the single effects in turn, then pairs; shuffled by seed
     kinds = [MIX[plant][k % len(MIX[plant])] for k in range(cases)]
@@ -220,7 +248,7 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
             case = make_case_independent(k, crng, base, cycles=cycles, noise=noise, kind=kind, effect=name)
         else:
             case = make_case(k, crng, base, cycles=cycles, noise=noise, kind=kind, vehicle=vehicle, effect=name)
-        g = diagnose(case["trips"], vehicle=vehicle, workers=workers, effects=case.get("candidates") or "all")
+        g = diagnose(case["trips"], vehicle=diag_vehicle, workers=workers, effects=case.get("candidates") or "all")
         s = g.summary
         answer = [e for e in s["effects"] if e not in ("none", "unexplained")]
         true_row = next((r for r in s["ranking"] if case["effects"] and r["effect"] == case["effects"][0]), None)
@@ -245,7 +273,10 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
                 Path(p).unlink(missing_ok=True)
                 Path(p).with_name(Path(p).name.split(".")[0] + ".truth.json").unlink(missing_ok=True)
     tmp.cleanup()
-    return score(results)
+    out = score(results)
+    if calibration is not None:
+        out["district_calibration"] = {k: v for k, v in calibration.items() if k != "per_bus"}
+    return out
 
 
 def _resim_check(s: dict):

@@ -480,9 +480,27 @@ class BusModel:
         )
 
 
+_CAPABILITY: dict = {}
+
+
 def _capability(model: BusModel, v_grid, locked_state: bool):
     """Largest wheel force the powertrain gives at each speed in each gear: motor at its traction
-    limit plus the engine at full load through the converter, unlocked or locked. Shape (gears, v)."""
+    limit plus the engine at full load through the converter, unlocked or locked. Shape (gears, v).
+    Kept for the next run with the same powertrain (the gap diagnosis runs hundreds that differ
+    only in the body, the pack or the loads)."""
+    veh, cfg = model.veh, model.cfg
+    key = (veh.engine, veh.driveline, veh.motor, veh.body.wheel_radius_m, cfg.retarder_spin_nm, cfg.drive_model,
+           cfg.overrun_model, cfg.engine_braking, cfg.formulation, cfg.geometry, bool(locked_state), float(v_grid[0]), float(v_grid[-1]), int(v_grid.size))
+    hit = _CAPABILITY.get(key)
+    if hit is None:
+        if len(_CAPABILITY) >= 64:
+            _CAPABILITY.clear()
+        hit = _CAPABILITY[key] = _capability_of(model, v_grid, locked_state)
+        hit.setflags(write=False)
+    return hit
+
+
+def _capability_of(model: BusModel, v_grid, locked_state: bool):
     veh = model.veh
     b, d, m = veh.body, veh.driveline, veh.motor
     w_out = v_grid / b.wheel_radius_m * d.final_drive
@@ -528,14 +546,35 @@ def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4, gear_log=None, 
         lk = r["locked"]
         start = int(np.argmax(ever))  # from the first step that ever fell short, every pass
         v_new = v_trace.copy()
-        vn = v_trace[start]
-        for k in range(start, dt.size):
+        # where the bus is on the trace, the next step stays on it unless the trace asks for more
+        # than the powertrain gives at the trace's speed: those steps found in whole arrays, the
+        # sequential sum run only from each of them until the speed is back on the trace
+        vt = v_trace[:-1]
+        f_cap_t = np.empty(dt.size)
+        sel = (lk.astype(int), gear - 1)
+        for li in (0, 1):
+            for gi in range(caps[li].shape[0]):
+                mk = (sel[0] == li) & (sel[1] == gi)
+                if mk.any():
+                    f_cap_t[mk] = np.interp(vt[mk], v_grid, caps[li][gi])
+        f_road_t = np.where(vt > 0.05, b.mass_kg * G * b.crr * cos_th, 0.0) + 0.5 * b.air_density_kg_m3 * b.cda_m2 * vt * vt \
+            + b.mass_kg * G * sin_th
+        falls = np.flatnonzero(vt + (margin * f_cap_t - f_road_t) / m_eff * dt < v_trace[1:])
+        falls = falls[falls >= start]
+        k = int(falls[0]) if falls.size else dt.size
+        vn = v_trace[k] if k < dt.size else 0.0
+        while k < dt.size:
             f_cap = np.interp(vn, v_grid, caps[int(lk[k])][gear[k] - 1])
             f_road = (b.mass_kg * G * b.crr * cos_th[k] if vn > 0.05 else 0.0) + 0.5 * b.air_density_kg_m3 * b.cda_m2 * vn * vn \
                 + b.mass_kg * G * sin_th[k]
             a_max = (margin * f_cap - f_road) / m_eff
             vn = min(v_trace[k + 1], max(0.0, vn + a_max * dt[k]))
             v_new[k + 1] = vn
+            k += 1
+            if vn == v_trace[k]:  # back on the trace: on to the next step it cannot follow
+                i = int(np.searchsorted(falls, k))
+                k = int(falls[i]) if i < falls.size else dt.size
+                vn = v_trace[k] if k < dt.size else vn
         v_cur = v_new
         r = model.run_pass(t_nodes, v_cur, gear_log, locked_log)
         short = r["shortfall_w"] > 1e-6

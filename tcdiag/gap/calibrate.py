@@ -1,0 +1,151 @@
+"""A district-calibrated baseline: the clean majority of one bus type defines the model's correction.
+
+A real bus type is never the preset: its mass, tyres, body, base electric load, motor losses and
+pack differ, and so do the model's own simplifications (lumped inertia, loss forms, standby draws).
+Diagnosed against the preset, every bus of the type carries that difference as a gap, and an effect
+must stand out above it. Calibrated on the fleet, the difference is the type's and each bus is
+diagnosed against what its own type does (docs/gap.md, "District-calibrated baseline").
+
+Method: for each calibration bus, the parameters of :data:`PARAMS` are fitted jointly on all its
+trips over their whole search ranges (the diagnosis's response maps, superposed, coordinate
+descent); the type's value of each parameter is the **median over the buses**, so a minority of
+buses with a real effect does not move it. The calibrated vehicle is the preset with those values,
+written as a vehicle TOML that ``tcdiag gap diagnose --vehicle`` takes. Which buses are clean is
+not known in a real fleet: the median is what makes a majority enough.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..vehicle.effects import SPECS, RunConfig, apply_effects
+from ..vehicle.params import Vehicle, load_vehicle
+
+PARAMS = ("payload_mass", "rolling_resistance", "aero_drag", "accessory_load", "battery_resistance", "motor_degradation",
+          "final_drive")
+"""What a bus type differs in from the preset and the calibration corrects: the library's effects that
+change only the vehicle's parameters. Not the switches (converter overrun), not engine braking (a
+calibration cannot tell a type's retarder from one bus's dragging one without a clean majority's
+engine; it stays the diagnosis's), not the regeneration limit (a calibration of the controller)."""
+ROUNDS = 4
+MIN_BUSES = 3
+
+
+class CalibrationError(ValueError):
+    """The calibration cannot run as asked (the message says why)."""
+
+
+def _fit_bus(trips, veh: Vehicle, workers: int) -> dict:
+    """The joint fit of :data:`PARAMS` on one bus's trips: {effect: value}."""
+    from . import diagnose as D
+
+    trips = [D.advance_speed(t, D._speed_lag(t, veh)) for t in trips]
+    D._CTX.update(trips=trips, vehicle=veh, formulation="physical")
+    tasks = [(i, ()) for i in range(len(trips))]
+    for name in PARAMS:
+        tasks += [(i, ((name, v),)) for v in SPECS[name].grid for i in range(len(trips))]
+    out = {}
+    for ti, items, o, err in D._run_tasks(tasks, workers):
+        if o is None:
+            raise CalibrationError(f"{trips[ti].name}: cannot be simulated: {err}")
+        out[(ti, items)] = o[0]
+    n_obs = [out[(i, ())].shape[0] for i in range(len(trips))]
+    blk, btrip, off = [], [], 0
+    for i, n in enumerate(n_obs):
+        b = np.arange(n) // int(D.BLOCK_S / D.OBS_S)
+        blk.append(b + off)
+        btrip += [i] * (int(b[-1]) + 1)
+        off += int(b[-1]) + 1
+    d = D._Data(trips, n_obs, np.concatenate([np.full(n, i) for i, n in enumerate(n_obs)]), np.concatenate(blk),
+                np.array(btrip), D._weights(trips, n_obs), None)
+    R0 = np.concatenate([out[(i, ())] for i in range(len(trips))])
+    maps = {}
+    for name in PARAMS:
+        grid = SPECS[name].grid
+        Rs = np.stack([np.concatenate([out[(i, ((name, v),))] for i in range(len(trips))]) for v in grid])
+        maps[name] = D._build_map(name, list(grid), Rs, d)
+    val = {n: float(SPECS[n].null(veh)) for n in PARAMS}
+    delta = {n: np.zeros_like(R0) for n in PARAMS}
+    for _ in range(ROUNDS):
+        for n in PARAMS:
+            m = maps[n]
+            rest = R0 + sum(delta[k] for k in PARAMS if k != n)
+            J = np.array([float(D._J_blocks(rest + (m.at(q) - R0), d).sum()) for q in m.fine])
+            q = float(m.fine[int(np.argmin(J))])
+            val[n], delta[n] = q, m.at(q) - R0
+    D._CTX.clear()
+    return val
+
+
+def calibrated_vehicle(veh: Vehicle, values: dict, name: str | None = None) -> Vehicle:
+    """The preset with the calibration's values applied (each parameter as its effect applies it)."""
+    cfg = apply_effects(RunConfig(vehicle=veh), [(n, {SPECS[n].param: float(v)}) for n, v in values.items()])
+    v = cfg.vehicle
+    import dataclasses
+
+    return dataclasses.replace(v, name=name or f"{veh.name}-calibrated",
+                               description=f"{veh.name} calibrated on a district's buses (tcdiag gap calibrate)")
+
+
+def calibrate(buses: dict, vehicle=None, dbc_paths=None, workers: int | None = None, progress=None) -> tuple:
+    """Calibrate the preset on ``buses`` ({bus: [trip paths or Trips]}); returns (vehicle, report)."""
+    from .trips import Trip, load_trip
+
+    veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
+    if len(buses) < MIN_BUSES:
+        raise CalibrationError(f"{len(buses)} bus(es): a calibration needs at least {MIN_BUSES} buses of the type "
+                               "(the median over buses is what keeps one bus's effect out of the type)")
+    workers = workers if workers is not None else min(2, os.cpu_count() or 1)
+    per_bus = {}
+    for k, (bus, trips) in enumerate(sorted(buses.items())):
+        loaded = [t if isinstance(t, Trip) else load_trip(t, dbc_paths, vehicle=veh) for t in trips]
+        per_bus[bus] = _fit_bus(loaded, veh, workers)
+        if progress:
+            progress(k + 1, len(buses), bus)
+    med = {n: float(np.median([v[n] for v in per_bus.values()])) for n in PARAMS}
+    cal = calibrated_vehicle(veh, med)
+    report = {"vehicle": veh.name, "buses": len(per_bus), "values": med,
+              "preset": {n: float(SPECS[n].null(veh)) for n in PARAMS},
+              "units": {n: SPECS[n].unit for n in PARAMS}, "params": {n: SPECS[n].param for n in PARAMS},
+              "per_bus": per_bus}
+    return cal, report
+
+
+def vehicle_toml(v: Vehicle) -> str:
+    """The vehicle as the TOML :func:`tcdiag.vehicle.params.load_vehicle` reads."""
+    d = v.as_dict()
+
+    def lit(x):
+        if isinstance(x, bool):
+            return "true" if x else "false"
+        if isinstance(x, (int, float)):
+            return repr(float(x)) if isinstance(x, float) else str(x)
+        if isinstance(x, (list, tuple)):
+            return "[" + ", ".join(lit(y) for y in x) + "]"
+        return '"' + str(x).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+    lines = [f"name = {lit(d.pop('name'))}", f"description = {lit(d.pop('description', ''))}", ""]
+    for sec, vals in d.items():
+        if not isinstance(vals, dict):
+            continue
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {lit(x)}" for k, x in vals.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_calibration(v: Vehicle, report: dict, out_dir) -> dict:
+    """vehicle.toml and calibration.json into ``out_dir``; their paths."""
+    import json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "vehicle.toml").write_text(vehicle_toml(v))
+    (out / "calibration.json").write_text(json.dumps(report, indent=2, default=float))
+    return {"vehicle": str(out / "vehicle.toml"), "calibration": str(out / "calibration.json")}
+
+
+__all__ = ["calibrate", "calibrated_vehicle", "write_calibration", "vehicle_toml", "PARAMS", "CalibrationError"]

@@ -1,0 +1,64 @@
+"""The district-calibrated baseline (tcdiag.gap.calibrate), checked on buses whose type is known.
+
+Three buses of one type that is not the preset (1.2 t heavier, a 1.5 kW base load) are synthesized
+by the vehicle model; a third of them also carries a real effect (a rolling resistance 60 % above
+the type's). The calibration must find the type's mass and base load, and the median over buses
+must keep the one bus's effect out of the type.
+"""
+
+import json
+
+import pytest
+
+from tcdiag.gap.calibrate import CalibrationError, calibrate, vehicle_toml, write_calibration
+from tcdiag.vehicle.params import load_vehicle
+
+TYPE_KG, TYPE_KW = 1200.0, 1.5
+
+
+@pytest.fixture(scope="module")
+def district(tmp_path_factory):
+    from tcdiag.synth.capture import synth_capture
+
+    d = tmp_path_factory.mktemp("district")
+    base = load_vehicle(None)
+    typ = base.replace("body", mass_kg=base.body.mass_kg + TYPE_KG).replace("control", accessory_kw=TYPE_KW)
+    buses = {}
+    for k, extra in enumerate(([], [], ["rolling_resistance:crr=0.0128"])):
+        p = d / f"bus{k}_new_york_bus.log"
+        synth_capture("new_york_bus", p, effects=extra, vehicle=typ, seed=10 + k, bus=f"bus-{k}")
+        q = d / f"bus{k}_cbd_bus.log"
+        synth_capture("cbd_bus", q, effects=extra, vehicle=typ, seed=20 + k, bus=f"bus-{k}")
+        buses[f"bus-{k}"] = [str(p), str(q)]
+    veh, report = calibrate(buses, workers=1)
+    return base, veh, report, d
+
+
+def test_the_types_mass_and_base_load_are_found(district):
+    base, veh, report, _ = district
+    assert veh.body.mass_kg - base.body.mass_kg == pytest.approx(TYPE_KG, abs=400.0)
+    assert veh.control.accessory_kw == pytest.approx(TYPE_KW, abs=0.3)
+    # per bus too, each on its own trips
+    for bus, vals in report["per_bus"].items():
+        assert vals["accessory_load"] == pytest.approx(TYPE_KW, abs=0.4), bus
+
+
+def test_one_buses_effect_stays_out_of_the_type(district):
+    base, veh, report, _ = district
+    crr = {b: v["rolling_resistance"] for b, v in report["per_bus"].items()}
+    assert crr["bus-2"] > max(crr["bus-0"], crr["bus-1"]) + 0.002  # the bus with the effect shows it
+    assert veh.body.crr == pytest.approx(base.body.crr, rel=0.12)  # the median does not
+
+
+def test_the_calibrated_vehicle_is_a_vehicle_file_the_diagnosis_reads(district, tmp_path):
+    _, veh, report, _ = district
+    paths = write_calibration(veh, report, tmp_path)
+    assert load_vehicle(paths["vehicle"]) == veh
+    rep = json.loads((tmp_path / "calibration.json").read_text())
+    assert rep["buses"] == 3 and set(rep["values"]) == set(report["values"])
+    assert vehicle_toml(load_vehicle(paths["vehicle"])) == vehicle_toml(veh)
+
+
+def test_too_few_buses_is_an_error(district):
+    with pytest.raises(CalibrationError, match="at least 3 buses"):
+        calibrate({"a": [], "b": []})
