@@ -38,7 +38,8 @@ def now():
     return time.perf_counter(), time.process_time()  # wall, and CPU of every thread of this process
 c = [now()]
 from tcdiag import _tuning
-_tuning.FAST_CLI = True  # as the command's own process (tcdiag.cli.run sets it)
+_tuning.FAST_CLI = True  # as the command's own process (tcdiag.cli.main sets it)
+_tuning.tune_malloc()  # as tcdiag.cli.main does: without it every big temporary is a fresh mmap (page faults)
 import tcdiag.cli  # noqa: F401  (typer, rich: the command's own imports)
 from tcdiag.capture import read_capture
 from tcdiag.decode.dbc import load_dbcs

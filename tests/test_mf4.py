@@ -129,6 +129,72 @@ def test_python_can_mf4writer_files_equal_asammdf_frame_for_frame(tmp_path, leve
     assert bytes(fr.data[i, : fr.dlc[i]]) == bytes(m.data) and not fr.data[i, fr.dlc[i]:].any()
 
 
+def _write_pycan_layout(path, t, bus, ids, ide, dlen, data, edl, compression=2):
+    """A python-can MF4Writer-layout bus log (its CAN_DataFrame record: BusChannel, ID, IDE, DLC,
+    DataLength, 64 data bytes, Dir, EDL, BRS, ESI) written by asammdf from whole arrays, so that a
+    test can have many data blocks (asammdf cuts them at 4 MiB: ~50,000 records each)."""
+    import datetime as dt
+
+    from asammdf import Signal
+    from asammdf.blocks.v4_blocks import SourceInformation
+    from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS
+
+    f = "CAN_DataFrame."
+    dtype = np.dtype([(f + "BusChannel", "<u1"), (f + "ID", "<u4"), (f + "IDE", "<u1"), (f + "DLC", "<u1"),
+                      (f + "DataLength", "<u1"), (f + "DataBytes", "(64,)u1"), (f + "Dir", "<u1"), (f + "EDL", "<u1"),
+                      (f + "BRS", "<u1"), (f + "ESI", "<u1")])
+    rec = np.zeros(t.size, dtype)
+    rec[f + "BusChannel"], rec[f + "ID"], rec[f + "IDE"] = bus, ids | (ide.astype(np.uint32) << np.uint32(31)), ide
+    rec[f + "DataLength"], rec[f + "DataBytes"], rec[f + "EDL"] = dlen, data, edl
+    rec[f + "DLC"] = np.searchsorted([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64], dlen)
+    mdf = MDF(version="4.10")
+    mdf.header.start_time = dt.datetime.fromtimestamp(T0, dt.timezone.utc)
+    src = SourceInformation(source_type=SOURCE_BUS, bus_type=BUS_TYPE_CAN)
+    mdf.append(Signal(name="CAN_DataFrame", samples=rec, timestamps=t, source=src))
+    mdf.save(str(path), compression=compression, overwrite=True)
+    mdf.close()
+    return path
+
+
+@pytest.mark.parametrize("buses", [(1, 2, 7), (0, 40)])
+def test_transposed_blocks_with_and_without_fd_frames_equal_asammdf(tmp_path, buses):
+    """Many transposed blocks: the reader keeps of each block only the bytes its channels use, and
+    of the 64 data bytes only the first 8 where the rest are zero in the whole block. Here CAN FD
+    frames lie in one block only, another block holds classic frames with stale bytes past their
+    length (not zero: kept, and zero in the frames), the others are plain 8-byte traffic; the bus
+    numbers are a few close ones, or far apart."""
+    rng = np.random.default_rng(11)
+    n = 130_000  # three blocks
+    t = np.cumsum(rng.uniform(0, 0.001, n))
+    bus = np.asarray(buses)[rng.integers(0, len(buses), n)]
+    ide = rng.random(n) < 0.7
+    ids = np.where(ide, rng.integers(0, 1 << 29, n), rng.integers(0, 2048, n)).astype(np.uint32)
+    dlen = np.where(rng.random(n) < 0.9, 8, rng.integers(0, 9, n))
+    data = np.zeros((n, 64), np.uint8)
+    data[:, :8] = rng.integers(0, 256, (n, 8))
+    fd = np.zeros(n, bool)
+    fd[60_000:60_500:7] = True  # the second block only
+    dlen[fd] = rng.choice([12, 16, 24, 32, 48, 64], int(fd.sum()))
+    data[fd] = rng.integers(0, 256, (int(fd.sum()), 64))
+    data[1000:1200, 8:] = rng.integers(1, 256, (200, 56))  # stale bytes past an 8-byte frame's length, first block
+    data[:, :8] *= np.arange(8)[None, :] < dlen[:, None]  # (a classic frame's bytes past its length are zero...)
+    data[2000:2010, dlen[2000:2010].min():8] = 0xAA  # ...except a few: not the frame's
+    p = _write_pycan_layout(tmp_path / "many.mf4", t, bus, ids, ide, dlen, data, fd)
+    fr = read_capture(p)
+    assert not fr.ended_early and fr.skipped.total == 0 and len(fr) == n
+    assert fr.width == 64 and fr.is_fd.sum() == fd.sum()
+    assert fr.channels == [f"CAN{b}" for b in sorted(buses)]
+    np.testing.assert_array_equal(np.asarray(fr.channels)[fr.channel], [f"CAN{b}" for b in bus])
+    np.testing.assert_array_equal(fr.arbitration_id, ids)
+    np.testing.assert_array_equal(fr.is_extended, ide)
+    np.testing.assert_array_equal(fr.dlc, dlen)
+    want = np.where(np.arange(64)[None, :] < dlen[:, None], data, 0)
+    np.testing.assert_array_equal(fr.data, want)
+    np.testing.assert_allclose(fr.timestamp_s, T0 + t, rtol=0, atol=1e-6)
+    ref = _asammdf_frames(p)  # and asammdf's reading of the same file, frame for frame
+    assert [r[2:] for r in ref] == [r[2:] for r in _ours(fr)]
+
+
 def _canedge_columns(n=3000, fd=False, seed=3, regular=False):
     """Frames as a logger sees them: random ids, mostly 8 data bytes, remote and error frames
     between them; ``regular``: every frame 8 bytes, none remote or error (long runs of equal

@@ -268,8 +268,10 @@ def _inflate(f: _File, d0: int, end: int, note: list, dst: np.ndarray | None = N
         note.append(f"a corrupt compressed {org} block (it claims {org_len} bytes from {len(comp)})")
         return empty
     try:
-        # (deflate's own bound caps what a bomb can give: 1032 x its compressed bytes)
-        raw = (_decompressor().decompress(comp, bufsize=max(int(org_len), 1)) if not cut
+        # (deflate's own bound caps what a bomb can give: 1032 x its compressed bytes). One byte more
+        # than the block's size: a buffer the output fills exactly makes ISA-L grow it (a copy) and
+        # shrink it again before it sees the stream's end (1.5-2x the time of the inflate, measured)
+        raw = (_decompressor().decompress(comp, bufsize=int(org_len) + 1) if not cut
                else zlib.decompressobj().decompress(comp, int(org_len)))
     except (zlib.error, _decompressor().error) as e:
         note.append(f"a corrupt compressed {org} block ({e})")
@@ -309,24 +311,27 @@ def _leaves(chs, prefix=""):
 
 class _Records:
     """The records of one channel group, as segments: row-major ``(n_i, size)`` views of the file
-    (one per DT block, no copy) or column-major ``(size, n_i)`` arrays (a transposed DZ block as
-    inflated: byte j of every record is one contiguous run, so a field needs no transposition of
-    the block, only of its own few bytes). ``take(offset, k)`` gives every record's bytes
-    ``[offset, offset + k)`` as one contiguous ``(n, k)`` array."""
+    (one per DT block, no copy) or column-major arrays (a transposed DZ block as inflated: byte j
+    of every record is one contiguous run, so a field needs no transposition of the block, only of
+    its own few bytes). A column-major segment may keep only some of the record's bytes
+    (:func:`_compact`): ``rows[j]`` is where byte j is kept, -1 for a byte that is zero in every
+    record of the block, -2 for one no channel reads. ``take(offset, k)`` gives every record's
+    bytes ``[offset, offset + k)`` as one contiguous ``(n, k)`` array."""
 
     def __init__(self, segments: list, size: int):
-        self.segments = [sg for sg in segments if sg[1].size]
+        segments = [sg if len(sg) == 3 else (sg[0], sg[1], None) for sg in segments]
+        self.segments = [sg for sg in segments if _count(sg)]
         self.size = size
-        self.n = sum(a.shape[0] if kind == "rows" else a.shape[1] for kind, a in self.segments)
+        self.n = sum(_count(sg) for sg in self.segments)
 
     def limit(self, n: int) -> None:
         """Keep the first ``n`` records."""
         keep, left = [], n
-        for kind, a in self.segments:
-            m = a.shape[0] if kind == "rows" else a.shape[1]
+        for kind, a, rows in self.segments:
+            m = _count((kind, a, rows))
             if left <= 0:
                 break
-            keep.append((kind, a[:left] if kind == "rows" else a[:, :left]))
+            keep.append((kind, a[:left] if kind == "rows" else a[:, :left], rows))
             left -= min(m, left)
         self.segments = keep
         self.n = min(self.n, n)
@@ -336,24 +341,75 @@ class _Records:
             return np.array(self.segments[0][1][:, off: off + k], order="C")
         out = np.empty((self.n, k), np.uint8)
         i = 0
-        for kind, a in self.segments:
+        for kind, a, rows in self.segments:
             if kind == "rows":
                 m = a.shape[0]
                 out[i: i + m] = a[:, off: off + k]
-            else:
+            else:  # byte by byte: k contiguous reads, k writes of stride k (2-3x a transposed copy, measured)
                 m = a.shape[1]
-                if k == 1:
-                    out[i: i + m, 0] = a[off]
-                else:
-                    out[i: i + m] = a[off: off + k].T
+                for j in range(k):
+                    r = off + j if rows is None else int(rows[off + j])
+                    if r >= 0:
+                        out[i: i + m, j] = a[r]
+                    elif r == -1:
+                        out[i: i + m, j] = 0
+                    else:
+                        raise ValueError(f"byte {off + j} of the record was not kept")  # a reader bug, not the file's
             i += m
         return out
 
 
-def _segments(f: _File, link: int, size: int, note: list) -> _Records | None:
+def _count(sg) -> int:
+    """The number of records in a segment."""
+    return sg[1].shape[0] if sg[0] == "rows" else (sg[1].shape[1] if sg[1].ndim == 2 else 0)
+
+
+def _byte_plan(g: "_Group"):
+    """Which bytes of the group's records the reader needs, for :func:`_compact`: (a mask of the
+    bytes some channel covers, the byte ranges past the 8th of each byte array longer than 8
+    bytes (a frame's data bytes: zero past its length, so past the 8th in a block without CAN FD
+    frames)), or None to keep every byte."""
+    need = np.zeros(g.data_bytes + g.inval_bytes, bool)
+    tails = []
+    for _, c in _leaves(g.channels):
+        nb = 8 if c.cn_type == 1 else (c.bit_offset + c.bit_count + 7) // 8
+        need[c.byte_offset: c.byte_offset + nb] = True
+        if c.cn_type != 1 and c.data_type == 10 and nb > 8 and c.byte_offset + nb <= need.size:
+            tails.append((c.byte_offset + 8, c.byte_offset + nb))
+    return None if need.all() and not tails else (need, tails)
+
+
+def _compact(a: np.ndarray, plan):
+    """A transposed block's ``(size, m)`` bytes cut to what the reader needs (:func:`_byte_plan`),
+    copied: (the kept rows, where each byte went), or ``(a, None)`` when all of it is kept. A bus
+    log's 64 data bytes are mostly zero past the 8th: a block of 50,000 python-can records keeps
+    28 of its 84 bytes, and its inflated buffer is freed for the next block's."""
+    if plan is None:
+        return a, None
+    need, tails = plan
+    rows = np.where(need, 0, -2).astype(np.int64)
+    m = a.shape[1]
+    for t0, t1 in tails:
+        flat = a[t0:t1].reshape(-1)
+        w = flat.size // 8 * 8
+        if not np.count_nonzero(flat[:w].view(np.uint64)) and not np.count_nonzero(flat[w:]):
+            rows[t0:t1] = -1
+    keep = np.flatnonzero(rows == 0)
+    if keep.size == rows.size:
+        return a, None
+    rows[keep] = np.arange(keep.size)
+    out = np.empty((keep.size, m), np.uint8)
+    # runs of kept rows: each one contiguous copy
+    brk = np.flatnonzero(np.diff(keep) != 1) + 1
+    for lo, hi in zip(np.r_[0, brk], np.r_[brk, keep.size]):
+        out[lo:hi] = a[keep[lo]: keep[hi - 1] + 1]
+    return out, rows
+
+
+def _segments(f: _File, link: int, size: int, note: list, bytes_plan=None) -> _Records | None:
     """The records of a sorted data group as :class:`_Records`, when every data block holds whole
     records (as writers store them); None when records straddle blocks (then the joined stream is
-    read instead)."""
+    read instead). A transposed block keeps the bytes ``bytes_plan`` (:func:`_byte_plan`) says."""
     leaves: list = []
     _leaf_blocks(f, link, (b"##DT",), leaves, note, set())
     if leaves and f.unfin & 4 and leaves[-1][0] != b"##DZ" and leaves[-1][2] < f.size:
@@ -381,7 +437,9 @@ def _segments(f: _File, link: int, size: int, note: list) -> _Records | None:
         elif cols:
             raw = _inflate(f, d0, end, note, transposed=True)
             m = raw.size // size
-            segs[i] = ("cols", raw[: m * size].reshape(size, m)) if raw.size == m * size else ("rows", np.zeros((0, size), np.uint8))
+            segs[i] = (("cols", *_compact(raw[: m * size].reshape(size, m), bytes_plan)) if raw.size == m * size
+                       else ("rows", np.zeros((0, size), np.uint8)))
+            del raw  # (its buffer is the next block's)
         else:
             raw = _inflate(f, d0, end, note)
             m = raw.size // size
@@ -401,8 +459,7 @@ def _segments(f: _File, link: int, size: int, note: list) -> _Records | None:
     out = []
     for i, (kind, d0, end, cols) in enumerate(plan):
         out.append(segs[i])
-        a = segs[i][1]
-        m = a.shape[0] if segs[i][0] == "rows" else a.shape[1]
+        m = _count(segs[i] if len(segs[i]) == 3 else (*segs[i], None))
         full = (end - d0) // size if kind == "dt" else _dz_size(f, d0, end) // size
         if m < full and i < len(plan) - 1:
             note.append(f"{full - m} records of a damaged data block lost (the blocks after it are read)")
@@ -418,7 +475,7 @@ def _field_ints(take, c: _Channel) -> np.ndarray:
         dt = {32: "f4", 64: "f8"}.get(c.bit_count)
         if dt is None or c.bit_offset:
             raise ValueError(f"a float of {c.bit_count} bits at bit {c.bit_offset}")
-        return take(c.byte_offset, c.bit_count // 8).view((">" if big else "<") + dt).ravel().astype(np.float64)
+        return take(c.byte_offset, c.bit_count // 8).view((">" if big else "<") + dt).ravel().astype(np.float64, copy=False)
     if c.data_type not in (0, 1, 2, 3) or nb > 8:
         raise ValueError(f"data type {c.data_type} of {c.bit_count} bits is no integer")
     if big and (c.bit_offset or c.bit_count % 8):
@@ -729,7 +786,7 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
                     other_bus += int(by[g.record_id].size)
         else:
             g0 = wanted[0]
-            recs = _segments(f, dl[2], g0.size, note) if g0.size else _Records([], 1)
+            recs = _segments(f, dl[2], g0.size, note, _byte_plan(g0)) if g0.size else _Records([], 1)
             if recs is None:  # records straddle the data blocks: read the joined stream
                 data = _stream(f, dl[2], (b"##DT",), note)
                 m = data.size // g0.size
@@ -957,12 +1014,20 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note, take_
         payload[:] = 0
         if dlc_code is not None:
             dlen = np.minimum(dlc_code.astype(np.int64), 8)
-    if n and bus.dtype.kind == "u" and bus.max() < 4096:  # bus numbers: a table, not a search
+    lo, hi = (int(bus.min()), int(bus.max())) if n and bus.dtype.kind in "iu" else (0, 1 << 20)
+    if not n:
+        ubus, codes = np.zeros(0, np.int64), np.zeros(0, np.int16)
+    elif hi - lo < 16:  # a few bus numbers (a logger's 1-4): each one's frames found by a comparison, no table
+        ubus = np.array([b for b in range(lo, hi + 1) if b in (lo, hi) or (bus == b).any()], np.int64)
+        codes = np.zeros(n, np.int16)
+        for code, b in enumerate(ubus[1:], 1):
+            np.copyto(codes, np.int16(code), where=bus == b)
+    elif bus.dtype.kind == "u" and hi < 4096:  # bus numbers: a table, not a search
         cnt = np.bincount(bus)
         ubus = np.flatnonzero(cnt)
         lut = np.zeros(cnt.size, np.int16)
         lut[ubus] = np.arange(ubus.size, dtype=np.int16)
-        codes = lut[bus] if ubus.size > 1 else np.zeros(n, np.int16)
+        codes = lut[bus]
     else:
         ubus = np.unique(bus)
         codes = np.searchsorted(ubus, bus).astype(np.int16) if ubus.size > 1 else np.zeros(n, np.int16)
