@@ -62,12 +62,15 @@ def timed(cmd, repeats: int = 3):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, nargs="+", default=[15.0, 60.0])
+    ap.add_argument("--from-source", action="store_true", help="run tcdiag from its source tree as it is (floor.as_installed)")
     args = ap.parse_args()
     from analyze_throughput import build_capture
     from decode_throughput import run_baseline
+    from floor import as_installed
 
     exe = str(Path(sys.executable).with_name("tcdiag"))
     with tempfile.TemporaryDirectory() as tmp:
+        print("tcdiag from its source tree" if args.from_source else as_installed(Path(tmp)))
         for minutes in args.minutes:
             cap = Path(tmp) / f"bus_{minutes:g}min.log"
             n = build_capture(cap, minutes)

@@ -61,6 +61,7 @@ names = ["imports", "dbc", "read", "decode", "parquet"]
 res = {k: b[0] - a[0] for k, a, b in zip(names, c, c[1:])}
 res.update({k + "_cpu": b[1] - a[1] for k, a, b in zip(names, c, c[1:])})
 res["frames"] = len(frames)
+res["cached"] = bool(getattr(tcdiag.cli, "__cached__", None)) and __import__("os").path.exists(tcdiag.cli.__cached__)
 print(json.dumps(res))
 """
 
@@ -72,6 +73,26 @@ def _run(cmd, **kw) -> float:
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{r.stderr[-2000:]}")
     return dt
+
+
+def as_installed(tmp: Path) -> str:
+    """Child processes import tcdiag as a wheel installs it: its modules compiled to bytecode once.
+    A source checkout run with PYTHONDONTWRITEBYTECODE set (as this project's sessions are) compiles
+    every tcdiag module again in every process (0.08-0.17 CPU s of each command, measured), which
+    no installed copy does, while asammdf, numpy and the rest load their installed bytecode. The
+    package is copied to ``tmp`` (nothing written into the checkout), compiled there, and put
+    first on PYTHONPATH for the children. Returns the line the benchmarks print about it."""
+    import os
+    import shutil
+
+    import tcdiag
+
+    src = Path(tcdiag.__file__).resolve().parent
+    site = tmp / "site"
+    shutil.copytree(src, site / "tcdiag", ignore=shutil.ignore_patterns("__pycache__"))
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(site / "tcdiag")], check=True, capture_output=True)
+    os.environ["PYTHONPATH"] = os.pathsep.join(x for x in (str(site), os.environ.get("PYTHONPATH", "")) if x)
+    return f"tcdiag as installed: {src} copied and compiled to bytecode once (--from-source: compiled in every process)"
 
 
 def median(xs):
@@ -117,13 +138,15 @@ def main() -> None:
     ap.add_argument("--format", choices=["candump", "mf4"], default="candump")
     ap.add_argument("--capture", type=Path, help="time this capture instead of building one")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--from-source", action="store_true", help="run tcdiag from its source tree as it is (see as_installed)")
     args = ap.parse_args()
     py = sys.executable
     exe = str(Path(py).with_name("tcdiag"))
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        how = "tcdiag from its source tree" if args.from_source else as_installed(tmp)
         if args.capture:
-            cap = args.capture
+            cap = args.capture.resolve()
         else:
             from analyze_throughput import build_capture
 
@@ -155,15 +178,18 @@ def main() -> None:
         for i in range(r):
             out = tmp / f"stages{i}"
             out.mkdir()
-            res = subprocess.run([py, "-c", STAGES, str(cap), str(out)], capture_output=True, text=True)
+            # (run in the temporary folder: `python -c` puts the working directory first on the path)
+            res = subprocess.run([py, "-c", STAGES, str(cap), str(out)], capture_output=True, text=True, cwd=tmp)
             if res.returncode:
                 raise SystemExit(res.stderr[-2000:])
             stage_runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
         st = {k: median(s[k] for s in stage_runs) for k in ("imports", "dbc", "read", "decode", "parquet")}
         cpu = {k: median(s[k + "_cpu"] for s in stage_runs) for k in ("imports", "dbc", "read", "decode", "parquet")}
         n = stage_runs[0]["frames"]
+        if not args.from_source and not stage_runs[0]["cached"]:
+            raise SystemExit("the stage child did not import the compiled copy of tcdiag")
         cmd = median(_run([exe, "decode", str(cap), "-o", str(tmp / f"cmd{i}")]) for i in range(r))
-        print(f"{cap.name}: {n:,} frames, {size / 1e6:.1f} MB (median of {r} runs each, page cache warm)")
+        print(f"{cap.name}: {n:,} frames, {size / 1e6:.1f} MB (median of {r} runs each, page cache warm; {how})")
         for name, s in rows:
             print(f"  {name:48s} {s:7.3f} s")
         print("  `tcdiag decode` stages in one process (decode_to, as the command runs it):")

@@ -70,10 +70,11 @@ def main() -> None:
     ap.add_argument("--canedge", action="store_true",
                     help="also time a CANedge-style file of the same frames (unsorted, unfinalized, VLSD data bytes; "
                          "tests/mdf_writer.py writes it frame by frame: slow to build)")
+    ap.add_argument("--from-source", action="store_true", help="run tcdiag from its source tree as it is (floor.as_installed)")
     args = ap.parse_args()
     from analyze_throughput import build_capture
     from decode_throughput import run_baseline
-    from floor import write_mf4
+    from floor import as_installed, write_mf4
 
     from tcdiag.capture import read_capture
     from tcdiag.decode import bundled_dbc_paths
@@ -83,6 +84,7 @@ def main() -> None:
     dbcs = [str(p) for p in bundled_dbc_paths()]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        print("tcdiag from its source tree" if args.from_source else as_installed(tmp))
         for minutes in args.minutes:
             log = tmp / f"bus_{minutes:g}min.log"
             n = build_capture(log, minutes)
