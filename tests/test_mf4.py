@@ -156,15 +156,10 @@ def _write_pycan_layout(path, t, bus, ids, ide, dlen, data, edl, compression=2):
     return path
 
 
-@pytest.mark.parametrize("buses", [(1, 2, 7), (0, 40)])
-def test_transposed_blocks_with_and_without_fd_frames_equal_asammdf(tmp_path, buses):
-    """Many transposed blocks: the reader keeps of each block only the bytes its channels use, and
-    of the 64 data bytes only the first 8 where the rest are zero in the whole block. Here CAN FD
-    frames lie in one block only, another block holds classic frames with stale bytes past their
-    length (not zero: kept, and zero in the frames), the others are plain 8-byte traffic; the bus
-    numbers are a few close ones, or far apart."""
+def _blocks_of_mixed_traffic(n=130_000, buses=(1, 2, 7), fd_at=60_000):
+    """Frames for three data blocks: CAN FD frames in one block only (from ``fd_at``), classic
+    frames with stale bytes past their length in another, plain 8-byte traffic in the others."""
     rng = np.random.default_rng(11)
-    n = 130_000  # three blocks
     t = np.cumsum(rng.uniform(0, 0.001, n))
     bus = np.asarray(buses)[rng.integers(0, len(buses), n)]
     ide = rng.random(n) < 0.7
@@ -173,13 +168,25 @@ def test_transposed_blocks_with_and_without_fd_frames_equal_asammdf(tmp_path, bu
     data = np.zeros((n, 64), np.uint8)
     data[:, :8] = rng.integers(0, 256, (n, 8))
     fd = np.zeros(n, bool)
-    fd[60_000:60_500:7] = True  # the second block only
+    fd[fd_at:fd_at + 500:7] = True
     dlen[fd] = rng.choice([12, 16, 24, 32, 48, 64], int(fd.sum()))
     data[fd] = rng.integers(0, 256, (int(fd.sum()), 64))
     data[1000:1200, 8:] = rng.integers(1, 256, (200, 56))  # stale bytes past an 8-byte frame's length, first block
     data[:, :8] *= np.arange(8)[None, :] < dlen[:, None]  # (a classic frame's bytes past its length are zero...)
     data[2000:2010, dlen[2000:2010].min():8] = 0xAA  # ...except a few: not the frame's
-    p = _write_pycan_layout(tmp_path / "many.mf4", t, bus, ids, ide, dlen, data, fd)
+    return t, bus, ids, ide, dlen, data, fd
+
+
+@pytest.mark.parametrize("buses,compression", [((1, 2, 7), 2), ((0, 40), 2), ((0, 40), 1), ((1, 2, 7), 0)])
+def test_blocks_with_and_without_fd_frames_equal_asammdf(tmp_path, buses, compression):
+    """Many data blocks (transposed + deflate, deflate, plain): the reader copies each block's
+    channel bytes out as it reads it, and of the 64 data bytes only the first 8 where the rest are
+    zero in the whole block. CAN FD frames lie in one block only, another block holds classic
+    frames with stale bytes past their length (not zero: kept, and zero in the frames), the
+    others are plain 8-byte traffic; the bus numbers are a few close ones, or far apart."""
+    n = 130_000  # three blocks
+    t, bus, ids, ide, dlen, data, fd = _blocks_of_mixed_traffic(n, buses)
+    p = _write_pycan_layout(tmp_path / "many.mf4", t, bus, ids, ide, dlen, data, fd, compression)
     fr = read_capture(p)
     assert not fr.ended_early and fr.skipped.total == 0 and len(fr) == n
     assert fr.width == 64 and fr.is_fd.sum() == fd.sum()
@@ -193,6 +200,28 @@ def test_transposed_blocks_with_and_without_fd_frames_equal_asammdf(tmp_path, bu
     np.testing.assert_allclose(fr.timestamp_s, T0 + t, rtol=0, atol=1e-6)
     ref = _asammdf_frames(p)  # and asammdf's reading of the same file, frame for frame
     assert [r[2:] for r in ref] == [r[2:] for r in _ours(fr)]
+
+
+def test_a_damaged_block_before_the_fd_frames_keeps_them_whole(tmp_path):
+    """The first of three transposed blocks corrupt: its frames are lost and said so; the CAN FD
+    frames of the last block (their bytes past the 8th kept for that block only) keep every byte."""
+    n = 130_000
+    t, bus, ids, ide, dlen, data, fd = _blocks_of_mixed_traffic(n, fd_at=110_000)
+    p = _write_pycan_layout(tmp_path / "many.mf4", t, bus, ids, ide, dlen, data, fd)
+    raw = bytearray(p.read_bytes())
+    dz = [i for i in range(len(raw) - 4) if raw[i:i + 4] == b"##DZ"]
+    assert len(dz) == 3
+    raw[dz[0] + 48 + 100: dz[0] + 48 + 164] = bytes(64)
+    q = tmp_path / "bad.mf4"
+    q.write_bytes(bytes(raw))
+    fr = read_capture(q)
+    assert "corrupt compressed" in fr.ended_early and "records of a damaged data block lost" in fr.ended_early
+    keep = np.isin(np.round((T0 + t) * 1e6), np.round(fr.timestamp_s * 1e6))
+    assert keep.sum() == len(fr) and not keep[0] and keep[-1] and 0 < n - len(fr) <= 60_000
+    assert fr.is_fd.sum() == fd.sum() and fr.width == 64
+    np.testing.assert_array_equal(fr.arbitration_id, ids[keep])
+    np.testing.assert_array_equal(fr.dlc, dlen[keep])
+    np.testing.assert_array_equal(fr.data, np.where(np.arange(64)[None, :] < dlen[keep][:, None], data[keep], 0))
 
 
 def _canedge_columns(n=3000, fd=False, seed=3, regular=False):

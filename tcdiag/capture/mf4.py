@@ -311,27 +311,24 @@ def _leaves(chs, prefix=""):
 
 class _Records:
     """The records of one channel group, as segments: row-major ``(n_i, size)`` views of the file
-    (one per DT block, no copy) or column-major arrays (a transposed DZ block as inflated: byte j
-    of every record is one contiguous run, so a field needs no transposition of the block, only of
-    its own few bytes). A column-major segment may keep only some of the record's bytes
-    (:func:`_compact`): ``rows[j]`` is where byte j is kept, -1 for a byte that is zero in every
-    record of the block, -2 for one no channel reads. ``take(offset, k)`` gives every record's
-    bytes ``[offset, offset + k)`` as one contiguous ``(n, k)`` array."""
+    (one per DT block, no copy) or column-major ``(size, n_i)`` arrays (a transposed DZ block as
+    inflated: byte j of every record is one contiguous run, so a field needs no transposition of
+    the block, only of its own few bytes). ``take(offset, k)`` gives every record's bytes
+    ``[offset, offset + k)`` as one contiguous ``(n, k)`` array."""
 
     def __init__(self, segments: list, size: int):
-        segments = [sg if len(sg) == 3 else (sg[0], sg[1], None) for sg in segments]
-        self.segments = [sg for sg in segments if _count(sg)]
+        self.segments = [sg for sg in segments if sg[1].size]
         self.size = size
-        self.n = sum(_count(sg) for sg in self.segments)
+        self.n = sum(a.shape[0] if kind == "rows" else a.shape[1] for kind, a in self.segments)
 
     def limit(self, n: int) -> None:
         """Keep the first ``n`` records."""
         keep, left = [], n
-        for kind, a, rows in self.segments:
-            m = _count((kind, a, rows))
+        for kind, a in self.segments:
+            m = a.shape[0] if kind == "rows" else a.shape[1]
             if left <= 0:
                 break
-            keep.append((kind, a[:left] if kind == "rows" else a[:, :left], rows))
+            keep.append((kind, a[:left] if kind == "rows" else a[:, :left]))
             left -= min(m, left)
         self.segments = keep
         self.n = min(self.n, n)
@@ -341,75 +338,84 @@ class _Records:
             return np.array(self.segments[0][1][:, off: off + k], order="C")
         out = np.empty((self.n, k), np.uint8)
         i = 0
-        for kind, a, rows in self.segments:
+        for kind, a in self.segments:
             if kind == "rows":
                 m = a.shape[0]
                 out[i: i + m] = a[:, off: off + k]
             else:  # byte by byte: k contiguous reads, k writes of stride k (2-3x a transposed copy, measured)
                 m = a.shape[1]
                 for j in range(k):
-                    r = off + j if rows is None else int(rows[off + j])
-                    if r >= 0:
-                        out[i: i + m, j] = a[r]
-                    elif r == -1:
-                        out[i: i + m, j] = 0
-                    else:
-                        raise ValueError(f"byte {off + j} of the record was not kept")  # a reader bug, not the file's
+                    out[i: i + m, j] = a[off + j]
             i += m
         return out
 
 
-def _count(sg) -> int:
-    """The number of records in a segment."""
-    return sg[1].shape[0] if sg[0] == "rows" else (sg[1].shape[1] if sg[1].ndim == 2 else 0)
+class _Fields:
+    """The records of a sorted channel group read field by field: each channel's bytes ``[offset,
+    offset + nb)`` of every record in one ``(n, nb)`` array, written block by block as each block
+    is read (for a compressed block: inflated, its bytes copied out, its buffer the next block's;
+    no copy of the whole records). A byte array longer than 8 bytes (a frame's data bytes) is held
+    as its first 8 bytes, plus the rest only for the blocks where the rest is not zero in every
+    record (a bus log without CAN FD frames: none). ``take`` and ``limit`` as :class:`_Records`."""
+
+    def __init__(self, fields: dict, tails: dict, n: int):
+        self.fields, self.tails, self.n = fields, tails, n
+        self._given: set = set()
+
+    def limit(self, n: int) -> None:
+        """Keep the first ``n`` records."""
+        if n < self.n:
+            self.fields = {k: v[:n] for k, v in self.fields.items()}
+            self.n = n
+
+    def take(self, off: int, k: int) -> np.ndarray:
+        key = (off, k)
+        if key in self.fields:  # a channel's own bytes (of a long byte array: its first 8)
+            a = self.fields[key]
+            if key in self._given or a.base is not None:
+                return np.array(a)  # a second caller gets its own
+            self._given.add(key)
+            return a
+        for (o, nb), a in self.fields.items():
+            tail = self.tails.get((o, nb))
+            if not (o <= off and off + k <= (o + nb if tail is None else tail[1])):
+                continue
+            out = np.zeros((self.n, k), np.uint8)
+            lo, hi = off - o, min(off + k - o, nb)
+            if hi > lo:
+                out[:, : hi - lo] = a[:, lo:hi]
+            if tail is not None and off + k > o + nb:
+                j0 = max(off, o + nb)  # the first byte asked for past the 8 kept in `fields`
+                for (b0, b1), cols in tail[2].items():  # the blocks where those bytes are not all zero
+                    b1 = min(b1, self.n)
+                    if b1 > b0:
+                        out[b0:b1, j0 - off:] = cols[j0 - (o + nb): off + k - (o + nb), : b1 - b0].T
+            return out
+        raise ValueError(f"bytes {off}..{off + k} of the record were not read")  # a reader bug, not the file's
 
 
 def _byte_plan(g: "_Group"):
-    """Which bytes of the group's records the reader needs, for :func:`_compact`: (a mask of the
-    bytes some channel covers, the byte ranges past the 8th of each byte array longer than 8
-    bytes (a frame's data bytes: zero past its length, so past the 8th in a block without CAN FD
-    frames)), or None to keep every byte."""
-    need = np.zeros(g.data_bytes + g.inval_bytes, bool)
-    tails = []
+    """The byte ranges of a group's records its channels cover, for :class:`_Fields`: {(offset,
+    nb): None, or for a byte array longer than 8 bytes (offset, 8): (its 9th byte, its end)}; None
+    when a channel lies past the record (the reader then says so as it takes it)."""
+    size = g.data_bytes + g.inval_bytes
+    ranges: dict = {}
     for _, c in _leaves(g.channels):
         nb = 8 if c.cn_type == 1 else (c.bit_offset + c.bit_count + 7) // 8
-        need[c.byte_offset: c.byte_offset + nb] = True
-        if c.cn_type != 1 and c.data_type == 10 and nb > 8 and c.byte_offset + nb <= need.size:
-            tails.append((c.byte_offset + 8, c.byte_offset + nb))
-    return None if need.all() and not tails else (need, tails)
+        if c.byte_offset + nb > size:
+            return None
+        if c.cn_type != 1 and c.data_type == 10 and nb > 8:
+            ranges[(c.byte_offset, 8)] = (c.byte_offset + 8, c.byte_offset + nb)
+        elif nb:
+            ranges.setdefault((c.byte_offset, nb), None)
+    return ranges
 
 
-def _compact(a: np.ndarray, plan):
-    """A transposed block's ``(size, m)`` bytes cut to what the reader needs (:func:`_byte_plan`),
-    copied: (the kept rows, where each byte went), or ``(a, None)`` when all of it is kept. A bus
-    log's 64 data bytes are mostly zero past the 8th: a block of 50,000 python-can records keeps
-    28 of its 84 bytes, and its inflated buffer is freed for the next block's."""
-    if plan is None:
-        return a, None
-    need, tails = plan
-    rows = np.where(need, 0, -2).astype(np.int64)
-    m = a.shape[1]
-    for t0, t1 in tails:
-        flat = a[t0:t1].reshape(-1)
-        w = flat.size // 8 * 8
-        if not np.count_nonzero(flat[:w].view(np.uint64)) and not np.count_nonzero(flat[w:]):
-            rows[t0:t1] = -1
-    keep = np.flatnonzero(rows == 0)
-    if keep.size == rows.size:
-        return a, None
-    rows[keep] = np.arange(keep.size)
-    out = np.empty((keep.size, m), np.uint8)
-    # runs of kept rows: each one contiguous copy
-    brk = np.flatnonzero(np.diff(keep) != 1) + 1
-    for lo, hi in zip(np.r_[0, brk], np.r_[brk, keep.size]):
-        out[lo:hi] = a[keep[lo]: keep[hi - 1] + 1]
-    return out, rows
-
-
-def _segments(f: _File, link: int, size: int, note: list, bytes_plan=None) -> _Records | None:
-    """The records of a sorted data group as :class:`_Records`, when every data block holds whole
-    records (as writers store them); None when records straddle blocks (then the joined stream is
-    read instead). A transposed block keeps the bytes ``bytes_plan`` (:func:`_byte_plan`) says."""
+def _segments(f: _File, link: int, size: int, note: list, ranges=None) -> _Records | _Fields | None:
+    """The records of a sorted data group, when every data block holds whole records (as writers
+    store them): as :class:`_Fields` of the byte ranges ``ranges`` (:func:`_byte_plan`), or
+    without them as :class:`_Records`; None when records straddle blocks (then the joined stream
+    is read instead)."""
     leaves: list = []
     _leaf_blocks(f, link, (b"##DT",), leaves, note, set())
     if leaves and f.unfin & 4 and leaves[-1][0] != b"##DZ" and leaves[-1][2] < f.size:
@@ -427,6 +433,9 @@ def _segments(f: _File, link: int, size: int, note: list, bytes_plan=None) -> _R
             if (end - d0) % size and not last:
                 return None
             plan.append(("dt", d0, end, False))
+    full = [(end - d0) // size if kind == "dt" else _dz_size(f, d0, end) // size for kind, d0, end, _ in plan]
+    if ranges is not None:
+        return _fields_of(f, plan, full, size, note, ranges)
     segs: list = [None] * len(plan)
 
     def fill(i):
@@ -437,14 +446,26 @@ def _segments(f: _File, link: int, size: int, note: list, bytes_plan=None) -> _R
         elif cols:
             raw = _inflate(f, d0, end, note, transposed=True)
             m = raw.size // size
-            segs[i] = (("cols", *_compact(raw[: m * size].reshape(size, m), bytes_plan)) if raw.size == m * size
-                       else ("rows", np.zeros((0, size), np.uint8)))
-            del raw  # (its buffer is the next block's)
+            segs[i] = ("cols", raw[: m * size].reshape(size, m)) if raw.size == m * size else ("rows", np.zeros((0, size), np.uint8))
         else:
             raw = _inflate(f, d0, end, note)
             m = raw.size // size
             segs[i] = ("rows", raw[: m * size].reshape(m, size))
 
+    _each(fill, plan)
+    # a block that came short (corrupt, or cut at the file's end): its whole records are kept and the
+    # blocks after it still hold whole records of their own, read as usual
+    for i in range(len(plan)):
+        a = segs[i][1]
+        m = a.shape[0] if segs[i][0] == "rows" else a.shape[1]
+        if m < full[i] and i < len(plan) - 1:
+            note.append(f"{full[i] - m} records of a damaged data block lost (the blocks after it are read)")
+    return _Records(segs, size)
+
+
+def _each(fill, plan) -> None:
+    """``fill(i)`` for every block of ``plan``: on a thread per core (zlib and ISA-L release the GIL)
+    when more than one block is compressed."""
     if sum(p[0] == "dz" for p in plan) > 1:
         import os
         from concurrent.futures import ThreadPoolExecutor
@@ -454,16 +475,64 @@ def _segments(f: _File, link: int, size: int, note: list, bytes_plan=None) -> _R
     else:
         for i in range(len(plan)):
             fill(i)
-    # a block that came short (corrupt, or cut at the file's end): its whole records are kept and the
-    # blocks after it still hold whole records of their own, read as usual
-    out = []
-    for i, (kind, d0, end, cols) in enumerate(plan):
-        out.append(segs[i])
-        m = _count(segs[i] if len(segs[i]) == 3 else (*segs[i], None))
-        full = (end - d0) // size if kind == "dt" else _dz_size(f, d0, end) // size
-        if m < full and i < len(plan) - 1:
-            note.append(f"{full - m} records of a damaged data block lost (the blocks after it are read)")
-    return _Records(out, size)
+
+
+def _fields_of(f: _File, plan: list, full: list, size: int, note: list, ranges: dict) -> _Fields:
+    """:class:`_Fields` of a sorted group's blocks (``plan`` as :func:`_segments` makes it, ``full``
+    the whole records each block states): each block read, and its fields copied out, on its own."""
+    starts = np.concatenate([[0], np.cumsum(full)]).astype(np.int64)
+    n = int(starts[-1])
+    fields = {key: np.empty((n, key[1]), np.uint8) for key in ranges}
+    tails = {key: (t[0], t[1], {}) for key, t in ranges.items() if t is not None}
+    got = [0] * len(plan)
+
+    def fill(i):
+        kind, d0, end, cols = plan[i]
+        s0 = int(starts[i])
+        if cols:  # transposed: byte j of every record is one contiguous run
+            raw = _inflate(f, d0, end, note, transposed=True)
+            m = raw.size // size
+            if raw.size != m * size or m > full[i]:  # a damaged block (the note says so): its records are lost
+                return
+            a = raw.reshape(size, m)
+            for (off, nb), dst in fields.items():
+                for j in range(nb):  # byte by byte: 2-3x a transposed copy of the field (measured)
+                    dst[s0: s0 + m, j] = a[off + j]
+            col_tails = [(blocks, a[t0:t1]) for t0, t1, blocks in tails.values()]
+        else:
+            if kind == "dt":
+                m = full[i]
+                rows = np.lib.stride_tricks.as_strided(f.buf[d0:], shape=(m, size), strides=(size, 1))
+            else:
+                raw = _inflate(f, d0, end, note)
+                m = min(raw.size // size, full[i])
+                rows = raw[: m * size].reshape(m, size)
+            for (off, nb), dst in fields.items():
+                dst[s0: s0 + m] = rows[:, off: off + nb]
+            col_tails = [(blocks, rows[:, t0:t1].T) for t0, t1, blocks in tails.values()]
+        for blocks, t in col_tails:
+            if t.size and (t.max() if not t.flags.c_contiguous else _nonzero(t)):
+                blocks[(s0, s0 + m)] = np.array(t, order="C")
+        got[i] = m
+
+    _each(fill, plan)
+    if got != full:  # a block came short (corrupt, or cut at the file's end): the whole records of each block, in order
+        for i in range(len(plan) - 1):
+            if got[i] < full[i]:
+                note.append(f"{full[i] - got[i]} records of a damaged data block lost (the blocks after it are read)")
+        new_starts = np.concatenate([[0], np.cumsum(got)]).astype(np.int64)
+        fields = {k: np.concatenate([v[starts[i]: starts[i] + got[i]] for i in range(len(plan))]) for k, v in fields.items()}
+        tails = {k: (t0, t1, {(int(new_starts[np.searchsorted(starts, b0)]), int(new_starts[np.searchsorted(starts, b0)]) + b1 - b0): c
+                              for (b0, b1), c in blocks.items()}) for k, (t0, t1, blocks) in tails.items()}
+        n = int(new_starts[-1])
+    return _Fields(fields, tails, n)
+
+
+def _nonzero(a: np.ndarray) -> bool:
+    """Whether a contiguous byte array holds a nonzero byte (8 at a time)."""
+    flat = a.reshape(-1)
+    w = flat.size // 8 * 8
+    return bool(np.count_nonzero(flat[:w].view(np.uint64)) or np.count_nonzero(flat[w:]))
 
 
 def _field_ints(take, c: _Channel) -> np.ndarray:
@@ -958,7 +1027,8 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note, take_
     raw_id = raw_id.astype(np.uint32) if raw_id.dtype.itemsize > 4 else raw_id.astype(np.uint32, copy=False)  # 32 bits at most
     ide = ints("IDE")
     ide = (raw_id & np.uint32(0x80000000)) != 0 if ide is None else ide.astype(bool)
-    ids = raw_id & np.uint32(0x1FFFFFFF)
+    # (the arrays the record fields were read into are this call's own: masked and shifted in place)
+    ids = np.bitwise_and(raw_id, np.uint32(0x1FFFFFFF), out=raw_id if raw_id.flags.writeable else None)
     bus = ints("BusChannel", np.zeros(n, np.uint8))
     edl = ints("EDL", np.zeros(n, np.uint8)).astype(bool)
     remote = g.kind == "CAN_RemoteFrame"
@@ -1031,7 +1101,8 @@ def _group_frames(f, g: _Group, take, n, groups, vlsd_stream, start, note, take_
     else:
         ubus = np.unique(bus)
         codes = np.searchsorted(ubus, bus).astype(np.int16) if ubus.size > 1 else np.zeros(n, np.int16)
-    fr = build_frames(t + start, codes, [f"CAN{int(b)}" for b in ubus], ids, ide, edl, np.full(n, err), np.full(n, remote),
+    t = np.add(t, start, out=t if t.flags.writeable and t.dtype == np.float64 else None)
+    fr = build_frames(t, codes, [f"CAN{int(b)}" for b in ubus], ids, ide, edl, np.full(n, err), np.full(n, remote),
                       dlen if dlen.dtype == np.uint8 else np.clip(dlen, 0, 255).astype(np.uint8), payload, lines_read=n,
                       source=str(f.path))
     return fr, (None if lost is None else ~lost)
