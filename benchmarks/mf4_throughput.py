@@ -16,6 +16,9 @@ asammdf from whole arrays, see floor.write_mf4). Timed as separate processes, pa
 * the per-frame baseline of cli_throughput.py (python-can LogReader + cantools per frame on the
   first 400k frames of the candump log, extrapolated).
 
+``--before DIR`` times the MF4 decode of another tcdiag tree too (say main's, before a change),
+interleaved with the rest. tcdiag runs as installed (compiled once; floor.as_installed).
+
 Printed: seconds (wall, and CPU summed over each process's threads and children) and the ratios. Goals (issue 27): MF4 decode ≥ 5× asammdf's extract_bus_logging
 and within 1.5× of the candump decode, at 1M and 4M frames; candump decode at 4M ≥ 15× the
 per-frame baseline.
@@ -48,13 +51,13 @@ print(json.dumps({"import": t1 - t0, "extract": t2 - t1, "to_parquet": t3 - t2})
 """
 
 
-def _run(cmd):
+def _run(cmd, env=None):
     """(wall s, CPU s of the process and its threads and children, stdout)."""
     import resource
 
     c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     dt = time.perf_counter() - t
     c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if r.returncode != 0:
@@ -71,6 +74,9 @@ def main() -> None:
                     help="also time a CANedge-style file of the same frames (unsorted, unfinalized, VLSD data bytes; "
                          "tests/mdf_writer.py writes it frame by frame: slow to build)")
     ap.add_argument("--from-source", action="store_true", help="run tcdiag from its source tree as it is (floor.as_installed)")
+    ap.add_argument("--before", type=Path, metavar="DIR",
+                    help="also time `tcdiag decode` of the MF4 file with the tcdiag package in DIR (DIR/tcdiag, e.g. "
+                         "`git archive main tcdiag | tar -x -C DIR`), interleaved with the rest: before / after in one run")
     args = ap.parse_args()
     from analyze_throughput import build_capture
     from decode_throughput import run_baseline
@@ -85,6 +91,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         print("tcdiag from its source tree" if args.from_source else as_installed(tmp))
+        before_env = None
+        if args.before:
+            import os
+            import shutil
+
+            shutil.copytree(args.before / "tcdiag", tmp / "before" / "tcdiag", ignore=shutil.ignore_patterns("__pycache__"))
+            subprocess.run([py, "-m", "compileall", "-q", str(tmp / "before")], check=True, capture_output=True)
+            before_env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp / "before"), os.environ.get("PYTHONPATH", "")]))
+            print(f"before: the tcdiag package of {args.before}, compiled the same way")
         for minutes in args.minutes:
             log = tmp / f"bus_{minutes:g}min.log"
             n = build_capture(log, minutes)
@@ -93,12 +108,13 @@ def main() -> None:
             for p in (log, mf4):
                 subprocess.run(["cat", str(p)], stdout=subprocess.DEVNULL)
             # interleaved (mf4, candump, asammdf, mf4, ...): on a shared machine each sees the same load
-            got = {"mf4": [], "candump": []}
+            got = {"mf4": [], "candump": []} | ({"before": []} if before_env else {})
             base = []
             for k in range(max(args.repeats, args.baseline_runs)):
-                for name, p in (("mf4", mf4), ("candump", log)):
-                    if k < args.repeats:
-                        got[name].append(_run([exe, "decode", str(p), "-o", str(tmp / f"{name}{k}")])[:2])
+                for name, p in (("mf4", mf4), ("candump", log), ("before", mf4)):
+                    if k < args.repeats and name in got:
+                        got[name].append(_run([exe, "decode", str(p), "-o", str(tmp / f"{name}{k}")],
+                                              before_env if name == "before" else None)[:2])
                 if k < args.baseline_runs:
                     dt, c, outp = _run([py, "-c", ASAMMDF, str(mf4), str(tmp / f"asammdf{k}.parquet"), *dbcs])
                     base.append((dt, json.loads(outp.strip().splitlines()[-1]), c))
@@ -116,6 +132,11 @@ def main() -> None:
                   f"{n / times['mf4'] / 1e6:.2f} M frames/s (CPU {cpu['mf4']:.2f} s)")
             print(f"  tcdiag decode CAPTURE.log (process, median of {args.repeats}): {times['candump']:.2f} s = "
                   f"{n / times['candump'] / 1e6:.2f} M frames/s (CPU {cpu['candump']:.2f} s)")
+            if before_env:
+                print(f"  before: tcdiag decode CAPTURE.mf4 (process, median of {args.repeats}): {times['before']:.2f} s "
+                      f"(CPU {cpu['before']:.2f} s) = {b_proc / times['before']:.1f}x asammdf's process "
+                      f"(by CPU {b_cpu / cpu['before']:.1f}x); after / before: wall {times['mf4'] / times['before']:.2f}, "
+                      f"CPU {cpu['mf4'] / cpu['before']:.2f}")
             print(f"  asammdf extract_bus_logging + to_dataframe().to_parquet (process, fastest of {args.baseline_runs}): "
                   f"{b_proc:.2f} s, CPU {b_cpu:.2f} s (import {b_parts['import']:.2f}, extract {b_parts['extract']:.2f}, "
                   f"to_parquet {b_parts['to_parquet']:.2f}); extract_bus_logging alone (open + extract): {b_extract:.2f} s")
