@@ -202,6 +202,20 @@ def test_blocks_with_and_without_fd_frames_equal_asammdf(tmp_path, buses, compre
     assert [r[2:] for r in ref] == [r[2:] for r in _ours(fr)]
 
 
+def test_zlib_reads_what_isal_reads(tmp_path, monkeypatch):
+    """The compressed blocks inflated by zlib (no ISA-L installed) give the same frames."""
+    import tcdiag.capture.mf4 as mf4
+
+    t, bus, ids, ide, dlen, data, fd = _blocks_of_mixed_traffic(60_000, fd_at=55_000)
+    p = _write_pycan_layout(tmp_path / "z.mf4", t, bus, ids, ide, dlen, data, fd)
+    first = read_mf4(p)
+    monkeypatch.setattr(mf4, "_ZLIB", __import__("zlib"))
+    again = read_mf4(p)
+    for k in ("timestamp_s", "arbitration_id", "is_extended", "is_fd", "dlc", "data", "channel"):
+        np.testing.assert_array_equal(getattr(first, k), getattr(again, k), err_msg=k)
+    assert len(again) == 60_000 and again.is_fd.sum() == fd.sum()
+
+
 def test_a_damaged_block_before_the_fd_frames_keeps_them_whole(tmp_path):
     """The first of three transposed blocks corrupt: its frames are lost and said so; the CAN FD
     frames of the last block (their bytes past the 8th kept for that block only) keep every byte."""

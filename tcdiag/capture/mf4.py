@@ -268,10 +268,12 @@ def _inflate(f: _File, d0: int, end: int, note: list, dst: np.ndarray | None = N
         note.append(f"a corrupt compressed {org} block (it claims {org_len} bytes from {len(comp)})")
         return empty
     try:
-        # (deflate's own bound caps what a bomb can give: 1032 x its compressed bytes). One byte more
-        # than the block's size: a buffer the output fills exactly makes ISA-L grow it (a copy) and
-        # shrink it again before it sees the stream's end (1.5-2x the time of the inflate, measured)
-        raw = (_decompressor().decompress(comp, bufsize=int(org_len) + 1) if not cut
+        # (deflate's own bound caps what a bomb can give: 1032 x its compressed bytes). For ISA-L one
+        # byte more than the block's size: a buffer the output fills exactly makes it grow the buffer
+        # (a copy) and shrink it again before it sees the stream's end; zlib is fastest with the exact
+        # size. 21 blocks of 4 MiB, CPU s: ISA-L 0.125 exact / 0.073 +1, zlib 0.152 exact / 0.26 +1
+        z = _decompressor()
+        raw = (z.decompress(comp, bufsize=max(int(org_len), 1) + (z is not zlib)) if not cut
                else zlib.decompressobj().decompress(comp, int(org_len)))
     except (zlib.error, _decompressor().error) as e:
         note.append(f"a corrupt compressed {org} block ({e})")
