@@ -136,7 +136,7 @@ def run_baseline(path: str, limit: int) -> dict:
             by_id[(m.frame_id, m.is_extended_frame)] = m
     n = 0
     cols: dict = {}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for msg in can.LogReader(path):
         m = by_id.get((msg.arbitration_id, msg.is_extended_id))
         if m is not None:
@@ -145,8 +145,8 @@ def run_baseline(path: str, limit: int) -> dict:
         n += 1
         if n >= limit:
             break
-    dt = time.perf_counter() - t0
-    return {"frames": n, "seconds": dt, "frames_per_s": n / dt}
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"frames": n, "seconds": dt, "frames_per_s": n / dt, "cpu_s": cpu}
 
 
 def other_formats(path: Path, n: int) -> dict:
