@@ -129,6 +129,115 @@ def test_python_can_mf4writer_files_equal_asammdf_frame_for_frame(tmp_path, leve
     assert bytes(fr.data[i, : fr.dlc[i]]) == bytes(m.data) and not fr.data[i, fr.dlc[i]:].any()
 
 
+def _write_pycan_layout(path, t, bus, ids, ide, dlen, data, edl, compression=2):
+    """A python-can MF4Writer-layout bus log (its CAN_DataFrame record: BusChannel, ID, IDE, DLC,
+    DataLength, 64 data bytes, Dir, EDL, BRS, ESI) written by asammdf from whole arrays, so that a
+    test can have many data blocks (asammdf cuts them at 4 MiB: ~50,000 records each)."""
+    import datetime as dt
+
+    from asammdf import Signal
+    from asammdf.blocks.v4_blocks import SourceInformation
+    from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS
+
+    f = "CAN_DataFrame."
+    dtype = np.dtype([(f + "BusChannel", "<u1"), (f + "ID", "<u4"), (f + "IDE", "<u1"), (f + "DLC", "<u1"),
+                      (f + "DataLength", "<u1"), (f + "DataBytes", "(64,)u1"), (f + "Dir", "<u1"), (f + "EDL", "<u1"),
+                      (f + "BRS", "<u1"), (f + "ESI", "<u1")])
+    rec = np.zeros(t.size, dtype)
+    rec[f + "BusChannel"], rec[f + "ID"], rec[f + "IDE"] = bus, ids | (ide.astype(np.uint32) << np.uint32(31)), ide
+    rec[f + "DataLength"], rec[f + "DataBytes"], rec[f + "EDL"] = dlen, data, edl
+    rec[f + "DLC"] = np.searchsorted([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64], dlen)
+    mdf = MDF(version="4.10")
+    mdf.header.start_time = dt.datetime.fromtimestamp(T0, dt.timezone.utc)
+    src = SourceInformation(source_type=SOURCE_BUS, bus_type=BUS_TYPE_CAN)
+    mdf.append(Signal(name="CAN_DataFrame", samples=rec, timestamps=t, source=src))
+    mdf.save(str(path), compression=compression, overwrite=True)
+    mdf.close()
+    return path
+
+
+def _blocks_of_mixed_traffic(n=130_000, buses=(1, 2, 7), fd_at=60_000):
+    """Frames for three data blocks: CAN FD frames in one block only (from ``fd_at``), classic
+    frames with stale bytes past their length in another, plain 8-byte traffic in the others."""
+    rng = np.random.default_rng(11)
+    t = np.cumsum(rng.uniform(0, 0.001, n))
+    bus = np.asarray(buses)[rng.integers(0, len(buses), n)]
+    ide = rng.random(n) < 0.7
+    ids = np.where(ide, rng.integers(0, 1 << 29, n), rng.integers(0, 2048, n)).astype(np.uint32)
+    dlen = np.where(rng.random(n) < 0.9, 8, rng.integers(0, 9, n))
+    data = np.zeros((n, 64), np.uint8)
+    data[:, :8] = rng.integers(0, 256, (n, 8))
+    fd = np.zeros(n, bool)
+    fd[fd_at:fd_at + 500:7] = True
+    dlen[fd] = rng.choice([12, 16, 24, 32, 48, 64], int(fd.sum()))
+    data[fd] = rng.integers(0, 256, (int(fd.sum()), 64))
+    data[1000:1200, 8:] = rng.integers(1, 256, (200, 56))  # stale bytes past an 8-byte frame's length, first block
+    data[:, :8] *= np.arange(8)[None, :] < dlen[:, None]  # (a classic frame's bytes past its length are zero...)
+    data[2000:2010, dlen[2000:2010].min():8] = 0xAA  # ...except a few: not the frame's
+    return t, bus, ids, ide, dlen, data, fd
+
+
+@pytest.mark.parametrize("buses,compression", [((1, 2, 7), 2), ((0, 40), 2), ((0, 40), 1), ((1, 2, 7), 0)])
+def test_blocks_with_and_without_fd_frames_equal_asammdf(tmp_path, buses, compression):
+    """Many data blocks (transposed + deflate, deflate, plain): the reader copies each block's
+    channel bytes out as it reads it, and of the 64 data bytes only the first 8 where the rest are
+    zero in the whole block. CAN FD frames lie in one block only, another block holds classic
+    frames with stale bytes past their length (not zero: kept, and zero in the frames), the
+    others are plain 8-byte traffic; the bus numbers are a few close ones, or far apart."""
+    n = 130_000  # three blocks
+    t, bus, ids, ide, dlen, data, fd = _blocks_of_mixed_traffic(n, buses)
+    p = _write_pycan_layout(tmp_path / "many.mf4", t, bus, ids, ide, dlen, data, fd, compression)
+    fr = read_capture(p)
+    assert not fr.ended_early and fr.skipped.total == 0 and len(fr) == n
+    assert fr.width == 64 and fr.is_fd.sum() == fd.sum()
+    assert fr.channels == [f"CAN{b}" for b in sorted(buses)]
+    np.testing.assert_array_equal(np.asarray(fr.channels)[fr.channel], [f"CAN{b}" for b in bus])
+    np.testing.assert_array_equal(fr.arbitration_id, ids)
+    np.testing.assert_array_equal(fr.is_extended, ide)
+    np.testing.assert_array_equal(fr.dlc, dlen)
+    want = np.where(np.arange(64)[None, :] < dlen[:, None], data, 0)
+    np.testing.assert_array_equal(fr.data, want)
+    np.testing.assert_allclose(fr.timestamp_s, T0 + t, rtol=0, atol=1e-6)
+    ref = _asammdf_frames(p)  # and asammdf's reading of the same file, frame for frame
+    assert [r[2:] for r in ref] == [r[2:] for r in _ours(fr)]
+
+
+def test_zlib_reads_what_isal_reads(tmp_path, monkeypatch):
+    """The compressed blocks inflated by zlib (no ISA-L installed) give the same frames."""
+    import tcdiag.capture.mf4 as mf4
+
+    t, bus, ids, ide, dlen, data, fd = _blocks_of_mixed_traffic(60_000, fd_at=55_000)
+    p = _write_pycan_layout(tmp_path / "z.mf4", t, bus, ids, ide, dlen, data, fd)
+    first = read_mf4(p)
+    monkeypatch.setattr(mf4, "_ZLIB", __import__("zlib"))
+    again = read_mf4(p)
+    for k in ("timestamp_s", "arbitration_id", "is_extended", "is_fd", "dlc", "data", "channel"):
+        np.testing.assert_array_equal(getattr(first, k), getattr(again, k), err_msg=k)
+    assert len(again) == 60_000 and again.is_fd.sum() == fd.sum()
+
+
+def test_a_damaged_block_before_the_fd_frames_keeps_them_whole(tmp_path):
+    """The first of three transposed blocks corrupt: its frames are lost and said so; the CAN FD
+    frames of the last block (their bytes past the 8th kept for that block only) keep every byte."""
+    n = 130_000
+    t, bus, ids, ide, dlen, data, fd = _blocks_of_mixed_traffic(n, fd_at=110_000)
+    p = _write_pycan_layout(tmp_path / "many.mf4", t, bus, ids, ide, dlen, data, fd)
+    raw = bytearray(p.read_bytes())
+    dz = [i for i in range(len(raw) - 4) if raw[i:i + 4] == b"##DZ"]
+    assert len(dz) == 3
+    raw[dz[0] + 48 + 100: dz[0] + 48 + 164] = bytes(64)
+    q = tmp_path / "bad.mf4"
+    q.write_bytes(bytes(raw))
+    fr = read_capture(q)
+    assert "corrupt compressed" in fr.ended_early and "records of a damaged data block lost" in fr.ended_early
+    keep = np.isin(np.round((T0 + t) * 1e6), np.round(fr.timestamp_s * 1e6))
+    assert keep.sum() == len(fr) and not keep[0] and keep[-1] and 0 < n - len(fr) <= 60_000
+    assert fr.is_fd.sum() == fd.sum() and fr.width == 64
+    np.testing.assert_array_equal(fr.arbitration_id, ids[keep])
+    np.testing.assert_array_equal(fr.dlc, dlen[keep])
+    np.testing.assert_array_equal(fr.data, np.where(np.arange(64)[None, :] < dlen[keep][:, None], data[keep], 0))
+
+
 def _canedge_columns(n=3000, fd=False, seed=3, regular=False):
     """Frames as a logger sees them: random ids, mostly 8 data bytes, remote and error frames
     between them; ``regular``: every frame 8 bytes, none remote or error (long runs of equal
