@@ -130,6 +130,21 @@ def test_blind_validation_small():
     assert s["median_param_rel_error"] <= 0.15
 
 
+def test_blind_validation_small_independent_plant():
+    """CI's small `gap validate --plant independent`: a clean bus and a single effect of a bus
+    simulated by tcdiag.plant (not the diagnosis's model). The clean bus must not be given a library
+    effect; every number of the table is computed from the cases."""
+    s = validate(cases=2, seed=7, plant="independent")
+    assert s["n_clean"] == 1 and s["n_single"] == 1 and s["cases"] == 2
+    clean = next(r for r in s["results"] if r["kind"] == "none")
+    assert clean["answer"] in (["none"], ["unexplained"]), clean
+    assert s["false_positive_rate"] == (0.0 if clean["answer"] == ["none"] else 1.0)
+    single = next(r for r in s["results"] if r["kind"] == "single")
+    assert single["true_effect_heldout_shrink"] is not None  # the true effect was a candidate and scored
+    assert sum(sum(row.values()) for row in s["confusion"].values()) == 2
+    assert all(r["plant"] == "independent" for r in s["results"])
+
+
 def test_cli_gap_diagnose_writes_everything(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tcdiag.cli", "gap", "diagnose", *map(str, OB), "-o", str(tmp_path), "--json"],
                        capture_output=True, text=True)

@@ -90,6 +90,17 @@ def calibrated_vehicle(veh: Vehicle, values: dict, name: str | None = None) -> V
                                description=f"{veh.name} calibrated on a district's buses (tcdiag gap calibrate)")
 
 
+def group_by_bus(paths) -> dict:
+    """Captures grouped by bus: the bus their sidecar (``NAME.meta.json`` / ``NAME.truth.json``)
+    names, else the folder they are in (one folder per bus, as loggers and `fleet` lay them out)."""
+    from .trips import _bus_of
+
+    out: dict = {}
+    for p in map(Path, paths):
+        out.setdefault(_bus_of(p) or p.parent.name, []).append(str(p))
+    return out
+
+
 def calibrate(buses: dict, vehicle=None, dbc_paths=None, workers: int | None = None, progress=None) -> tuple:
     """Calibrate the preset on ``buses`` ({bus: [trip paths or Trips]}); returns (vehicle, report)."""
     from .trips import Trip, load_trip
@@ -148,4 +159,4 @@ def write_calibration(v: Vehicle, report: dict, out_dir) -> dict:
     return {"vehicle": str(out / "vehicle.toml"), "calibration": str(out / "calibration.json")}
 
 
-__all__ = ["calibrate", "calibrated_vehicle", "write_calibration", "vehicle_toml", "PARAMS", "CalibrationError"]
+__all__ = ["group_by_bus", "calibrate", "calibrated_vehicle", "write_calibration", "vehicle_toml", "PARAMS", "CalibrationError"]

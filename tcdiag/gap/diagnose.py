@@ -48,6 +48,7 @@ ALL_CHANNELS = tuple(CHANNELS)
 OBJECTIVE = {"battery_terminal_power_w": 1500.0, "battery_voltage_v": 1.5, "motor_torque_nm": 15.0, "engine_speed_rpm": 40.0,
              "motor_speed_ratio": 0.005}  # scales; the ratio's is relative to its median
 RELATIVE = {"motor_torque_nm": 0.0, "battery_terminal_power_w": 0.0}  # proportional part of the scales (see _weights)
+SHIFT_MASK_S = 1.5  # observations this close to a logged gear change are left out of the objective (_near_shift)
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
@@ -218,8 +219,30 @@ def _weights(trips, n_obs):
                     w[:, ALL_CHANNELS.index(c)] = 1.0 / np.sqrt(sc ** 2 + (rel * x) ** 2)
                 else:
                     w[:, ALL_CHANNELS.index(c)] = 1.0 / sc
+        if SHIFT_MASK_S > 0 and tr.gear is not None:
+            w[_near_shift(tr, n)] = 0.0
         rows.append(w)
     return np.concatenate(rows)
+
+
+def _near_shift(trip: Trip, n: int) -> np.ndarray:
+    """Observations within :data:`SHIFT_MASK_S` of a logged gear change (ETC2). A backward model
+    shifts at once; a real shift ramps the ratio over half a second or more, dips the torque and
+    exchanges the turbine's and engine's momentum through the clutches. No effect of the library
+    lives there alone, and there model-form error is largest (on the independent plant's clean
+    buses 40-75 % of the objective in 12-26 % of the urban trips' time)."""
+    g = np.nan_to_num(np.asarray(trip.gear, float), nan=-1.0)
+    t_mid = 0.5 * (trip.t[1:] + trip.t[:-1])
+    ch = np.flatnonzero(np.diff(g) != 0) + 1
+    ch = ch[(g[ch] > 0) & (g[ch - 1] > 0)]  # a change between two known gears, not a gap in the log
+    near = np.zeros(t_mid.size, bool)
+    if ch.size:
+        tc = t_mid[ch]
+        i = np.searchsorted(tc, t_mid)
+        d = np.minimum(np.abs(t_mid - tc[np.clip(i, 0, tc.size - 1)]), np.abs(t_mid - tc[np.clip(i - 1, 0, tc.size - 1)]))
+        near = d < SHIFT_MASK_S
+    ob, nn = _obs_index(trip)
+    return (np.bincount(ob, weights=near.astype(float), minlength=nn) > 0)[:n]
 
 
 def _J_blocks(R, d: _Data):
@@ -464,8 +487,8 @@ def _speed_lag(trip: Trip, veh: Vehicle) -> float:
     motor/vehicle speed ratio is left out (it is the speed signal itself)."""
     sim = sim_channels(trip, veh, ())
     dt = float(np.median(trip.dt))
-    w = _weights([trip], [1])[0].copy()
-    w[ALL_CHANNELS.index("motor_speed_ratio")] = 0.0
+    w = _weights([trip], [_obs_index(trip)[1]])
+    w[:, ALL_CHANNELS.index("motor_speed_ratio")] = 0.0
     best, best_J = 0, np.inf
     for n in range(int(round(LAG_MAX_S / dt)) + 1):
         sh = {c: (np.concatenate([a[n:], np.repeat(a[-1:], n)]) if isinstance(a, np.ndarray) and a.size == trip.n_steps else a)

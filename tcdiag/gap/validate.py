@@ -206,7 +206,8 @@ def district_vehicle(buses: int, seed: int, base: Path, plant: str = "model", cy
 
 
 def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, out_dir=None, vehicle=None,
-             workers=None, progress=None, keep_files: bool = False, plant: str = "model", district: int = 0) -> dict:
+             workers=None, progress=None, keep_files: bool = False, plant: str = "model", district: int = 0,
+             holdout: str = "auto") -> dict:
     """Run ``cases`` withheld cases and score the diagnosis on them (see module doc). ``plant``:
     "model" (tcdiag's own vehicle model, varied per bus) or "independent" (:mod:`tcdiag.plant`).
     ``district``: that many clean buses of the plant calibrate the preset first (a district's clean
@@ -248,7 +249,7 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
             case = make_case_independent(k, crng, base, cycles=cycles, noise=noise, kind=kind, effect=name)
         else:
             case = make_case(k, crng, base, cycles=cycles, noise=noise, kind=kind, vehicle=vehicle, effect=name)
-        g = diagnose(case["trips"], vehicle=diag_vehicle, workers=workers, effects=case.get("candidates") or "all")
+        g = diagnose(case["trips"], vehicle=diag_vehicle, workers=workers, effects=case.get("candidates") or "all", holdout=holdout)
         s = g.summary
         answer = [e for e in s["effects"] if e not in ("none", "unexplained")]
         true_row = next((r for r in s["ranking"] if case["effects"] and r["effect"] == case["effects"][0]), None)
