@@ -1,0 +1,5 @@
+"""``python -m tcdiag``: the console script (tcdiag.cli.run)."""
+
+from .cli import run
+
+run()

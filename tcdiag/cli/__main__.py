@@ -1,0 +1,5 @@
+"""``python -m tcdiag.cli``: the console script."""
+
+from . import run
+
+run()
