@@ -1,10 +1,12 @@
-"""Bundled drive cycles (ADVISOR 2003 data files, NREL; the WVU cycles from West Virginia University)."""
+"""Bundled drive cycles (ADVISOR 2003 data files, NREL; the WVU cycles from West Virginia University).
+
+A drive cycle made from a capture's logged speed is the decoder's (:func:`tcdiag.decode.cycle_from_capture`):
+this module sits on the vehicle model's floor and imports nothing of the CAN side."""
 
 from __future__ import annotations
 
 from importlib import resources
 
-import numpy as np
 import pandas as pd
 
 MPH = 0.44704
@@ -41,20 +43,3 @@ def load_cycle(name_or_path: str) -> pd.DataFrame:
     else:
         v = df[cols["speed_m_s"]].to_numpy(float) / MPH
     return pd.DataFrame({"time_s": t, "speed_mph": v})
-
-
-def cycle_from_capture(path, dbc_paths=None, rate_hz: float = 1.0) -> pd.DataFrame:
-    """The vehicle speed of a decoded capture as a cycle (``time_s`` from 0, ``speed_mph``).
-
-    Gaps in the logged speed are held over (a drive cycle cannot have holes); a capture without
-    CCVS1 vehicle speed raises ValueError.
-    """
-    from .decode import decode_capture
-
-    _, dec, _ = decode_capture(path, dbc_paths)
-    if "vehicle_speed_kph" not in dec.signals or not np.isfinite(dec.signals["vehicle_speed_kph"].value).any():
-        raise ValueError(f"{path}: no vehicle speed (CCVS1 vehicle_speed_kph) in the capture to drive the simulation with")
-    w = dec.wide(rate_hz=rate_hz, signals=["vehicle_speed_kph"], method="linear")
-    v = w["vehicle_speed_kph"].ffill().bfill().fillna(0.0).to_numpy() / 1.609344
-    t = w["timestamp_s"].to_numpy()
-    return pd.DataFrame({"time_s": t - t[0], "speed_mph": np.maximum(v, 0.0)})

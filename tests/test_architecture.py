@@ -71,3 +71,41 @@ def test_the_checker_sees_a_forbidden_import(tmp_path):
         assert _imports(f) == {"jobs", "capture"}
     finally:
         f.unlink()
+
+
+def _component_imports(name: str) -> set:
+    """What a component of tcdiag (a package or a top-level module) imports of tcdiag's others."""
+    files = sorted((PKG / name).rglob("*.py")) if (PKG / name).is_dir() else [PKG / f"{name}.py"]
+    return set().union(*(_imports(f) for f in files if f.exists())) - {name, "__version__"}
+
+
+def _reach(name: str) -> set:
+    """Every component ``name`` imports, directly or through the components it imports."""
+    seen, todo = set(), [name]
+    while todo:
+        for n in _component_imports(todo.pop()) - seen:
+            seen.add(n)
+            todo.append(n)
+    return seen
+
+
+@pytest.mark.parametrize("floor", ["vehicle", "converter", "samples", "trace", "ledger", "units"])
+def test_the_physics_does_not_reach_the_can_side(floor):
+    """The vehicle model and what it stands on (drive cycles, the trace and ledger definitions, the
+    converter, units) import nothing of the CAN side, not even through a shared module: a drive cycle
+    from a capture is the decoder's (``tcdiag.decode.cycle_from_capture``)."""
+    bad = _reach(floor) & ({"capture", "decode", "synth", "analysis", "gap", "plant"} | ABOVE)
+    assert not bad, f"{floor} reaches {sorted(bad)}"
+
+
+def test_the_reach_checker_sees_an_indirect_import():
+    """The transitive checker can fail: a shared module importing decode is seen from vehicle."""
+    f = PKG / "_probe_tmp_shared.py"
+    g = PKG / "vehicle" / "_probe_tmp.py"
+    f.write_text("from .decode import decode_capture\n")
+    g.write_text("from .._probe_tmp_shared import decode_capture\n")
+    try:
+        assert "decode" in _reach("vehicle")
+    finally:
+        f.unlink()
+        g.unlink()

@@ -148,7 +148,7 @@ def test_fixtures_match_their_truth():
 
 
 def test_simulation_driven_by_a_logged_speed_trace():
-    from tcdiag.samples import cycle_from_capture
+    from tcdiag.decode import cycle_from_capture
 
     cyc = cycle_from_capture(FIX / "udds_hdv_baseline.log.xz")
     assert cyc.time_s.iloc[0] == 0 and cyc.time_s.diff().dropna().max() == pytest.approx(1.0)

@@ -44,7 +44,7 @@ def simulate(
 
     try:
         if trace is not None:
-            from ..samples import cycle_from_capture
+            from ..decode import cycle_from_capture
 
             cycle = cycle_from_capture(trace)
         if compare_effect:

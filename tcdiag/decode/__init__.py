@@ -2,10 +2,10 @@
 
 from .dbc import DBCSet, bundled_dbc_paths, j1939_pgn, load_dbcs
 from .decoder import DecodedCapture, Decoder, SignalSeries
-from .pipeline import decode_capture
+from .pipeline import cycle_from_capture, decode_capture
 
 __all__ = ["DBCSet", "bundled_dbc_paths", "j1939_pgn", "load_dbcs", "DecodedCapture", "Decoder", "SignalSeries",
-           "decode_capture"]
+           "decode_capture", "cycle_from_capture"]
 
 
 # ``tcdiag.decode`` is both this package and the notebook call ``tcdiag.decode(path)``: importing the

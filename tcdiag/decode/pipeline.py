@@ -4,12 +4,16 @@ written to: :mod:`tcdiag.jobs.decode`)."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..capture import read_capture
 from .dbc import load_dbcs
 from .decoder import Decoder
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def decode_capture(path, dbc_paths=None, fmt=None, strict=False, source_filter=None, signal_map=None):
@@ -19,6 +23,23 @@ def decode_capture(path, dbc_paths=None, fmt=None, strict=False, source_filter=N
     frames = read_capture(path, fmt=fmt, strict=strict)
     decoded = Decoder(dbcs, source_filter=source_filter).decode(frames)
     return frames, decoded, dbcs
+
+
+def cycle_from_capture(path, dbc_paths=None, rate_hz: float = 1.0) -> pd.DataFrame:
+    """The vehicle speed of a decoded capture as a cycle (``time_s`` from 0, ``speed_mph``).
+
+    Gaps in the logged speed are held over (a drive cycle cannot have holes); a capture without
+    CCVS1 vehicle speed raises ValueError. (``tcdiag simulate --trace``.)
+    """
+    import pandas as pd
+
+    _, dec, _ = decode_capture(path, dbc_paths)
+    if "vehicle_speed_kph" not in dec.signals or not np.isfinite(dec.signals["vehicle_speed_kph"].value).any():
+        raise ValueError(f"{path}: no vehicle speed (CCVS1 vehicle_speed_kph) in the capture to drive the simulation with")
+    w = dec.wide(rate_hz=rate_hz, signals=["vehicle_speed_kph"], method="linear")
+    v = w["vehicle_speed_kph"].ffill().bfill().fillna(0.0).to_numpy() / 1.609344
+    t = w["timestamp_s"].to_numpy()
+    return pd.DataFrame({"time_s": t - t[0], "speed_mph": np.maximum(v, 0.0)})
 
 
 from .._procs import discard, fork_pool, ship, unship  # noqa: E402
