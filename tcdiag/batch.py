@@ -19,7 +19,7 @@ POOL_FROM = 8  # captures from which a pool pays for its workers' start-up (meas
 
 def expand(paths) -> list[Path]:
     """Files as given; folders searched recursively for capture names (sorted)."""
-    from .fleet.sources import is_capture_name
+    from .capture.formats import is_capture_name
 
     out: list[Path] = []
     for p in paths:

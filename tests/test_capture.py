@@ -415,3 +415,54 @@ def test_clock_in_order_check_equals_the_plain_one(steps, block):
         got = in_order(t, block=block)
     plain = bool(np.isfinite(t).all() and (d >= 0).all() and (d <= JUMP_S).all())
     assert got == plain
+
+
+WRITERS = {"candump-log": (".log", can.CanutilsLogWriter), "asc": (".asc", can.ASCWriter), "blf": (".blf", can.BLFWriter),
+           "trc": (".trc", can.TRCWriter), "csv": (".csv", can.CSVWriter), "mf4": (".mf4", can.MF4Writer)}
+
+
+@pytest.mark.parametrize("fmt", sorted(WRITERS))
+def test_the_format_registry_names_and_sniffs_every_format(tmp_path, fmt):
+    """One registry (tcdiag.capture.formats): a file python-can's writer made is known by its name
+    (also compressed) and, renamed to say nothing, by its content where the format has a
+    signature; TRC and CSV have none and are refused in one line. read_capture reads the renamed
+    file by its format name as it reads the named one."""
+    from tcdiag.capture.formats import BY_NAME, REGISTRY, format_of_name, is_capture_name, sniff
+
+    _, msgs = _messages(5)
+    suffix, writer = WRITERS[fmt]
+    p = tmp_path / f"cap{suffix}"
+    _write(msgs, p, writer)
+    assert detect_format(p) == fmt and is_capture_name(p)
+    assert format_of_name(tmp_path / f"x{suffix.upper()}.gz") == (None if fmt == "candump-log" else fmt)
+    anon = tmp_path / "capture.bin"
+    anon.write_bytes(p.read_bytes())
+    assert not is_capture_name(anon)
+    if fmt in ("trc", "csv"):
+        assert BY_NAME[fmt].magic == () and BY_NAME[fmt].sniff is None
+        with pytest.raises(CaptureFormatError, match="cannot tell the capture format"):
+            detect_format(anon)
+    else:
+        assert detect_format(anon) == fmt == sniff(p.read_bytes()[:8192])
+    a, b = read_capture(p), read_capture(anon, fmt=fmt)
+    np.testing.assert_array_equal(a.arbitration_id, b.arbitration_id)
+    assert len(a) == len(msgs)
+    assert [f.name for f in REGISTRY if f.name == fmt] == [fmt]  # one row per format
+
+
+def test_batch_and_fleet_find_the_same_captures(tmp_path):
+    """A folder's captures are the same for `decode DIR` / `analyze DIR` (batch.expand) and for the
+    fleet (fleet.sources.discover): both ask the registry; what it does not name is left out."""
+    from tcdiag.batch import expand
+    from tcdiag.fleet.sources import discover
+
+    names = ["a.log", "b.log.gz", "c.asc", "d.BLF", "e.trc.xz", "f.csv", "g.mf4", "h.mdf", "i.candump.bz2",
+             "notes.txt", "j.log.zip", "k.parquet", "l"]
+    d = tmp_path / "dist" / "bus1"
+    d.mkdir(parents=True)
+    for n in names:
+        (d / n).write_bytes(b"")
+    got = {p.name for p in expand([tmp_path])}
+    assert got == {"a.log", "b.log.gz", "c.asc", "d.BLF", "e.trc.xz", "f.csv", "g.mf4", "h.mdf", "i.candump.bz2"}
+    sources, ignored, _ = discover([tmp_path])
+    assert {Path(s.path).name for s in sources} == got

@@ -1,4 +1,5 @@
-"""Capture readers: one entry point, a registry keyed by suffix, content sniffing for the rest.
+"""Capture readers: one entry point over the format registry (:mod:`tcdiag.capture.formats`: suffixes,
+magic bytes and content sniffing, reader).
 
 >>> from tcdiag.capture import read_capture
 >>> frames = read_capture("bus.log")          # doctest: +SKIP
@@ -12,21 +13,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from ..errors import CaptureFormatError
-from .candump import read_candump_log, read_candump_screen, sniff_candump
+from .formats import BY_NAME, NAMES, format_of_name, read_head, sniff
 from .frames import Frames, SkipReport
-from .mf4 import read_mf4
-from .pycan import read_python_can
 
-FORMATS = {
-    "candump-log": read_candump_log,
-    "candump-screen": read_candump_screen,
-    "asc": lambda p, strict=False: read_python_can(p, strict, ".asc"),
-    "blf": lambda p, strict=False: read_python_can(p, strict, ".blf"),
-    "trc": lambda p, strict=False: read_python_can(p, strict, ".trc"),
-    "csv": lambda p, strict=False: read_python_can(p, strict, ".csv"),
-    "mf4": read_mf4,
-}
-SUFFIXES = {".asc": "asc", ".blf": "blf", ".trc": "trc", ".csv": "csv", ".mf4": "mf4", ".mdf": "mf4"}
+FORMATS = {n: BY_NAME[n] for n in NAMES}  # name -> CaptureFormat (tcdiag.capture.formats: the one registry)
 
 
 def is_stream(path) -> bool:
@@ -79,24 +69,13 @@ def detect_format(path: str | Path) -> str:
         raise CaptureFormatError(f"capture not found: {p}")
     if p.is_dir():
         raise CaptureFormatError(f"{p}: is a folder; give a capture file (for a folder of captures: tcdiag fleet ingest)")
-    suffixes = [s.lower() for s in p.suffixes]
-    if suffixes and suffixes[-1] in (".gz", ".xz", ".bz2"):
-        suffixes = suffixes[:-1]
-    if suffixes and suffixes[-1] in SUFFIXES:
-        return SUFFIXES[suffixes[-1]]
-    from .candump import open_maybe_gzip
-
-    with open_maybe_gzip(p) as fh:
-        head = fh.read(8192)
-    if head[:4] == b"LOGG":
-        return "blf"
-    if head[:3] == b"MDF" or head[:8] == b"UnFinMF ":  # an unfinalized MDF 4 (as CANedge loggers write)
-        return "mf4"
-    kind = sniff_candump(head)
+    named = format_of_name(p)
+    if named:
+        return named
+    head = read_head(p)
+    kind = sniff(head)
     if kind:
         return kind
-    if b"date " in head[:200].lower() and b"base " in head[:400].lower():
-        return "asc"
     if not head.strip():
         return "candump-log"  # empty: let the reader report it
     raise CaptureFormatError(
@@ -120,12 +99,7 @@ def read_capture(path: str | Path, fmt: str | None = None, strict: bool = False,
     fmt = fmt or detect_format(path)
     if fmt not in FORMATS:
         raise CaptureFormatError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
-    if fmt == "candump-log":
-        return FORMATS[fmt](path, strict=strict, on_read=on_read)
-    fr = FORMATS[fmt](path, strict=strict)
-    if on_read is not None:
-        on_read()
-    return fr
+    return FORMATS[fmt].read(path, strict=strict, on_read=on_read)
 
 
 __all__ = ["Frames", "SkipReport", "read_capture", "detect_format", "materialized", "is_stream", "FORMATS"]

@@ -74,7 +74,9 @@ def read_python_can(path: str | Path, strict: bool = False, fmt: str | None = No
     fr.skipped = rep
     fr.ended_early = ended
     if n == 0 and not ended and path.stat().st_size > 0:
-        kind = {".asc": "Vector ASC", ".blf": "BLF", ".trc": "PEAK TRC", ".csv": "python-can CSV"}[suffix]
+        from .formats import BY_SUFFIX
+
+        kind = BY_SUFFIX[suffix].kind
         hint = _sniff_hint(path)
         raise CaptureFormatError(f"{path}: not a {kind} file: python-can's {READERS[suffix]} finds no frame in it"
                                  + (f" ({rep.describe()})" if rep.total else "") + (f"; its content looks like {hint}" if hint else "")
@@ -89,21 +91,14 @@ def read_python_can(path: str | Path, strict: bool = False, fmt: str | None = No
 
 
 def _sniff_hint(path) -> str:
-    from .candump import open_maybe_gzip, sniff_candump
+    """What a file's content looks like (the format registry's sniffing), or ""."""
+    from .formats import BY_NAME, read_head, sniff
 
     try:
-        with open_maybe_gzip(path) as fh:
-            head = fh.read(8192)
+        k = sniff(read_head(path))
     except Exception:
         return ""
-    k = sniff_candump(head)
-    if k:
-        return {"candump-log": "a candump -l log", "candump-screen": "candump screen output"}.get(k, k)
-    if head[:4] == b"LOGG":
-        return "a BLF file"
-    if b"date " in head[:200].lower() and b"base " in head[:400].lower():
-        return "a Vector ASC file"
-    return ""
+    return BY_NAME[k].looks_like if k else ""
 
 
 def _assemble(ts, ch, ids, ext, fd, err, rtr, dlc, payloads, n, source) -> Frames:

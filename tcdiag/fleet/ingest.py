@@ -102,9 +102,10 @@ def ingest(srcs, store_path, manifest=None, workers: int | None = None, schedule
     rows = load_manifest(manifest) if manifest else None
     sources, ignored, dangling = discover(srcs, exclude=[manifest], skip_dirs=[store_path])
     if not sources:
+        from ..capture.formats import capture_names_text
+
         raise FleetError("no captures found in " + ", ".join(map(str, srcs)) +
-                         (f" ({len(ignored)} files ignored by name: captures end in .log, .asc, .blf, .trc, .csv, .mf4, "
-                          ".gz/.xz/.bz2 of those)" if ignored else ""))
+                         (f" ({len(ignored)} files ignored by name: captures end in {capture_names_text()})" if ignored else ""))
     store = Store(store_path, create=True)
     lock = StoreLock(store)
     t_wait = time.time()

@@ -25,10 +25,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..capture.formats import format_of_name, is_capture_name
 from ..errors import TcdiagError
 
-CAPTURE_SUFFIXES = {".log", ".candump", ".asc", ".blf", ".trc", ".csv", ".mf4", ".mdf"}
-COMPRESSED = {".gz", ".xz", ".bz2"}
 
 
 class FleetError(TcdiagError, ValueError):
@@ -47,15 +46,6 @@ class Source:
     date: str | None = None  # from the manifest, if it says
     how: str = ""            # "manifest:pattern", "manifest:serial", "layout", ""
     digest: str | None = None
-
-
-def is_capture_name(p: Path) -> bool:
-    """True for a capture's file name (.log, .asc, .blf, .trc, .csv, .mf4, .mdf, .candump; also
-    compressed)."""
-    suf = [s.lower() for s in p.suffixes]
-    if suf and suf[-1] in COMPRESSED:
-        suf = suf[:-1]
-    return bool(suf) and suf[-1] in CAPTURE_SUFFIXES
 
 
 def _walk(root: Path, skip: set):
@@ -202,16 +192,13 @@ def capture_start_s(path) -> float | None:
     takes it: local time, parsed by that reader, in this machine's zone). For captures whose
     frames carry times from their file's start (an ASC's are relative), this dates the trip."""
     p = Path(path)
-    suf = [x.lower() for x in p.suffixes]
-    if suf and suf[-1] in COMPRESSED:
-        suf = suf[:-1]
-    kind = suf[-1] if suf else ""
+    kind = format_of_name(p)
     try:
-        if kind in (".mf4", ".mdf"):
+        if kind == "mf4":
             from ..capture.mf4 import header_start_s
 
             return header_start_s(p)
-        if kind == ".asc":
+        if kind == "asc":
             import re
 
             from can.io.asc import ASCReader
