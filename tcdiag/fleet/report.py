@@ -214,11 +214,6 @@ def _med(x):
     return float(np.median(x)) if x.size else None
 
 
-STYLE = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
-table{border-collapse:collapse;margin:1em 0;font-size:14px}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}
-th{background:#f3f3f3}td.l,th.l{text-align:left}tr.out{background:#fdecea}.note{color:#555;font-size:14px}"""
-
-
 def _f(x, d=2, unit=""):
     return "—" if x is None else f"{x:,.{d}f}{unit}"
 
@@ -238,14 +233,11 @@ def render_district(name, trips, buses, stats, wk, figs, files) -> str:
     outs = "".join(f"<li><b>{e(b['bus'])}</b>: {e(b['stands_out'])}" +
                    (f" — gap diagnosis: {e(b['gap_answer'])}" if b["gap_answer"] else " — gap diagnosis not run (ingest with --gap)")
                    + "</li>" for b in out) or "<li>none</li>"
-    fig_html, first = [], True
-    for k, f in figs.items():
-        fig_html.append(f'<div class="fig" id="fig-{k}">' + f.to_html(full_html=False, include_plotlyjs="inline" if first else False,
-                                                                     div_id=f"plot-{k}") + "</div>")
-        first = False
+    from ..jobs.page import figure_blocks, page
+
+    fig_html = figure_blocks(figs)
     dates = [str(trips.date.min()), str(trips.date.max())] if len(trips) else ["—", "—"]
-    return f"""<!doctype html><html><head><meta charset="utf-8"><title>tcdiag fleet — {e(name)}</title><style>{STYLE}</style></head><body>
-<p><a href="index.html">← all districts</a></p>
+    return page(f"tcdiag fleet — {name}", f"""<p><a href="index.html">← all districts</a></p>
 <h1>District {e(name)}</h1>
 <p>{len(buses)} buses, {len(trips):,} trips, {_f(sum(b['miles'] for b in buses), 1)} mi, {e(dates[0])} – {e(dates[-1])}.
 District median {_f(stats['median'], 3)} kWh/mi from the cells; a bus stands out above {_f(stats['threshold'], 3)} kWh/mi.</p>
@@ -261,8 +253,7 @@ names an effect the model lacks. The shrink is the share of the held-out objecti
 <p class="note">Converter loss and engine braking while the motor drives, as shares of the motor's traction work (together never
 above 100 %; of the net battery energy they reached 74 % + 30 % on short city cycles whose regeneration refills the pack); overrun time: share of the trip time
 in regime 3. Tables: {', '.join(f'<a href="{e(quote(Path(p).name))}">{e(Path(p).name)}</a>' for p in files)}.</p>
-{''.join(fig_html)}
-</body></html>"""
+{''.join(fig_html)}""")
 
 
 def render_index(dists: list[dict]) -> str:
@@ -271,11 +262,12 @@ def render_index(dists: list[dict]) -> str:
     rows = "".join(f"<tr><td class='l'><a href='{e(quote(d['file']))}'>{e(d['district'])}</a></td><td>{d['buses']}</td><td>{d['trips']}</td>"
                    f"<td>{_f(d['miles'], 1)}</td><td>{_f(d['median_pack_kwh_per_mile'], 3)}</td><td>{d['stand_out']}</td>"
                    f"<td class='l'>{e(_names(d['stand_out_buses']))}</td></tr>" for d in dists)
-    return f"""<!doctype html><html><head><meta charset="utf-8"><title>tcdiag fleet report</title><style>{STYLE}</style></head><body>
-<h1>Fleet report</h1><p>{len(dists)} districts, {sum(d['buses'] for d in dists)} buses, {sum(d['trips'] for d in dists)} trips.
+    from ..jobs.page import page
+
+    return page("tcdiag fleet report", f"""<h1>Fleet report</h1><p>{len(dists)} districts, {sum(d['buses'] for d in dists)} buses, {sum(d['trips'] for d in dists)} trips.
 Table: <a href="districts.csv">districts.csv</a>.</p>
 <table><tr><th class='l'>district</th><th>buses</th><th>trips</th><th>mi</th><th>median kWh/mi (cells)</th><th>stand out</th><th class='l'>buses</th></tr>
-{rows}</table></body></html>"""
+{rows}</table>""")
 
 
 BUS_COLS = ["rank", "bus", "trips", "miles", "hours", "pack_kwh_per_mile", "kwh_per_mile", "vs_district_pct", "robust_z",

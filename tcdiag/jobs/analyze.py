@@ -160,15 +160,9 @@ def render_report(capture, analysis, figs, divs: dict | None = None) -> str:
     for k in figs:
         fig_html.append(f'<section class="fig" id="fig-{k}">' + divs[k] + "</section>")
     cap = L.get("capture", {})
-    return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>tcdiag report — {html.escape(Path(str(capture)).name)}</title>
-<style>
-body{{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2rem auto;max-width:1100px;color:#222}}
-table{{border-collapse:collapse;margin:1rem 0}} th,td{{border-bottom:1px solid #ddd;padding:.3rem .8rem;text-align:left}}
-th{{font-weight:600}} h1{{font-size:1.6rem}} h2{{margin-top:2rem;font-size:1.25rem}} .fig{{margin:1.5rem 0}}
-code{{background:#f4f4f4;padding:0 .2rem}}
-</style></head><body>
-<h1>Torque converter and engine braking: {html.escape(Path(str(capture)).name)}</h1>
+    from .page import page
+
+    return page(f"tcdiag report — {Path(str(capture)).name}", f"""<h1>Torque converter and engine braking: {html.escape(Path(str(capture)).name)}</h1>
 <p>tcdiag {__version__} · {cap.get('frames', 0):,} frames · {cap.get('rate_hz', '')} Hz analysis grid ·
 converter model: drive <code>{html.escape(L['method']['drive_model'])}</code>, overrun <code>{html.escape(L['method']['overrun_model'])}</code>
 ({html.escape(L['method']['geometry'])}) · vehicle <code>{html.escape(L['method']['vehicle'])}</code></p>
@@ -187,9 +181,7 @@ converter model: drive <code>{html.escape(L['method']['drive_model'])}</code>, o
 <p>Skipped input lines: {cap.get('skipped', {}).get('total', 0)} · frames of unknown ids: {cap.get('unknown_frames', 0):,}.</p>
 <h2>Ledger</h2><p>Every entry by its one definition (<code>tcdiag.trace</code>); the whole ledger is in
 <code>ledger.json</code> beside this page.</p>
-<table id="ledger"><tr><th>entry</th><th>value</th><th>definition</th></tr>{_ledger_rows(L)}</table>
-</body></html>
-"""
+<table id="ledger"><tr><th>entry</th><th>value</th><th>definition</th></tr>{_ledger_rows(L)}</table>""")
 
 
 def run_analyze(capture, out_dir, dbc=None, vehicle=None, rate_hz=20.0, drive_model="physics", overrun_model="physics",

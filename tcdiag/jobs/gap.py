@@ -113,16 +113,11 @@ def render(g, figs) -> str:
                       f"<td>{w['share_of_time']:.2f}</td><td>{w['residual_wh']:+.0f}</td></tr>" for w in s["where"])
     segs = "\n".join(f"<tr><td>{html.escape(x['trip'])}</td><td>{x['start_s']:.0f}</td><td>{x['end_s']:.0f}</td><td>{x['residual_wh']:+.1f}</td></tr>"
                      for x in s["segments"])
-    fig_html = []
-    first = True
-    for k, f in figs.items():
-        fig_html.append(f'<div class="fig" id="fig-{k}">' + f.to_html(full_html=False, include_plotlyjs="inline" if first else False, div_id=f"plot-{k}") + "</div>")
-        first = False
+    from .page import figure_blocks, page
+
+    fig_html = figure_blocks(figs)
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in s["notes"])
-    return f"""<!doctype html><html><head><meta charset="utf-8"><title>tcdiag gap diagnosis</title>
-<style>body{{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;color:#222}} table{{border-collapse:collapse;margin:1em 0}}
-td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}} td:first-child,th:first-child{{text-align:left}} .answer{{font-size:1.3em;font-weight:600}}</style>
-</head><body><h1>Sim-to-real gap diagnosis</h1>
+    return page("tcdiag gap diagnosis", f"""<h1>Sim-to-real gap diagnosis</h1>
 <p class="answer" id="answer">{html.escape(s['answer'])}</p>
 <p>Effects: <b id="effects">{html.escape(', '.join(s['effects']))}</b>. Held out: {html.escape(s['holdout'])}. Vehicle preset: {html.escape(s['vehicle'])}.
 Compared channels: {html.escape(', '.join(s['channels_compared']))}.</p>
@@ -138,4 +133,4 @@ Compared channels: {html.escape(', '.join(s['channels_compared']))}.</p>
 <h2>Top segments</h2><table><tr><th>trip</th><th>start s</th><th>end s</th><th>battery Wh</th></tr>{segs}</table>
 {''.join(fig_html)}
 <h2>Notes</h2><ul>{notes}</ul>
-<p>tcdiag {__version__}; method: docs/gap.md.</p></body></html>"""
+<p>tcdiag {__version__}; method: docs/gap.md.</p>""")
