@@ -61,6 +61,14 @@ def names(paths: list[Path]) -> list[str]:
     return out
 
 
+def _error_line(e: Exception, spec: dict) -> str:
+    """A capture's error in one line, the options it names spelled as the caller's ``flags`` say."""
+    from .errors import TcdiagError
+
+    text = e.text(spec.get("flags")) if isinstance(e, TcdiagError) else str(e)
+    return f"{type(e).__name__}: {text}".splitlines()[0]
+
+
 def _analyze_job(spec: dict) -> dict:
     from ._tuning import tune_malloc
     from .jobs.analyze import run_analyze
@@ -78,7 +86,7 @@ def _analyze_job(spec: dict) -> dict:
                     converter_loss_wh=L["converter_loss_wh"], engine_braking_wh=L["engine_braking_wh"],
                     kwh_per_mile=L.get("kwh_per_mile"), notes=a.notes, files={k: rd.final(v) for k, v in paths.items()})
     except Exception as e:  # one capture's failure is reported, the others go on
-        return dict(base, ok=False, error=f"{type(e).__name__}: {e}".splitlines()[0])
+        return dict(base, ok=False, error=_error_line(e, spec))
 
 
 def _decode_job(spec: dict) -> dict:
@@ -100,23 +108,24 @@ def _decode_job(spec: dict) -> dict:
         return dict(base, ok=True, frames=len(frames), signals=len(decoded.signals), skipped=frames.skipped.total,
                     files={k: rd.final(v) for k, v in summary["files"].items()})
     except Exception as e:
-        return dict(base, ok=False, error=f"{type(e).__name__}: {e}".splitlines()[0])
+        return dict(base, ok=False, error=_error_line(e, spec))
 
 
 def run_many(kind: str, captures: list[Path], out_dir, kw: dict, force: bool = False, workers: int | None = None,
-             command: str = "", on_result=None) -> dict:
-    """Run ``analyze`` or ``decode`` over captures; results in input order and in DIR/batch.json."""
+             command: str = "", on_result=None, flags: dict | None = None) -> dict:
+    """Run ``analyze`` or ``decode`` over captures; results in input order and in DIR/batch.json.
+    ``flags``: how a capture's error names options (tcdiag.errors.render; the CLI's flags)."""
     from .outdir import BatchDir
 
     out = Path(out_dir)
     with BatchDir(out, force, command, expect=("batch.json",)) as bd:
-        return _run_many(bd, kind, captures, out, kw, force, workers, command, on_result)
+        return _run_many(bd, kind, captures, out, kw, force, workers, command, on_result, flags)
 
 
-def _run_many(bd, kind, captures, out, kw, force, workers, command, on_result) -> dict:
+def _run_many(bd, kind, captures, out, kw, force, workers, command, on_result, flags=None) -> dict:
     from .fleet import executor
 
-    specs = [{"capture": str(c), "out": str(out / n), "force": force, "command": command, "kw": kw, "i": i}
+    specs = [{"capture": str(c), "out": str(out / n), "force": force, "command": command, "kw": kw, "i": i, "flags": flags}
              for i, (c, n) in enumerate(zip(captures, names(captures)))]
     job = _analyze_job if kind == "analyze" else _decode_job
     if workers is None:

@@ -732,8 +732,11 @@ def test_every_numeric_option_is_checked(tmp_path, small_log):
     from tcdiag.capture.clock import check_grid
     from tcdiag.errors import CaptureFormatError
 
-    with pytest.raises(CaptureFormatError, match="lower --rate"):
+    with pytest.raises(CaptureFormatError, match="lower rate_hz") as ei:  # the library names its keyword,
         check_grid(0.0, 36000.0, 1000.0, 40)
+    from tcdiag.cli._shared import error_text
+
+    assert error_text(ei.value).endswith("lower --rate")  # the command line its flag
 
 
 # -- the system says no: permission, a full disk, a file-size limit ----------------------------------

@@ -195,7 +195,7 @@ def test_bad_lines_are_counted_and_good_frames_survive(tmp_path):
     # decoding keeps working on what survived
     out = Decoder().decode(fr)
     assert out.signals["engine_speed_rpm"].value.size == 6
-    with pytest.raises(CaptureFormatError, match="--strict"):
+    with pytest.raises(CaptureFormatError, match=r"\(strict=True\)$"):
         read_capture(p, strict=True)
 
 

@@ -65,6 +65,28 @@ def test_decode_strict_fails_on_bad_lines(tmp_path):
     assert r.exit_code == 2 and "--strict" in r.output
 
 
+def test_domain_errors_name_keywords_and_the_cli_its_flags(tmp_path):
+    """The domain names an option by its keyword (tcdiag.errors.option); the library's message says
+    the keyword, the command line's (one capture, or each of a batch in batch.json) the flag."""
+    from tcdiag.converter.tables import solve_point
+    from tcdiag.errors import IndeterminateModeError
+
+    with pytest.raises(IndeterminateModeError) as ei:
+        solve_point("known-torques", "physics", None, {"tau_i": 100.0, "tau_t": 100.0})
+    assert str(ei.value).endswith("(known-turbine: tau_t omega_t, known-impeller: tau_i omega_i, or known-speeds: omega_i omega_t).")
+    assert "\x1f" not in str(ei.value) and "--" not in str(ei.value)
+    from tcdiag.fixtures import BAD_LINES
+
+    bad, good = tmp_path / "bad.log", tmp_path / "good.log"
+    bad.write_text(BAD_LINES)
+    good.write_text(BAD_LINES.splitlines()[0] + "\n")
+    r = run("decode", bad, good, "-o", tmp_path / "o", "--strict")
+    assert r.exit_code == 1, r.output
+    res = {Path(x["capture"]).name: x for x in json.loads((tmp_path / "o" / "batch.json").read_text())["results"]}
+    assert res["bad.log"]["error"].endswith("(--strict)") and "\x1f" not in res["bad.log"]["error"]
+    assert res["good.log"]["ok"]
+
+
 def test_converter_solve_json_and_errors():
     r = run("converter", "solve", "--mode", "known-speeds", "--wi", "1000rpm", "--wt", "1500rpm", "--json")
     assert r.exit_code == 0, r.output
@@ -72,6 +94,7 @@ def test_converter_solve_json_and_errors():
     assert d["regime"] == 3 and d["tau_i"] < 0 and d["loss"] > 0 and d["sr"] == pytest.approx(1.5)
     r = run("converter", "solve", "--mode", "known-torques", "--ti", "100", "--tt", "100")
     assert r.exit_code == 2 and "torque ratio is identically 1" in r.output
+    assert "(known-turbine: --tt --wt, known-impeller: --ti --wi, or known-speeds: --wi --wt)." in r.output
     r = run("converter", "solve", "--mode", "known-speeds", "--wi", "1000", "--wt", "5rpm")
     assert r.exit_code != 0 and "unit" in r.output
 

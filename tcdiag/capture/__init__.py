@@ -12,7 +12,7 @@ import stat
 from contextlib import contextmanager
 from pathlib import Path
 
-from ..errors import CaptureFormatError
+from ..errors import CaptureFormatError, option
 from .formats import BY_NAME, NAMES, format_of_name, read_head, sniff
 from .frames import Frames, SkipReport
 
@@ -80,7 +80,7 @@ def detect_format(path: str | Path) -> str:
         return "candump-log"  # empty: let the reader report it
     raise CaptureFormatError(
         f"{p}: cannot tell the capture format from its name or content; supported: candump -l logs, candump "
-        f"screen output, .asc, .blf, .trc, .csv (python-can), .mf4 (MDF 4 bus logging); pass --format to force one"
+        f"screen output, .asc, .blf, .trc, .csv (python-can), .mf4 (MDF 4 bus logging); pass {option('fmt')} to force one"
     )
 
 

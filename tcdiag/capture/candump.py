@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CaptureFormatError
+from ..errors import CaptureFormatError, option
 from .frames import Frames, SkipReport, build_frames
 
 CHUNK_BYTES = 1 << 20
@@ -821,7 +821,7 @@ def _finish(parts, path, strict, ended_early: str = "", kind: str = "candump -l 
     fr.source = str(path)
     fr.ended_early = ended_early
     if ended_early and strict:
-        raise CaptureFormatError(f"{path}: the file ends early, {ended_early} (--strict)")
+        raise CaptureFormatError(f"{path}: the file ends early, {ended_early} ({option('strict', 'True')})")
     if len(fr):
         from .clock import clean_report, in_order
 
@@ -834,9 +834,9 @@ def _finish(parts, path, strict, ended_early: str = "", kind: str = "candump -l 
         fr.skipped.add("empty file", [0])
     elif len(fr) == 0 and not ended_early and fr.skipped.counts.get("malformed line", 0) >= max(1, fr.lines_read // 2):
         raise CaptureFormatError(f"{path}: not a {kind}: none of its {fr.lines_read:,} lines is a "
-                                 f"{record} record ({fr.skipped.describe()}); pass --format if it is another format")
+                                 f"{record} record ({fr.skipped.describe()}); pass {option('fmt')} if it is another format")
     if strict and fr.skipped.total:
-        raise CaptureFormatError(f"{path}: {fr.skipped.describe()} (--strict)")
+        raise CaptureFormatError(f"{path}: {fr.skipped.describe()} ({option('strict', 'True')})")
     return fr
 
 

@@ -198,7 +198,7 @@ def check_grid(t0: float, t1: float, rate_hz: float, columns: int = 1) -> None:
     ``rate_hz`` over [t0, t1] with ``columns`` columns is sane."""
     import math
 
-    from ..errors import CaptureFormatError  # typed, and a ValueError
+    from ..errors import CaptureFormatError, option  # typed, and a ValueError
 
     if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
         raise CaptureFormatError(f"rate {rate_hz!r} Hz: give a rate above 0 Hz (e.g. 10)")
@@ -206,4 +206,4 @@ def check_grid(t0: float, t1: float, rate_hz: float, columns: int = 1) -> None:
     cells = rows * max(columns, 1)
     if cells > MAX_GRID_CELLS:
         raise CaptureFormatError(f"a table at {rate_hz:g} Hz over {t1 - t0:,.0f} s would have {rows:,.0f} rows x {columns} columns "
-                         f"({cells:,.0f} values, more than {MAX_GRID_CELLS:,}): lower --rate")
+                         f"({cells:,.0f} values, more than {MAX_GRID_CELLS:,}): lower {option('rate_hz')}")

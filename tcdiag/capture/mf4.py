@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CaptureFormatError
+from ..errors import CaptureFormatError, option
 from .frames import Frames, SkipReport, build_frames
 
 _HDR = struct.Struct("<4s4xQQ")
@@ -924,7 +924,7 @@ def read_mf4(path: str | Path, strict: bool = False) -> Frames:
     ended = "; ".join(dict.fromkeys(notes)) or f_cut
     fr.ended_early = ended
     if strict and (rep.total or ended):
-        raise CaptureFormatError(f"{path}: {rep.describe() if rep.total else 'the file ends early, ' + ended} (--strict)")
+        raise CaptureFormatError(f"{path}: {rep.describe() if rep.total else 'the file ends early, ' + ended} ({option('strict', 'True')})")
     return fr
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CaptureFormatError
+from ..errors import CaptureFormatError, option
 from .frames import Frames, SkipReport, build_frames
 
 READERS = {".asc": "ASCReader", ".blf": "BLFReader", ".trc": "TRCReader", ".csv": "CSVReader"}
@@ -80,9 +80,9 @@ def read_python_can(path: str | Path, strict: bool = False, fmt: str | None = No
         hint = _sniff_hint(path)
         raise CaptureFormatError(f"{path}: not a {kind} file: python-can's {READERS[suffix]} finds no frame in it"
                                  + (f" ({rep.describe()})" if rep.total else "") + (f"; its content looks like {hint}" if hint else "")
-                                 + "; pass --format if it is another format")
+                                 + f"; pass {option('fmt')} if it is another format")
     if strict and (rep.total or ended):
-        raise CaptureFormatError(f"{path}: {rep.describe() if rep.total else 'the file ends early, ' + ended} (--strict)")
+        raise CaptureFormatError(f"{path}: {rep.describe() if rep.total else 'the file ends early, ' + ended} ({option('strict', 'True')})")
     if len(fr) > 1:
         d = np.diff(fr.timestamp_s)
         if (d < 0).any() or (np.abs(d) > 5.0).any():

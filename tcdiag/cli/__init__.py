@@ -30,7 +30,7 @@ from ..errors import TcdiagError
 # isort: off  (the order the commands are registered in, and listed by --help)
 from . import converter, decode, demo, analyze, simulate, live, gap, fleet  # noqa: F401
 # isort: on
-from ._shared import _SAID, _stop_word, app, console, install_signal_handlers, os_error_line
+from ._shared import _SAID, _stop_word, app, console, error_text, install_signal_handlers, os_error_line
 from .live import _dashboard  # noqa: F401  (tests draw the dashboard)
 
 __all__ = ["app", "main", "run"]
@@ -71,7 +71,7 @@ def _run_app() -> None:
         console.print(f"[yellow]{word}[/]")
         sys.exit(code)
     except TcdiagError as e:
-        console.print(f"[bold red]error:[/] {escape(str(e))}")
+        console.print(f"[bold red]error:[/] {escape(error_text(e))}")
         sys.exit(2)
     except KeyboardInterrupt:
         word, code = _stop_word()

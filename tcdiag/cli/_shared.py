@@ -33,6 +33,16 @@ console = Console(stderr=True, soft_wrap=True, width=None if sys.stderr.isatty()
 out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else _WIDE)  # one line per line, never wrapped
 
 
+# the flags of the options domain messages name (tcdiag.errors.option): the one place they are spelled
+FLAGS = {"fmt": "--format", "strict": "--strict", "rate_hz": "--rate", "dbc": "--dbc",
+         "omega_i": "--wi", "omega_t": "--wt", "tau_i": "--ti", "tau_t": "--tt"}
+
+
+def error_text(e: BaseException) -> str:
+    """An error's message as the command line says it: the options it names as flags."""
+    return e.text(FLAGS) if isinstance(e, TcdiagError) else str(e)
+
+
 def _fail_write(e: OSError, out_dir) -> None:
     """An OSError while a command wrote into ``-o DIR``: one line that names the folder."""
     line = os_error_line(e)
@@ -43,7 +53,7 @@ def _fail_write(e: OSError, out_dir) -> None:
 
 
 def _fail(e: Exception) -> None:
-    console.print(f"[bold red]error:[/] {escape(os_error_line(e) if isinstance(e, OSError) else str(e))}")
+    console.print(f"[bold red]error:[/] {escape(os_error_line(e) if isinstance(e, OSError) else error_text(e))}")
     raise typer.Exit(2)
 
 
@@ -178,7 +188,7 @@ def _run_batch(kind, captures, out_dir, kw, force, workers, as_json):
                       console=console, transient=True) as prog:
             task = prog.add_task("", total=len(files))
             s = run_many(kind, files, out_dir, kw, force=force, workers=workers, command=f"tcdiag {kind} " + " ".join(sys.argv[2:]),
-                         on_result=lambda r: prog.advance(task))
+                         on_result=lambda r: prog.advance(task), flags=FLAGS)
     except (TcdiagError, OSError) as e:
         _fail(e)
     except KeyboardInterrupt:

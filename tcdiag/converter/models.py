@@ -20,7 +20,7 @@ import functools
 
 import numpy as np
 
-from ..errors import IndeterminateModeError
+from ..errors import IndeterminateModeError, option
 from . import curvefit as CF
 from . import inverse
 from .geometry import DEFAULT_GEOMETRY, Geometry, load_geometry
@@ -33,8 +33,9 @@ MODE_NAMES = ("known-turbine", "known-impeller", "known-speeds", "known-torques"
 _KNOWN_TORQUES_MSG = (
     "known torques (τ_i, τ_t) do not determine the converter's speeds: in regimes 2 and 3 the torque "
     "ratio is identically 1 for every speed ratio (seed 3.3, Table 3-1, mode 4), so any SR above the "
-    "coupling point fits. Give one speed as well (known-turbine: --tt --wt, known-impeller: --ti --wi, "
-    "or known-speeds: --wi --wt)."
+    "coupling point fits. Give one speed as well (known-turbine: {tt} {wt}, known-impeller: {ti} {wi}, "
+    "or known-speeds: {wi} {wt})."
+).format(tt=option("tau_t"), wt=option("omega_t"), ti=option("tau_i"), wi=option("omega_i")
 )
 
 

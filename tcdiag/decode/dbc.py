@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from ..errors import DBCError
+from ..errors import DBCError, option
 
 
 def _import_cantools():
@@ -302,7 +302,7 @@ def load_dbcs(paths=None, signal_map=None) -> DBCSet:
         if not p.exists():
             raise DBCError(f"DBC file not found: {p}")
         if p.is_dir():
-            raise DBCError(f"{p}: is a folder; --dbc takes a DBC file")
+            raise DBCError(f"{p}: is a folder; {option('dbc')} takes a DBC file")
         raws.append((p, p.read_bytes()))
     sm = load_signal_map(signal_map) if isinstance(signal_map, (str, Path)) else signal_map
     key = tuple((str(p), hashlib.sha256(raw).hexdigest()) for p, raw in raws) + (repr(sorted((sm or {}).items())),)
