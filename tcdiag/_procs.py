@@ -1,5 +1,9 @@
-"""tcdiag's own worker processes for splitting one big file across cores, and the way their
-arrays come back.
+"""tcdiag's own worker processes: the one module that makes process pools.
+
+* :func:`fork_pool`: for splitting one big file across cores (the candump reader, the wide table),
+  with the arrays coming back through /dev/shm (:func:`ship`, :func:`unship`);
+* :func:`run_pool`: for a batch of independent tasks (``decode DIR``, ``analyze DIR``, the fleet's
+  captures and buses), spawned, a dead worker's tasks resubmitted.
 
 One fork pool per process, created on first use and kept warm (a command splits at most a few
 files; forking is ~10 ms where spawning and re-importing would be ~0.5 s). Arrays come back
@@ -55,6 +59,76 @@ def fork_pool(workers: int):
         _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_child_init)
         atexit.register(_POOLS[workers].shutdown)
     return _POOLS[workers]
+
+
+MAX_ATTEMPTS = 2  # a task pool's task whose worker died this many times is given up
+
+
+def default_workers() -> int:
+    """Worker processes by default: the cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def run_pool(fn, specs, workers: int, on_result=None, on_died=None):
+    """Run ``fn`` over ``specs`` (independent tasks: a batch's captures, the fleet's captures and
+    buses) on a spawned process pool; what a dead worker (killed, out of memory) left is resubmitted
+    to a new pool, and a task whose worker died :data:`MAX_ATTEMPTS` times is returned as
+    ``on_died(spec, why)``. Returns every task's summary, in completion order."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    pending = list(specs)
+    attempts = {id(s): 0 for s in pending}
+    results = []
+    while pending:
+        ctx = mp.get_context("spawn")
+        ex = ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx, initializer=spawned_init)
+        try:
+            futs = {}
+            with held():  # a worker half started when an interrupt came would die with a traceback
+                for s in pending:
+                    attempts[id(s)] += 1
+                    futs[ex.submit(fn, s)] = s
+            pending = []
+            broken = False
+            remaining = set(futs)
+            while remaining:
+                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+                for f in done:
+                    s = futs[f]
+                    try:
+                        r = f.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        pending.append(s)
+                        continue
+                    except Exception as e:  # a task that raised past its own handler (should not happen)
+                        r = {"status": "failed", "key": s.get("key"), "source": s.get("path"), "stage": "task",
+                             "message": f"{type(e).__name__}: {e}"}
+                    results.append(r)
+                    if on_result:
+                        on_result(r)
+        except BaseException:  # an interrupt (Ctrl-C, SIGTERM): no worker goes on writing into the store
+            kill_pool(ex)
+            raise
+        ex.shutdown(wait=True, cancel_futures=True)
+        if broken:
+            keep = []
+            for s in pending:
+                if attempts[id(s)] >= MAX_ATTEMPTS:
+                    why = f"the worker process died {attempts[id(s)]} times on this task (killed or out of memory)"
+                    r = on_died(s, why) if on_died else {"status": "failed", "ok": False, "error": why, "message": why}
+                    results.append(r)
+                    if on_result:
+                        on_result(r)
+                else:
+                    keep.append(s)
+            pending = keep
+    return results
 
 
 def die_with_parent() -> None:

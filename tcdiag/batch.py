@@ -123,13 +123,13 @@ def run_many(kind: str, captures: list[Path], out_dir, kw: dict, force: bool = F
 
 
 def _run_many(bd, kind, captures, out, kw, force, workers, command, on_result, flags=None) -> dict:
-    from .fleet import executor
+    from ._procs import default_workers, run_pool
 
     specs = [{"capture": str(c), "out": str(out / n), "force": force, "command": command, "kw": kw, "i": i, "flags": flags}
              for i, (c, n) in enumerate(zip(captures, names(captures)))]
     job = _analyze_job if kind == "analyze" else _decode_job
     if workers is None:
-        workers = executor.default_workers() if len(specs) >= POOL_FROM else 1
+        workers = default_workers() if len(specs) >= POOL_FROM else 1
     if workers <= 1:
         results = []
         for s in specs:
@@ -138,7 +138,8 @@ def _run_many(bd, kind, captures, out, kw, force, workers, command, on_result, f
             if on_result:
                 on_result(r)
     else:
-        results = executor.run_pool(job, specs, workers, on_result)
+        results = run_pool(job, specs, workers, on_result,  # a capture whose worker died twice: failed, like any other
+                           on_died=lambda s, why: {"capture": s["capture"], "out": s["out"], "ok": False, "error": why})
         order = {s["capture"]: s["i"] for s in specs}
         results.sort(key=lambda r: order.get(r["capture"], 0))
     summary = {"kind": kind, "captures": len(specs), "ok": sum(r["ok"] for r in results),

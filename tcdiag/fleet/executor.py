@@ -3,10 +3,10 @@
 Both run the same task functions (:mod:`tcdiag.fleet.tasks`); the tasks write into the store
 themselves and return summaries, which are all the client collects.
 
-* ``pool``: a :class:`concurrent.futures.ProcessPoolExecutor`, one worker per core by default
-  (``spawn`` start: a worker never inherits the client's threads or locks). A worker that dies
-  (killed, out of memory) breaks the pool: the unfinished tasks are resubmitted to a new pool; a
-  task whose worker died twice is returned as failed (stage ``worker``) and the batch goes on.
+* ``pool``: tcdiag's task pool (:func:`tcdiag._procs.run_pool`, also the batch's), one worker per
+  core by default (``spawn`` start: a worker never inherits the client's threads or locks). A worker
+  that dies (killed, out of memory) breaks the pool: the unfinished tasks are resubmitted to a new
+  pool; a task whose worker died twice is returned as failed (stage ``worker``) and the batch goes on.
 * ``dask``: ``scheduler="local"`` starts a :class:`distributed.LocalCluster` of ``workers``
   single-threaded worker processes; any other value is a scheduler address (``tcp://host:8786``).
   Dask reschedules a task whose worker died; after its allowed failures the task is returned as failed.
@@ -14,19 +14,7 @@ themselves and return summaries, which are all the client collects.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
-
-MAX_ATTEMPTS = 2
-
-
-def default_workers() -> int:
-    """Worker processes by default: the cores this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
+from .._procs import MAX_ATTEMPTS, default_workers  # noqa: F401  (the pool's, named here for the fleet)
 
 
 def _died(spec, fn, why):
@@ -42,59 +30,11 @@ def _died(spec, fn, why):
 
 
 def run_pool(fn, specs, workers: int, on_result=None):
-    """Run ``fn`` over ``specs`` on a local process pool; resubmits what a dead worker left, returns
-    every task's summary."""
-    import multiprocessing as mp
+    """Run fleet tasks on the local process pool (tcdiag._procs.run_pool); a task whose worker died
+    twice is recorded as failed (stage ``worker``)."""
+    from .._procs import run_pool as _run_pool
 
-    pending = list(specs)
-    attempts = {id(s): 0 for s in pending}
-    results = []
-    while pending:
-        ctx = mp.get_context("spawn")
-        from .._procs import held, kill_pool, spawned_init
-
-        ex = ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx, initializer=spawned_init)
-        try:
-            futs = {}
-            with held():  # a worker half started when an interrupt came would die with a traceback
-                for s in pending:
-                    attempts[id(s)] += 1
-                    futs[ex.submit(fn, s)] = s
-            pending = []
-            broken = False
-            remaining = set(futs)
-            while remaining:
-                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
-                for f in done:
-                    s = futs[f]
-                    try:
-                        r = f.result()
-                    except BrokenProcessPool:
-                        broken = True
-                        pending.append(s)
-                        continue
-                    except Exception as e:  # a task that raised past its own handler (should not happen)
-                        r = {"status": "failed", "key": s.get("key"), "source": s.get("path"), "stage": "task",
-                             "message": f"{type(e).__name__}: {e}"}
-                    results.append(r)
-                    if on_result:
-                        on_result(r)
-        except BaseException:  # an interrupt (Ctrl-C, SIGTERM): no worker goes on writing into the store
-            kill_pool(ex)
-            raise
-        ex.shutdown(wait=True, cancel_futures=True)
-        if broken:
-            keep = []
-            for s in pending:
-                if attempts[id(s)] >= MAX_ATTEMPTS:
-                    r = _died(s, fn, f"the worker process died {attempts[id(s)]} times on this task (killed or out of memory)")
-                    results.append(r)
-                    if on_result:
-                        on_result(r)
-                else:
-                    keep.append(s)
-            pending = keep
-    return results
+    return _run_pool(fn, specs, workers, on_result, on_died=lambda s, why: _died(s, fn, why))
 
 
 def run_dask(fn, specs, scheduler: str, workers: int, on_result=None):
