@@ -56,10 +56,12 @@ from urllib.parse import quote, unquote
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..converter.states import STATE_NAMES
 from .sources import FleetError
 
 FORMAT = 2
-STATE_KEYS = ("no_flow", "regime_1", "regime_2", "regime_3", "locked", "stall_at_stop", "neutral", "unknown")
+# the converter states (tcdiag.converter.states) as column-name parts: no_flow, regime_1, ..., stall_at_stop, ...
+STATE_KEYS = tuple(n.replace("-", "_") for n in STATE_NAMES)
 
 TRIP_SCHEMA = pa.schema([
     ("key", pa.string()), ("source", pa.string()), ("source_rel", pa.string()), ("source_bytes", pa.int64()),
