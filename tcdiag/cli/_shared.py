@@ -1,6 +1,8 @@
 """What every command of the tcdiag command line shares: the typer app, the two consoles, the one-line
-errors and their exit statuses, the interrupt handling and the checked numeric options. The commands
-themselves are in this package's other modules, one per command group (tcdiag/cli/__init__.py)."""
+errors and their exit statuses, how domain messages' options are spelled (:data:`FLAGS`), the
+interrupt handling, the checked numeric options and the table of a batch (``decode DIR``,
+``analyze DIR``). The commands themselves are in this package's other modules, one per command
+group (tcdiag/cli/__init__.py)."""
 
 from __future__ import annotations
 
