@@ -62,3 +62,20 @@ def test_the_calibrated_vehicle_is_a_vehicle_file_the_diagnosis_reads(district, 
 def test_too_few_buses_is_an_error(district):
     with pytest.raises(CalibrationError, match="at least 3 buses"):
         calibrate({"a": [], "b": []})
+
+
+def test_cli_calibrate_groups_by_bus_and_writes_the_vehicle(district, tmp_path):
+    import subprocess
+    import sys
+
+    _, veh, _, d = district
+    caps = sorted(str(p) for p in d.glob("bus*.log"))
+    r = subprocess.run([sys.executable, "-m", "tcdiag", "gap", "calibrate", *caps, "-o", str(tmp_path / "cal"), "--workers", "1",
+                        "--json"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads(r.stdout)
+    assert rep["buses"] == 3 and sorted(rep["per_bus"]) == ["bus-0", "bus-1", "bus-2"]  # from the captures' sidecars
+    assert load_vehicle(tmp_path / "cal" / "vehicle.toml") == veh  # the same as the library's calibration
+    r = subprocess.run([sys.executable, "-m", "tcdiag", "gap", "calibrate", *caps[:4], "-o", str(tmp_path / "two")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "at least 3 buses" in r.stderr

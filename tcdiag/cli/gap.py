@@ -1,4 +1,4 @@
-"""`tcdiag gap diagnose | validate`: the sim-to-real gap and its blind check."""
+"""`tcdiag gap diagnose | validate | calibrate`: the sim-to-real gap, its blind check and a district's baseline."""
 
 from __future__ import annotations
 
@@ -110,6 +110,9 @@ def gap_validate(
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset the cases vary around"),
     plant: str = typer.Option("model", "--plant", help="model: tcdiag's own vehicle model, varied per bus; independent: "
                               "a bus simulator written apart from it (tcdiag.plant, docs/plant.md)"),
+    district: int = typer.Option(0, "--district", help="calibrate on this many clean buses of the plant first and diagnose "
+                                 "every case against the calibrated vehicle (gap calibrate; 0: the preset)", callback=_num(lo=0, hi=1000)),
+    holdout: str = typer.Option("auto", "--holdout", help="the diagnosis's held-out scheme: auto | leave-one-out | blocks"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write validation.json here"),
     force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     as_json: bool = typer.Option(False, "--json", help="print the validation summary as JSON"),
@@ -127,6 +130,8 @@ def gap_validate(
 
       tcdiag gap validate --plant independent --cases 40 --seed 7 -o validation/
 
+      tcdiag gap validate --plant independent --cases 40 --seed 7 --district 5
+
       tcdiag gap validate --cases 5 --cycle cbd_bus --cycle new_york_bus --noise 2 --json
     """
     from rich.progress import Progress
@@ -135,6 +140,10 @@ def gap_validate(
 
     if plant not in ("model", "independent"):
         _fail(TcdiagError(f"--plant {plant!r}: choose model or independent"))
+    if holdout not in ("auto", "leave-one-out", "blocks"):
+        _fail(TcdiagError(f"--holdout {holdout!r}: choose auto, leave-one-out or blocks"))
+    if district in (1, 2):
+        _fail(TcdiagError(f"--district {district}: a calibration needs at least 3 buses (or 0 for the preset)"))
     if cases < 1:
         _fail(TcdiagError(f"--cases {cases}: at least 1"))
     from contextlib import nullcontext
@@ -150,7 +159,7 @@ def gap_validate(
                 prog.update(task, completed=k, description=f"case {k}/{n}: {r['truth_label']} -> {r['answer_label']}")
 
             summ = validate(cases=cases, seed=seed, cycles=tuple(cycle) or CYCLES, noise=noise, vehicle=vehicle, progress=tick,
-                            plant=plant)
+                            plant=plant, district=district, holdout=holdout)
             if tmp is not None:
                 write_validation(summ, tmp)
     except (TcdiagError, FileNotFoundError) as e:
@@ -181,3 +190,55 @@ def gap_validate(
     for r, row in conf.items():
         t.add_row(r, *[str(row.get(c, 0)) or "" for c in cols])
     out.print(t)
+
+
+@gap_app.command("calibrate")
+def gap_calibrate(
+    trips: List[Path] = typer.Argument(..., help="captures of several buses of one type (grouped by the bus their sidecar names, else by folder)"),
+    vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML to calibrate"),
+    dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
+    out_dir: Path = typer.Option(..., "-o", "--out", help="write vehicle.toml and calibration.json here"),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
+    workers: Optional[int] = typer.Option(None, "--workers", help="simulation processes (default: one per core, at most 2)", callback=WORKERS),
+    as_json: bool = typer.Option(False, "--json", help="print calibration.json"),
+):
+    """Calibrate the model on a district's buses of one type: the baseline each bus is diagnosed against.
+
+    Fits mass, rolling resistance, drag, base load, pack resistance, motor losses and axle ratio per
+    bus on all its trips, takes the median over the buses (a minority with a real effect does not
+    move it) and writes the calibrated vehicle, which `gap diagnose --vehicle` takes. At least three
+    buses.
+
+    [bold]Examples[/]
+
+      tcdiag gap calibrate district/*/*.log -o cal/
+
+      tcdiag gap diagnose district/bus-07/*.log --vehicle cal/vehicle.toml -o gap-07/
+    """
+    from ..gap.calibrate import CalibrationError, calibrate, group_by_bus, write_calibration
+
+    buses = group_by_bus(trips)
+    try:
+        from ..outdir import RunDir
+
+        rd = RunDir(out_dir, force, " ".join(["tcdiag"] + sys.argv[1:]), expect=("vehicle.toml", "calibration.json"))
+        with rd as tmp, console.status(f"calibrating on {len(buses)} bus(es), {len(trips)} trip(s) ..."):
+            veh, report = calibrate(buses, vehicle=vehicle, dbc_paths=dbc or None, workers=workers)
+            paths = write_calibration(veh, report, tmp)
+        paths = {k: rd.final(v) for k, v in paths.items()}
+    except (TcdiagError, CalibrationError, FileNotFoundError) as e:
+        _fail(e)
+    except OSError as e:
+        _fail_write(e, out_dir)
+    except KeyboardInterrupt:
+        _interrupted(out_dir)
+    if as_json:
+        out.print_json(json.dumps(report, default=float))
+        return
+    t = Table(title=f"{report['vehicle']} calibrated on {report['buses']} buses (median over buses)")
+    for c in ("parameter", "preset", "calibrated", "unit"):
+        t.add_column(c)
+    for n, v in report["values"].items():
+        t.add_row(f"{n} ({report['params'][n]})", f"{report['preset'][n]:.4g}", f"{v:.4g}", report["units"][n])
+    out.print(t)
+    out.print(f"  wrote {paths['vehicle']}, {paths['calibration']}")
