@@ -1,0 +1,94 @@
+"""The speed signal's own errors and the shifts, on trips built by hand (no simulation of the bus):
+the lag of the logged speed is found and removed, a tyre's radius offset of the speed ratio is
+removed within 3 % and kept beyond it, and observations near a logged gear change weigh nothing."""
+
+import numpy as np
+import pytest
+
+from tcdiag.gap import diagnose as D
+from tcdiag.gap.trips import Trip, advance_speed
+
+DT = 0.1
+
+
+def _trip(n=3000, gear=None, ratio=None, motor_rpm=None, v=None):
+    t = np.arange(n + 1) * DT
+    v = np.full(n + 1, 10.0) if v is None else v
+    logged = {}
+    if motor_rpm is not None:
+        logged["motor_speed_rpm"] = motor_rpm
+    if ratio is not None:
+        logged["motor_speed_ratio"] = ratio
+    return Trip(name="t", path="t", t=t, v=v, logged=logged, gear=gear, locked=None, state=np.zeros(n, np.int8),
+                accel=np.diff(v) / DT, t0=0.0)
+
+
+def test_the_ratio_offset_of_a_tyre_goes_and_an_axles_stays():
+    n = 3000
+    k = 100.0  # motor rpm per km/h
+    for rel, kept in ((0.02, False), (-0.029, False), (0.05, True), (-0.04, True)):
+        tr = _trip(n, ratio=np.full(n, k * (1 + rel)))
+        sim = {c: np.zeros(n) for c in D.ALL_CHANNELS}
+        sim["motor_speed_ratio"] = np.full(n, k)
+        y = D.residual_obs(tr, sim)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
+        if kept:
+            assert np.nanmedian(y) == pytest.approx(rel * k, rel=1e-9), rel
+        else:
+            assert np.nanmax(np.abs(y)) < 1e-9, rel
+    # the variation around the offset stays: only the per-trip offset is a tyre's
+    wob = np.sin(np.arange(n) / 50.0)
+    tr = _trip(n, ratio=k * 1.02 + wob)
+    sim = {c: np.zeros(n) for c in D.ALL_CHANNELS}
+    sim["motor_speed_ratio"] = np.full(n, k)
+    y = D.residual_obs(tr, sim)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
+    assert np.nanstd(y) == pytest.approx(np.std(wob), rel=0.05)
+
+
+def test_observations_near_a_logged_shift_weigh_nothing():
+    n = 1000  # 100 s
+    g = np.full(n, 2.0)
+    g[300:] = 3.0   # a shift at 30.0-30.1 s
+    g[700:] = np.nan  # the log goes quiet at 70 s: not a shift
+    g[800:] = 3.0
+    tr = _trip(n, gear=g)
+    m = D._near_shift(tr, 100)
+    t_mid = 0.5 * (tr.t[1:] + tr.t[:-1])
+    shift_t = t_mid[300]
+    ob = np.floor(t_mid).astype(int)
+    want = np.zeros(100, bool)
+    want[np.unique(ob[np.abs(t_mid - shift_t) < D.SHIFT_MASK_S])] = True
+    assert (m == want).all() and m.sum() == 4  # 28.6-31.5 s: observations 28, 29, 30, 31
+    tr.logged["battery_terminal_power_w"] = np.zeros(n)
+    w = D._weights([tr], [100])
+    assert (w[m] == 0).all() and (w[~m, D.ALL_CHANNELS.index("battery_terminal_power_w")] > 0).all()
+    assert not D._near_shift(_trip(n, gear=np.full(n, 2.0)), 100).any()
+
+
+def test_advance_speed_moves_the_speed_and_recomputes_the_ratio():
+    n = 600
+    v = np.concatenate([np.zeros(100), np.linspace(0, 15, 301), np.full(200, 15.0)])
+    rpm = np.full(n, 1500.0)
+    tr = _trip(n, v=v, motor_rpm=rpm, ratio=np.zeros(n))
+    assert advance_speed(tr, 0.0) is tr
+    a = advance_speed(tr, 0.3)
+    assert np.array_equal(a.v[:-3], v[3:]) and (a.v[-3:] == v[-1]).all()
+    assert np.allclose(a.accel, np.diff(a.v) / DT)
+    vmid = 0.5 * (a.v[1:] + a.v[:-1]) * 3.6
+    ok = vmid > 10.0
+    assert np.allclose(a.logged["motor_speed_ratio"][ok], 1500.0 / vmid[ok]) and np.isnan(a.logged["motor_speed_ratio"][~ok]).all()
+    assert "lags the motion by 0.30 s" in a.notes[-1] and tr.notes == []
+
+
+def test_the_lag_of_the_speed_is_found(monkeypatch):
+    """The logged torque leads the simulation driven by the logged speed by 0.4 s: found."""
+    n = 3000
+    rng = np.random.default_rng(3)
+    base = np.convolve(rng.normal(0, 100, n + 50), np.ones(20) / 20, mode="same")[:n + 10]
+    lag = 4
+    tr = _trip(n, motor_rpm=np.full(n, 1500.0))
+    tr.logged["motor_torque_nm"] = base[lag:lag + n]
+    monkeypatch.setattr(D, "sim_channels", lambda trip, veh, items, formulation="physical": {
+        **{c: np.zeros(n) for c in D.ALL_CHANNELS}, "motor_torque_nm": base[:n], "state": np.zeros(n)})
+    assert D._speed_lag(tr, None) == pytest.approx(lag * DT)
+    tr.logged["motor_torque_nm"] = base[:n]  # no lag: none found
+    assert D._speed_lag(tr, None) == 0.0
