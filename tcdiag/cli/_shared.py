@@ -37,7 +37,7 @@ out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else _WIDE)  # o
 
 # the flags of the options domain messages name (tcdiag.errors.option): the one place they are spelled
 FLAGS = {"fmt": "--format", "strict": "--strict", "rate_hz": "--rate", "dbc": "--dbc",
-         "omega_i": "--wi", "omega_t": "--wt", "tau_i": "--ti", "tau_t": "--tt"}
+         "omega_i": "--wi", "omega_t": "--wt", "tau_i": "--ti", "tau_t": "--tt", "holdout": "--holdout", "metric": "--metric"}
 
 
 def error_text(e: BaseException) -> str:

@@ -38,7 +38,7 @@ import numpy as np
 import pandas as pd
 
 from ..converter.states import STATE_NAMES
-from ..errors import TcdiagError
+from ..errors import TcdiagError, option
 from ..units import J_PER_WH
 from ..vehicle.effects import EFFECTS, SPECS, RunConfig, apply_effects
 from ..vehicle.params import Vehicle, load_vehicle
@@ -177,8 +177,12 @@ def _task(args):
 def _run_tasks(tasks, workers):
     if workers <= 1 or len(tasks) < 4:
         return [_task(t) for t in tasks]
+    from .._procs import _child_init
+
+    # forked per call (the workers see this call's trips in _CTX), each dying with its parent and
+    # leaving Ctrl-C to it, as every pool of tcdiag._procs
     ctx = mp.get_context("fork")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_child_init) as ex:
         return list(ex.map(_task, tasks, chunksize=max(1, len(tasks) // (4 * workers))))
 
 
@@ -299,7 +303,7 @@ def _folds(d: _Data, holdout, trips):
         names = {str(h) for h in holdout}
         test_trips = [i for i, t in enumerate(trips) if t.path in names or t.name in names or any(t.path.endswith(h) for h in names)]
         if not test_trips or len(test_trips) == ntrip:
-            raise GapError(f"--holdout {', '.join(names)}: must name some but not all of the trips")
+            raise GapError(f"{option('holdout')} {', '.join(names)}: must name some but not all of the trips")
         test = np.isin(d.block_trip, test_trips)
         return [(~test, test)], "held-out files"
     mode = holdout or "auto"
@@ -316,7 +320,7 @@ def _folds(d: _Data, holdout, trips):
             idx = np.flatnonzero(d.block_trip == i)
             fold[idx] = np.minimum((np.arange(idx.size) * k) // max(idx.size, 1), k - 1)
         return [(fold != f, fold == f) for f in range(k)], "four contiguous time folds"
-    raise GapError(f"--holdout {mode!r}: choose auto, leave-one-out, blocks or trip files")
+    raise GapError(f"{option('holdout')} {mode!r}: choose auto, leave-one-out, blocks or trip files")
 
 
 def _fit_idx(Jb, train):
@@ -546,7 +550,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     """
     veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
     if metric not in METRICS:
-        raise GapError(f"--metric {metric!r}: choose from {', '.join(METRICS)}")
+        raise GapError(f"{option('metric')} {metric!r}: choose from {', '.join(METRICS)}")
     notes = []
     loaded, failed = [], []
     _refuse_duplicates(trips)
