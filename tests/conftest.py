@@ -15,9 +15,12 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 # compiled DBCs are cached between processes (tcdiag.decode.dbc.cache_dir): the tests start from an
 # empty cache of their own, never the developer's
 if "TCDIAG_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
     import tempfile
 
     os.environ["TCDIAG_CACHE_DIR"] = tempfile.mkdtemp(prefix="tcdiag-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["TCDIAG_CACHE_DIR"], True)  # the run's own cache goes with it
 
 
 def under_ci() -> bool:
