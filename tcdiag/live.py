@@ -114,6 +114,8 @@ def _kernel_drops(channel: str) -> int | None:
         return None
 
 
+DRAIN_MAX_S = 120.0  # at most this long after a stop for the receive thread to read the socket's backlog (s)
+
 class LiveCapture:
     """Receive, record, decode and classify a live bus.
 
@@ -200,9 +202,11 @@ class LiveCapture:
         qsize = self._q.qsize
         cap = self.max_buffer
         draining = False
+        t_stop = None
         while True:
             if self._stop.is_set() and not draining:
                 draining = True  # stop asked: take what the socket still holds, then leave
+                t_stop = time.time()
             try:
                 msg = self.bus.recv(timeout=0.0 if draining else 0.05)
             except (can.CanError, OSError) as e:
@@ -216,6 +220,8 @@ class LiveCapture:
                 if draining:
                     break
                 continue
+            if draining and msg.timestamp and msg.timestamp > t_stop + 0.5:
+                break  # arrived after the stop (a bus that goes on sending): not this capture's
             if qsize() >= cap:  # the processing cannot keep up: refuse and count, never grow without bound
                 self.stats.overflow_drops += 1
                 continue
@@ -492,7 +498,17 @@ class LiveCapture:
         finally:
             self._stop.set()
             if self._rx_thread:
-                self._rx_thread.join(timeout=2.0)
+                # the receive thread reads what the socket still holds before it ends: wait for it
+                # (processing as it goes, so its queue never fills), not for a fixed time. A capture
+                # stopped with seconds of backlog (a loaded machine, an emulated one: 2,538 frames,
+                # 7 s of the bus, were still in the socket in one CI run) records every frame.
+                deadline = time.monotonic() + DRAIN_MAX_S
+                while self._rx_thread.is_alive() and time.monotonic() < deadline:
+                    self._rx_thread.join(timeout=self.batch_s)
+                    self.process_batch(self._drain())
+                if self._rx_thread.is_alive():
+                    self.stats.last_error = (f"still reading the socket's backlog {DRAIN_MAX_S:.0f} s after the stop: "
+                                             "frames not read by then are not recorded")
             self.process_batch(self._drain(), final=True)  # everything received is recorded
             self.close()
             for sig, h in old.items():

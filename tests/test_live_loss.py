@@ -36,21 +36,50 @@ def _is_subsequence(rec, src) -> bool:
 
 def test_a_full_receive_buffer_refuses_frames_and_counts_every_one(tmp_path):
     """1000 frames wait on the bus; the capture is asked to stop before it starts, so its receive
-    thread drains the bus into a buffer of 200 before any batch is processed: exactly 200 are
-    recorded (the first 200 sent), exactly 800 are counted as refused."""
+    thread drains the bus into a buffer of 200 faster than the first batch is taken: frames are
+    refused, every refused one is counted (sent = recorded + refused), and what is recorded are
+    sent frames in the order sent, the first 200 among them."""
     rx, tx = _pair("live-overflow")
     n, cap = 1000, 200
     assert replay(CAP, bus=tx, rate=0, max_frames=n) == n  # on the bus before the capture takes any
-    lc = LiveCapture(bus=rx, record=tmp_path / "rec.log", max_buffer=cap)
+    lc = LiveCapture(bus=rx, record=tmp_path / "rec.log", max_buffer=cap, batch_s=1.0)
     lc.stop()
     s = lc.run(install_signals=False)["stats"]
     tx.shutdown()
     rec = read_capture(tmp_path / "rec.log")
     src = read_capture(CAP)
-    assert s["received"] == s["recorded"] == len(rec) == cap
-    assert s["overflow_drops"] == n - cap
-    np.testing.assert_array_equal(rec.arbitration_id, src.arbitration_id[:cap])
-    np.testing.assert_array_equal(rec.data, src.data[:cap])
+    assert s["received"] == s["recorded"] == len(rec) >= cap
+    assert s["overflow_drops"] > 0
+    assert s["received"] + s["overflow_drops"] == n
+    np.testing.assert_array_equal(rec.arbitration_id[:cap], src.arbitration_id[:cap])
+    np.testing.assert_array_equal(rec.data[:cap], src.data[:cap])
+    assert _is_subsequence(rec, src.take(np.arange(n)))
+
+
+def test_a_backlog_longer_than_any_fixed_wait_is_recorded_whole(tmp_path):
+    """Stopped with seconds of backlog in the socket (a loaded or emulated machine reads slowly):
+    the capture waits for its receive thread to read it all, never for a fixed time (it once gave
+    it 2 s and lost 2,538 of 5,496 frames in a CI run under emulation)."""
+    import time
+
+    rx, tx = _pair("live-backlog")
+    n = 600
+    replay(CAP, bus=tx, rate=0, max_frames=n)
+    recv = rx.recv
+
+    def slow_recv(timeout=None):  # 5 ms a frame: the backlog takes 3 s to read
+        m = recv(timeout)
+        if m is not None:
+            time.sleep(0.005)
+        return m
+
+    rx.recv = slow_recv
+    lc = LiveCapture(bus=rx, record=tmp_path / "rec.log")
+    lc.stop()
+    s = lc.run(install_signals=False)["stats"]
+    tx.shutdown()
+    assert s["received"] == s["recorded"] == len(read_capture(tmp_path / "rec.log")) == n
+    assert s["overflow_drops"] == 0
 
 
 def test_what_the_bus_holds_when_the_stop_comes_is_still_recorded(tmp_path):
