@@ -43,6 +43,21 @@ def test_the_types_mass_and_base_load_are_found(district):
         assert vals["accessory_load"] == pytest.approx(TYPE_KW, abs=0.4), bus
 
 
+def test_the_types_model_form_is_found_and_kept_out_of_the_library(district):
+    """The converter's capacity and the inverter's linear loss are the type's (calibrated), never a
+    diagnosis of one bus; a type that has the preset's converter and motor keeps them."""
+    from tcdiag.gap.diagnose import GapError, diagnose
+    from tcdiag.vehicle.effects import LIBRARY, SPECS
+
+    base, veh, report, d = district
+    assert veh.driveline.converter_capacity_factor == pytest.approx(1.0, abs=0.1)
+    assert report["values"]["motor_linear_loss"] == pytest.approx(0.0, abs=1.5)  # the type has none
+    assert {n for n in SPECS if SPECS[n].calibration_only} == {"converter_capacity", "motor_linear_loss"}
+    assert not set(LIBRARY) & {"converter_capacity", "motor_linear_loss"}
+    with pytest.raises(GapError, match="unknown effect"):
+        diagnose([d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"], effects="converter_capacity")
+
+
 def test_one_buses_effect_stays_out_of_the_type(district):
     base, veh, report, _ = district
     crr = {b: v["rolling_resistance"] for b, v in report["per_bus"].items()}

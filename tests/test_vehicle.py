@@ -244,3 +244,40 @@ def test_battery_energy_from_the_logged_volts_and_amps(tmp_path):
     p = volts * cs.value
     e = np.sum(0.5 * (p[1:] + p[:-1]) * np.diff(t)) / 3600
     assert e == pytest.approx(res["ledger"]["battery_energy_wh"], rel=0.01)
+
+
+def test_motor_linear_loss_adds_exactly_its_term_to_the_losses():
+    """The inverter's loss linear in torque: the motor's losses grow by w·|τ| integrated, and nothing
+    else of the run moves (the torque the road asks does not depend on the losses)."""
+    w = 4.0
+    base = simulate("udds_hdv")
+    lin = simulate("udds_hdv", effects=[f"motor_linear_loss:w_per_nm={w}"])
+    tau = base.trace.motor_torque_nm.to_numpy()
+    np.testing.assert_array_equal(lin.trace.motor_torque_nm.to_numpy(), tau)
+    expected = w * np.abs(tau).sum() * 0.1 / 3600.0  # dt = 0.1 s
+    got = lin.ledger["sinks"]["motor_inverter_losses_wh"] - base.ledger["sinks"]["motor_inverter_losses_wh"]
+    assert got == pytest.approx(expected, rel=1e-6)
+    assert lin.ledger["battery_cell_kwh"] > base.ledger["battery_cell_kwh"]
+
+
+def test_converter_capacity_scales_the_drive_converters_torques_at_given_speeds():
+    """A converter of another capacity: at the same speeds every torque times the factor (a K-factor
+    over √factor), its inverse (turbine torque given) consistent with it, the torque ratio unchanged."""
+    from tcdiag.converter import get_model
+    from tcdiag.vehicle.model import _ScaledConverter
+
+    cv = get_model("advisor-lookup")
+    big = _ScaledConverter(cv, 1.5)
+    wi = np.full(5, 150.0)
+    wt = np.array([0.0, 40.0, 80.0, 120.0, 140.0])
+    a, b = cv.known_speeds(wi, wt), big.known_speeds(wi, wt)
+    np.testing.assert_allclose(b.tau_i, 1.5 * a.tau_i)
+    np.testing.assert_allclose(b.tau_t, 1.5 * a.tau_t)
+    ok = a.tau_i > 1
+    np.testing.assert_allclose((b.tau_t / b.tau_i)[ok], (a.tau_t / a.tau_i)[ok])
+    inv = big.known_turbine(b.tau_t[1:4], wt[1:4])
+    np.testing.assert_allclose(inv.omega_i, wi[1:4], rtol=1e-3)
+    # and the run: the bigger converter lets the engine deliver more where it drives unlocked
+    base = simulate("udds_hdv").ledger
+    cap = simulate("udds_hdv", effects=["converter_capacity:factor=1.5"]).ledger
+    assert cap != base

@@ -25,9 +25,11 @@ from ..vehicle.effects import SPECS, RunConfig, apply_effects
 from ..vehicle.params import Vehicle, load_vehicle
 
 PARAMS = ("payload_mass", "rolling_resistance", "aero_drag", "accessory_load", "battery_resistance", "motor_degradation",
-          "final_drive")
+          "final_drive", "converter_capacity", "motor_linear_loss")
 """What a bus type differs in from the preset and the calibration corrects: the library's effects that
-change only the vehicle's parameters. Not the switches (converter overrun), not engine braking (a
+change only the vehicle's parameters, and the two parameters of the type's model form that are no
+effect of one bus (``calibration_only`` in :data:`SPECS`): the torque converter's capacity and the
+inverter's loss linear in torque. Not the switches (converter overrun), not engine braking (a
 calibration cannot tell a type's retarder from one bus's dragging one without a clean majority's
 engine; it stays the diagnosis's), not the regeneration limit (a calibration of the controller)."""
 ROUNDS = 4

@@ -39,8 +39,8 @@ import pandas as pd
 
 from ..converter.states import STATE_NAMES
 from ..errors import TcdiagError, option
-from ..units import J_PER_WH
-from ..vehicle.effects import EFFECTS, SPECS, RunConfig, apply_effects
+from ..units import J_PER_WH, RPM
+from ..vehicle.effects import LIBRARY, SPECS, RunConfig, apply_effects
 from ..vehicle.params import Vehicle, load_vehicle
 from .trips import CHANNELS, Trip, TripError, advance_speed, load_trip
 
@@ -48,6 +48,7 @@ ALL_CHANNELS = tuple(CHANNELS)
 OBJECTIVE = {"battery_terminal_power_w": 1500.0, "battery_voltage_v": 1.5, "motor_torque_nm": 15.0, "engine_speed_rpm": 40.0,
              "motor_speed_ratio": 0.005}  # scales; the ratio's is relative to its median
 RELATIVE = {"motor_torque_nm": 0.0, "battery_terminal_power_w": 0.0}  # proportional part of the scales (see _weights)
+POWER_VIA_TORQUE_NM = 15.0  # battery power's scale widened by the motor torque's (see _weights); 0: off
 SHIFT_MASK_S = 1.5  # observations this close to a logged gear change are left out of the objective (_near_shift)
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
@@ -216,7 +217,18 @@ def _weights(trips, n_obs):
                 if not np.isfinite(sc):
                     continue
                 rel = RELATIVE.get(c, 0.0)
-                if rel > 0:
+                if c == "battery_terminal_power_w" and POWER_VIA_TORQUE_NM > 0 and "motor_speed_rpm" in tr.logged:
+                    # the motor torque's ordinary disagreement reaches the battery as power through the
+                    # motor's speed: at 2,400 rpm 15 N·m is 3.8 kW. Without this, a mismatch of torque
+                    # counts twice, and at highway speed the power channel (scale 1.5 kW) weighs it as
+                    # a torque scale of 6 N·m: measured on the independent plant's clean interstate
+                    # trips, 70-82 % of the objective, the residual 99 % correlated with the motor's
+                    # mechanical power mismatch.
+                    if ob is None:
+                        ob, nn = _obs_index(tr)
+                    wm = np.nan_to_num(np.abs(_obs_mean(tr.logged["motor_speed_rpm"], ob, nn)))[:n] * RPM
+                    w[:, ALL_CHANNELS.index(c)] = 1.0 / np.sqrt(sc ** 2 + (POWER_VIA_TORQUE_NM * wm) ** 2)
+                elif rel > 0:
                     if ob is None:
                         ob, nn = _obs_index(tr)
                     x = np.nan_to_num(_obs_mean(tr.logged[c], ob, nn))[:n]
@@ -420,12 +432,12 @@ def _check_one_bus(trips):
 
 def _candidates(effects):
     if effects in (None, "all", ("all",), ["all"]):
-        return list(EFFECTS)
+        return list(LIBRARY)
     names = effects.split(",") if isinstance(effects, str) else list(effects)
     names = [n.strip() for n in names if n.strip()]
-    bad = [n for n in names if n not in EFFECTS]
+    bad = [n for n in names if n not in LIBRARY]
     if bad:
-        raise GapError(f"unknown effect(s) {', '.join(bad)}; choose from {', '.join(EFFECTS)} or all")
+        raise GapError(f"unknown effect(s) {', '.join(bad)}; choose from {', '.join(LIBRARY)} or all")
     return names
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..vehicle.effects import EFFECTS, SPECS
+from ..vehicle.effects import LIBRARY as EFFECTS, SPECS
 from ..vehicle.params import load_vehicle
 
 CYCLES = ("wvu_suburban", "udds_hdv", "wvu_city", "cbd_bus", "new_york_bus", "bus_route")

@@ -17,6 +17,12 @@ the vehicle parameters of the preset. Each effect changes one thing:
 | aero_drag | more aerodynamic drag (a roof rack, open windows, a damaged fairing) | cda_m2 (6.5) |
 | motor_degradation | a degraded motor/inverter (weakened magnets, worn bearings, aged power stage): every loss term times a factor | loss_factor (2.0) |
 
+Two more are a bus *type's* model form, fitted on a district's buses by `tcdiag gap calibrate` and
+never a diagnosis of one bus (:data:`LIBRARY` leaves them out):
+
+| converter_capacity | a torque converter of another capacity than the preset's table (another model of the transmission's converter family): its torques at given speeds times a factor | factor (1.4) |
+| motor_linear_loss | an inverter's conduction and switching losses, which grow with the phase current (so with the torque), a form the fixed + copper (τ²) + iron (ω) terms lack | w_per_nm (4.0) |
+
 Causes real buses have that are *not* effects here, and why: a dragging brake is a constant force
 while moving, the signature of rolling resistance in every signal a bus logs (the two cannot be told
 apart from the logs: the diagnosis names rolling resistance and says so); road grade is an input, not
@@ -98,6 +104,14 @@ def _motor_degradation(cfg: RunConfig, loss_factor: float = 2.0) -> RunConfig:
                                                  loss_iron_w_per_rad_s=m.loss_iron_w_per_rad_s * f))
 
 
+def _converter_capacity(cfg: RunConfig, factor: float = 1.4) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("driveline", converter_capacity_factor=float(factor)))
+
+
+def _motor_linear_loss(cfg: RunConfig, w_per_nm: float = 4.0) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("motor", loss_linear_w_per_nm=float(w_per_nm)))
+
+
 EFFECTS = {
     "converter_overrun": _converter_overrun,
     "engine_braking": _engine_braking,
@@ -109,6 +123,8 @@ EFFECTS = {
     "final_drive": _final_drive,
     "aero_drag": _aero_drag,
     "motor_degradation": _motor_degradation,
+    "converter_capacity": _converter_capacity,
+    "motor_linear_loss": _motor_linear_loss,
 }
 
 
@@ -172,6 +188,7 @@ class EffectSpec:
     band: object = None
     realistic: tuple = ()
     signature: str = ""
+    calibration_only: bool = False  # a bus type's model form (gap calibrate), never a diagnosis of one bus
 
 
 def _rel_band(get, rel):
@@ -207,5 +224,16 @@ SPECS = {
     "motor_degradation": EffectSpec("motor_degradation", "loss_factor", "×", 0.5, 4.0, (0.5, 2.0, 4.0),
                                     null=lambda v: 1.0, band=lambda v: (0.7, 1.4), realistic=(1.8, 3.5),
                                     signature="battery power beyond the motor's shaft power, growing with torque and speed"),
+    # a bus type's model form, fitted by `gap calibrate` on a district's buses, never named as one bus's cause
+    "converter_capacity": EffectSpec("converter_capacity", "factor", "×", 0.6, 2.0, (0.6, 1.0, 1.4, 2.0),
+                                     null=lambda v: v.driveline.converter_capacity_factor, calibration_only=True,
+                                     signature="motor torque while the engine drives through the unlocked converter"),
+    "motor_linear_loss": EffectSpec("motor_linear_loss", "w_per_nm", "W/N·m", 0.0, 8.0, (0.0, 4.0, 8.0),
+                                    null=lambda v: v.motor.loss_linear_w_per_nm, calibration_only=True,
+                                    signature="battery power beyond the motor's shaft power, in proportion to the torque"),
 }
 """The gap diagnosis's view of :data:`EFFECTS`: one spec per effect (add both when adding an effect)."""
+
+LIBRARY = tuple(n for n in EFFECTS if not SPECS[n].calibration_only)
+"""The effects a diagnosis names (the candidates of `gap diagnose`, the cases of `gap validate`); the
+others are a bus type's model form, which `gap calibrate` fits on a district and no bus is diagnosed with."""

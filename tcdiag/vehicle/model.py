@@ -23,6 +23,7 @@ the implementation rather than defining a residual.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -111,6 +112,30 @@ ENGINE_DELIVERS_NM = 40.0  # a logged net engine torque above this, moving: the 
 MOTOR_RATING_MARGIN = 1.1  # the motor's torque rating when it follows a log: sensor gain and overload allowance
 
 
+class _ScaledConverter:
+    """A converter of another capacity than the model it wraps: at the same speeds every torque
+    (impeller, turbine, and so the slip loss) times ``c``, as a converter whose K-factor is the
+    wrapped one's over √c (same torque ratio and efficiency curves, another diameter or blading)."""
+
+    def __init__(self, cv, c: float):
+        self.cv, self.c = cv, float(c)
+
+    def _scaled(self, op):
+        return dataclasses.replace(op, tau_i=op.tau_i * self.c, tau_t=op.tau_t * self.c, tau_s=op.tau_s * self.c)
+
+    def known_speeds(self, omega_i, omega_t, locked=None):
+        return self._scaled(self.cv.known_speeds(omega_i, omega_t, locked=locked))
+
+    def known_turbine(self, tau_t, omega_t, idle_floor=True, locked=None):
+        return self._scaled(self.cv.known_turbine(np.asarray(tau_t, float) / self.c, omega_t, idle_floor=idle_floor, locked=locked))
+
+    def known_impeller(self, tau_i, omega_i, locked=None):
+        return self._scaled(self.cv.known_impeller(np.asarray(tau_i, float) / self.c, omega_i, locked=locked))
+
+    def __getattr__(self, k):
+        return getattr(self.cv, k)
+
+
 class BusModel:
     """The vehicle and its converter models, ready to run cycles."""
 
@@ -124,6 +149,8 @@ class BusModel:
         else:
             self.drive = get_model(cfg.drive_model, cfg.geometry)
             self.over = get_model(cfg.overrun_model, cfg.geometry)
+        if self.veh.driveline.converter_capacity_factor != 1.0:
+            self.drive = _ScaledConverter(self.drive, self.veh.driveline.converter_capacity_factor)
         self.idle = self.veh.engine.idle_rpm * RPM
         self.grade_pct = None  # per-step road grade (%), set from a logged trace; else the body's constant
         self.engine_log = None  # per-step logged engine (simulate_trace(engine=...)): followed where it delivers
@@ -461,6 +488,8 @@ class BusModel:
         tau_m = T_m_out / m.reduction
         p_mech = tau_m * w_m
         p_mloss = np.where(moving | (np.abs(tau_m) > 0), m.loss_fixed_w, 0.0) + m.loss_copper_w_per_nm2 * tau_m**2 + m.loss_iron_w_per_rad_s * w_m
+        if m.loss_linear_w_per_nm:
+            p_mloss = p_mloss + m.loss_linear_w_per_nm * np.abs(tau_m)
         p_elec = p_mech + p_mloss
         p_acc = np.full(n, c.accessory_kw * 1e3)
         p_term = p_elec + p_acc

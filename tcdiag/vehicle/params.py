@@ -43,6 +43,7 @@ class Driveline:
     lockup_min_mph: float
     lockup_when_motor_drives: bool = True
     idle_in_gear_at_stop: bool = True
+    converter_capacity_factor: float = 1.0  # the drive converter's torques at given speeds × this (a K-factor / √this)
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,8 @@ class Engine:
 @dataclass(frozen=True)
 class Motor:
     """Continuous and peak power (kW), maximum torque (N·m), reduction to the output shaft, losses:
-    fixed (W), copper (W/N·m²), iron (W per rad/s)."""
+    fixed (W), copper (W/N·m²), iron (W per rad/s) and linear in torque (W/N·m: an inverter's
+    conduction and switching losses, which grow with the phase current, i.e. with the torque)."""
     continuous_kw: float
     peak_kw: float
     max_torque_nm: float
@@ -71,6 +73,7 @@ class Motor:
     loss_fixed_w: float
     loss_copper_w_per_nm2: float
     loss_iron_w_per_rad_s: float
+    loss_linear_w_per_nm: float = 0.0
 
 
 @dataclass(frozen=True)
