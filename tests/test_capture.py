@@ -339,12 +339,12 @@ def test_split_reader_equals_one_process(tmp_path):
     assert (set(shm.glob("tcdiag-*")) if shm.is_dir() else set()) <= before  # every shipped range taken back
 
 
-def _failing_last_range(path, lo, hi, chunk, shm=None):
+def _failing_last_range(path, lo, hi, chunk, *rest):
     from tcdiag.capture import candump
 
     if hi == os.path.getsize(path):
         raise OSError("disk went away")
-    return candump._real_range_worker(path, lo, hi, chunk, shm)
+    return candump._real_range_worker(path, lo, hi, chunk, *rest)
 
 
 def test_split_reader_leaves_nothing_when_a_range_fails(tmp_path, monkeypatch):

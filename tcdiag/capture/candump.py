@@ -673,7 +673,7 @@ def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = 
     if n > 1:
         return _finish(_parse_split(path, n, chunk_bytes, on_read), path, strict)
     with open_tolerant(path) as fh:
-        parts = parse_log_stream(fh, chunk_bytes)
+        parts = parse_log_stream(fh, chunk_bytes, arena=_arena_for(path) if isinstance(fh, _Plain) else None)
     if on_read is not None:
         on_read()
     fr = _finish(parts, path, strict, ended_early=fh.ended_early)
@@ -703,16 +703,56 @@ def _split_workers(path: Path, workers: int | None) -> int:
     return max(1, min(workers, size // (SPLIT_MIN_BYTES // 2)))
 
 
-def _range_worker(path, lo: int, hi: int, chunk_bytes: int, shm: str | None = None) -> dict:
-    """A child process's range of the log: its frames shipped back (see tcdiag._procs.ship) in the
-    /dev/shm file ``shm`` the parent named."""
+def _lines_before(path, lo: int) -> int:
+    """Newlines in the file's bytes [0, lo)."""
+    buf = np.empty(4 << 20, np.uint8)
+    nl = np.empty(buf.size, bool)
+    n, left = 0, lo
+    with open(path, "rb", buffering=0) as f:
+        while left > 0:
+            k = f.readinto(memoryview(buf)[: min(buf.size, left)])
+            if not k:
+                break
+            np.equal(buf[:k], NL, out=nl[:k])
+            n += int(np.count_nonzero(nl[:k]))
+            left -= k
+    return n
+
+
+def _range_worker(path, lo: int, hi: int, chunk_bytes: int, shm: str | None = None, arena: str | None = None,
+                  arena_rows: int = 0) -> dict:
+    """A child process's range of the log. With ``arena`` (the parent's /dev/shm file, see
+    :class:`_Arena`) its frames are written there, from the row of its first line on (the lines
+    before it: an upper bound of the frames before it, exact where no line was skipped), and only
+    where they lie comes back; else, or where they do not fit (CAN FD), they are shipped back (see
+    tcdiag._procs.ship) in the /dev/shm file ``shm`` the parent named."""
     from .._procs import ship
 
+    room, start = None, 0
+    if arena is not None:
+        start = _lines_before(path, lo)
+        try:
+            room = _Arena(arena_rows, arena)
+        except (OSError, ValueError):
+            room = None
     r = _ByteRange(path, lo, hi)
     try:
-        parts = parse_log_stream(r, chunk_bytes)
+        parts = parse_log_stream(r, chunk_bytes, arena=room, start=start)
     finally:
         r.close()
+    if room is not None and (not parts or (len(parts) == 1 and getattr(parts[0], "_arena", None) is not None)):
+        p = parts[0] if parts else room.part(start, start, [])
+        res = {"rows": (start, start + len(p)), "channels": list(p.channels), "lines_read": p.lines_read,
+               "skipped": (dict(p.skipped.counts), dict(p.skipped.first_lines))}
+        ln = getattr(p, "_line_numbers", None)
+        if np.isscalar(ln):
+            res["first_line"] = int(ln)
+        else:
+            ln = _line_numbers(p)
+            res["first_line"] = int(ln[0]) if ln.size else 1
+            if ln.size and ln[-1] - ln[0] != ln.size - 1:  # lines skipped between rows: every row's line goes back
+                res["line"] = ship({"line": ln}, shm)
+        return res
     parts = [p for p in parts if p is not None] or [Frames.empty()]
     width = max(p.width for p in parts)
     names: list = []
@@ -735,7 +775,10 @@ def _range_worker(path, lo: int, hi: int, chunk_bytes: int, shm: str | None = No
 
 
 def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
-    """Parts of the whole log in file order, ranges 1..n-1 parsed by child processes meanwhile."""
+    """Parts of the whole log in file order, ranges 1..n-1 parsed by child processes meanwhile.
+    Every process writes its frames into one /dev/shm arena (:class:`_Arena`) where there is one:
+    nothing is shipped back, and the parts lie one after the other, for Frames.concat to take as
+    they are."""
     from .._procs import discard, fork_pool, held, kill_pool, shm_name, sweep_shm, unship
 
     sweep_shm()  # what a killed command's workers left
@@ -747,15 +790,23 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     w = [MAIN_SHARE] + [1.0] * (n - 1)
     cuts = [0] + [newline_after(path, int(size * sum(w[:k]) / sum(w))) for k in range(1, n)] + [size]
     shm = [shm_name() for _ in range(1, n)]
+    arena_file, arena = shm_name(), None
     pool, futures = None, []
     try:
+        if arena_file is not None:
+            try:
+                arena = _Arena(size // MIN_FRAME_LINE + 1, arena_file, create=True)
+            except (OSError, ValueError):
+                arena = None
+        rows = arena.rows if arena is not None else 0
         with held():  # the workers forked and registered before an interrupt is let through
             pool = fork_pool(n - 1)
             for k in range(1, n):
-                futures.append(pool.submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes, shm[k - 1]))
+                futures.append(pool.submit(_range_worker, str(path), cuts[k], cuts[k + 1], chunk_bytes, shm[k - 1],
+                                           arena_file if arena is not None else None, rows))
         r = _ByteRange(path, cuts[0], cuts[1])
         try:
-            parts = parse_log_stream(r, chunk_bytes)
+            parts = parse_log_stream(r, chunk_bytes, arena=arena)
         finally:
             r.close()
         if on_read is not None:
@@ -763,10 +814,15 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
         offset = sum(p.lines_read for p in parts)
         for f in futures:
             res = f.result()
-            a = unship(res["arrays"])
-            part = Frames(a["timestamp_s"], a["channel"], res["channels"], a["arbitration_id"], a["is_extended"], a["is_fd"],
-                          a["is_error"], a["is_remote"], a["dlc"], a["data"], lines_read=res["lines_read"])
-            part._line_numbers = a["line"] + offset if "line" in a else res["first_line"] + offset
+            if "rows" in res:
+                part = arena.part(*res["rows"], res["channels"], res["lines_read"])
+                line = unship(res["line"])["line"] if "line" in res else None
+            else:
+                a = unship(res["arrays"])
+                part = Frames(a["timestamp_s"], a["channel"], res["channels"], a["arbitration_id"], a["is_extended"], a["is_fd"],
+                              a["is_error"], a["is_remote"], a["dlc"], a["data"], lines_read=res["lines_read"])
+                line = a.get("line")
+            part._line_numbers = line + offset if line is not None else res["first_line"] + offset
             counts, first = res["skipped"]
             part.skipped.counts = counts
             part.skipped.first_lines = {k: [x + offset for x in v] for k, v in first.items()}
@@ -779,16 +835,61 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
             kill_pool(pool)
         for f in futures:
             if f.done() and not f.cancelled() and f.exception() is None:
-                discard(f.result()["arrays"])
+                discard(f.result().get("arrays"))
+                discard(f.result().get("line"))
         for name in shm:
             discard({"file": name})
         raise
-    return parts
+    finally:
+        if arena_file is not None:
+            discard({"file": arena_file})  # the mapping stays, the name goes
+    return _close_up(parts) if arena is not None else parts
 
 
-def parse_log_stream(fh, chunk_bytes: int = CHUNK_BYTES) -> list:
-    """Parse a binary stream of candump -l text chunk by chunk: a list of Frames parts."""
+def _close_up(parts: list) -> list:
+    """The arena parts of the split reader, one after the other in the arena: a range that began
+    past the last row of the one before (lines skipped before it) is moved down, and every part's
+    channel codes point into one list of names (as Frames.concat would make it)."""
+    if not parts or any(getattr(p, "_arena", None) is None for p in parts):
+        return parts  # a part outside the arena (CAN FD): Frames.concat joins them all
+    names: list = []
+    for p in parts:
+        names += [c for c in p.channels if c not in names]
+    arena, end = parts[0]._arena[0], parts[0]._arena[1]
+    out = []
+    for p in parts:
+        _, a, b = p._arena
+        if a < end:
+            raise RuntimeError("split reader: two ranges' frames overlap in the arena")
+        if a > end:
+            arena.move(a, b, end)
+        q = arena.part(end, end + (b - a), names, p.lines_read)
+        if p.channels != names[: len(p.channels)]:
+            q.channel[:] = np.array([names.index(c) for c in p.channels] + [-1], np.int16)[q.channel]
+        q.skipped, q._line_numbers = p.skipped, getattr(p, "_line_numbers", None)
+        out.append(q)
+        end += b - a
+    return out
+
+
+def parse_log_stream(fh, chunk_bytes: int = CHUNK_BYTES, arena: "_Arena | None" = None, start: int = 0) -> list:
+    """Parse a binary stream of candump -l text chunk by chunk: a list of Frames parts. With an
+    ``arena``, the chunks' frames are written into it from row ``start`` on and come back as one
+    part of views (a chunk that does not fit, CAN FD payloads or the room used up, is a part of
+    its own)."""
     parts, line0 = [], 0
+    rows = _ArenaRows(arena, start) if arena is not None else None
+
+    def put(fr):
+        nonlocal rows
+        if rows is not None:
+            if rows.add(fr):
+                return
+            if rows.written:
+                parts.append(rows.part())
+            rows = _ArenaRows(arena, rows.pos)
+        parts.append(fr)
+
     for c, padded, final in _iter_buffers(fh, chunk_bytes):
         if c is None:  # an overlong run without a newline: one line, skipped and counted
             line0 += 1
@@ -796,13 +897,145 @@ def parse_log_stream(fh, chunk_bytes: int = CHUNK_BYTES) -> list:
             fr.lines_read = 1
             fr.skipped.add(f"overlong line (over {MAX_LINE_BYTES // 1024} KiB without a newline)", [line0])
             fr._line_numbers = np.zeros(0, np.int64)
-            parts.append(fr)
+            put(fr)
             continue
         fr, n = parse_log_chunk(c, line0, final, padded=padded)
         line0 += n
         if fr is not None:
-            parts.append(fr)
+            put(fr)
+    if rows is not None and rows.written:
+        parts.append(rows.part())
     return parts
+
+
+# -- frames written in place: one block of memory for a plain log's frames -----------------------
+
+MIN_FRAME_LINE = 13  # "(1.1) a 123#" and its newline: the shortest line that holds a frame
+_ARENA_COLS = (("timestamp_s", np.float64, ()), ("channel", np.int16, ()), ("arbitration_id", np.uint32, ()),
+               ("is_extended", np.bool_, ()), ("is_fd", np.bool_, ()), ("is_error", np.bool_, ()), ("is_remote", np.bool_, ()),
+               ("dlc", np.uint8, ()), ("data", np.uint8, (8,)))
+
+
+class _Arena:
+    """Room for ``rows`` frames with 8-byte payloads, column by column in one memory mapping. Each
+    chunk's frames are copied into it as soon as they are parsed, so no chunk's arrays are kept
+    and nothing joins them at the end: the frames' memory is written once (a 4M-frame log read in
+    one process: 56.6k -> 28.5k page faults, 0.83-0.88 -> 0.71-0.77 CPU s). The room is an upper
+    bound (:data:`MIN_FRAME_LINE` bytes a frame) of which only the pages written cost memory.
+    ``path``: a /dev/shm file mapped shared, into which the split reader's processes write their
+    ranges (``create``: made here, sparse); without one, private memory."""
+
+    def __init__(self, rows: int, path: str | None = None, create: bool = False):
+        import mmap
+        import os
+        import sys
+
+        self.rows = rows = max(int(rows), 1)
+        page = mmap.PAGESIZE
+        offsets, off = [], 0
+        for _, dt, shape in _ARENA_COLS:
+            nb = rows * np.dtype(dt).itemsize * int(np.prod(shape, dtype=np.int64))
+            offsets.append((off, nb))
+            off += -(-nb // page) * page  # every column page-aligned
+        if path is None:
+            noreserve = getattr(mmap, "MAP_NORESERVE", 0x4000 if sys.platform.startswith("linux") else 0)
+            self._mm = mmap.mmap(-1, off, flags=mmap.MAP_PRIVATE | noreserve)
+        else:
+            fd = os.open(path, os.O_RDWR | (os.O_CREAT | os.O_EXCL if create else 0), 0o600)
+            try:
+                if create:
+                    os.ftruncate(fd, off)
+                self._mm = mmap.mmap(fd, off)
+            finally:
+                os.close(fd)
+        buf = np.frombuffer(self._mm, np.uint8)
+        self.cols = {name: buf[o: o + nb].view(dt).reshape((rows,) + shape)
+                     for (name, dt, shape), (o, nb) in zip(_ARENA_COLS, offsets)}
+
+    def part(self, a: int, b: int, channels: list, lines_read: int = 0) -> Frames:
+        """Rows [a, b) as a Frames part of views (``_arena``: where they lie, for Frames.concat)."""
+        c = self.cols
+        fr = Frames(c["timestamp_s"][a:b], c["channel"][a:b], list(channels), c["arbitration_id"][a:b], c["is_extended"][a:b],
+                    c["is_fd"][a:b], c["is_error"][a:b], c["is_remote"][a:b], c["dlc"][a:b], c["data"][a:b],
+                    lines_read=lines_read)
+        fr._arena = (self, a, b)
+        return fr
+
+    def move(self, a: int, b: int, to: int) -> None:
+        """Rows [a, b) moved down to row ``to`` (to <= a)."""
+        for col in self.cols.values():
+            col[to: to + b - a] = col[a:b]  # numpy copies through a buffer where the two overlap
+
+
+def _arena_for(path: Path) -> "_Arena | None":
+    """Private room for the frames of a plain log (None where it cannot be had)."""
+    try:
+        return _Arena(path.stat().st_size // MIN_FRAME_LINE + 1)
+    except (OSError, ValueError, OverflowError):
+        return None
+
+
+class _ArenaRows:
+    """Chunks' frames written one after the other into an arena from row ``start`` on, their
+    channel codes into one list of names; :meth:`part` gives them back as one part."""
+
+    def __init__(self, arena: _Arena, start: int = 0):
+        self.arena, self.start, self.pos = arena, start, start
+        self.names: list = []
+        self.skipped = SkipReport()
+        self.lines_read = 0
+        self.written = False
+        self._lines: list = []  # (line numbers: first one or array, rows) of each chunk
+
+    def add(self, fr: Frames) -> bool:
+        """Write one chunk's frames; False (nothing written) when they do not fit."""
+        k = len(fr)
+        if fr.width != 8 or self.pos + k > self.arena.rows:
+            return False
+        if k:
+            c, sl = self.arena.cols, slice(self.pos, self.pos + k)
+            for nm in fr.channels:
+                if nm not in self.names:
+                    self.names.append(nm)
+            if self.names[: len(fr.channels)] == fr.channels:
+                c["channel"][sl] = fr.channel
+            else:
+                c["channel"][sl] = np.array([self.names.index(x) for x in fr.channels] + [-1], np.int16)[fr.channel]
+            for name in ("timestamp_s", "arbitration_id", "is_extended", "is_fd", "is_error", "is_remote", "dlc", "data"):
+                c[name][sl] = getattr(fr, name)
+            self._lines.append((getattr(fr, "_line_numbers", None), k))
+        self.pos += k
+        self.skipped.merge(fr.skipped)
+        self.lines_read += fr.lines_read
+        self.written = True
+        return True
+
+    def part(self) -> Frames:
+        fr = self.arena.part(self.start, self.pos, self.names, self.lines_read)
+        fr.skipped = self.skipped
+        fr._line_numbers = self._line_numbers()
+        return fr
+
+    def _line_numbers(self):
+        """The first line number when the rows' lines follow one another (as parse_log_chunk keeps
+        them), else every row's."""
+        first, nxt = None, None
+        for ln, k in self._lines:
+            if not np.isscalar(ln) or (nxt is not None and ln != nxt):
+                break
+            first = ln if first is None else first
+            nxt = ln + k
+        else:
+            return first if first is not None else np.zeros(0, np.int64)
+        return np.concatenate([_line_numbers_of(ln, k) for ln, k in self._lines])
+
+
+def _line_numbers_of(ln, k: int) -> np.ndarray:
+    if ln is None:
+        return np.zeros(k, np.int64)
+    if np.isscalar(ln):
+        return np.arange(ln, ln + k, dtype=np.int64)
+    return np.asarray(ln, np.int64)
 
 
 def _line_numbers(part: Frames) -> np.ndarray:

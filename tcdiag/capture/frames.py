@@ -119,6 +119,9 @@ class Frames:
             for c in p.channels:
                 if c not in names:
                     names.append(c)
+        joined = Frames._in_place(parts, names)
+        if joined is not None:
+            return joined
         codes = []
         datas = []
         for p in parts:
@@ -138,6 +141,29 @@ class Frames:
             np.concatenate([p.is_remote for p in parts]), np.concatenate([p.dlc for p in parts]),
             np.concatenate(datas, axis=0), rep, parts[0].source, sum(p.lines_read for p in parts),
         )
+
+    @staticmethod
+    def _in_place(parts: list["Frames"], names: list) -> "Frames | None":
+        """The parts joined without a copy when they lie one after the other in one arena (the
+        candump reader's, tcdiag.capture.candump._Arena: ``_arena`` = (arena, first row, end)) with
+        channel codes into ``names``; else None."""
+        first = getattr(parts[0], "_arena", None)
+        if first is None:
+            return None
+        arena, lo, end = first
+        for p in parts[1:]:
+            a = getattr(p, "_arena", None)
+            if a is None or a[0] is not arena or a[1] != end:
+                return None
+            end = a[2]
+        if any(p.channels != names[: len(p.channels)] for p in parts):
+            return None
+        fr = arena.part(lo, end, names, sum(p.lines_read for p in parts))
+        del fr._arena  # the joined table is no part: nothing of the arena but its rows' views
+        for p in parts:
+            fr.skipped.merge(p.skipped)
+        fr.source = parts[0].source
+        return fr
 
     def repair_clock(self, line_numbers=None) -> "Frames":
         """Frames in time order with every frame kept (see :mod:`tcdiag.capture.clock`)."""

@@ -233,6 +233,8 @@ class DecodedCapture:
 
 
 TP_GROUP = -3  # Decoder.match's code for J1939 transport frames (TP.CM, TP.DT)
+MATCH_BLOCK = 1 << 16  # frames matched at a time (Decoder.match)
+GROUP_BLOCK = 1 << 16  # frames grouped by message at a time (Decoder._groups)
 
 
 class Decoder:
@@ -304,10 +306,19 @@ class Decoder:
 
         Lookup tables instead of searches: one table indexed by the J1939 PGN bits of 29-bit ids
         (PDU1 destinations folded in) and by 11-bit ids; only non-J1939 extended ids (rare) are
-        searched.
+        searched. Frame by frame, so in blocks of :data:`MATCH_BLOCK` frames: their temporaries
+        stay in the cache and in memory already used, where the whole table's were fresh pages (a
+        4M-frame hour: ~100 MB of them, a quarter of the decode stage's page faults).
         """
-        ids = frames.arbitration_id
-        ext = frames.is_extended
+        n = len(frames)
+        out = np.empty(n, np.int16)
+        for a in range(0, n, MATCH_BLOCK):
+            b = min(a + MATCH_BLOCK, n)
+            out[a:b] = self._match(frames.arbitration_id[a:b], frames.is_extended[a:b], frames.is_error[a:b],
+                                   frames.is_remote[a:b])
+        return out
+
+    def _match(self, ids, ext, is_error, is_remote) -> np.ndarray:
         key = (ids >> 8) & 0x3FFFF
         std = ~ext
         if std.any():
@@ -334,10 +345,66 @@ class Decoder:
             kk = np.minimum(k, self._ext_keys.size - 1)
             hit = self._ext_keys[kk] == e
             out[j[hit]] = self._ext_idx[kk[hit]]
-        unusable = frames.is_error | frames.is_remote
+        unusable = is_error | is_remote
         if unusable.any():
             out[unusable] = -1
         return out
+
+    def _groups(self, frames: Frames, keys: np.ndarray):
+        """The frames of each group of ``keys`` (:meth:`match`'s codes), each group's rows in frame
+        order, as one stable sort by code would give them: ``rows[0]`` the codes below -1 (transport
+        frames), ``rows[k + 1]`` message k's. The unknown frames (-1) only as what the stats say
+        of them: their ids with counts (error and remote frames aside, and the frames of a known
+        message from a source ``source_filter`` leaves out, which are counted as filtered),
+        ``n_unk`` = (unknown frames, of which neither error nor remote nor filtered), filtered.
+
+        Block by block (:data:`GROUP_BLOCK` frames: a stable sort of each block's codes), where one
+        sort of the whole table took two fresh 8-byte-per-frame arrays (its order and the sort's
+        own buffer) and the unknown frames a third: a 4M-frame hour's decode stage touched ~100 MB
+        less memory (page faults) and ran in the cache."""
+        m = len(self.dbcs.messages)
+        n = len(keys)
+        probes = np.arange(-1, m + 1).astype(keys.dtype)
+        pieces: list = [[] for _ in range(m + 1)]
+        ids_p, counts_p = [], []
+        n_unk, n_usable, filtered = 0, 0, 0
+        ids_all, err, rtr = frames.arbitration_id, frames.is_error, frames.is_remote
+        any_bad = bool(err.any() or rtr.any())
+        for a in range(0, n, GROUP_BLOCK):
+            kb = keys[a: a + GROUP_BLOCK]
+            o = np.argsort(kb, kind="stable")
+            bnd = np.searchsorted(kb[o], probes)
+            if bnd[0]:
+                pieces[0].append(o[: bnd[0]] + a)
+            for k in range(m):
+                if bnd[k + 2] > bnd[k + 1]:
+                    pieces[k + 1].append(o[bnd[k + 1]: bnd[k + 2]] + a)
+            unk = o[bnd[0]: bnd[1]] + a
+            n_unk += unk.size
+            if any_bad and unk.size:
+                unk = unk[~(err[unk] | rtr[unk])]
+            if self.source_filter is not None and unk.size:
+                # frames of a known message from a source --source left out: filtered, not unknown
+                uid = ids_all[unk]
+                known = frames.is_extended[unk] & (self._lut[(uid >> 8) & 0x3FFFF] != -1)
+                drop = known & ~np.isin(uid & 0xFF, self.source_filter)
+                filtered += int(np.count_nonzero(drop))
+                unk = unk[~drop]
+            n_usable += unk.size
+            if unk.size:
+                u, c = np.unique(ids_all[unk], return_counts=True)
+                ids_p.append(u)
+                counts_p.append(c)
+        empty = np.zeros(0, np.intp)
+        rows = [np.concatenate(p) if len(p) > 1 else (p[0] if p else empty) for p in pieces]
+        if rows[0].size:
+            rows[0] = rows[0][np.argsort(keys[rows[0]], kind="stable")]  # by code, then frame (codes below -1)
+        if ids_p:
+            u, inv = np.unique(np.concatenate(ids_p), return_inverse=True)
+            c = np.bincount(inv.ravel(), weights=np.concatenate(counts_p), minlength=u.size).astype(np.int64)
+        else:
+            u, c = ids_all[:0], np.zeros(0, np.int64)
+        return rows, u, c, (n_unk, n_usable), filtered
 
     def decode(self, frames: Frames, signals=None, sink=None) -> DecodedCapture:
         """Decode every frame of a known message; ``signals`` (names) limits which are extracted.
@@ -354,14 +421,15 @@ class Decoder:
         # numpy's stable sort of small integers is a radix sort: one pass per byte (int8 keys when the
         # DBCs have fewer than 127 messages: 4M frames 56 -> 35 ms)
         keys = midx.astype(np.int8) if len(self.dbcs.messages) < 127 else midx
-        order = np.argsort(keys, kind="stable")
-        # groups in order: transport frames (TP_GROUP), unknown (-1), then each message
-        bounds = np.searchsorted(keys[order], np.arange(-1, len(self.dbcs.messages) + 1).astype(keys.dtype))
+        # the frames of each group in frame order: transport frames (TP_GROUP), unknown (-1), each message
+        rows, unk_ids, unk_counts, n_unk, filtered = self._groups(frames, keys)
+        n_tp = rows[0].size
+        n_known = len(frames) - n_tp - n_unk[0]
         # 8-byte payloads are gathered as one uint64 per frame (a 2-D row gather is ~6x slower)
         d64 = frames.data.view(np.uint64).ravel() if frames.width == 8 and frames.data.flags.c_contiguous else None
         all8 = d64 is not None and bool((frames.dlc == 8).all())  # then no per-message length check
         for k, msg in enumerate(self.dbcs.messages):
-            idx = order[bounds[k + 1]:bounds[k + 2]]
+            idx = rows[k + 1]
             if idx.size == 0:
                 continue
             per_msg[msg.name] = int(idx.size)
@@ -396,29 +464,16 @@ class Decoder:
                 new.append(signals[sig.out_name])
             if sink is not None and new:
                 sink(new)
-        # the frames of no message come first in the sorted order: a gather, not a 4M-frame mask (20 -> 2 ms)
-        unk = order[bounds[0]: bounds[1]]
         n_err, n_rtr = int(frames.is_error.sum()), int(frames.is_remote.sum())
-        if n_err or n_rtr:
-            unk = unk[~(frames.is_error[unk] | frames.is_remote[unk])]
-        filtered = 0
-        if self.source_filter is not None and unk.size:
-            # frames of a known message from a source --source left out: filtered, not unknown
-            uid = frames.arbitration_id[unk]
-            known = frames.is_extended[unk] & (self._lut[(uid >> 8) & 0x3FFFF] != -1)
-            drop = known & ~np.isin(uid & 0xFF, self.source_filter)
-            filtered = int(np.count_nonzero(drop))
-            unk = unk[~drop]
-        unk_ids, unk_counts = np.unique(frames.arbitration_id[unk], return_counts=True)
         # transport frames are neither decoded nor unknown: counted here even when no wanted signal
         # travels by transport (then they are not reassembled)
-        transport = {"frames": int(bounds[0])} if bounds[0] else None
-        if bounds[0] and (wanted is None or any(sig.out_name in wanted for m in self.dbcs.messages
+        transport = {"frames": int(n_tp)} if n_tp else None
+        if n_tp and (wanted is None or any(sig.out_name in wanted for m in self.dbcs.messages
                                                  if m.pgn in self._tp_want and m.j1939 for sig in m.signals)):
             # transport frames: reassemble the sessions, decode the messages they carried
             from .transport import reassemble, tp_kind
 
-            tp = order[: bounds[0]]
+            tp = rows[0]
             kind = tp_kind(frames, tp)  # 0: a short or CAN FD frame with a TP id, counted, not read past its end
             msgs_tp, transport = reassemble(frames, tp[kind == 1], tp[kind == 2], self._tp_want)
             transport["frames"] = int(tp.size)
@@ -435,8 +490,8 @@ class Decoder:
                     undecodable[k] = undecodable.get(k, 0) + v
                 short += sub.stats["short_frames"]
         stats = {
-            "frames": len(frames), "decoded_frames": int(len(frames) - bounds[1]), "messages": per_msg,
-            "unknown_frames": int(unk.size), "filtered_frames": filtered,
+            "frames": len(frames), "decoded_frames": int(n_known), "messages": per_msg,
+            "unknown_frames": int(n_unk[1]), "filtered_frames": filtered,
             "unknown_ids": {f"0x{int(i):X}": int(c) for i, c in zip(unk_ids, unk_counts)},
             "error_frames": n_err, "remote_frames": n_rtr,
             "short_frames": short, "not_available_samples": na, "undecodable_frames": undecodable,
