@@ -339,6 +339,84 @@ def test_split_reader_equals_one_process(tmp_path):
     assert (set(shm.glob("tcdiag-*")) if shm.is_dir() else set()) <= before  # every shipped range taken back
 
 
+_COLS = ("timestamp_s", "channel", "arbitration_id", "is_extended", "is_fd", "is_error", "is_remote", "dlc", "data")
+
+
+def _mixed_lines(n, fd_at=(), first_chan=0):
+    """n candump -l lines: classic frames on can0, on can1 from line ``first_chan`` on,
+    with remote, error, malformed, blank and CAN FD lines (at ``fd_at``) among them."""
+    out = []
+    for i in range(n):
+        ch = "can1" if i >= first_chan else "can0"
+        ts = b"(%d.%06d)" % (1760000000 + i // 1000, (i * 997) % 1000000)
+        if i in fd_at:
+            out.append(ts + b" can1 18FEF100##1" + b"AB" * 12)
+        elif i % 997 == 5:
+            out.append(ts + b" can0 7FF#R")
+        elif i % 1499 == 7:
+            out.append(ts + b" can0 20000004#0000080000000000")
+        elif i % 1201 == 11:
+            out.append(b"(not a line")
+        elif i % 1703 == 13:
+            out.append(b"")
+        else:
+            out.append(ts + (" %s 18F00E%02X#%016X" % (ch, i % 7, (i * 2654435761) % (1 << 64))).encode())
+    return b"\n".join(out) + b"\n"
+
+
+def test_reader_in_place_equals_the_join_of_its_chunks(tmp_path):
+    """Frames written chunk by chunk into one arena (tcdiag.capture.candump._Arena) are the frames
+    of the chunks parsed apart and joined: channel names met in another order by later chunks, CAN
+    FD chunks (which do not fit the arena's 8-byte payloads), bad, blank, remote and error lines,
+    an overlong line."""
+    from tcdiag.capture import candump
+    from tcdiag.capture.frames import Frames
+
+    for fd_at, first_chan in (((), 2000), ((2500,), 3000), ((10, 5999), 0)):
+        p = tmp_path / "mixed.log"
+        text = _mixed_lines(6000, fd_at, first_chan)
+        if fd_at == ():
+            text += b"x" * (candump.MAX_LINE_BYTES + 10) + b"\n" + _mixed_lines(50)
+        p.write_bytes(text)
+        for chunk in (4096, 1 << 20):
+            got = read_candump_log(p, chunk_bytes=chunk, workers=1)
+            with candump.open_tolerant(p) as fh:
+                parts = candump.parse_log_stream(fh, chunk)
+            assert not any(hasattr(x, "_arena") for x in parts)
+            ref = candump._finish(parts, p, False)
+            for c in _COLS:
+                np.testing.assert_array_equal(getattr(got, c), getattr(ref, c), err_msg=c)
+                assert getattr(got, c).dtype == getattr(ref, c).dtype, c
+            assert got.channels == ref.channels and got.lines_read == ref.lines_read
+            assert got.skipped.as_dict() == ref.skipped.as_dict() and got.clock == ref.clock
+            assert not hasattr(got, "_arena")
+            assert Frames.concat([got]).channels == got.channels
+        assert got.is_fd.any() == bool(fd_at) and got.skipped.total > 0
+
+
+def test_split_reader_in_place_with_channels_fd_and_skips(tmp_path):
+    """The split reader's ranges written into one /dev/shm arena give the one-process frames when
+    a later range meets the channels in another order, when a range has CAN FD frames (shipped
+    back as before) and when lines were skipped before a range (its rows moved down)."""
+    from tcdiag.capture import candump
+
+    n = candump.SPLIT_MIN_BYTES // 45 + 20000
+    shm = Path("/dev/shm")
+    before = set(shm.glob("tcdiag-*")) if shm.is_dir() else set()
+    for fd_at, first_chan in (((), n // 4), ((n - 5,), n // 4), ((3,), n // 2)):
+        p = tmp_path / "big.log"
+        p.write_bytes(_mixed_lines(n, fd_at, first_chan))
+        one = read_candump_log(p, workers=1)
+        assert one.skipped.total > 0
+        for w in (2, 3):
+            many = read_candump_log(p, workers=w)
+            for c in _COLS:
+                np.testing.assert_array_equal(getattr(many, c), getattr(one, c), err_msg=f"{c} with {w} workers")
+            assert many.channels == one.channels and many.lines_read == one.lines_read
+            assert many.skipped.as_dict() == one.skipped.as_dict() and many.clock == one.clock
+    assert (set(shm.glob("tcdiag-*")) if shm.is_dir() else set()) <= before
+
+
 def _failing_last_range(path, lo, hi, chunk, *rest):
     from tcdiag.capture import candump
 

@@ -488,3 +488,51 @@ def test_a_write_that_fails_after_the_decode_stops_the_signals_writer(tmp_path, 
         jd.decode_to(tmp_path / "out", SAMPLE)
     assert not (tmp_path / "out" / "signals.parquet").exists()
     assert not [t for t in threading.enumerate() if t.name.startswith("signals.parquet")]
+
+
+def test_grouping_and_matching_by_blocks_equal_the_whole_table(monkeypatch):
+    """Decoder.match and Decoder._groups work block by block: equal, for any block size, to the
+    whole-table lookup and to one stable sort of the frames by message (rows of each message in
+    frame order, transport frames first, the unknown ids and counts of np.unique over the unknown
+    frames, error and remote frames aside, a source filter's frames counted as filtered)."""
+    from tcdiag.decode import decoder as dec_mod
+
+    dbcs = load_dbcs(None)
+    rng = np.random.default_rng(7)
+    known = [m.frame_id for m in dbcs.messages]
+    pool = np.array(known + [0x18EC00F9, 0x18EBFF00, 0x18FEF1FE, 0x0CF00327, 0x1FFFFFF0, 0x123, 0x7FF], np.uint32)
+    n = 5000
+    ids = rng.choice(pool, n)
+    ext = ids > 0x7FF
+    err = rng.random(n) < 0.02
+    rtr = ~err & (rng.random(n) < 0.02)
+    data = rng.integers(0, 256, (n, 8), dtype=np.uint8)
+    fr = build_frames(np.arange(n) * 0.001, rng.integers(0, 2, n), ["can0", "can1"], ids, ext, np.zeros(n, bool), err, rtr,
+                      np.full(n, 8), data)
+    m = len(dbcs.messages)
+    for source in (None, [0x00, 0xFE]):
+        d = Decoder(dbcs, source_filter=source)
+        whole = d._match(fr.arbitration_id, fr.is_extended, fr.is_error, fr.is_remote)
+        keys = whole.astype(np.int8)
+        order = np.argsort(keys, kind="stable")
+        bounds = np.searchsorted(keys[order], np.arange(-1, m + 1).astype(np.int8))
+        unk = order[bounds[0]: bounds[1]]
+        unk = unk[~(err[unk] | rtr[unk])]
+        filtered = 0
+        if source is not None:
+            uid = ids[unk]
+            drop = ext[unk] & (d._lut[(uid >> 8) & 0x3FFFF] != -1) & ~np.isin(uid & 0xFF, source)
+            filtered, unk = int(drop.sum()), unk[~drop]
+        ref_ids, ref_counts = np.unique(ids[unk], return_counts=True)
+        assert bounds[0] > 0 and unk.size > 0 and (source is None or filtered > 0)
+        for block in (1, 7, 1 << 16):
+            monkeypatch.setattr(dec_mod, "MATCH_BLOCK", block)
+            monkeypatch.setattr(dec_mod, "GROUP_BLOCK", block)
+            np.testing.assert_array_equal(d.match(fr), whole)
+            rows, u, c, n_unk, filt = d._groups(fr, keys)
+            np.testing.assert_array_equal(rows[0], order[: bounds[0]])
+            for k in range(m):
+                np.testing.assert_array_equal(rows[k + 1], order[bounds[k + 1]: bounds[k + 2]])
+            np.testing.assert_array_equal(u, ref_ids)
+            np.testing.assert_array_equal(c, ref_counts)
+            assert n_unk == (bounds[1] - bounds[0], unk.size) and filt == filtered

@@ -704,18 +704,24 @@ def _split_workers(path: Path, workers: int | None) -> int:
 
 
 def _lines_before(path, lo: int) -> int:
-    """Newlines in the file's bytes [0, lo)."""
-    buf = np.empty(4 << 20, np.uint8)
-    nl = np.empty(buf.size, bool)
-    n, left = 0, lo
-    with open(path, "rb", buffering=0) as f:
-        while left > 0:
-            k = f.readinto(memoryview(buf)[: min(buf.size, left)])
-            if not k:
-                break
-            np.equal(buf[:k], NL, out=nl[:k])
+    """Newlines in the file's bytes [0, lo) (counted in a memory map of the page cache: no copy)."""
+    import mmap
+
+    if lo <= 0:
+        return 0
+    with open(path, "rb") as f:
+        mm = mmap.mmap(f.fileno(), lo, access=mmap.ACCESS_READ)
+    n = 0
+    try:
+        buf = np.frombuffer(mm, np.uint8)
+        nl = np.empty(min(lo, 4 << 20), bool)
+        for a in range(0, lo, nl.size):
+            k = min(nl.size, lo - a)
+            np.equal(buf[a: a + k], NL, out=nl[:k])
             n += int(np.count_nonzero(nl[:k]))
-            left -= k
+        del buf  # no view left on the map when it closes
+    finally:
+        mm.close()
     return n
 
 
