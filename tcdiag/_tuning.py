@@ -56,3 +56,21 @@ def _no_hugepages() -> None:
     setter = getattr(multiarray, "_set_madvise_hugepage", None)
     if setter is not None:
         setter(False)
+
+
+
+GC_YOUNG = 100_000  # objects allocated between two collections of the young generation (Python's default: 700)
+
+
+def tune_gc() -> None:
+    """Let Python's cyclic garbage collector look at the young generation every :data:`GC_YOUNG`
+    new objects instead of every 700, in the command's own process (never on import or in a library
+    call). A command's start (typer's command tree, the modules its function imports: numpy,
+    pyarrow) makes tens of thousands of long-lived objects and no cycles worth collecting: with the
+    default, `tcdiag decode` of a 4M-frame log ran ~50 collections after its own imports, 30-50 ms
+    (measured with gc.callbacks). Cycles are still collected, only in larger batches."""
+    import gc
+
+    t = gc.get_threshold()
+    if t[0] < GC_YOUNG:
+        gc.set_threshold(GC_YOUNG, *t[1:])

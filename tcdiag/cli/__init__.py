@@ -41,6 +41,7 @@ def main():
     from .. import _tuning
 
     _tuning.FAST_CLI = True  # this process is the command's own: see decode.dbc._import_cantools
+    _tuning.tune_gc()  # first: tune_malloc imports numpy
     _tuning.tune_malloc()  # the command's own process (never a library caller's): see tcdiag._tuning
     install_signal_handlers()
     try:
