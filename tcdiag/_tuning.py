@@ -74,3 +74,17 @@ def tune_gc() -> None:
     t = gc.get_threshold()
     if t[0] < GC_YOUNG:
         gc.set_threshold(GC_YOUNG, *t[1:])
+
+
+def single_thread_blas() -> bool:
+    """One OpenBLAS thread in the command's own process and the workers it starts (they inherit
+    the environment), unless the user chose otherwise: set before numpy is first imported, else it
+    does nothing (False). numpy's OpenBLAS starts a thread per core when it loads, which spins on
+    the other core while numpy finishes importing and after every call: `python -c "import numpy"`
+    took 0.16 CPU s with it and 0.11 s without, a 1M-frame `tcdiag decode` ~0.05 s more. tcdiag's
+    linear algebra is small (converter solves, regression fits) and its parallel work goes to
+    processes, which the spinning threads only slowed."""
+    if "numpy" in sys.modules or "OPENBLAS_NUM_THREADS" in os.environ:
+        return False
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    return True

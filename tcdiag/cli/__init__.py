@@ -41,7 +41,8 @@ def main():
     from .. import _tuning
 
     _tuning.FAST_CLI = True  # this process is the command's own: see decode.dbc._import_cantools
-    _tuning.tune_gc()  # first: tune_malloc imports numpy
+    _tuning.single_thread_blas()  # before numpy loads (tune_malloc imports it)
+    _tuning.tune_gc()  # before tune_malloc imports numpy
     _tuning.tune_malloc()  # the command's own process (never a library caller's): see tcdiag._tuning
     install_signal_handlers()
     try:
