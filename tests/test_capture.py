@@ -417,6 +417,34 @@ def test_split_reader_in_place_with_channels_fd_and_skips(tmp_path):
     assert (set(shm.glob("tcdiag-*")) if shm.is_dir() else set()) <= before
 
 
+def test_split_reader_without_room_in_dev_shm(tmp_path, monkeypatch):
+    """Where /dev/shm has no room for the arena (a container's small one: a full mapped tmpfs file
+    is a SIGBUS, not an error) the ranges come back shipped as before, with the same frames."""
+    from tcdiag.capture import candump
+
+    n = candump.SPLIT_MIN_BYTES // 45 + 20000
+    p = tmp_path / "big.log"
+    p.write_bytes(_mixed_lines(n, (), n // 4))
+    one = read_candump_log(p, workers=1)
+    made = []
+    real = candump._Arena.__init__
+
+    def spy(self, rows, path=None, create=False):
+        made.append(path)
+        real(self, rows, path, create)
+
+    monkeypatch.setattr(candump._Arena, "__init__", spy)
+    monkeypatch.setattr(candump._Arena, "fits_in", classmethod(lambda cls, rows, folder: False))
+    many = read_candump_log(p, workers=2)
+    assert made == []  # no arena in this process: the worker got none to write into
+    for c in _COLS:
+        np.testing.assert_array_equal(getattr(many, c), getattr(one, c), err_msg=c)
+    assert many.channels == one.channels and many.skipped.as_dict() == one.skipped.as_dict()
+    assert candump._Arena.fits_in.__func__(candump._Arena, 10, str(tmp_path)) is False  # the patch itself
+    monkeypatch.undo()
+    assert candump._Arena.fits_in(10, str(tmp_path)) and not candump._Arena.fits_in(1 << 50, str(tmp_path))
+
+
 def _failing_last_range(path, lo, hi, chunk, *rest):
     from tcdiag.capture import candump
 

@@ -785,6 +785,8 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     Every process writes its frames into one /dev/shm arena (:class:`_Arena`) where there is one:
     nothing is shipped back, and the parts lie one after the other, for Frames.concat to take as
     they are."""
+    import os
+
     from .._procs import discard, fork_pool, held, kill_pool, shm_name, sweep_shm, unship
 
     sweep_shm()  # what a killed command's workers left
@@ -799,7 +801,7 @@ def _parse_split(path: Path, n: int, chunk_bytes: int, on_read=None) -> list:
     arena_file, arena = shm_name(), None
     pool, futures = None, []
     try:
-        if arena_file is not None:
+        if arena_file is not None and _Arena.fits_in(size // MIN_FRAME_LINE + 1, os.path.dirname(arena_file)):
             try:
                 arena = _Arena(size // MIN_FRAME_LINE + 1, arena_file, create=True)
             except (OSError, ValueError):
@@ -931,18 +933,39 @@ class _Arena:
     ``path``: a /dev/shm file mapped shared, into which the split reader's processes write their
     ranges (``create``: made here, sparse); without one, private memory."""
 
-    def __init__(self, rows: int, path: str | None = None, create: bool = False):
+    @staticmethod
+    def _layout(rows: int):
+        """(offset, bytes) of each column for ``rows`` rows, and the mapping's size."""
         import mmap
-        import os
-        import sys
 
-        self.rows = rows = max(int(rows), 1)
         page = mmap.PAGESIZE
         offsets, off = [], 0
         for _, dt, shape in _ARENA_COLS:
             nb = rows * np.dtype(dt).itemsize * int(np.prod(shape, dtype=np.int64))
             offsets.append((off, nb))
             off += -(-nb // page) * page  # every column page-aligned
+        return offsets, off
+
+    @classmethod
+    def fits_in(cls, rows: int, folder: str) -> bool:
+        """True when the file system of ``folder`` has room for twice the whole arena: a write into
+        a mapped tmpfs file that finds it full is no error but a SIGBUS, so a small /dev/shm (a
+        container's 64 MB) is never written this way."""
+        import os
+
+        try:
+            st = os.statvfs(folder)
+        except OSError:
+            return False
+        return st.f_bavail * st.f_frsize >= 2 * cls._layout(max(int(rows), 1))[1]
+
+    def __init__(self, rows: int, path: str | None = None, create: bool = False):
+        import mmap
+        import os
+        import sys
+
+        self.rows = rows = max(int(rows), 1)
+        offsets, off = self._layout(rows)
         if path is None:
             noreserve = getattr(mmap, "MAP_NORESERVE", 0x4000 if sys.platform.startswith("linux") else 0)
             self._mm = mmap.mmap(-1, off, flags=mmap.MAP_PRIVATE | noreserve)
