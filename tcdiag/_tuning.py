@@ -56,3 +56,35 @@ def _no_hugepages() -> None:
     setter = getattr(multiarray, "_set_madvise_hugepage", None)
     if setter is not None:
         setter(False)
+
+
+
+GC_YOUNG = 100_000  # objects allocated between two collections of the young generation (Python's default: 700)
+
+
+def tune_gc() -> None:
+    """Let Python's cyclic garbage collector look at the young generation every :data:`GC_YOUNG`
+    new objects instead of every 700, in the command's own process (never on import or in a library
+    call). A command's start (typer's command tree, the modules its function imports: numpy,
+    pyarrow) makes tens of thousands of long-lived objects and no cycles worth collecting: with the
+    default, `tcdiag decode` of a 4M-frame log ran ~50 collections after its own imports, 30-50 ms
+    (measured with gc.callbacks). Cycles are still collected, only in larger batches."""
+    import gc
+
+    t = gc.get_threshold()
+    if t[0] < GC_YOUNG:
+        gc.set_threshold(GC_YOUNG, *t[1:])
+
+
+def single_thread_blas() -> bool:
+    """One OpenBLAS thread in the command's own process and the workers it starts (they inherit
+    the environment), unless the user chose otherwise: set before numpy is first imported, else it
+    does nothing (False). numpy's OpenBLAS starts a thread per core when it loads, which spins on
+    the other core while numpy finishes importing and after every call: `python -c "import numpy"`
+    took 0.16 CPU s with it and 0.11 s without, a 1M-frame `tcdiag decode` ~0.05 s more. tcdiag's
+    linear algebra is small (converter solves, regression fits) and its parallel work goes to
+    processes, which the spinning threads only slowed."""
+    if "numpy" in sys.modules or "OPENBLAS_NUM_THREADS" in os.environ:
+        return False
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    return True
