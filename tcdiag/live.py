@@ -35,6 +35,7 @@ from .analysis.pipeline import ANALYSIS_SIGNALS, STATES, analyze_wide, states_fr
 from .capture.candump import write_candump_log
 from .capture.frames import Frames, build_frames
 from .decode.decoder import Decoder, SignalWindow
+from .units import J_PER_WH, W_PER_KW
 from .vehicle.params import load_vehicle
 
 TP_CARRY_S = 30.0  # transport frames kept across batches: a 1785-byte DM1 at 100 ms a packet takes 25.5 s
@@ -413,13 +414,13 @@ class LiveCapture:
         self.stats.states += n
         dt = 1.0 / self.rate_hz
         code = st["state_code"].astype(np.intp)
-        wh = np.bincount(code, weights=np.nan_to_num(st["converter_loss_w"]), minlength=len(STATES)) * dt / 3600.0
+        wh = np.bincount(code, weights=np.nan_to_num(st["converter_loss_w"]), minlength=len(STATES)) * dt / J_PER_WH
         for i, name in enumerate(STATES):
             self.cumulative_wh[name] += float(wh[i])
-        self.engine_braking_wh += float(np.nansum(st["engine_braking_w"]) * dt / 3600.0)
+        self.engine_braking_wh += float(np.nansum(st["engine_braking_w"]) * dt / J_PER_WH)
         loss = float(st["converter_loss_w"][-1])
         self.latest = {"state": STATES[int(code[-1])], "speed_ratio": float(st["speed_ratio"][-1]),
-                       "loss_kw": loss / 1000.0 if np.isfinite(loss) else float("nan"),
+                       "loss_kw": loss / W_PER_KW if np.isfinite(loss) else float("nan"),
                        "engine_rpm": float(st["engine_speed_rpm"][-1]), "turbine_rpm": float(st["turbine_speed_rpm"][-1]),
                        "time_s": float(st["timestamp_s"][-1])}
         if self.out_dir:

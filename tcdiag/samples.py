@@ -9,7 +9,7 @@ from importlib import resources
 
 import pandas as pd
 
-MPH = 0.44704
+from .units import KM_PER_MILE, MPH
 
 
 def cycle_names() -> list[str]:
@@ -39,7 +39,7 @@ def load_cycle(name_or_path: str) -> pd.DataFrame:
     if "speed_mph" in cols:
         v = df[cols["speed_mph"]].to_numpy(float)
     elif "speed_kph" in cols:
-        v = df[cols["speed_kph"]].to_numpy(float) / 1.609344
+        v = df[cols["speed_kph"]].to_numpy(float) / KM_PER_MILE
     else:
         v = df[cols["speed_m_s"]].to_numpy(float) / MPH
     return pd.DataFrame({"time_s": t, "speed_mph": v})

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .converter.states import STATE_NAMES
-from .units import J_PER_WH, KPH, MILE_M
+from .units import KPH, MILE_M, WH_PER_KWH, wh
 
 
 @dataclass(frozen=True)
@@ -71,9 +71,9 @@ MOTOR_ACTIVE_W = 1000.0
 """Motor shaft power (W) beyond which the motor counts as driving (or, negative, regenerating)."""
 
 
-def energy_wh(p_w, dt_s) -> float:
-    """Energy (Wh) of a power series (W) over steps ``dt_s`` (s, scalar or per sample); NaN counts as 0."""
-    return float(np.nansum(np.asarray(p_w, float) * np.asarray(dt_s, float)) / J_PER_WH)
+energy_wh = wh
+"""Energy (Wh) of a power series (W) over steps ``dt_s`` (s, scalar or per sample); NaN counts as 0
+(:func:`tcdiag.units.wh`, the one integrator)."""
 
 
 def _wh_or_none(p, dt):
@@ -144,7 +144,7 @@ def trip_ledger(trace, dt_s, speed_kph=None) -> dict:
         "duration_s": float(np.sum(dt)),
         "distance_mi": miles,
         "battery_energy_wh": batt,
-        "kwh_per_mile": (batt / 1000.0 / miles) if (batt is not None and miles) else None,
+        "kwh_per_mile": (batt / WH_PER_KWH / miles) if (batt is not None and miles) else None,
         "motor_traction_wh": trac,
         "motor_regen_wh": energy_wh(np.maximum(-np.nan_to_num(pm), 0.0), dt) if pm_ok else None,
         "converter_loss_wh": _wh_or_none(loss, dt),

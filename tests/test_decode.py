@@ -276,7 +276,8 @@ def test_one_pgn_from_two_sources_and_a_signal_that_never_fits(tmp_path):
 
 
 def test_signal_map_renames_and_converts_units(tmp_path):
-    """A proprietary DBC: a --signal-map names its signals canonically and converts mph and rad/s."""
+    """A proprietary DBC: a --signal-map names its signals canonically and converts mph, rad/s and
+    lb-ft (a pound-force foot: 0.3048 m × 0.45359237 kg × 9.80665 m/s²)."""
     import cantools
 
     from tcdiag.capture.frames import build_frames
@@ -292,9 +293,10 @@ BO_ 256 Drive: 8 ECU
  SG_ VehSpd : 0|16@1+ (0.01,0) [0|655] "mph" Vector__XXX
  SG_ MotSpd : 16|16@1+ (0.1,-3000) [-3000|3000] "rad/s" Vector__XXX
  SG_ Odd : 32|8@1+ (1,0) [0|255] "furlong" Vector__XXX
+ SG_ MotTq : 40|16@1- (0.1,0) [-3000|3000] "lb-ft" Vector__XXX
 ''')
     sm = tmp_path / "map.toml"
-    sm.write_text('[signals]\nvehicle_speed_kph = "VehSpd"\nmotor_speed_rpm = "Drive.MotSpd"\n')
+    sm.write_text('[signals]\nvehicle_speed_kph = "VehSpd"\nmotor_speed_rpm = "Drive.MotSpd"\nmotor_torque_nm = "MotTq"\n')
     dbcs = load_dbcs([dbc], sm)
     assert dbcs.mapping["vehicle_speed_kph"].startswith("signal map (Drive.VehSpd, mph -> kph")
     ref = cantools.database.load_file(str(dbc)).get_message_by_name("Drive")
@@ -307,6 +309,8 @@ BO_ 256 Drive: 8 ECU
     want = [ref.decode(bytes(d)) for d in data]
     np.testing.assert_allclose(dec.signals["vehicle_speed_kph"].value, [w["VehSpd"] * 1.609344 for w in want], rtol=1e-12)
     np.testing.assert_allclose(dec.signals["motor_speed_rpm"].value, [w["MotSpd"] * 30 / np.pi for w in want], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(dec.signals["motor_torque_nm"].value, [w["MotTq"] * 0.3048 * 0.45359237 * 9.80665 for w in want],
+                               rtol=1e-12, atol=1e-9)
     bad = tmp_path / "bad.toml"
     bad.write_text('[signals]\nbattery_temp_c = "Odd"\n')
     with pytest.raises(DBCError, match="cannot convert its unit 'furlong'"):

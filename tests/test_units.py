@@ -24,6 +24,8 @@ INCH_M = 0.0254                 # exact, by the 1959 agreement
 MILE_M = 5280 * 12 * INCH_M     # statute mile: 5280 ft of 12 in
 HOUR_S = 3600.0
 GALLON_M3 = 231 * INCH_M ** 3   # US liquid gallon: 231 cubic inches
+FOOT_M = 12 * INCH_M
+POUND_KG = 0.45359237           # exact, by the 1959 agreement
 
 
 def test_conversions_from_their_definitions():
@@ -36,6 +38,15 @@ def test_conversions_from_their_definitions():
     assert U.G == 9.80665  # standard gravity, exact by definition (3rd CGPM, 1901)
     assert U.J_PER_WH == 3600.0
     assert U.L_PER_GAL == pytest.approx(GALLON_M3 * 1000.0, rel=1e-15)
+    assert U.M_S_TO_KPH == pytest.approx(HOUR_S / 1000.0, rel=1e-15)
+    assert U.S_PER_H == HOUR_S
+    assert U.WH_PER_KWH == 1000.0 and U.W_PER_KW == 1000.0
+    # pound-force foot: a pound mass under standard gravity at one foot (NIST SP 811: 1.355818 N·m)
+    assert U.NM_PER_LBFT == pytest.approx(FOOT_M * POUND_KG * 9.80665, rel=1e-15)
+    assert U.NM_PER_LBFT == pytest.approx(1.355818, rel=1e-6)
+    assert U.rpm_to_rad_s(60.0) == pytest.approx(2 * math.pi, rel=1e-15)  # one turn per second
+    assert U.rad_s_to_rpm(2 * math.pi) == pytest.approx(60.0, rel=1e-15)
+    np.testing.assert_allclose(U.rpm_to_rad_s(np.array([0.0, 700.0, 1800.0])), np.array([0.0, 700.0, 1800.0]) * 2 * math.pi / 60.0, rtol=1e-15)
 
 
 @settings(max_examples=200, deadline=None)
@@ -45,6 +56,14 @@ def test_every_conversion_round_trips(x):
     assert x * U.MPH / U.KPH / U.KM_PER_MILE == pytest.approx(x, rel=1e-12, abs=1e-12)  # mph -> m/s -> km/h -> mph
     assert x * U.KM_PER_MILE * 1000.0 / U.MILE_M == pytest.approx(x, rel=1e-12, abs=1e-12)  # mi -> km -> m -> mi
     assert x * U.L_PER_GAL / U.L_PER_GAL == pytest.approx(x, rel=1e-12, abs=1e-12)
+    assert U.rad_s_to_rpm(U.rpm_to_rad_s(x)) == pytest.approx(x, rel=1e-12, abs=1e-12)  # rpm -> rad/s -> rpm
+    assert U.rpm_to_rad_s(x) == pytest.approx(x * U.RPM, rel=1e-15, abs=1e-300)  # the helper and the constant agree
+    assert x * U.KPH * U.M_S_TO_KPH == pytest.approx(x, rel=1e-12, abs=1e-12)  # km/h -> m/s -> km/h
+    assert x * U.S_PER_H / HOUR_S == pytest.approx(x, rel=1e-12, abs=1e-12)  # h -> s -> h
+    assert x * U.J_PER_WH / HOUR_S == pytest.approx(x, rel=1e-12, abs=1e-12)  # Wh -> J (W·s) -> Wh
+    assert x * U.WH_PER_KWH / U.WH_PER_KWH == pytest.approx(x, rel=1e-12, abs=1e-12)  # kWh -> Wh -> kWh
+    assert x * U.W_PER_KW / U.W_PER_KW == pytest.approx(x, rel=1e-12, abs=1e-12)  # kW -> W -> kW
+    assert x * U.NM_PER_LBFT / FOOT_M / POUND_KG / 9.80665 == pytest.approx(x, rel=1e-12, abs=1e-12)  # lbf·ft -> N·m -> lbf·ft
     assert U.wh(np.full(4, x), 900.0) == pytest.approx(x, rel=1e-12, abs=1e-12)  # 4 x 900 s = 1 h of x W
 
 

@@ -33,7 +33,7 @@ import pandas as pd
 
 from ..converter import DEFAULT_GEOMETRY, get_model
 from ..converter.states import NO_FLOW_BAND, STATE_NAMES, ConverterState, classify
-from ..units import KM_PER_MILE, MPH, RPM
+from ..units import J_PER_WH, KM_PER_MILE, MPH, RPM, W_PER_KW
 from ..vehicle.params import Vehicle, load_vehicle
 
 S = ConverterState
@@ -384,9 +384,9 @@ def _bursts(t, loss, v, threshold_w=2000.0, gap_s=1.0, top=5):
     out = []
     for seg in np.split(idx, breaks):
         lo, hi = seg[0], seg[-1]
-        e = float(np.nansum(loss[lo:hi + 1]) * dtm / 3600.0)
+        e = float(np.nansum(loss[lo:hi + 1]) * dtm / J_PER_WH)
         out.append({"start_s": float(t[lo]), "end_s": float(t[hi] + dtm), "energy_wh": e,
-                    "peak_kw": float(np.nanmax(loss[lo:hi + 1]) / 1000.0),
+                    "peak_kw": float(np.nanmax(loss[lo:hi + 1]) / W_PER_KW),
                     "mean_speed_kph": float(np.nanmean(v[lo:hi + 1])) if v is not None else None})
     out.sort(key=lambda b: -b["energy_wh"])
     return out[:top]
@@ -404,7 +404,7 @@ def trip_ledger(states: pd.DataFrame, dt, mph) -> dict:
     loss = states.converter_loss_w.to_numpy()
     t = states.timestamp_s.to_numpy()
     v = states.vehicle_speed_kph.to_numpy()
-    cum = np.nancumsum(np.nan_to_num(loss) * dt) / 3600.0
+    cum = np.nancumsum(np.nan_to_num(loss) * dt) / J_PER_WH
     led["samples"] = int(len(states))
     led["loss_bursts"] = _bursts(t, loss, v)
     led["cumulative_loss_final_wh"] = float(cum[-1]) if cum.size else 0.0

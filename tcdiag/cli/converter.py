@@ -14,6 +14,7 @@ from rich.table import Table
 
 from ..defaults import DEFAULT_GEOMETRY
 from ..errors import TcdiagError
+from ..units import rpm_to_rad_s
 from ._shared import _fail, _fail_write, _interrupted, _num, app, out
 
 converter_app = typer.Typer(help="The torque converter model: curves, coefficient tables, single operating points.",
@@ -33,7 +34,7 @@ def parse_speed(text: str, name: str) -> float:
     v = float(m.group(1))
     if not math.isfinite(v):
         raise typer.BadParameter(f"{text!r}: give a finite speed", param_hint=name)
-    return v * math.pi / 30.0 if m.group(2).lower() == "rpm" else v
+    return rpm_to_rad_s(v) if m.group(2).lower() == "rpm" else v
 
 
 def parse_torque(text: str, name: str) -> float:

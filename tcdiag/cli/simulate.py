@@ -12,6 +12,7 @@ from rich.table import Table
 
 from ..defaults import DEFAULT_VEHICLE
 from ..errors import TcdiagError
+from ..units import WH_PER_KWH
 from ._shared import _fail, _fail_write, _interrupted, _num, app, console, out
 
 
@@ -87,7 +88,7 @@ def _run_dir(out_dir, force: bool, expect):
 
 def _print_ledger(L: dict) -> None:
     out.print(f"[bold]{L['cycle']}[/] · {L['vehicle']} · {L['formulation']} · effects: {', '.join(L['effects']) or 'none (baseline)'}")
-    out.print(f"  {L['distance_mi']:.2f} mi in {L['duration_s']:.0f} s; battery {L['battery_energy_wh'] / 1000:.2f} kWh at the "
+    out.print(f"  {L['distance_mi']:.2f} mi in {L['duration_s']:.0f} s; battery {L['battery_energy_wh'] / WH_PER_KWH:.2f} kWh at the "
               f"terminals = {L['kwh_per_mile']:.2f} kWh/mi ({L['battery_cell_kwh']:.2f} kWh from the cells); "
               f"fuel {L['fuel_gal']:.3f} gal = {L['mpg']:.1f} MPG")
     t = Table(title="energy ledger (Wh)")

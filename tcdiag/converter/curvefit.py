@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .geometry import Geometry, default_geometry
+from ..units import rpm_to_rad_s
 from .physics import LOCKED, NO_FLOW, REGIME_1, REGIME_2, REGIME_3, OperatingPoints, physics_for
 
-SEED_Q_REFERENCE_SPEED = 1800.0 * math.pi / 30.0  # rad/s: impeller speed of the seed's Table 3-5 fits
+SEED_Q_REFERENCE_SPEED = rpm_to_rad_s(1800.0)  # rad/s: impeller speed of the seed's Table 3-5 fits
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from ..defaults import DEFAULT_GEOMETRY
 from pathlib import Path
 
 from ..errors import GeometryError
+from ..units import rad_s_to_rpm, rpm_to_rad_s
 
 LOCATIONS = ("ie", "ix", "te", "tx", "se", "sx")
 """Blade locations: impeller, turbine, stator; e = entrance, x = exit (in the direction of flow)."""
@@ -98,7 +99,7 @@ class Geometry:
     negative: FlowPath
     rho: float = 844.3
     cf: float = 0.5
-    idle_speed: float = 700.0 * math.pi / 30.0
+    idle_speed: float = rpm_to_rad_s(700.0)
     name: str = "custom"
     description: str = field(default="", compare=False)
 
@@ -150,7 +151,7 @@ class Geometry:
                 negative=path("negative"),
                 rho=float(d.get("rho_kg_m3", 844.3)),
                 cf=float(d.get("cf", 0.5)),
-                idle_speed=float(d.get("idle_speed_rpm", 700.0)) * math.pi / 30.0,
+                idle_speed=rpm_to_rad_s(float(d.get("idle_speed_rpm", 700.0))),
                 name=str(d.get("name", "custom")),
                 description=str(d.get("description", "")),
             )
@@ -179,7 +180,7 @@ class Geometry:
             f'description = "{self.description}"',
             f"rho_kg_m3 = {self.rho!r}",
             f"cf = {self.cf!r}",
-            f"idle_speed_rpm = {self.idle_speed * 30.0 / math.pi!r}",
+            f"idle_speed_rpm = {rad_s_to_rpm(self.idle_speed)!r}",
         ]
         for section, fp in (("positive", self.positive), ("negative", self.negative)):
             lines += ["", f"[{section}]"]

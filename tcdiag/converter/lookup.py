@@ -19,9 +19,9 @@ from importlib import resources
 
 import numpy as np
 
+from ..units import RPM
 from .physics import LOCKED, NO_FLOW, REGIME_1, REGIME_2, REGIME_3, OperatingPoints
 
-RPM = math.pi / 30.0
 
 
 @dataclass(frozen=True)

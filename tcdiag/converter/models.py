@@ -21,6 +21,7 @@ import functools
 import numpy as np
 
 from ..errors import IndeterminateModeError, option
+from ..units import rad_s_to_rpm
 from . import curvefit as CF
 from . import inverse
 from .geometry import DEFAULT_GEOMETRY, Geometry, load_geometry
@@ -173,4 +174,4 @@ def model_curves(model_name: str, geometry: str = DEFAULT_GEOMETRY) -> dict:
     m = get_model(model_name, geometry)
     sr = np.linspace(0, 2.5, 500)
     op = m.known_speeds(np.full(sr.size, 150.0), 150.0 * sr)
-    return {"sr": sr, "tr": op.tr, "k_rpm": op.k_factor * 30 / np.pi}
+    return {"sr": sr, "tr": op.tr, "k_rpm": rad_s_to_rpm(op.k_factor)}

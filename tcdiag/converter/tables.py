@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ..units import rad_s_to_rpm
 from . import curvefit as CF
 from .geometry import load_geometry
 
@@ -43,9 +44,9 @@ def solve_point(mode: str, model: str, geometry, knowns: dict, idle_floor: bool 
     from .physics import REGIME_NAMES
 
     row["regime_name"] = REGIME_NAMES[row["regime"]]
-    row["omega_i_rpm"] = row["omega_i"] * 30 / np.pi
-    row["omega_t_rpm"] = row["omega_t"] * 30 / np.pi
-    row["omega_s_rpm"] = row["omega_s"] * 30 / np.pi
+    row["omega_i_rpm"] = rad_s_to_rpm(row["omega_i"])
+    row["omega_t_rpm"] = rad_s_to_rpm(row["omega_t"])
+    row["omega_s_rpm"] = rad_s_to_rpm(row["omega_s"])
     row["mode"] = mode
     row["model"] = model
     return row

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ..units import rad_s_to_rpm, rpm_to_rad_s
 from .models import get_model
 
 SR_BANDS = ((0.0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 0.85), (0.85, 0.95), (0.95, 1.0), (1.0, 1.5), (1.5, 2.5))
@@ -18,12 +19,12 @@ def characteristic_curves(geometry=None, speeds_rpm=(800.0, 1200.0, 1600.0, 2000
     for name in models:
         m = get_model(name, geometry)
         for rpm in speeds_rpm:
-            wi = np.full(n, rpm * np.pi / 30.0)
+            wi = np.full(n, rpm_to_rad_s(rpm))
             op = m.known_speeds(wi, sr * wi)
             rows.append(pd.DataFrame(dict(
                 model=name, impeller_rpm=rpm, sr=sr, regime=op.regime, tr=op.tr, q_m3_s=op.Q,
                 tau_i_nm=op.tau_i, tau_t_nm=op.tau_t, k_factor=op.k_factor,
-                k_factor_rpm_per_sqrt_nm=op.k_factor * 30.0 / np.pi,
+                k_factor_rpm_per_sqrt_nm=rad_s_to_rpm(op.k_factor),
                 efficiency=op.efficiency, loss_w=op.loss,
             )))
     return pd.concat(rows, ignore_index=True)

@@ -8,6 +8,7 @@ from importlib import resources
 from pathlib import Path
 
 from ..errors import DBCError, option
+from ..units import KM_PER_MILE, L_PER_GAL, M_S_TO_KPH, NM_PER_LBFT, RAD_S_TO_RPM, W_PER_KW
 
 
 def _import_cantools():
@@ -191,16 +192,16 @@ _CACHE: dict = {}
 
 # units a signal map may convert from, to the canonical name's unit: (factor, offset) per unit
 _UNITS = {
-    "rpm": {"rpm": (1, 0), "1/min": (1, 0), "r/min": (1, 0), "rad/s": (30 / 3.141592653589793, 0), "rps": (60, 0), "hz": (60, 0)},
-    "kph": {"km/h": (1, 0), "kph": (1, 0), "kmh": (1, 0), "mph": (1.609344, 0), "m/s": (3.6, 0)},
-    "nm": {"nm": (1, 0), "n·m": (1, 0), "n.m": (1, 0), "n*m": (1, 0), "lbft": (1.3558179483, 0), "ft-lb": (1.3558179483, 0),
-           "lb-ft": (1.3558179483, 0), "knm": (1000, 0)},
+    "rpm": {"rpm": (1, 0), "1/min": (1, 0), "r/min": (1, 0), "rad/s": (RAD_S_TO_RPM, 0), "rps": (60, 0), "hz": (60, 0)},
+    "kph": {"km/h": (1, 0), "kph": (1, 0), "kmh": (1, 0), "mph": (KM_PER_MILE, 0), "m/s": (M_S_TO_KPH, 0)},
+    "nm": {"nm": (1, 0), "n·m": (1, 0), "n.m": (1, 0), "n*m": (1, 0), "lbft": (NM_PER_LBFT, 0), "ft-lb": (NM_PER_LBFT, 0),
+           "lb-ft": (NM_PER_LBFT, 0), "knm": (1000, 0)},
     "pct": {"%": (1, 0), "pct": (1, 0), "percent": (1, 0), "": (1, 0), "ratio": (100, 0), "1": (100, 0)},
     "v": {"v": (1, 0), "mv": (1e-3, 0), "kv": (1e3, 0)},
     "a": {"a": (1, 0), "ma": (1e-3, 0), "ka": (1e3, 0)},
     "c": {"degc": (1, 0), "°c": (1, 0), "c": (1, 0), "deg c": (1, 0), "k": (1, -273.15), "degf": (5 / 9, -160 / 9), "°f": (5 / 9, -160 / 9)},
-    "w": {"w": (1, 0), "kw": (1e3, 0), "mw": (1e6, 0)},
-    "lph": {"l/h": (1, 0), "lph": (1, 0), "gal/h": (3.785411784, 0)},
+    "w": {"w": (1, 0), "kw": (W_PER_KW, 0), "mw": (1e6, 0)},
+    "lph": {"l/h": (1, 0), "lph": (1, 0), "gal/h": (L_PER_GAL, 0)},
 }
 
 

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..capture import read_capture
+from ..units import KM_PER_MILE
 from .dbc import load_dbcs
 from .decoder import Decoder
 
@@ -37,7 +38,7 @@ def cycle_from_capture(path, dbc_paths=None, rate_hz: float = 1.0) -> pd.DataFra
     if "vehicle_speed_kph" not in dec.signals or not np.isfinite(dec.signals["vehicle_speed_kph"].value).any():
         raise ValueError(f"{path}: no vehicle speed (CCVS1 vehicle_speed_kph) in the capture to drive the simulation with")
     w = dec.wide(rate_hz=rate_hz, signals=["vehicle_speed_kph"], method="linear")
-    v = w["vehicle_speed_kph"].ffill().bfill().fillna(0.0).to_numpy() / 1.609344
+    v = w["vehicle_speed_kph"].ffill().bfill().fillna(0.0).to_numpy() / KM_PER_MILE
     t = w["timestamp_s"].to_numpy()
     return pd.DataFrame({"time_s": t - t[0], "speed_mph": np.maximum(v, 0.0)})
 

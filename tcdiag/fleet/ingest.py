@@ -17,6 +17,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..defaults import DEFAULT_GEOMETRY
+from ..units import S_PER_H
 from . import executor
 from .sources import FleetError, assign, discover, file_digest, load_manifest
 from .store import Store, StoreLock, atomic_write_text, iso_week
@@ -400,7 +401,7 @@ def status(store_path, verify: bool = False) -> dict:
         nbus = np.bincount(pairs // (len(b.dictionary) + 1), minlength=nd)
         n = np.bincount(di, minlength=nd)
         for j, name in enumerate(d.dictionary.to_pylist()):
-            by_district[name] = {"buses": int(nbus[j]), "trips": int(n[j]), "miles": float(miles[j]), "hours": float(secs[j]) / 3600}
+            by_district[name] = {"buses": int(nbus[j]), "trips": int(n[j]), "miles": float(miles[j]), "hours": float(secs[j]) / S_PER_H}
         buses = int(len(pairs))
     errs = store.errors().to_pylist()
     gaps = store.read_rows("gap", ["error"])

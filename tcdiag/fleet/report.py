@@ -25,6 +25,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from ..units import S_PER_H
 from .store import Store, atomic_write_text
 
 REL_FLOOR = 0.10
@@ -79,7 +80,7 @@ def bus_table(trips, gaps: dict) -> tuple[list[dict], dict]:
     trac = g.motor_traction_wh.sum(min_count=1)
     dur = g.duration_s.sum()
     t = pd.DataFrame({
-        "trips": g.size(), "miles": g.distance_mi.sum(), "hours": dur / 3600,
+        "trips": g.size(), "miles": g.distance_mi.sum(), "hours": dur / S_PER_H,
         "pack_kwh_per_mile": g.pack_kwh_per_mile.median(), "kwh_per_mile": g.kwh_per_mile.median(),
         # shares of the motor's traction work (tcdiag.trace: never above 100 % together); the shares of
         # the net battery energy reached 74 % + 30 % on short city cycles whose regeneration refills the pack

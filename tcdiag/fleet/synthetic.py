@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow as pa
 
 from ..converter.states import STATE_NAMES
+from ..units import S_PER_H, WH_PER_KWH
 from .store import STATE_KEYS, TRIP_SCHEMA, Store, atomic_write_table, iso_week
 
 DISTRICTS = ("lincoln", "monroe", "adams", "jefferson", "madison", "jackson", "polk", "taylor")
@@ -60,10 +61,10 @@ def trips_table(pairs, dates, rng, bus_mean) -> pa.Table:
     keys = [_key(*r) for r in rows]
     mean = np.array([bus_mean[(r[0], r[1])] for r in rows])
     dist = rng.uniform(8.0, 30.0, n)
-    dur = dist / rng.uniform(12.0, 20.0, n) * 3600
+    dur = dist / rng.uniform(12.0, 20.0, n) * S_PER_H  # mi / mph
     pack = mean * rng.normal(1.0, 0.05, n)
     term = pack * rng.uniform(0.92, 0.97, n)
-    batt = term * dist * 1000
+    batt = term * dist * WH_PER_KWH
     conv = batt * rng.uniform(0.05, 0.15, n)
     eb = batt * rng.uniform(0.02, 0.08, n)
     cols = {
@@ -74,7 +75,7 @@ def trips_table(pairs, dates, rng, bus_mean) -> pa.Table:
         "start_utc": [f"{x}T07:{i % 60:02d}:00+00:00" for i, x in enumerate(date)], "assigned_by": ["layout"] * n,
         "frames": rng.integers(200_000, 900_000, n), "samples": np.full(n, 0), "skipped_lines": np.zeros(n, np.int64),
         "unknown_frames": np.zeros(n, np.int64), "duration_s": dur, "moving_s": dur * 0.7, "distance_mi": dist,
-        "battery_energy_wh": batt, "kwh_per_mile": term, "pack_energy_wh": pack * dist * 1000, "pack_kwh_per_mile": pack,
+        "battery_energy_wh": batt, "kwh_per_mile": term, "pack_energy_wh": pack * dist * WH_PER_KWH, "pack_kwh_per_mile": pack,
         "pack_energy_method": ["rest voltage"] * n, "motor_traction_wh": batt * 1.1, "motor_regen_wh": batt * 0.2,
         "converter_loss_wh": conv, "engine_braking_wh": eb, "engine_braking_locked_wh": eb * 0.3,
         "overrun_time_share": rng.uniform(0.05, 0.3, n), "converter_loss_share_pct": 100 * conv / batt,

@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from .. import __version__
+from ..units import J_PER_WH, S_PER_H, WH_PER_KWH
 from .store import ERROR_SCHEMA, GAP_SCHEMA, STATE_KEYS, STATES_ROW_GROUP, TRIP_SCHEMA, Store, atomic_write_table
 
 MOVING_KPH = 1.0
@@ -81,7 +82,7 @@ def pack_energy_wh(decoded) -> tuple[float | None, str]:
         ocv = np.full(t.size, np.median(v[ok]))
         how = "median voltage (too few rests)"
     dt = np.diff(t, append=t[-1])
-    return float(np.sum(np.where(ok, ocv * i * dt, 0.0)) / 3600.0), how
+    return float(np.sum(np.where(ok, ocv * i * dt, 0.0)) / J_PER_WH), how
 
 
 def trip_row(spec: dict, a, frames, decoded, date: str, start_utc, pack=(None, "")) -> dict:
@@ -102,7 +103,7 @@ def trip_row(spec: dict, a, frames, decoded, date: str, start_utc, pack=(None, "
         "unknown_frames": int(decoded.stats.get("unknown_frames", 0)),
         "duration_s": L["duration_s"], "moving_s": moving, "distance_mi": L.get("distance_mi"),
         "battery_energy_wh": batt, "kwh_per_mile": L.get("kwh_per_mile"),
-        "pack_energy_wh": pack[0], "pack_kwh_per_mile": pack[0] / 1000 / L["distance_mi"] if pack[0] is not None and L.get("distance_mi") else None,
+        "pack_energy_wh": pack[0], "pack_kwh_per_mile": pack[0] / WH_PER_KWH / L["distance_mi"] if pack[0] is not None and L.get("distance_mi") else None,
         "pack_energy_method": pack[1],
         "motor_traction_wh": L.get("motor_traction_wh"), "motor_regen_wh": L.get("motor_regen_wh"),
         "converter_loss_wh": L["converter_loss_wh"],
@@ -123,7 +124,7 @@ def trip_row(spec: dict, a, frames, decoded, date: str, start_utc, pack=(None, "
         s = decoded.signals["fuel_rate_lph"]
         t, x = np.asarray(s.timestamp_s, float), np.asarray(s.value, float)
         if t.size > 1:
-            row["fuel_l"] = float(np.nansum(0.5 * (x[1:] + x[:-1]) * np.diff(t)) / 3600.0)
+            row["fuel_l"] = float(np.nansum(0.5 * (x[1:] + x[:-1]) * np.diff(t)) / S_PER_H)  # l/h over s
     return row
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..units import W_PER_KW
 
 
 def _figures(g):
@@ -57,7 +58,7 @@ def _figures(g):
             src = tr[key]
             if src is None:
                 continue
-            for row, ch, sc in ((1, "battery_terminal_power_w", 1e-3), (2, "motor_torque_nm", 1.0)):
+            for row, ch, sc in ((1, "battery_terminal_power_w", 1 / W_PER_KW), (2, "motor_torque_nm", 1.0)):
                 y = src.get(ch)
                 if y is None:
                     continue

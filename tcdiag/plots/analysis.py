@@ -6,6 +6,8 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
+from ..units import J_PER_WH, W_PER_KW, rpm_to_rad_s
+
 COLORS = {"regime-1": "#1f77b4", "regime-2": "#2ca02c", "regime-3": "#d62728", "locked": "#7f7f7f",
           "no-flow": "#bcbd22", "neutral": "#9467bd", "shifting": "#8c564b", "unknown": "#cccccc"}
 
@@ -57,9 +59,9 @@ def motor_map(states, vehicle) -> go.Figure:
                                name="engine braking > 1 kW", marker=dict(size=4, color="#d62728", opacity=0.7)))
     m = vehicle.motor
     w = np.linspace(1, max(3500.0, float(np.nanmax(states.motor_speed_rpm)) if np.isfinite(states.motor_speed_rpm).any() else 3500.0), 200)
-    om = w * np.pi / 30
+    om = rpm_to_rad_s(w)
     for kw, name in ((m.continuous_kw, "continuous"), (m.peak_kw, "peak")):
-        t = np.minimum(m.max_torque_nm, kw * 1e3 / om)
+        t = np.minimum(m.max_torque_nm, kw * W_PER_KW / om)
         fig.add_trace(go.Scatter(x=w, y=t, mode="lines", name=f"{name} envelope ({kw:.0f} kW)", line=dict(color="#333", dash="dash" if name == "peak" else "solid")))
         fig.add_trace(go.Scatter(x=w, y=-t, mode="lines", showlegend=False, line=dict(color="#333", dash="dash" if name == "peak" else "solid")))
     # the secondary curve: binned median torque of the samples where the motor drives against engine braking
@@ -108,8 +110,8 @@ def cumulative_loss(states) -> go.Figure:
     t = states.timestamp_s - states.timestamp_s.iloc[0]
     dt = float(np.median(np.diff(states.timestamp_s))) if len(states) > 1 else 0.1
     fig = make_subplots(specs=[[{"secondary_y": True}]])
-    fig.add_trace(go.Scatter(x=t, y=np.nancumsum(np.nan_to_num(states.converter_loss_w)) * dt / 3600, name="converter loss (Wh)"))
-    fig.add_trace(go.Scatter(x=t, y=np.nancumsum(np.nan_to_num(states.engine_braking_w)) * dt / 3600, name="engine braking (Wh)"))
+    fig.add_trace(go.Scatter(x=t, y=np.nancumsum(np.nan_to_num(states.converter_loss_w)) * dt / J_PER_WH, name="converter loss (Wh)"))
+    fig.add_trace(go.Scatter(x=t, y=np.nancumsum(np.nan_to_num(states.engine_braking_w)) * dt / J_PER_WH, name="engine braking (Wh)"))
     fig.add_trace(go.Scatter(x=t, y=states.vehicle_speed_kph, name="vehicle speed (km/h)", line=dict(color="#aaa", width=1)), secondary_y=True)
     fig.update_layout(title="Cumulative converter loss and engine braking (seed Fig 4-5)", xaxis_title="time (s)", template="plotly_white")
     fig.update_yaxes(title_text="energy (Wh)", secondary_y=False)
@@ -130,8 +132,8 @@ def loss_burst(states, burst) -> go.Figure:
     # one unit per axis, each axis titled
     fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08, row_heights=[0.55, 0.45],
                         specs=[[{}], [{"secondary_y": True}]])
-    fig.add_trace(go.Scatter(x=t, y=s.converter_loss_w / 1000, name="converter loss (kW)", line=dict(color="#d62728")), row=1, col=1)
-    fig.add_trace(go.Scatter(x=t, y=s.engine_braking_w / 1000, name="engine braking (kW)", line=dict(color="#ff7f0e")), row=1, col=1)
+    fig.add_trace(go.Scatter(x=t, y=s.converter_loss_w / W_PER_KW, name="converter loss (kW)", line=dict(color="#d62728")), row=1, col=1)
+    fig.add_trace(go.Scatter(x=t, y=s.engine_braking_w / W_PER_KW, name="engine braking (kW)", line=dict(color="#ff7f0e")), row=1, col=1)
     fig.add_trace(go.Scatter(x=t, y=s.vehicle_speed_kph, name="vehicle speed (km/h)", line=dict(color="#333")),
                   row=2, col=1, secondary_y=False)
     fig.add_trace(go.Scatter(x=t, y=s.engine_speed_rpm, name="engine = impeller speed (rpm)", line=dict(color="#2ca02c", dash="dot")),
