@@ -15,6 +15,15 @@
   never replaces a folder, a symbolic link or anything but a regular file, with or without
   ``--force``; a regular file of the same name is replaced only if a tcdiag run wrote it (the
   manifest lists it) or with ``--force``.
+
+Three shapes of output, one set of rules: :class:`RunDir` (a folder, staged: ``decode``,
+``analyze``, ``simulate``, ``demo``, ``converter curves``, ``gap``, ``fleet report``),
+:class:`BatchDir` (a folder of per-capture :class:`RunDir` s), :class:`RunFiles` (``-o`` names a
+file: ``synth -o CAPTURE`` and the truth files beside it, staged the same way; the named files are
+replaced, as the command line names them, but never a folder, a link or a special file) and
+:class:`InPlaceDir` (a new or empty folder written where its files stay, because what it writes
+records where they are: ``fleet demo``'s store names its captures; a failed run removes what it
+wrote; no manifest, so no later run may remove it). :func:`refuse_foreign` is for ``live``, which writes as it goes.
 """
 
 from __future__ import annotations
@@ -159,16 +168,7 @@ class _Folder:
             fd = os.open(o, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
         except OSError as e:
             raise self._err(f"cannot use the folder: {e.strerror or e}") from None
-        import fcntl
-
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            raise self._err("another tcdiag run is writing into this folder now; wait for it to end, or choose "
-                            "another folder") from None
-        self._fd = fd
-        _LOCK_FDS.add(fd)
+        self._lock(fd)
         try:
             self.prev = self._read_manifest()
             for rel in self.expect:
@@ -179,6 +179,19 @@ class _Folder:
         except BaseException:
             self._close(failed=True)
             raise
+
+    def _lock(self, fd: int) -> None:
+        """Hold the folder's lock (``fd``: the folder opened), or refuse: another run holds it."""
+        import fcntl
+
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise self._err("another tcdiag run is writing into this folder now; wait for it to end, or choose "
+                            "another folder") from None
+        self._fd = fd
+        _LOCK_FDS.add(fd)
 
     def _close(self, failed: bool) -> None:
         if failed and self._created:  # a run that failed leaves no folder it made
@@ -282,6 +295,139 @@ class RunDir(_Folder):
             self._write_manifest(new)
             self.files = list(new)
             COMMITTED.add(str(self.out))
+
+
+class RunFiles:
+    """``with RunFiles(path, names, command) as tmp:`` a run whose ``-o`` names a file (``synth -o
+    CAPTURE``): it writes ``names`` (the file's own name and the files named after it) into ``tmp``;
+    when it has finished they move into the file's folder, each rename atomic. Refused before the
+    run starts, and again before anything moves: a destination that is a folder, a symbolic link or
+    not a regular file (never replaced). The folder is locked for the run (as a :class:`RunDir`
+    locks its own); temporary folders a killed run left are removed under the lock. An interrupted
+    or failed run leaves nothing (a folder it created is removed)."""
+
+    def __init__(self, path, names, command: str = ""):
+        self.path = Path(path)
+        self.names = tuple(names)
+        self._folder = _Folder(self.path.parent if str(self.path.parent) else Path("."), False, command)
+        self.tmp: Path | None = None
+        self.files: list[str] = []
+
+    def _err(self, why: str) -> OutputDirError:
+        return OutputDirError(f"-o {self.path}: {why}")
+
+    def _check(self, name: str) -> None:
+        dst = self._folder.out / name
+        if not os.path.lexists(dst):
+            return
+        st = os.lstat(dst)
+        if stat.S_ISDIR(st.st_mode):
+            raise self._err(f"{dst} is a folder, and this run writes a file of that name; tcdiag never replaces a folder: "
+                            "move it away or choose another -o")
+        if not stat.S_ISREG(st.st_mode):
+            raise self._err(f"{dst} is {'a symbolic link' if stat.S_ISLNK(st.st_mode) else 'not a regular file'}, and this "
+                            "run writes a file of that name; tcdiag replaces only regular files: move it away")
+
+    def __enter__(self) -> Path:
+        f = self._folder
+        if os.path.lexists(self.path) and os.path.isdir(self.path) and not os.path.islink(self.path):
+            raise self._err("is a folder; give the file to write")
+        for name in self.names:  # before any folder is made or locked
+            self._check(name)
+        o = f.out
+        if os.path.lexists(o) and not o.is_dir():
+            raise self._err(f"{o} is a file, where this run writes into a folder")
+        try:
+            f._created = not o.exists()
+            o.mkdir(parents=True, exist_ok=True)
+            fd = os.open(o, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        except OSError as e:
+            raise self._err(f"cannot use the folder {o}: {e.strerror or e}") from None
+        f._lock(fd)
+        try:
+            for old in o.glob(TMP_PREFIX + "*"):  # what an earlier killed run left (no run is alive: we hold the lock)
+                if old.is_dir() and not old.is_symlink():
+                    shutil.rmtree(old, ignore_errors=True)
+            self.tmp = Path(tempfile.mkdtemp(prefix=TMP_PREFIX, dir=o))
+        except OSError as e:
+            f._close(failed=True)
+            raise self._err(f"cannot write into the folder {o}: {e.strerror or e}") from None
+        return self.tmp
+
+    def final(self, p) -> str:
+        """Where a file written into the temporary folder ends up."""
+        p = Path(p)
+        try:
+            return str(self._folder.out / p.relative_to(self.tmp))
+        except ValueError:
+            return str(p)
+
+    def __exit__(self, et, ev, tb):
+        ok = False
+        try:
+            if et is None:
+                self._commit()
+                ok = True
+        finally:
+            if self.tmp is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+            self._folder._close(failed=not ok)
+        return False
+
+    def _commit(self) -> None:
+        new = sorted(p.name for p in self.tmp.iterdir())
+        for name in new:
+            q = self.tmp / name
+            if name not in self.names or q.is_symlink() or not q.is_file():
+                raise self._err(f"the run wrote {name}, which is not one of the files it names")
+        for name in new:  # every destination checked before anything moves: a refused run changes nothing
+            self._check(name)
+        from ._procs import held
+
+        with held():
+            for name in new:
+                os.replace(self.tmp / name, self._folder.out / name)
+            self.files = [str(self._folder.out / n) for n in new]
+            COMMITTED.add(str(self.path))
+
+
+class InPlaceDir(_Folder):
+    """``with InPlaceDir(out, command, what) as out:`` a run that writes a new or empty folder in
+    place (not staged), because what it writes records where its files are (``fleet demo``: the
+    store names its captures by path). Refused unless the folder is new or empty (``what`` says what
+    the command writes there); locked for the run; an interrupted or failed run removes everything
+    it wrote (and the folder, if it made it). No manifest: the folder is data that lives on (later
+    ingests add to its store), not a run's output that another run into it may replace and remove —
+    a later ``-o`` into it is refused as any folder no tcdiag run wrote."""
+
+    def __init__(self, out, command: str = "", what: str = ""):
+        super().__init__(out, False, command)
+        self.what = what
+
+    def __enter__(self) -> Path:
+        o = self.out
+        if os.path.lexists(o) and (os.path.islink(o) or not o.is_dir()):
+            raise self._err(f"is {'a symbolic link' if os.path.islink(o) else 'a file'}; {self.what}")
+        if o.exists() and any(o.iterdir()):
+            raise self._err(f"is not empty; {self.what}")
+        self._open()
+        return o
+
+    def __exit__(self, et, ev, tb):
+        ok = False
+        try:
+            if et is None:
+                COMMITTED.add(str(self.out))
+                ok = True
+        finally:
+            if not ok:  # the folder was empty when the run began: everything in it is the run's
+                for p in list(self.out.iterdir()) if self.out.is_dir() else ():
+                    if p.is_dir() and not p.is_symlink():
+                        shutil.rmtree(p, ignore_errors=True)
+                    else:
+                        p.unlink(missing_ok=True)
+            self._close(failed=not ok)
+        return False
 
 
 class BatchDir(_Folder):

@@ -420,6 +420,38 @@ def test_output_folder_never_reaches_outside(tmp_path, small_log):
     case("simulate over a user's ledger.json", user_ledger, ["simulate", "--cycle", "cbd_bus", "-o", "{o}"], 2,
          "no tcdiag run wrote it")
 
+    def synth_dir(o, root):
+        (o / "s.log").mkdir(parents=True)
+        (o / "s.log" / "mine").write_text("a user's folder named like the capture")
+    case("synth over a folder named like its capture", synth_dir, ["synth", "-c", "cbd_bus", "-o", "{o}/s.log"], 2, "is a folder")
+
+    def synth_link(o, root):
+        v = victim(root)
+        o.mkdir()
+        os.symlink(v, o / "s.truth.json")
+    case("synth's truth JSON a symbolic link", synth_link, ["synth", "-c", "cbd_bus", "-o", "{o}/s.log"], 2, "symbolic link")
+
+    def synth_ok(o, root):
+        o.mkdir()
+        (o / "notes.txt").write_text("mine")
+        (o / "s.log").write_text("an earlier capture of that name: replaced, the command line names it")
+
+    def synth_ok_check(o, root):
+        assert sorted(p.name for p in o.iterdir()) == ["notes.txt", "s.log", "s.truth.json"]
+        assert (o / "notes.txt").read_text() == "mine" and (o / "s.log").read_bytes().startswith(b"(")
+        assert json.loads((o / "s.truth.json").read_text())["capture"] == "s.log"
+    case("synth writes its capture and truth beside a user's file", synth_ok, ["synth", "-c", "cbd_bus", "-o", "{o}/s.log"], 0, "",
+         synth_ok_check)
+
+    def fleet_user(o, root):
+        o.mkdir()
+        (o / "notes.txt").write_text("mine")
+    case("fleet demo into a user's folder", fleet_user, ["fleet", "demo", "-o", "{o}"], 2, "is not empty")
+
+    def fleet_file(o, root):
+        o.write_text("a file")
+    case("fleet demo into a file", fleet_file, ["fleet", "demo", "-o", "{o}"], 2, "is a file")
+
     def dots(o, root):
         (root / "caps").mkdir()
         (root / "caps" / "...log").write_bytes(log.read_bytes())
@@ -450,6 +482,68 @@ def test_output_folder_never_reaches_outside(tmp_path, small_log):
         after = snapshot(root)
         assert {k: v for k, v in after.items() if not (k == "out" or k.startswith("out/"))} == outside, name
         assert not list(o.glob(".tcdiag-tmp-*")) if o.exists() else True, name
+
+
+def test_named_files_and_in_place_folders_leave_nothing_of_a_failed_run(tmp_path):
+    """RunFiles (synth -o CAPTURE): a failed run leaves the earlier file and no temporary folder, a
+    completed one moves its files in, a file it does not name is refused, the folder is locked
+    against a RunDir; InPlaceDir (fleet demo -o): a failed run removes what it wrote and the folder
+    it made, a completed one writes no manifest (a later run must not remove the store it made), a
+    non-empty folder is refused."""
+    from tcdiag.outdir import InPlaceDir, OutputDirError, RunDir, RunFiles
+
+    d = tmp_path / "caps"
+    d.mkdir()
+    (d / "s.log").write_text("old")
+    names = ("s.log", "s.truth.json")
+    with pytest.raises(RuntimeError):
+        with RunFiles(d / "s.log", names) as tmp:
+            (tmp / "s.log").write_text("new")
+            raise RuntimeError("the run fails")
+    assert sorted(p.name for p in d.iterdir()) == ["s.log"] and (d / "s.log").read_text() == "old"
+    with RunFiles(d / "s.log", names) as tmp:
+        (tmp / "s.log").write_text("new")
+        (tmp / "s.truth.json").write_text("{}")
+    assert sorted(p.name for p in d.iterdir()) == ["s.log", "s.truth.json"] and (d / "s.log").read_text() == "new"
+    with pytest.raises(OutputDirError, match="not one of the files"):
+        with RunFiles(d / "s.log", names) as tmp:
+            (tmp / "other.txt").write_text("x")
+    assert sorted(p.name for p in d.iterdir()) == ["s.log", "s.truth.json"]
+    with RunDir(d, force=True, command="x"):
+        with pytest.raises(OutputDirError, match="another tcdiag run"):
+            with RunFiles(d / "t.log", ("t.log",)):
+                pass
+    assert not (d / "t.log").exists()
+    (d / "sub").mkdir()
+    with pytest.raises(OutputDirError, match="is a folder"):
+        with RunFiles(d / "sub", ("sub",)):
+            pass
+    assert not list(d.glob(".tcdiag-tmp-*"))
+
+    f = tmp_path / "fleet"
+    with pytest.raises(RuntimeError):
+        with InPlaceDir(f, "x", "") as o:
+            (o / "store" / "trips").mkdir(parents=True)
+            (o / "store" / "trips" / "a.parquet").write_text("1")
+            (o / "truth.json").write_text("{}")
+            raise RuntimeError("the run fails")
+    assert not f.exists()
+    f.mkdir()
+    with pytest.raises(RuntimeError):
+        with InPlaceDir(f, "x", "") as o:
+            (o / "truth.json").write_text("{}")
+            raise RuntimeError("the run fails")
+    assert f.is_dir() and not any(f.iterdir())  # an empty folder it did not make stays, empty
+    with InPlaceDir(f, "x", "") as o:
+        (o / "captures").mkdir()
+        (o / "captures" / "c.log").write_text("1")
+    assert sorted(p.relative_to(f).as_posix() for p in f.rglob("*")) == ["captures", "captures/c.log"]
+    with pytest.raises(OutputDirError, match="no tcdiag run wrote"):
+        with RunDir(f, command="x", expect=("captures",)):
+            pass
+    with pytest.raises(OutputDirError, match="is not empty"):
+        with InPlaceDir(f, "x", "a new or empty folder"):
+            pass
 
 
 def test_force_replaces_tcdiag_files_and_keeps_the_users(tmp_path, small_log):

@@ -246,22 +246,21 @@ def fleet_demo(
     from ..fleet.ingest import ingest
     from ..fleet.report import report
 
-    from ..outdir import OutputDirError
+    from ..outdir import InPlaceDir
 
     out_dir = Path(out_dir)
-    if (out_dir / "store").exists():
-        _fail(TcdiagError(f"{out_dir / 'store'} exists: remove {out_dir} or choose another -o"))
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):  # it makes a store: a new or empty folder only
-        _fail(OutputDirError(f"-o {out_dir}: " + ("is a file" if not out_dir.is_dir() else "is not empty")
-                             + "; fleet demo writes captures/, store/ and report/ into a new or empty folder"))
-    try:
-        with _fleet_progress() as prog:
-            p = _RichProgress(prog)
-            fl = make_fleet(out_dir, seed=seed, workers=workers, progress=p)
-            s = ingest([fl["captures"]], out_dir / "store", workers=workers, scheduler=scheduler, gap=gap, progress=p)
-        r = report(out_dir / "store", out_dir / "report")
+    try:  # written in place (the store records where its captures are), a new or empty folder only (tcdiag.outdir)
+        with InPlaceDir(out_dir, " ".join(["tcdiag"] + sys.argv[1:]),
+                        "fleet demo writes captures/, store/ and report/ into a new or empty folder"):
+            with _fleet_progress() as prog:
+                p = _RichProgress(prog)
+                fl = make_fleet(out_dir, seed=seed, workers=workers, progress=p)
+                s = ingest([fl["captures"]], out_dir / "store", workers=workers, scheduler=scheduler, gap=gap, progress=p)
+            r = report(out_dir / "store", out_dir / "report")
     except (TcdiagError, FileNotFoundError, OSError) as e:
         _fail(e)
+    except KeyboardInterrupt:
+        _interrupted(out_dir)
     _print_ingest(s)
     truth = {(b["district"], b["bus"]): b["effects"] for b in fl["truth"]["buses"]}
     for d in r["districts"]:

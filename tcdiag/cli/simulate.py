@@ -157,12 +157,19 @@ def synth(
 
       tcdiag synth --cycle udds_hdv --effect converter_overrun --effect engine_braking --seed 7 -o udds.log
     """
-    from ..synth.capture import synth_capture
+    from ..outdir import RunFiles
+    from ..synth.capture import synth_capture, truth_names
 
-    try:
-        res = synth_capture(cycle, out_path, effects=effect, formulation=formulation, vehicle=vehicle, seed=seed,
-                            jitter_ms=jitter_ms, drop_rate=drop_rate, na_rate=na_rate, bus=bus, district=district, date=date,
-                            truth_trace=truth_trace)
+    out_path = Path(out_path)
+    try:  # the capture and its truth files staged, moved in when whole (tcdiag.outdir)
+        with RunFiles(out_path, truth_names(out_path.name, truth_trace), " ".join(["tcdiag"] + sys.argv[1:])) as tmp:
+            res = synth_capture(cycle, tmp / out_path.name, effects=effect, formulation=formulation, vehicle=vehicle, seed=seed,
+                                jitter_ms=jitter_ms, drop_rate=drop_rate, na_rate=na_rate, bus=bus, district=district, date=date,
+                                truth_trace=truth_trace)
     except (TcdiagError, FileNotFoundError, ValueError) as e:
         _fail(e)
-    out.print(f"wrote {res['capture']} ({res['frames']} frames) and {res['truth']}")
+    except OSError as e:
+        _fail_write(e, out_path)
+    except KeyboardInterrupt:
+        _interrupted(out_path)
+    out.print(f"wrote {out_path} ({res['frames']} frames) and {out_path.with_name(Path(res['truth']).name)}")

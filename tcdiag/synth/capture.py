@@ -14,6 +14,13 @@ from .frames import frames_from_trace
 NOISE = {"engine_speed_rpm": 1.0, "trans_input_speed_rpm": 1.0, "motor_torque_nm": 2.0, "battery_current_a": 0.5}
 
 
+def truth_names(capture_name: str, truth_trace: bool = False) -> tuple:
+    """The files :func:`synth_capture` writes for a capture named ``capture_name``: the capture, its
+    ``NAME.truth.json`` and, with ``truth_trace``, ``NAME.truth.parquet`` (NAME: up to the first dot)."""
+    stem = capture_name.split(".")[0]
+    return (capture_name, stem + ".truth.json") + ((stem + ".truth.parquet",) if truth_trace else ())
+
+
 def synth_capture(cycle, out_path, effects=(), formulation="physical", vehicle=None, seed=0, jitter_ms=0.3,
                   drop_rate=0.0005, na_rate=0.0, bus="bus-001", district="demo-district", date="2025-10-09",
                   noise=None, truth_trace=False) -> dict:
@@ -35,10 +42,11 @@ def synth_capture(cycle, out_path, effects=(), formulation="physical", vehicle=N
                   "frames": len(fr)},
         "ledger": res.ledger,
     }
-    tp = out.with_name(out.name.split(".")[0] + ".truth.json")
+    names = truth_names(out.name, truth_trace)
+    tp = out.with_name(names[1])
     tp.write_text(json.dumps(truth, indent=2, default=float))
     if truth_trace:  # the per-sample truth (converter state, loss); the sim regenerates it exactly too
         tr = res.trace.copy()
         tr["timestamp_s"] = tr["time_s"] + t0
-        tr.to_parquet(out.with_name(out.name.split(".")[0] + ".truth.parquet"), index=False)
+        tr.to_parquet(out.with_name(names[2]), index=False)
     return {"capture": str(out), "truth": str(tp), "frames": len(fr), "ledger": res.ledger, "result": res}
