@@ -82,7 +82,7 @@ def main() -> None:
     n = build_capture(cap, a.minutes, a.background_fps)
     print(f"built {n:,} frames ({cap.stat().st_size / 1e6:.0f} MB, {a.minutes:.0f} min) in {time.perf_counter() - t0:.0f} s")
 
-    from tcdiag.analysis.pipeline import analyze_wide
+    from tcdiag.analysis.analyze import analyze_wide
     from tcdiag.jobs.analyze import write_outputs
     from tcdiag.capture import read_capture
     from tcdiag.decode import Decoder

@@ -15,7 +15,7 @@ import pandas as pd
 
 
 def thirty_minute_cycle(names, seconds=1800.0):
-    from tcdiag.samples import load_cycle
+    from tcdiag.cycles import load_cycle
 
     parts, t0 = [], 0.0
     while t0 < seconds:

@@ -37,8 +37,8 @@ def decode(path, dbc=None, fmt=None, strict: bool = False, source_filter=None):
 def analyze(path, dbc=None, vehicle=None, drive_model="physics", overrun_model="physics", rate_hz: float = 20.0, **kw):
     """Every sample's converter state and loss, engine braking and the trip ledger of a capture.
 
-    Returns an :class:`tcdiag.analysis.pipeline.Analysis` (``.states``, ``.ledger``, ``.notes``)."""
-    from .analysis.pipeline import analyze_capture
+    Returns an :class:`tcdiag.analysis.analyze.Analysis` (``.states``, ``.ledger``, ``.notes``)."""
+    from .analysis.analyze import analyze_capture
 
     return analyze_capture(path, dbc, vehicle=vehicle, rate_hz=rate_hz, drive_model=drive_model, overrun_model=overrun_model, **kw)[0]
 

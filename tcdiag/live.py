@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .analysis.pipeline import ANALYSIS_SIGNALS, STATES, analyze_wide, states_frame
+from .analysis.analyze import ANALYSIS_SIGNALS, STATES, analyze_wide, states_frame
 from .capture.candump import write_candump_log
 from .capture.frames import Frames, build_frames
 from .decode.decoder import Decoder, SignalWindow
@@ -408,7 +408,7 @@ class LiveCapture:
         self.stats.batches += 1
 
     def _emit(self, st: dict):
-        """Account a batch of states (a dict of arrays, see analysis.pipeline.states_frame)."""
+        """Account a batch of states (a dict of arrays, see analysis.analyze.states_frame)."""
         self.states_all.append(st)
         n = len(st["timestamp_s"])
         self.stats.states += n

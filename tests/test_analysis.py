@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tcdiag.analysis.pipeline import analyze_capture
+from tcdiag.analysis.analyze import analyze_capture
 from tcdiag.jobs.analyze import run_analyze
 from tcdiag.vehicle.model import simulate
 from conftest import needs_peer, needs_shared

@@ -22,7 +22,7 @@ def test_top_level_calls_repeat_and_agree():
     s = "engine_speed_rpm"
     assert np.array_equal(d1.signals[s].value, dec.signals[s].value, equal_nan=True)
     a = tcdiag.analyze(CAP)
-    from tcdiag.analysis.pipeline import analyze_capture
+    from tcdiag.analysis.analyze import analyze_capture
 
     b = analyze_capture(CAP)[0]
     assert a.ledger["converter_loss_wh"] == b.ledger["converter_loss_wh"] > 0

@@ -23,7 +23,7 @@ ALLOWED = {
     # the vehicle model, the converter model, the synth or the diagnosis (docs/plant.md)
     "plant": {"capture", "decode"},
 }
-SHARED = {"errors", "units", "defaults", "ledger", "trace", "_arrow", "_hashing", "_tuning", "_procs", "samples", "fixtures", "__init__"}
+SHARED = {"errors", "units", "defaults", "ledger", "trace", "_arrow", "_hashing", "_tuning", "_procs", "cycles", "samples", "fixtures", "__init__"}
 
 
 def _imports(path: Path) -> set:
@@ -89,7 +89,7 @@ def _reach(name: str) -> set:
     return seen
 
 
-@pytest.mark.parametrize("floor", ["vehicle", "converter", "samples", "trace", "ledger", "units"])
+@pytest.mark.parametrize("floor", ["vehicle", "converter", "cycles", "samples", "trace", "ledger", "units"])
 def test_the_physics_does_not_reach_the_can_side(floor):
     """The vehicle model and what it stands on (drive cycles, the trace and ledger definitions, the
     converter, units) import nothing of the CAN side, not even through a shared module: a drive cycle

@@ -130,7 +130,7 @@ def test_every_command_has_help_with_examples():
 
 
 def test_analyze_json_equals_the_library(tmp_path):
-    from tcdiag.analysis.pipeline import analyze_capture
+    from tcdiag.analysis.analyze import analyze_capture
 
     r = run("analyze", SAMPLE, "-o", tmp_path / "a", "--json")
     assert r.exit_code == 0, r.output

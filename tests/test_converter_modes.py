@@ -10,7 +10,7 @@ import pytest
 from tcdiag.converter import get_model, solve
 from tcdiag.converter import curvefit as CF
 from tcdiag.converter.lookup import load_advisor
-from tcdiag.converter.validation import error_bands, fast_vs_exact
+from tcdiag.converter.characteristics import error_bands, fast_vs_exact
 from tcdiag.errors import IndeterminateModeError
 
 PHYS = get_model("physics")

@@ -10,7 +10,7 @@ import can
 import numpy as np
 import pandas as pd
 
-from tcdiag.analysis.pipeline import analyze_capture
+from tcdiag.analysis.analyze import analyze_capture
 from tcdiag.capture import read_capture
 from tcdiag.live import LiveCapture, replay
 

@@ -104,7 +104,7 @@ def test_cells_terminals_and_charge_against_the_trace(drives, grade):
 def test_the_capture_carries_the_pitch_in_degrees(drives, tmp_path):
     """SSI's slope pitch (degrees) of a 5 % climb: atan(0.05) = 2.862°, within the inclinometer's
     offset and noise (the plant's sensor model: under 0.6°)."""
-    from tcdiag.analysis.pipeline import analyze_capture
+    from tcdiag.analysis.analyze import analyze_capture
 
     write_trip(drives[GRADE], tmp_path / "hill.log", seed=1, grade_signals=True)
     _, _, dec = analyze_capture(tmp_path / "hill.log")

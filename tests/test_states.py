@@ -49,10 +49,10 @@ def test_precedence_neutral_then_stall_then_locked_then_regimes_and_unknown_over
 
 
 def test_the_analysis_holds_a_bus_stalled_at_a_stop_by_road_speed_or_else_by_turbine_speed():
-    """As tcdiag/analysis/pipeline.py states it (STOP_KPH, step 2): at rest in gear below 0.2 km/h of
+    """As tcdiag/analysis/analyze.py states it (STOP_KPH, step 2): at rest in gear below 0.2 km/h of
     logged road speed; with no road speed (nor an output shaft or motor speed to derive it from), a
     turbine below 1 % of the impeller speed."""
-    from tcdiag.analysis.pipeline import analyze_wide
+    from tcdiag.analysis.analyze import analyze_wide
     from tcdiag.converter.states import STATE_NAMES
 
     n = 8

@@ -13,7 +13,7 @@ terminals in the analysis): kWh/mi −4.2 %, the converter-loss share +4.0 %.
 import numpy as np
 import pytest
 
-from tcdiag.analysis.pipeline import analyze_capture
+from tcdiag.analysis.analyze import analyze_capture
 from tcdiag.converter.states import STATE_NAMES
 from tcdiag.synth.capture import synth_capture
 from tcdiag.trace import COLUMNS, LEDGER_ENTRIES, column, trip_ledger

@@ -129,7 +129,7 @@ def test_engine_torque_takes_the_engines_own_reference_torque(tmp_path):
     EC1 taken out of the capture the preset's 1100 N·m scales every logged engine torque by 1.25."""
     from pathlib import Path
 
-    from tcdiag.analysis.pipeline import analyze_capture
+    from tcdiag.analysis.analyze import analyze_capture
     from tcdiag.synth.capture import synth_capture
     from tcdiag.vehicle.params import load_vehicle
 

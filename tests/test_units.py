@@ -129,7 +129,7 @@ def _veh():
 
 
 def test_net_engine_torque_without_eec3_is_indicated_minus_the_presets_friction():
-    from tcdiag.analysis.pipeline import engine_net_torque
+    from tcdiag.analysis.analyze import engine_net_torque
 
     veh = _veh()
     e = veh.engine
@@ -146,7 +146,7 @@ def test_net_engine_torque_without_eec3_is_indicated_minus_the_presets_friction(
 
 
 def test_net_engine_torque_with_eec3_is_indicated_minus_the_logged_friction():
-    from tcdiag.analysis.pipeline import engine_net_torque
+    from tcdiag.analysis.analyze import engine_net_torque
 
     veh = _veh()
     pct = np.array([0.0, 10.0, 50.0, 100.0])

@@ -227,7 +227,7 @@ echo done > {R}/finished
     # the states computed live in the VM equal the file analysis of what was recorded
     import pandas as pd
 
-    from tcdiag.analysis.pipeline import analyze_capture
+    from tcdiag.analysis.analyze import analyze_capture
 
     segs = sorted((results / "live").glob("states-*.parquet"))
     assert segs, "tcdiag live wrote no state segment"

@@ -204,7 +204,7 @@ def test_road_energies_from_the_cycle_alone(cycle):
     """Road load, kinetic energy and braking computed from the cycle in a few lines here, not
     through the model, against the ledger's entries (the closure test cannot see these: every
     ledger loss is a difference of the model's own powers)."""
-    from tcdiag.samples import load_cycle
+    from tcdiag.cycles import load_cycle
 
     veh = load_vehicle(None)
     b = veh.body

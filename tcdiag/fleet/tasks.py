@@ -137,7 +137,7 @@ def _one_thread() -> None:
 def ingest_task(spec: dict) -> dict:
     """Decode and analyze one capture; write its states part, then its trips row. A summary back."""
     from .._tuning import tune_malloc
-    from ..analysis.pipeline import analyze_capture
+    from ..analysis.analyze import analyze_capture
     from ..jobs.analyze import states_table
     from ..errors import CaptureFormatError, DBCError
 

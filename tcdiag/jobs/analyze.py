@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
-from ..analysis.pipeline import analyze_capture
+from ..analysis.analyze import analyze_capture
 from ..defaults import DEFAULT_GEOMETRY
 from ..converter.models import model_curves
 from ..vehicle.params import load_vehicle

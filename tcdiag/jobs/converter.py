@@ -10,7 +10,7 @@ import pandas as pd
 from ..converter import curvefit as CF
 from ..converter.geometry import load_geometry
 from ..converter.tables import coefficient_comparison
-from ..converter.validation import characteristic_curves, error_bands, fast_vs_exact
+from ..converter.characteristics import characteristic_curves, error_bands, fast_vs_exact
 
 
 def write_curves(out_dir: str | Path, geometry=None, speeds_rpm=(800.0, 1200.0, 1600.0, 2000.0)) -> dict:
