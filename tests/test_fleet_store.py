@@ -62,6 +62,27 @@ def stores(tmp_path_factory):
     return root / "compacted", root / "parts", comp, parts
 
 
+def test_synthetic_states_have_the_columns_analyze_writes(stores):
+    """The synthetic store's states parts carry the columns of the states table `analyze` writes
+    (an analysis of a few logged samples), each of tcdiag.trace's declared columns by its declared
+    name: battery power at the terminals (V·I, what a logger measures), never a bare battery_power_w."""
+    from tcdiag.analysis.analyze import analyze_wide
+    from tcdiag.jobs.analyze import states_table
+    from tcdiag.trace import COLUMNS
+
+    n = 40
+    t = np.arange(n) * 0.05
+    wide = {"timestamp_s": t, "engine_speed_rpm": np.full(n, 1200.0), "trans_input_speed_rpm": np.full(n, 900.0),
+            "vehicle_speed_kph": np.full(n, 30.0), "motor_torque_nm": np.full(n, 100.0), "motor_speed_rpm": np.full(n, 2000.0),
+            "battery_voltage_v": np.full(n, 600.0), "battery_current_a": np.full(n, 20.0)}
+    analyzed = states_table(analyze_wide(wide), "x.log").schema
+    synth = pq.read_table(next(iter(sorted(stores[1].joinpath("states").rglob("*.parquet"))))).schema
+    assert set(synth.names) - {"bus", "date", "trip"} == set(analyzed.names)
+    declared = {c.name for c in COLUMNS.values() if "analysis" in c.sides}
+    assert declared <= set(synth.names) and "battery_power_w" not in synth.names
+    assert COLUMNS["battery_terminal_power_w"].basis == "terminal"
+
+
 def test_compacted_store_is_few_files_and_read_alike_by_every_reader(stores):
     comp, parts, info, _ = stores
     assert info["trips"] == 360

@@ -26,7 +26,7 @@ from .store import STATE_KEYS, TRIP_SCHEMA, Store, atomic_write_table, iso_week
 DISTRICTS = ("lincoln", "monroe", "adams", "jefferson", "madison", "jackson", "polk", "taylor")
 FLOAT_STATES = ("speed_ratio", "engine_speed_rpm", "turbine_speed_rpm", "gear", "vehicle_speed_kph", "q_m3_s",
                 "impeller_torque_nm", "turbine_torque_nm", "converter_loss_w", "engine_torque_nm", "engine_braking_w",
-                "turbine_speed_from_engine_torque_rpm", "motor_torque_nm", "motor_speed_rpm", "motor_power_w", "battery_power_w")
+                "turbine_speed_from_engine_torque_rpm", "motor_torque_nm", "motor_speed_rpm", "motor_power_w", "battery_terminal_power_w")
 SETTINGS = json.dumps({"synthetic": True})
 
 
