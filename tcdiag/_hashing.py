@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import hashlib
+import mmap
 
 
 def file_sha256(path) -> str:
     """The file's SHA-256 (hex), hashed in one ``update`` over a memory map: hashlib releases the
     GIL for the whole file (read block by block, a hashing thread had to take the GIL back after
     every block, and waited behind the decode's numpy work each time)."""
-    import mmap
-
     h = hashlib.sha256()
     with open(path, "rb") as f:
         try:

@@ -20,6 +20,8 @@ finished or not; files of a parent that was killed outright are removed by the n
 
 from __future__ import annotations
 
+import atexit
+import ctypes
 import os
 import signal
 import uuid
@@ -51,7 +53,6 @@ class held:
 
 def fork_pool(workers: int):
     """A process pool kept for the life of the process (forked on first use; workers stay warm)."""
-    import atexit
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -134,8 +135,6 @@ def run_pool(fn, specs, workers: int, on_result=None, on_died=None):
 def die_with_parent() -> None:
     """This process gets SIGKILL when its parent ends (Linux; elsewhere nothing)."""
     try:
-        import ctypes
-
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):  # pragma: no cover - not Linux

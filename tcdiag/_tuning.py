@@ -49,6 +49,12 @@ def _no_hugepages() -> None:
     vs 1, three runs each). Off in tcdiag's own processes, unless the user set the variable."""
     if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
         return
+    if "numpy" not in sys.modules:
+        # numpy reads the variable when it is imported (numpy/__init__.py: hugepage_setup) and sets
+        # the same switch: no import here, where numpy cost `tcdiag --help` about 0.15 s of its
+        # start; processes this one starts inherit it, as tcdiag's own workers should
+        os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"
+        return
     try:
         from numpy._core import multiarray
     except ImportError:  # numpy 1.x

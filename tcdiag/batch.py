@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections import Counter
 from pathlib import Path
 
 POOL_FROM = 8  # captures from which a pool pays for its workers' start-up (measured: benchmarks/many_files.py)
@@ -49,7 +50,6 @@ def names(paths: list[Path]) -> list[str]:
     ``capture/``, never to ``DIR/..``)."""
     stem = [_safe(re.sub(r"(\.(log|candump|asc|blf|trc|csv|mf4|mdf))?(\.(gz|xz|bz2))?$", "", p.name, flags=re.I) or p.name)
             for p in paths]
-    from collections import Counter
 
     count = Counter(s.lower() for s in stem)
     out, seen = [], {}

@@ -5,7 +5,9 @@ this module sits on the vehicle model's floor and imports nothing of the CAN sid
 
 from __future__ import annotations
 
+import io
 from importlib import resources
+from pathlib import Path
 
 import pandas as pd
 
@@ -20,12 +22,8 @@ def cycle_names() -> list[str]:
 
 def load_cycle(name_or_path: str) -> pd.DataFrame:
     """A drive cycle as ``time_s, speed_mph`` (bundled name or CSV path)."""
-    from pathlib import Path
-
     if name_or_path in cycle_names():
         text = resources.files("tcdiag.data").joinpath("cycles", name_or_path + ".csv").read_text()
-        import io
-
         df = pd.read_csv(io.StringIO(text))
     else:
         p = Path(name_or_path)

@@ -21,8 +21,13 @@ from __future__ import annotations
 
 from .errors import TcdiagError
 
+import errno
+import gc
+import json
 import queue
 import signal
+import socket
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -32,9 +37,13 @@ import numpy as np
 import pandas as pd
 
 from .analysis.analyze import ANALYSIS_SIGNALS, STATES, analyze_wide, states_frame
+from .capture import read_capture
 from .capture.candump import write_candump_log
 from .capture.frames import Frames, build_frames
+from .converter import get_model
 from .decode.decoder import Decoder, SignalWindow
+from .decode.transport import DM1, KNOWN_PGNS, active_dtcs, reassemble, tp_kind
+from .defaults import DEFAULT_GEOMETRY
 from .units import J_PER_WH, W_PER_KW
 from .vehicle.params import load_vehicle
 
@@ -79,28 +88,23 @@ SO_RCVBUFFORCE = 33
 
 def _socket_drops(bus) -> int | None:
     """Frames the kernel dropped for this very socket (receive queue full), from SO_MEMINFO."""
-    import socket as _s
-    import struct
-
     sock = getattr(bus, "socket", None)
     if sock is None:
         return None
     try:
-        raw = sock.getsockopt(_s.SOL_SOCKET, SO_MEMINFO, 4 * 9)
+        raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, 4 * 9)
         return struct.unpack("9I", raw[:36])[SK_MEMINFO_DROPS]
     except OSError:
         return None
 
 
 def _enlarge_rcvbuf(bus, size=16 << 20) -> None:
-    import socket as _s
-
     sock = getattr(bus, "socket", None)
     if sock is None:
         return
-    for opt in (SO_RCVBUFFORCE, _s.SO_RCVBUF):  # FORCE needs CAP_NET_ADMIN; plain is capped by rmem_max
+    for opt in (SO_RCVBUFFORCE, socket.SO_RCVBUF):  # FORCE needs CAP_NET_ADMIN; plain is capped by rmem_max
         try:
-            sock.setsockopt(_s.SOL_SOCKET, opt, size)
+            sock.setsockopt(socket.SOL_SOCKET, opt, size)
             return
         except OSError:
             continue
@@ -142,8 +146,6 @@ class LiveCapture:
         self.segment_s = segment_s
         self.vehicle = load_vehicle(vehicle)
         self.models = (drive_model, overrun_model)
-        from .defaults import DEFAULT_GEOMETRY
-
         self.geometry = geometry or DEFAULT_GEOMETRY
         self.window_s = window_s
         self.reconnect = reconnect
@@ -180,8 +182,6 @@ class LiveCapture:
         self._writer_thread = threading.Thread(target=self._writer, name="tcdiag-segments", daemon=True)
         self._writer_thread.start()
         # build the converter models now, not in the first batch (coefficients, lookup tables)
-        from .converter import get_model
-
         get_model(drive_model)
         get_model(overrun_model)
 
@@ -331,8 +331,6 @@ class LiveCapture:
         """Reassemble the J1939 transport sessions whose last packet is in this batch (with the
         transport frames carried from the batches before), decode EC1's reference torque, keep each
         source's latest DM1."""
-        from .decode.transport import DM1, KNOWN_PGNS, reassemble, tp_kind
-
         kind = tp_kind(fr)
         ids = fr.arbitration_id
         single = np.flatnonzero(fr.is_extended & ~fr.is_error & ~fr.is_remote & (((ids >> 8) & 0x3FFFF) == DM1) & (kind == 0))
@@ -376,8 +374,6 @@ class LiveCapture:
     def active_dtcs(self) -> list:
         """The trouble codes each source reports active in its latest DM1 (SAE J1939-73; see
         :func:`tcdiag.decode.transport.active_dtcs`)."""
-        from .decode.transport import active_dtcs
-
         return active_dtcs([(sa, t, b) for sa, (t, b) in sorted(self._dm1.items())])
 
     @property
@@ -451,8 +447,6 @@ class LiveCapture:
     # -- running -------------------------------------------------------------------------
     def start(self):
         """Open the bus (and the record, for appending) and start the receive thread."""
-        import gc
-
         gc.collect()
         gc.freeze()  # what exists now is long-lived: keep the collector's pauses off the batch path
         self._open()
@@ -524,8 +518,6 @@ class LiveCapture:
         except Exception:
             pass
         if self.out_dir:
-            import json
-
             (self.out_dir / "live.json").write_text(json.dumps(self.summary(), indent=2, default=float))
 
     def summary(self) -> dict:
@@ -548,8 +540,6 @@ def _join_states(parts: list) -> pd.DataFrame:
 def replay(capture, bus=None, bus_kwargs=None, rate: float = 1.0, channel_map=None, max_frames=None, stop_event=None) -> int:
     """Play a capture onto a bus with its original timing (``rate`` > 1 plays faster, 0 as fast as possible)."""
     import can
-
-    from .capture import read_capture
 
     fr = read_capture(capture)
     own = bus is None
@@ -602,8 +592,6 @@ def open_bus(**kw):
         pkg = getattr(e, "name", None) or str(e)
         raise BusOpenError(f"{what}: needs the Python package {pkg!r}: pip install {pkg}") from None
     except OSError as e:
-        import errno
-
         if iface == "socketcan" and e.errno in (errno.EAFNOSUPPORT, errno.ENODEV, errno.ENXIO):
             fix = (f"load the vcan module and create the interface: sudo modprobe vcan && sudo ip link add dev {ch} type vcan "
                    f"&& sudo ip link set up {ch}" if str(ch).startswith("vcan") else

@@ -29,6 +29,7 @@ wrote; no manifest, so no later run may remove it). :func:`refuse_foreign` is fo
 from __future__ import annotations
 
 import datetime as _dt
+import fnmatch
 import json
 import os
 import shutil
@@ -468,7 +469,6 @@ def refuse_foreign(out, force: bool = False, allow=()) -> None:
         raise OutputDirError(f"-o {o}: is a file; give a folder (it is created if new)")
     if force or not o.exists():
         return
-    import fnmatch
 
     others = [p.name for p in o.iterdir() if not any(fnmatch.fnmatch(p.name, a) for a in allow)]
     if others:

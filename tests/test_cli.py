@@ -129,6 +129,31 @@ def test_every_command_has_help_with_examples():
         assert r.exit_code == 0 and "Example" in r.output, cmd
 
 
+def test_help_starts_without_numpy_and_the_command_keeps_numpys_huge_pages_off():
+    """`tcdiag --help` imports no numpy (about 0.15 s of its start); the command's process still turns
+    numpy's transparent huge pages off (tcdiag._tuning), whether numpy comes after the tuning or
+    before it, and leaves a user's own NUMPY_MADVISE_HUGEPAGE alone."""
+    import os
+    import subprocess
+    import sys
+
+    def py(code, **env):
+        e = {k: v for k, v in os.environ.items() if k not in ("NUMPY_MADVISE_HUGEPAGE", "TCDIAG_NO_MALLOPT")}
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**e, **env}, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return r.stdout.split()
+
+    helped = py("import sys\nsys.argv = ['tcdiag', '--help']\nfrom tcdiag.cli import main\ntry:\n    main()\n"
+                "except SystemExit:\n    pass\nprint('numpy' in sys.modules)")
+    assert helped[-1] == "False"
+    probe = "from numpy._core import multiarray\nprint(multiarray._set_madvise_hugepage(True))"  # returns the setting it replaces
+    tune = "from tcdiag._tuning import tune_malloc\ntune_malloc()\n"
+    assert py(probe) == ["True"]  # numpy's own default on this kernel: the probe sees a change
+    assert py(tune + probe) == ["False"]  # tuned before numpy is imported
+    assert py("import numpy\n" + tune + probe) == ["False"]  # numpy imported first
+    assert py(tune + probe, NUMPY_MADVISE_HUGEPAGE="1") == ["True"]  # the user's choice stands
+
+
 def test_analyze_json_equals_the_library(tmp_path):
     from tcdiag.analysis.analyze import analyze_capture
 

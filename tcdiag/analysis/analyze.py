@@ -33,6 +33,9 @@ import pandas as pd
 
 from ..converter import DEFAULT_GEOMETRY, get_model
 from ..converter.states import NO_FLOW_BAND, STATE_NAMES, ConverterState, classify
+from ..errors import CaptureFormatError
+from ..ledger import EnergyLedger
+from ..trace import trip_ledger as shared_ledger
 from ..units import J_PER_WH, KM_PER_MILE, MPH, RPM, W_PER_KW
 from ..vehicle.params import Vehicle, load_vehicle
 
@@ -78,8 +81,6 @@ class Analysis:
     @property
     def energy(self):
         """The typed :class:`tcdiag.ledger.EnergyLedger` of the entries the simulation shares."""
-        from ..ledger import EnergyLedger
-
         return EnergyLedger.from_ledger(self.ledger, "analysis")
 
 
@@ -398,8 +399,6 @@ def trip_ledger(states: pd.DataFrame, dt, mph) -> dict:
     terminal battery energy, kWh/mi, motor traction and regeneration, the shares), the samples, the
     largest loss bursts and the cumulative loss; ``None`` where not computed. ``dt``: step lengths
     (s), ``mph``: road speed per step."""
-    from ..trace import trip_ledger as shared_ledger
-
     led = shared_ledger(states, dt, speed_kph=None if mph is None else np.asarray(mph, float) * KM_PER_MILE)
     loss = states.converter_loss_w.to_numpy()
     t = states.timestamp_s.to_numpy()
@@ -424,8 +423,6 @@ def analyze_capture(path, dbc_paths=None, vehicle=None, rate_hz: float = 20.0, d
                                            signal_map=signal_map)
     problem = time_axis_problem(frames.timestamp_s, len(frames.channels)) if len(frames) else None
     if problem:  # energies integrated over no time would be zeros that look like a result
-        from ..errors import CaptureFormatError
-
         raise CaptureFormatError(f"{path}: {problem}; nothing to analyze")
     if len(frames):
         check_grid(float(frames.timestamp_s[0]), float(frames.timestamp_s[-1]), rate_hz, len(decoded.signals) + 40)

@@ -8,7 +8,10 @@ magic bytes and content sniffing, reader).
 from __future__ import annotations
 
 import os
+import shutil
 import stat
+import sys
+import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -43,9 +46,6 @@ def materialized(path):
     if not is_stream(path):
         yield Path(path)
         return
-    import shutil
-    import sys
-    import tempfile
 
     name = str(path)
     suffix = "".join(Path(name).suffixes[-2:]) if name != "-" else ""

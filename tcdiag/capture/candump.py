@@ -16,8 +16,12 @@ reason with their line numbers; nothing around them is lost.
 
 from __future__ import annotations
 
+import bz2
 import gzip
 import io
+import lzma
+import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -609,12 +613,8 @@ def open_tolerant(path: Path):
         if codec == "gzip":
             dec = gzip.GzipFile(fileobj=raw, mode="rb")
         elif codec == "xz":
-            import lzma
-
             dec = lzma.LZMAFile(raw)
         else:
-            import bz2
-
             dec = bz2.BZ2File(raw)
     except BaseException:
         raw.close()
@@ -641,12 +641,8 @@ def open_maybe_gzip(path: Path):
     if codec == "gzip":
         return gzip.open(path, "rb")
     if codec == "xz":
-        import lzma
-
         return lzma.open(path, "rb")
     if codec == "bz2":
-        import bz2
-
         return bz2.open(path, "rb")
     return open(path, "rb")
 
@@ -682,8 +678,6 @@ def read_candump_log(path: str | Path, strict: bool = False, chunk_bytes: int = 
 
 def _split_workers(path: Path, workers: int | None) -> int:
     """How many processes read this log: 1 unless it is plain, big enough and cores are there."""
-    import os
-
     from .._tuning import FAST_CLI
 
     if workers is None:
@@ -844,8 +838,6 @@ def _finish(parts, path, strict, ended_early: str = "", kind: str = "candump -l 
 
 def line_time_at(path, offset: int) -> float | None:
     """Timestamp of the first complete candump -l line at or after a byte offset."""
-    import re
-
     with open(path, "rb") as f:
         f.seek(max(offset - 1, 0))
         block = f.read(8192)
@@ -1050,8 +1042,6 @@ def _screen_times(ts_field, mode: str):
 
 def sniff_candump(head: bytes) -> str | None:
     """'candump-log', 'candump-screen' or None from the first bytes of a file."""
-    import re
-
     for line in head.splitlines()[:20]:
         t = line.strip()
         if not t:
@@ -1076,13 +1066,9 @@ def write_candump_log(frames: Frames, path_or_fh, direction: str | None = None) 
         with gzip.open(p, "wb", compresslevel=9) as f:
             f.write(text)
     elif p.suffix == ".xz":
-        import lzma
-
         with lzma.open(p, "wb", preset=9) as f:
             f.write(text)
     elif p.suffix == ".bz2":
-        import bz2
-
         with bz2.open(p, "wb") as f:
             f.write(text)
     else:

@@ -21,7 +21,11 @@ analysis turns into a note.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from ..errors import CaptureFormatError, option  # typed, and a ValueError
 
 JUMP_S = 5.0         # a step beyond this (either way) is a jump: an outlier, a gap or a clock step
 MAX_OUTLIER = 3      # at most this many frames in a row form an isolated bad timestamp
@@ -196,10 +200,6 @@ def time_axis_problem(t, n_channels: int = 1, distinct: bool = True) -> str | No
 def check_grid(t0: float, t1: float, rate_hz: float, columns: int = 1) -> None:
     """Raise (a :class:`~tcdiag.errors.CaptureFormatError`, a ValueError) unless a grid of
     ``rate_hz`` over [t0, t1] with ``columns`` columns is sane."""
-    import math
-
-    from ..errors import CaptureFormatError, option  # typed, and a ValueError
-
     if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
         raise CaptureFormatError(f"rate {rate_hz!r} Hz: give a rate above 0 Hz (e.g. 10)")
     rows = (t1 - t0) * rate_hz + 1 if math.isfinite(t1 - t0) else float("inf")

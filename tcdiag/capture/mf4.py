@@ -33,6 +33,8 @@ an unfinalized one (CANedge writes them so) is read to its end. Both are reporte
 from __future__ import annotations
 
 import mmap
+import os
+import re
 import struct
 import zlib
 from pathlib import Path
@@ -121,8 +123,6 @@ class _File:
         bid, _, d0, end = self.block(link)
         raw = bytes(self.mm[d0:end]).split(b"\0", 1)[0]
         if bid == b"##MD":
-            import re
-
             m = re.search(rb"<TX>(.*?)</TX>", raw, re.S)
             raw = m.group(1) if m else raw
         return raw.decode("utf-8", "replace").strip()
@@ -191,7 +191,6 @@ def _stream(f: _File, link: int, kinds=(b"##DT",), note: list | None = None) -> 
             got[i] = end - d0
 
     if any(b == b"##DZ" for b, _, _ in leaves) and len(leaves) > 2:
-        import os
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(min(len(leaves), os.cpu_count() or 1, 8)) as ex:
@@ -469,7 +468,6 @@ def _each(fill, plan) -> None:
     """``fill(i)`` for every block of ``plan``: on a thread per core (zlib and ISA-L release the GIL)
     when more than one block is compressed."""
     if sum(p[0] == "dz" for p in plan) > 1:
-        import os
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(min(len(plan), os.cpu_count() or 1, 8)) as ex:

@@ -7,6 +7,7 @@ reader (:mod:`tcdiag.capture.mf4`).
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +36,6 @@ def read_python_can(path: str | Path, strict: bool = False, fmt: str | None = No
     from .candump import is_compressed, open_tolerant
 
     if is_compressed(path):  # python-can reads plain files: decompress (up to a cut, if cut) in memory
-        import io
-
         with open_tolerant(path) as fh:
             raw = fh.read()
             ended = fh.ended_early

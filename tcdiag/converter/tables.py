@@ -9,6 +9,8 @@ import pandas as pd
 from ..units import rad_s_to_rpm
 from . import curvefit as CF
 from .geometry import load_geometry
+from .models import solve
+from .physics import REGIME_NAMES
 
 
 def coefficient_comparison(geometry=None) -> pd.DataFrame:
@@ -35,14 +37,10 @@ def coefficient_comparison(geometry=None) -> pd.DataFrame:
 
 def solve_point(mode: str, model: str, geometry, knowns: dict, idle_floor: bool = True) -> dict:
     """`tcdiag converter solve`: one operating point in the given mode as a dict (rad/s, N·m, W)."""
-    from .models import solve
-
     op = solve(mode, model=model, geometry=geometry, idle_floor=idle_floor, **knowns)
     d = op.as_dict()
     row = {k: (float(v[0]) if np.ndim(v) else float(v)) for k, v in d.items()}
     row["regime"] = int(row["regime"])
-    from .physics import REGIME_NAMES
-
     row["regime_name"] = REGIME_NAMES[row["regime"]]
     row["omega_i_rpm"] = rad_s_to_rpm(row["omega_i"])
     row["omega_t_rpm"] = rad_s_to_rpm(row["omega_t"])

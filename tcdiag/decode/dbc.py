@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import hashlib
+import os
+import pickle
+import sys
+import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -19,8 +23,6 @@ def _import_cantools():
     reader or asammdf, so there asammdf is hidden while cantools is imported (python-can then
     marks its MF4 reader and writer unavailable for that process). A library import never does
     this: a notebook's python-can keeps its MF4 support (the CLI entry point sets the flag)."""
-    import sys
-
     from .._tuning import FAST_CLI
 
     if sys.modules.get("cantools") is not None:
@@ -232,8 +234,6 @@ def canonical_names() -> dict:
 def load_signal_map(path) -> dict:
     """A ``--signal-map`` TOML: ``[signals]`` canonical name = "DBC signal" (or MESSAGE.signal), or
     ``{ signal = "...", unit = "mph" }`` to say the signal's unit when the DBC does not."""
-    import tomllib
-
     p = Path(path)
     if not p.is_file():
         raise DBCError(f"signal map not found: {p}")
@@ -322,8 +322,6 @@ CACHE_FORMAT = 1  # the key also hashes this file's source, so a change here inv
 def cache_dir() -> Path | None:
     """Where compiled DBCs are kept between processes: $TCDIAG_CACHE_DIR, else
     $XDG_CACHE_HOME/tcdiag (~/.cache/tcdiag); TCDIAG_CACHE_DIR=off disables it."""
-    import os
-
     d = os.environ.get("TCDIAG_CACHE_DIR")
     if d:
         return None if d.lower() in ("off", "0", "none") else Path(d)
@@ -341,8 +339,6 @@ def _disk_cached(raws, sm, sm_source) -> DBCSet:
     and this tcdiag version were compiled before; else compiled with cantools and stored. A process
     that finds it skips importing cantools and parsing (0.1 s of every command). Any cache problem
     (unwritable, corrupt, stale) falls back to compiling."""
-    import os
-    import pickle
     import warnings as _w
 
     from .. import __version__

@@ -7,8 +7,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pyarrow as pa
 
+from .._arrow import chunked_dictionary, num, strs
 from ..capture.frames import Frames
 from .dbc import DBCSet, load_dbcs
+from .transport import TP_CM, TP_DT, reassemble, tp_kind
 from .vectorized import decode_message, decode_message_fallback
 
 
@@ -91,8 +93,6 @@ def long_table(sigs: list, channels: list, code_type=None) -> pa.Table:
     Each column is chunked by signal over the signals' own arrays (no copy of the samples: a
     4M-frame hour is 5M rows, and joining them cost 0.07-0.1 s before the writer read them once).
     """
-    from .._arrow import chunked_dictionary, num, strs
-
     def col(chunks, typ):
         return pa.chunked_array(chunks, type=typ) if chunks else pa.chunked_array([], type=typ)
 
@@ -284,8 +284,6 @@ class Decoder:
         # their TP.CM/TP.DT frames are set apart in the lookup (unless a DBC defines them itself)
         self._tp_want = {m.pgn: m.length for m in msgs if m.j1939 and m.length > 8}
         if self._tp_want and self._pgn_lut is not None:
-            from .transport import TP_CM, TP_DT
-
             for p_ in (TP_CM, TP_DT):
                 if self._pgn_lut[p_] == -1:
                     self._pgn_lut[p_] = TP_GROUP
@@ -416,8 +414,6 @@ class Decoder:
         if bounds[0] and (wanted is None or any(sig.out_name in wanted for m in self.dbcs.messages
                                                  if m.pgn in self._tp_want and m.j1939 for sig in m.signals)):
             # transport frames: reassemble the sessions, decode the messages they carried
-            from .transport import reassemble, tp_kind
-
             tp = order[: bounds[0]]
             kind = tp_kind(frames, tp)  # 0: a short or CAN FD frame with a TP id, counted, not read past its end
             msgs_tp, transport = reassemble(frames, tp[kind == 1], tp[kind == 2], self._tp_want)

@@ -3,6 +3,7 @@ written to: :mod:`tcdiag.jobs.decode`)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -91,8 +92,6 @@ def read_wide(path, dbc_paths=None, rate_hz: float = 10.0, method: str = "zoh", 
     points of its own time span; the spans are cut at the first timestamp of each range, so the
     pieces join into exactly the table one process computes. Returns (wide, frames, skipped).
     """
-    import os
-
     from ..capture import detect_format
 
     size = Path(path).stat().st_size

@@ -13,7 +13,9 @@ import hashlib
 import json
 import os
 import time
+from collections import Counter
 from pathlib import Path
+from urllib.parse import unquote
 
 from .. import __version__
 from ..defaults import DEFAULT_GEOMETRY
@@ -287,8 +289,6 @@ def migrate(store: Store, progress=None) -> int:
     """Bring a format-1 store (states under ``district=D/bus=B/date=X/``) to format 2 (``district=D/
     week=W/``, bus and date as columns): part by part, each written whole before the old one goes, so
     an interrupted migration goes on at the next ingest. Returns the parts moved."""
-    from urllib.parse import unquote
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -333,8 +333,6 @@ def migrate(store: Store, progress=None) -> int:
 def _states_check(store: Store, trips, counts: dict, verify: bool) -> tuple[int, int]:
     """Trips without states and states without a trip: counted per partition from the file names;
     where a partition's counts differ (or with ``verify``), its files' keys are compared."""
-    from collections import Counter
-
     weeks = [w if w else "unknown" for w in trips.column("week").to_pylist()]
     dists = trips.column("district").to_pylist()
     have = Counter(zip(dists, weeks))

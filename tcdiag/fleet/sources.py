@@ -199,8 +199,6 @@ def capture_start_s(path) -> float | None:
 
             return header_start_s(p)
         if kind == "asc":
-            import re
-
             from can.io.asc import ASCReader
 
             from ..capture.candump import open_maybe_gzip

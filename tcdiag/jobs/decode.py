@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 from pathlib import Path
@@ -140,8 +141,6 @@ class SignalsWriter:
         return self._ex.submit(self._close, meta)
 
     def _close(self, meta: dict) -> int:
-        import base64
-
         for j in self._jobs:
             j.result()  # an encoding error surfaces here
         kv = _meta_keys(meta)
