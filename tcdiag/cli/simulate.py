@@ -12,6 +12,7 @@ from rich.table import Table
 
 from ..defaults import DEFAULT_VEHICLE
 from ..errors import TcdiagError
+from ..units import WH_PER_KWH
 from ._shared import _fail, _fail_write, _interrupted, _num, app, console, out
 
 
@@ -87,7 +88,7 @@ def _run_dir(out_dir, force: bool, expect):
 
 def _print_ledger(L: dict) -> None:
     out.print(f"[bold]{L['cycle']}[/] · {L['vehicle']} · {L['formulation']} · effects: {', '.join(L['effects']) or 'none (baseline)'}")
-    out.print(f"  {L['distance_mi']:.2f} mi in {L['duration_s']:.0f} s; battery {L['battery_energy_wh'] / 1000:.2f} kWh at the "
+    out.print(f"  {L['distance_mi']:.2f} mi in {L['duration_s']:.0f} s; battery {L['battery_energy_wh'] / WH_PER_KWH:.2f} kWh at the "
               f"terminals = {L['kwh_per_mile']:.2f} kWh/mi ({L['battery_cell_kwh']:.2f} kWh from the cells); "
               f"fuel {L['fuel_gal']:.3f} gal = {L['mpg']:.1f} MPG")
     t = Table(title="energy ledger (Wh)")
@@ -156,12 +157,19 @@ def synth(
 
       tcdiag synth --cycle udds_hdv --effect converter_overrun --effect engine_braking --seed 7 -o udds.log
     """
-    from ..synth.capture import synth_capture
+    from ..outdir import RunFiles
+    from ..synth.capture import synth_capture, truth_names
 
-    try:
-        res = synth_capture(cycle, out_path, effects=effect, formulation=formulation, vehicle=vehicle, seed=seed,
-                            jitter_ms=jitter_ms, drop_rate=drop_rate, na_rate=na_rate, bus=bus, district=district, date=date,
-                            truth_trace=truth_trace)
+    out_path = Path(out_path)
+    try:  # the capture and its truth files staged, moved in when whole (tcdiag.outdir)
+        with RunFiles(out_path, truth_names(out_path.name, truth_trace), " ".join(["tcdiag"] + sys.argv[1:])) as tmp:
+            res = synth_capture(cycle, tmp / out_path.name, effects=effect, formulation=formulation, vehicle=vehicle, seed=seed,
+                                jitter_ms=jitter_ms, drop_rate=drop_rate, na_rate=na_rate, bus=bus, district=district, date=date,
+                                truth_trace=truth_trace)
     except (TcdiagError, FileNotFoundError, ValueError) as e:
         _fail(e)
-    out.print(f"wrote {res['capture']} ({res['frames']} frames) and {res['truth']}")
+    except OSError as e:
+        _fail_write(e, out_path)
+    except KeyboardInterrupt:
+        _interrupted(out_path)
+    out.print(f"wrote {out_path} ({res['frames']} frames) and {out_path.with_name(Path(res['truth']).name)}")

@@ -6,8 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ..units import rad_s_to_rpm
 from . import curvefit as CF
 from .geometry import load_geometry
+from .models import solve
+from .physics import REGIME_NAMES
 
 
 def coefficient_comparison(geometry=None) -> pd.DataFrame:
@@ -34,18 +37,14 @@ def coefficient_comparison(geometry=None) -> pd.DataFrame:
 
 def solve_point(mode: str, model: str, geometry, knowns: dict, idle_floor: bool = True) -> dict:
     """`tcdiag converter solve`: one operating point in the given mode as a dict (rad/s, N·m, W)."""
-    from .models import solve
-
     op = solve(mode, model=model, geometry=geometry, idle_floor=idle_floor, **knowns)
     d = op.as_dict()
     row = {k: (float(v[0]) if np.ndim(v) else float(v)) for k, v in d.items()}
     row["regime"] = int(row["regime"])
-    from .physics import REGIME_NAMES
-
     row["regime_name"] = REGIME_NAMES[row["regime"]]
-    row["omega_i_rpm"] = row["omega_i"] * 30 / np.pi
-    row["omega_t_rpm"] = row["omega_t"] * 30 / np.pi
-    row["omega_s_rpm"] = row["omega_s"] * 30 / np.pi
+    row["omega_i_rpm"] = rad_s_to_rpm(row["omega_i"])
+    row["omega_t_rpm"] = rad_s_to_rpm(row["omega_t"])
+    row["omega_s_rpm"] = rad_s_to_rpm(row["omega_s"])
     row["mode"] = mode
     row["model"] = model
     return row

@@ -13,10 +13,13 @@ import hashlib
 import json
 import os
 import time
+from collections import Counter
 from pathlib import Path
+from urllib.parse import unquote
 
 from .. import __version__
 from ..defaults import DEFAULT_GEOMETRY
+from ..units import S_PER_H
 from . import executor
 from .sources import FleetError, assign, discover, file_digest, load_manifest
 from .store import Store, StoreLock, atomic_write_text, iso_week
@@ -286,8 +289,6 @@ def migrate(store: Store, progress=None) -> int:
     """Bring a format-1 store (states under ``district=D/bus=B/date=X/``) to format 2 (``district=D/
     week=W/``, bus and date as columns): part by part, each written whole before the old one goes, so
     an interrupted migration goes on at the next ingest. Returns the parts moved."""
-    from urllib.parse import unquote
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -332,8 +333,6 @@ def migrate(store: Store, progress=None) -> int:
 def _states_check(store: Store, trips, counts: dict, verify: bool) -> tuple[int, int]:
     """Trips without states and states without a trip: counted per partition from the file names;
     where a partition's counts differ (or with ``verify``), its files' keys are compared."""
-    from collections import Counter
-
     weeks = [w if w else "unknown" for w in trips.column("week").to_pylist()]
     dists = trips.column("district").to_pylist()
     have = Counter(zip(dists, weeks))
@@ -400,7 +399,7 @@ def status(store_path, verify: bool = False) -> dict:
         nbus = np.bincount(pairs // (len(b.dictionary) + 1), minlength=nd)
         n = np.bincount(di, minlength=nd)
         for j, name in enumerate(d.dictionary.to_pylist()):
-            by_district[name] = {"buses": int(nbus[j]), "trips": int(n[j]), "miles": float(miles[j]), "hours": float(secs[j]) / 3600}
+            by_district[name] = {"buses": int(nbus[j]), "trips": int(n[j]), "miles": float(miles[j]), "hours": float(secs[j]) / S_PER_H}
         buses = int(len(pairs))
     errs = store.errors().to_pylist()
     gaps = store.read_rows("gap", ["error"])
