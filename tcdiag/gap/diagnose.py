@@ -39,7 +39,7 @@ import pandas as pd
 
 from ..converter.states import STATE_NAMES
 from ..errors import TcdiagError, option
-from ..units import J_PER_WH, RPM
+from ..units import J_PER_WH, M_S_TO_KPH, RPM, WH_PER_KWH, rpm_to_rad_s
 from ..vehicle.effects import LIBRARY, SPECS, RunConfig, apply_effects
 from ..vehicle.params import Vehicle, load_vehicle
 from .trips import CHANNELS, Trip, TripError, advance_speed, load_trip
@@ -108,14 +108,14 @@ def sim_channels(trip: Trip, veh: Vehicle, items, formulation="physical") -> dic
                       engine=trip.engine)
     tr = r.trace
     ms = tr.motor_speed_rpm.to_numpy()
-    vk = 0.5 * (trip.v[1:] + trip.v[:-1]) * 3.6
+    vk = 0.5 * (trip.v[1:] + trip.v[:-1]) * M_S_TO_KPH
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(vk > 10.0, ms / vk, np.nan)
     return {
         "battery_terminal_power_w": tr.battery_terminal_power_w.to_numpy(), "battery_voltage_v": tr.battery_voltage_v.to_numpy(),
         "battery_current_a": tr.battery_current_a.to_numpy(), "battery_soc_pct": tr.battery_soc_pct.to_numpy(),
         "motor_torque_nm": tr.motor_torque_nm.to_numpy(), "motor_speed_rpm": ms,
-        "motor_power_w": tr.motor_torque_nm.to_numpy() * ms * np.pi / 30.0, "motor_speed_ratio": ratio,
+        "motor_power_w": rpm_to_rad_s(tr.motor_torque_nm.to_numpy() * ms), "motor_speed_ratio": ratio,
         "engine_speed_rpm": tr.engine_speed_rpm.to_numpy(), "state": tr.state_code.to_numpy(),
     }
 
@@ -486,7 +486,7 @@ def _enough_driving(trips, notes) -> list:
         all_mi = sum(_driving(t)[1] for t in trips)
         raise GapError(f"the data cannot decide: {all_s:.0f} s and {all_mi:.2f} mi of driving in "
                        f"{len(trips)} trip(s); a diagnosis needs at least {MIN_DRIVING_S:.0f} s and {MIN_DRIVING_MI} mi "
-                       f"(above {MOVING_M_S * 3.6:.1f} km/h)")
+                       f"(above {MOVING_M_S * M_S_TO_KPH:.1f} km/h)")
     return keep
 
 
@@ -853,7 +853,7 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
 
 def _obs_bins(trip: Trip):
     ob, n = _obs_index(trip)
-    mid_kph = 0.5 * (trip.v[1:] + trip.v[:-1]) * 3.6
+    mid_kph = 0.5 * (trip.v[1:] + trip.v[:-1]) * M_S_TO_KPH
     a = _obs_mean(trip.accel, ob, n)
     v = _obs_mean(mid_kph, ob, n)
     # the state, gear at each observation's first step
@@ -975,9 +975,9 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
         a = float(np.nansum(np.nan_to_num(R1[sl, ALL_CHANNELS.index(ch)])) * OBS_S / J_PER_WH)
         mi = t.miles
         per_trip.append({"trip": t.name, "miles": mi, "logged_wh": le, "before_wh": b, "after_wh": a,
-                         "kwh_per_mile_logged": le / 1000 / mi if (le is not None and mi > 0) else None,
-                         "kwh_per_mile_sim_before": (le - b) / 1000 / mi if (le is not None and mi > 0) else None,
-                         "kwh_per_mile_sim_after": (le - a) / 1000 / mi if (le is not None and mi > 0) else None,
+                         "kwh_per_mile_logged": le / WH_PER_KWH / mi if (le is not None and mi > 0) else None,
+                         "kwh_per_mile_sim_before": (le - b) / WH_PER_KWH / mi if (le is not None and mi > 0) else None,
+                         "kwh_per_mile_sim_after": (le - a) / WH_PER_KWH / mi if (le is not None and mi > 0) else None,
                          "objective_before": float(J0_obs[sl].sum()), "objective_after": float(J1_obs[sl].sum()),
                          "notes": t.notes})
         off += n
@@ -1036,9 +1036,9 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
         "gap": {"metric": metric if ch in have else "objective", "channel": ch, "before": before, "after": after,
                 "shrink": shrink_e, "before_pct": gap_pct, "after_pct": 100 * after / logged_e if logged_e else None,
                 "logged_wh": logged_e, "miles": miles,
-                "kwh_per_mile_logged": logged_e / 1000 / miles if (logged_e is not None and miles > 0) else None,
-                "kwh_per_mile_sim_before": (logged_e - before) / 1000 / miles if (logged_e is not None and miles > 0) else None,
-                "kwh_per_mile_sim_after": (logged_e - after) / 1000 / miles if (logged_e is not None and miles > 0) else None,
+                "kwh_per_mile_logged": logged_e / WH_PER_KWH / miles if (logged_e is not None and miles > 0) else None,
+                "kwh_per_mile_sim_before": (logged_e - before) / WH_PER_KWH / miles if (logged_e is not None and miles > 0) else None,
+                "kwh_per_mile_sim_after": (logged_e - after) / WH_PER_KWH / miles if (logged_e is not None and miles > 0) else None,
                 "objective_before": float(J0b[test_all].sum()), "objective_after_heldout": float(after_b[test_all].sum()),
                 "objective_shrink_heldout": heldout_shrink_total, "objective_per_obs_before": J0_per_obs},
         "where": where[:12],

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TcdiagError
-from ..units import KPH, RPM
+from ..units import KPH, MILE_M, RPM
 
 
 class TripError(TcdiagError, ValueError):
@@ -83,7 +83,7 @@ class Trip:
     def miles(self) -> float:
         """Distance driven on the trip (mi), from the logged speed."""
         vm = 0.5 * (self.v[1:] + self.v[:-1])
-        return float(np.sum(vm * self.dt) / 1609.344)
+        return float(np.sum(vm * self.dt) / MILE_M)
 
 
 def _mid(a):
@@ -105,7 +105,7 @@ def _bus_of(path: Path) -> str | None:
 
 def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -> Trip:
     """Decode a capture into a :class:`Trip` (raises :class:`TripError` naming a missing signal)."""
-    from ..analysis.pipeline import analyze_wide
+    from ..analysis.analyze import analyze_wide
     from ..decode import decode_capture
 
     p = Path(path)

@@ -33,8 +33,8 @@ import pandas as pd
 from ..converter import get_model
 from ..converter.states import classify
 from ..defaults import DEFAULT_GEOMETRY
-from ..samples import load_cycle
-from ..units import G, L_PER_GAL, MPH, RAD_S_TO_RPM, RPM
+from ..cycles import load_cycle
+from ..units import G, J_PER_WH, L_PER_GAL, M_S_TO_KPH, MPH, RAD_S_TO_RPM, RPM, W_PER_KW, WH_PER_KWH
 from .effects import RunConfig, apply_effects
 from .params import Vehicle, load_vehicle
 
@@ -339,10 +339,10 @@ class BusModel:
             # the charge-depleting control asks the motor for up to its continuous rating (thermal: a
             # route is sustained operation); the peak rating is not used for traction
             # (ADVISOR's parallel strategy uses the motor's maximum-torque envelope, its peak rating)
-            p_lim = (m.peak_kw if c.strategy == "advisor_parallel" else m.continuous_kw) * 1e3
+            p_lim = (m.peak_kw if c.strategy == "advisor_parallel" else m.continuous_kw) * W_PER_KW
             t_peak = np.where(w_m > 1e-6, np.minimum(m.max_torque_nm, p_lim / w_m), m.max_torque_nm)
             t_regen = np.where((w_m > 1e-6) & (mph >= c.regen_min_mph),
-                               np.minimum(m.max_torque_nm, c.regen_max_kw * 1e3 / w_m), 0.0)
+                               np.minimum(m.max_torque_nm, c.regen_max_kw * W_PER_KW / w_m), 0.0)
         cap_out = t_peak * m.reduction
         regen_out = t_regen * m.reduction
         return cap_out, regen_out
@@ -481,7 +481,7 @@ class BusModel:
         # engine-driven accessories (ADVISOR acc_mech_pwr) while the engine is fuelled; a fuel-cut,
         # dragged engine is taken to drive them from its own inertia (not modelled)
         fuelled = p_e + p_fric > 0
-        p_accm = np.where(fuelled, c.acc_mech_kw * 1e3, 0.0)
+        p_accm = np.where(fuelled, c.acc_mech_kw * W_PER_KW, 0.0)
         p_fuel = np.maximum(p_e + p_fric + p_accm, 0.0) / veh.engine.willans_efficiency
         p_eb = np.maximum(-p_e, 0.0)
         p_eng_loss = p_fuel - np.maximum(p_e, 0.0) - p_accm
@@ -491,7 +491,7 @@ class BusModel:
         if m.loss_linear_w_per_nm:
             p_mloss = p_mloss + m.loss_linear_w_per_nm * np.abs(tau_m)
         p_elec = p_mech + p_mloss
-        p_acc = np.full(n, c.accessory_kw * 1e3)
+        p_acc = np.full(n, c.accessory_kw * W_PER_KW)
         p_term = p_elec + p_acc
         I, soc, ocv, v_term, p_chem, p_r = self._battery(p_term, dt)
         # converter state: the one classification, exact speeds (no band); the engine fuelled to
@@ -535,7 +535,7 @@ def _capability_of(model: BusModel, v_grid, locked_state: bool):
     w_out = v_grid / b.wheel_radius_m * d.final_drive
     w_m = w_out * m.reduction
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_cap = np.where(w_m > 1e-6, np.minimum(m.max_torque_nm, m.continuous_kw * 1e3 / w_m), m.max_torque_nm)
+        t_cap = np.where(w_m > 1e-6, np.minimum(m.max_torque_nm, m.continuous_kw * W_PER_KW / w_m), m.max_torque_nm)
     out = []
     for gi, ratio in enumerate(d.gear_ratios):
         w_t = w_out * ratio
@@ -690,7 +690,7 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
 
 
 def _wh(p, dt):
-    return float(np.sum(p * dt) / 3600.0)
+    return float(np.sum(p * dt) / J_PER_WH)
 
 
 def _ledger(r, trace, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
@@ -723,9 +723,9 @@ def _ledger(r, trace, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
     sources = {"battery_chemical_wh": _wh(r["p_chem"], dt), "fuel_wh": _wh(r["p_fuel"], dt)}
     total_src = sum(sources.values())
     total_sink = sum(sinks.values())
-    fuel_kg = sources["fuel_wh"] * 3600.0 / veh.engine.fuel_lhv_j_kg
+    fuel_kg = sources["fuel_wh"] * J_PER_WH / veh.engine.fuel_lhv_j_kg
     gal = fuel_kg / veh.engine.fuel_density_kg_l / L_PER_GAL
-    elec_kwh = sources["battery_chemical_wh"] / 1000.0
+    elec_kwh = sources["battery_chemical_wh"] / WH_PER_KWH
     err = (v_act - v_trace) / MPH
     return {
         "cycle": cycle_name, "vehicle": veh.name, "formulation": cfg.formulation, "effects": list(cfg.effects),
@@ -755,8 +755,8 @@ def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
     mode = np.where(r["tau_m"] < 0, 3, 1)
     return pd.DataFrame({
         "time_s": r["t"],
-        "vehicle_speed_kph": r["v"] * 3.6,
-        "cycle_speed_kph": 0.5 * (v_trace[1:] + v_trace[:-1]) * 3.6,
+        "vehicle_speed_kph": r["v"] * M_S_TO_KPH,
+        "cycle_speed_kph": 0.5 * (v_trace[1:] + v_trace[:-1]) * M_S_TO_KPH,
         "engine_speed_rpm": r["wi"] * w,
         "trans_input_speed_rpm": r["w_t"] * w,
         "trans_output_speed_rpm": r["w_out"] * w,
