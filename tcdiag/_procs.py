@@ -62,6 +62,21 @@ def fork_pool(workers: int):
     return _POOLS[workers]
 
 
+def map_forked(fn, tasks, workers: int, chunksize: int | None = None) -> list:
+    """``[fn(t) for t in tasks]`` on a pool forked for this call only: its workers see the caller's
+    state as it is now (the gap diagnosis puts the trips of *this* diagnosis in a module dict before
+    it calls), die with their parent and leave Ctrl-C to it (:func:`_child_init`), as the warm
+    :func:`fork_pool` does."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    tasks = list(tasks)
+    if chunksize is None:
+        chunksize = max(1, len(tasks) // (4 * max(workers, 1)))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"), initializer=_child_init) as ex:
+        return list(ex.map(fn, tasks, chunksize=chunksize))
+
+
 MAX_ATTEMPTS = 2  # a task pool's task whose worker died this many times is given up
 
 

@@ -38,3 +38,30 @@ def test_fleet_and_batch_use_the_one_task_pool():
     for f in ("fleet/executor.py", "batch.py"):
         src = (root / f).read_text()
         assert "ProcessPoolExecutor" not in src and "run_pool" in src, f
+
+
+_STATE = {}
+
+
+def _read_state(i):
+    return _STATE["k"] * i, os.getpid()
+
+
+def test_a_pool_forked_for_one_call_sees_the_callers_state_as_it_is_then():
+    """map_forked: results in the tasks' order, computed in other processes that see what the
+    caller set just before the call (the gap diagnosis's trips), and a second call the new state."""
+    _STATE["k"] = 3
+    out = _procs.map_forked(_read_state, range(8), 2)
+    assert [v for v, _ in out] == [3 * i for i in range(8)]
+    assert all(pid != os.getpid() for _, pid in out)
+    _STATE["k"] = 5
+    assert [v for v, _ in _procs.map_forked(_read_state, range(3), 2)] == [0, 5, 10]
+
+
+def test_no_module_but_procs_makes_a_process_pool():
+    from pathlib import Path
+
+    root = Path(_procs.__file__).parent
+    makers = [str(p.relative_to(root)) for p in root.rglob("*.py")
+              if p.name != "_procs.py" and "ProcessPoolExecutor(" in p.read_text()]
+    assert makers == []

@@ -29,9 +29,7 @@ Method (docs/gap.md):
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -178,13 +176,10 @@ def _task(args):
 def _run_tasks(tasks, workers):
     if workers <= 1 or len(tasks) < 4:
         return [_task(t) for t in tasks]
-    from .._procs import _child_init
+    from .._procs import map_forked
 
-    # forked per call (the workers see this call's trips in _CTX), each dying with its parent and
-    # leaving Ctrl-C to it, as every pool of tcdiag._procs
-    ctx = mp.get_context("fork")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_child_init) as ex:
-        return list(ex.map(_task, tasks, chunksize=max(1, len(tasks) // (4 * workers))))
+    # forked per call: the workers see this call's trips in _CTX
+    return map_forked(_task, tasks, workers)
 
 
 # -- the statistics -------------------------------------------------------------------------------
