@@ -472,3 +472,32 @@ def test_symlinks_copies_and_dangling_links(fleet, tmp_path):
     assert row["date"] == "2025-11-03" and row["week"] == "2025-W45"
     assert row["start_utc"] == rows["b.log.gz"]["start_utc"] and row["start_utc"].startswith(rows["b.log.gz"]["date"])
     assert list((tmp_path / "mstore" / "states" / "district=lincoln").iterdir())[0].name == "week=2025-W45"
+
+
+def test_gap_against_the_districts_own_calibration(fleet, tmp_path):
+    """--gap-baseline district: a district of three buses calibrates its type on its own buses
+    (gap calibrate), kept in the store under a key of its trips and settings, and each bus is
+    diagnosed against it; the bus with the hidden effect keeps its diagnosis (the median over the
+    buses keeps one bus's effect out of the type). Unchanged, nothing is calibrated or diagnosed
+    again; against the preset the buses are diagnosed anew."""
+    src = _small_tree(fleet, tmp_path / "src")
+    store = tmp_path / "store"
+    s = ingest([src], store, workers=2, gap="district")
+    g = s["gap"]
+    assert g["baseline"] == "district" and g["failed"] == 0 and g["done"] == 3
+    cal = g["calibrated"]["lincoln"]
+    assert cal["buses"] == 3 and Path(cal["vehicle"]).is_file()
+    cdir = store / "calibration" / "district=lincoln"
+    assert {p.name for p in cdir.iterdir()} >= {"vehicle.toml", "calibration.json", "key"}
+    truth = {b["bus"]: [e.split(":")[0] for e in b["effects"]] for b in fleet["truth"]["buses"] if b["district"] == "lincoln"}
+    got = {b["bus"]: b["effects"] for b in g["buses"]}
+    for bus, eff in truth.items():
+        if eff:
+            assert got[bus] == "+".join(sorted(eff)), (bus, got)
+    stamp = (cdir / "key").stat().st_mtime_ns
+    s2 = ingest([src], store, workers=2, gap="district")
+    assert s2["gap"]["done"] == 0 and s2["gap"]["skipped"] == 3 and (cdir / "key").stat().st_mtime_ns == stamp
+    s3 = ingest([src], store, workers=2, gap=True)
+    assert s3["gap"]["baseline"] == "preset" and s3["gap"]["done"] == 3 and s3["gap"]["calibrated"] == {}
+    with pytest.raises(FleetError, match="gap baseline"):
+        ingest([src], store, workers=2, gap="fleet")

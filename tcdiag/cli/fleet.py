@@ -75,6 +75,9 @@ def _print_ingest(s: dict) -> None:
     if s.get("gap"):
         g = s["gap"]
         out.print(f"  gap diagnosis: {g['done']} buses diagnosed, {g['skipped']} unchanged, {g['failed']} failed")
+        for d, c in (g.get("calibrated") or {}).items():
+            out.print(f"    district {d}: its {c['buses']} buses calibrated the type (STORE/calibration/); "
+                      "its buses diagnosed against it")
         for b in g["buses"]:
             out.print(f"    {b['district']}/{b['bus']}: " + (b["effects"] or "") + (f" [red]{b['error']}[/]" if b["error"] else ""))
 
@@ -87,6 +90,9 @@ def fleet_ingest(
     workers: Optional[int] = typer.Option(None, "--workers", "-w", help="worker processes (default: one per core)", callback=WORKERS),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask: tcp://host:8786, or 'local' for a LocalCluster"),
     gap: bool = typer.Option(False, "--gap", help="also run the gap diagnosis per bus over its trips"),
+    gap_baseline: str = typer.Option("preset", "--gap-baseline",
+                                     help="what each bus is diagnosed against: preset (--vehicle) or district (each district "
+                                          "of 3+ buses calibrated on its own buses first, as gap calibrate)"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML"),
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
     rate: float = typer.Option(20.0, "--rate", help="analysis grid, Hz (above 0, at most 1000)", callback=RATE_HZ),
@@ -103,6 +109,8 @@ def fleet_ingest(
 
       tcdiag fleet ingest day1/ day2/ --store fleet-store --manifest fleet.csv --gap
 
+      tcdiag fleet ingest /data/loggers --store fleet-store --gap --gap-baseline district
+
       tcdiag fleet ingest /data/loggers --store /shared/store --scheduler tcp://10.0.0.5:8786
 
       tcdiag fleet ingest /data/loggers --store fleet-store --wait   # a cron job: queue behind a running ingest
@@ -110,9 +118,14 @@ def fleet_ingest(
     from ..fleet.ingest import default_settings, ingest
 
     settings = default_settings(vehicle=None if vehicle == DEFAULT_VEHICLE else vehicle, dbc=dbc, rate_hz=rate, signal_map=signal_map)
+    if gap_baseline not in ("preset", "district"):
+        _fail(TcdiagError(f"--gap-baseline {gap_baseline!r}: choose preset or district"))
+    if gap_baseline != "preset" and not gap:
+        _fail(TcdiagError("--gap-baseline needs --gap"))
     try:
         with _fleet_progress() as prog:
-            s = ingest([str(p) for p in src], store, manifest=manifest, workers=workers, scheduler=scheduler, gap=gap,
+            s = ingest([str(p) for p in src], store, manifest=manifest, workers=workers, scheduler=scheduler,
+                       gap=(gap_baseline if gap and gap_baseline == "district" else gap),
                        settings=settings, progress=_RichProgress(prog), wait=wait,
                        on_wait=lambda who: console.print(f"waiting for the ingest running on {store} ({who})"))
     except (TcdiagError, FileNotFoundError, OSError) as e:

@@ -94,11 +94,17 @@ def heal(store: Store, progress=None) -> dict:
     return {"trips": trips, "states": index, "states_missing": missing, "done": done}
 
 
-def ingest(srcs, store_path, manifest=None, workers: int | None = None, scheduler: str | None = None, gap: bool = False,
+def ingest(srcs, store_path, manifest=None, workers: int | None = None, scheduler: str | None = None, gap=False,
            settings: dict | None = None, progress=None, wait: bool = False, on_wait=None) -> dict:
     """Ingest captures into a store (one run at a time: a second raises :class:`FleetError` naming the
     running one, or waits with ``wait``); returns what was done, skipped, failed, left unassigned and
-    healed."""
+    healed. ``gap``: False, True (each bus diagnosed against the settings' vehicle) or "district"
+    (each district of at least three buses calibrated on its own buses first, its buses diagnosed
+    against that: docs/gap.md, step 10)."""
+    if gap not in (False, True, *GAP_BASELINES):
+        raise FleetError(f"gap baseline {gap!r}: choose {' or '.join(GAP_BASELINES)}")
+    if gap == "preset":
+        gap = True
     progress = progress or _NoProgress()
     t_start = time.time()
     settings = settings or default_settings()
@@ -221,9 +227,10 @@ def _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, worker
     failed = [r for r in results if r["status"] != "done"]
     store.remove_rows("errors", {error_id(r["source"]) for r in done})  # an earlier failure of a capture now done
 
-    gap_results, gap_skipped = [], 0
+    gap_results, gap_skipped, gap_cal = [], 0, {}
+    gap_baseline = "district" if gap == "district" else "preset"
     if gap:
-        gap_results, gap_skipped = _run_gap(store, settings, sjson, workers, scheduler, progress)
+        gap_results, gap_skipped, gap_cal = _run_gap(store, settings, sjson, workers, scheduler, progress, baseline=gap_baseline)
     t1 = time.time()
     comp = store.compact(progress=progress)
     comp["seconds"] = time.time() - t1
@@ -250,7 +257,8 @@ def _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, worker
         "migrated_parts": migrated,
         "compaction": comp,
         "gap": {"done": sum(r["status"] == "done" for r in gap_results), "failed": sum(r["status"] != "done" for r in gap_results),
-                "skipped": gap_skipped, "buses": [{k: r.get(k) for k in ("district", "bus", "effects", "error")} for r in gap_results]}
+                "skipped": gap_skipped, "buses": [{k: r.get(k) for k in ("district", "bus", "effects", "error")} for r in gap_results],
+                "baseline": gap_baseline, "calibrated": gap_cal}
         if gap else None,
         "settings": settings,
     }
@@ -259,30 +267,70 @@ def _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, worker
     return summary
 
 
-def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progress):
+GAP_BASELINES = ("preset", "district")
+
+
+def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progress, baseline: str = "preset"):
     trips = store.trips(["bus", "district", "date", "start_utc", "source"]).to_pylist()
     by_bus: dict[tuple, list] = {}
     for r in trips:
         by_bus.setdefault((r["district"], r["bus"]), []).append(r)
     have = {r["key"]: r for r in store.read_rows("gap", ["bus", "district"]).to_pylist()}
-    specs, skipped = [], 0
+    runs = {}
     for (district, bus), rs in sorted(by_bus.items()):
         rs = [r for r in sorted(rs, key=lambda r: (r["date"], r["start_utc"] or "", r["key"])) if Path(r["source"]).exists()]
-        if not rs:
-            continue
+        if rs:
+            runs[(district, bus)] = rs
+    cals = _district_calibrations(store, settings, sjson, runs, workers, progress) if baseline == "district" else {}
+    specs, skipped = [], 0
+    for (district, bus), rs in runs.items():
         keys = [r["key"] for r in rs]
-        key = _key("gap", *keys, sjson)
+        cal = cals.get(district)
+        key = _key("gap", *keys, sjson) if cal is None else _key("gap", *keys, sjson, "district", cal["key"])
         if key in have:
             skipped += 1
             continue
+        s = settings if cal is None else {**settings, "vehicle": cal["vehicle"]}
         specs.append({"key": key, "bus": bus, "district": district, "trip_keys": keys, "paths": [r["source"] for r in rs],
-                      "store": str(store.root), "settings": settings})
+                      "store": str(store.root), "settings": s})
     progress.start("gap diagnosis", len(specs))
     res = executor.run(gap_task, specs, workers=workers, scheduler=scheduler, on_result=progress.advance)
     new = {(s["district"], s["bus"]): s["key"] for s in specs}
     old = {k for k, r in have.items() if (r["district"], r["bus"]) in new and new[(r["district"], r["bus"])] != k}
     store.remove_rows("gap", old)  # a bus diagnosed again: its earlier diagnosis goes
-    return res, skipped
+    return res, skipped, {d: {k: v for k, v in c.items() if k != "key"} for d, c in cals.items()}
+
+
+def _district_calibrations(store: Store, settings: dict, sjson: str, runs: dict, workers, progress) -> dict:
+    """Each district's type calibrated on its own buses (:mod:`tcdiag.gap.calibrate`: per-bus fits, the
+    median over buses), kept in ``STORE/calibration/district=D/`` under a key of the district's trips
+    and the settings (an unchanged district is not calibrated again). A district with fewer buses
+    than a calibration needs is diagnosed against the preset: {district: {key, vehicle, buses,
+    values}} only for the calibrated ones."""
+    from ..gap.calibrate import MIN_BUSES, calibrate, write_calibration
+    from .store import seg
+
+    by_district: dict = {}
+    for (district, bus), rs in runs.items():
+        by_district.setdefault(district, {})[bus] = rs
+    out = {}
+    todo = [(d, b) for d, b in sorted(by_district.items()) if len(b) >= MIN_BUSES]
+    if todo:
+        progress.start("district calibration", len(todo))
+    for district, buses in todo:
+        ckey = _key("calibration", district, *sorted(r["key"] for rs in buses.values() for r in rs), sjson)
+        cdir = store.root / "calibration" / f"district={seg(district)}"
+        vpath = cdir / "vehicle.toml"
+        done = cdir / "key"
+        if not (done.exists() and done.read_text().strip() == ckey and vpath.exists()):
+            veh, report = calibrate({b: [r["source"] for r in rs] for b, rs in buses.items()}, vehicle=settings.get("vehicle"),
+                                    dbc_paths=settings.get("dbc") or None, workers=workers or None)
+            write_calibration(veh, report, cdir)
+            atomic_write_text(ckey, done)  # last: a calibration cut short is done again
+        rep = json.loads((cdir / "calibration.json").read_text())
+        out[district] = {"key": ckey, "vehicle": str(vpath), "buses": rep["buses"], "values": rep["values"]}
+        progress.advance()
+    return out
 
 
 def migrate(store: Store, progress=None) -> int:
