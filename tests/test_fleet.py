@@ -282,6 +282,10 @@ def test_fleet_cli_help_and_errors(tmp_path):
     r = subprocess.run(TCDIAG + ["fleet", "ingest", str(tmp_path / "nope"), "--store", str(tmp_path / "s")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "source not found" in r.stderr
+    for extra, msg in ((["--gap-baseline", "district"], "needs --gap"), (["--gap", "--gap-baseline", "fleet"], "choose preset or district")):
+        r = subprocess.run(TCDIAG + ["fleet", "ingest", str(tmp_path), "--store", str(tmp_path / "s")] + extra,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode != 0 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 # -- at scale: the lock, a real cluster, healing, bad input (issue 23) -------------------------------
