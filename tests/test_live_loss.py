@@ -35,25 +35,26 @@ def _is_subsequence(rec, src) -> bool:
 
 
 def test_a_full_receive_buffer_refuses_frames_and_counts_every_one(tmp_path):
-    """1000 frames wait on the bus; the capture is asked to stop before it starts, so its receive
-    thread drains the bus into a buffer of 200 faster than the first batch is taken: frames are
-    refused, every refused one is counted (sent = recorded + refused), and what is recorded are
-    sent frames in the order sent, the first 200 among them."""
+    """1000 frames wait on the bus; the capture is asked to stop before it starts and its receive
+    thread drains the bus before any batch is taken (the run begins after the thread is done):
+    the buffer holds exactly its 200, exactly 800 are counted as refused, and the record holds the
+    first 200 sent, in order."""
     rx, tx = _pair("live-overflow")
     n, cap = 1000, 200
     assert replay(CAP, bus=tx, rate=0, max_frames=n) == n  # on the bus before the capture takes any
-    lc = LiveCapture(bus=rx, record=tmp_path / "rec.log", max_buffer=cap, batch_s=1.0)
+    lc = LiveCapture(bus=rx, record=tmp_path / "rec.log", max_buffer=cap)
     lc.stop()
+    lc.start()
+    lc._rx_thread.join(timeout=60)
+    assert not lc._rx_thread.is_alive()
     s = lc.run(install_signals=False)["stats"]
     tx.shutdown()
     rec = read_capture(tmp_path / "rec.log")
     src = read_capture(CAP)
-    assert s["received"] == s["recorded"] == len(rec) >= cap
-    assert s["overflow_drops"] > 0
-    assert s["received"] + s["overflow_drops"] == n
-    np.testing.assert_array_equal(rec.arbitration_id[:cap], src.arbitration_id[:cap])
-    np.testing.assert_array_equal(rec.data[:cap], src.data[:cap])
-    assert _is_subsequence(rec, src.take(np.arange(n)))
+    assert s["received"] == s["recorded"] == len(rec) == cap
+    assert s["overflow_drops"] == n - cap
+    np.testing.assert_array_equal(rec.arbitration_id, src.arbitration_id[:cap])
+    np.testing.assert_array_equal(rec.data, src.data[:cap])
 
 
 def test_a_backlog_longer_than_any_fixed_wait_is_recorded_whole(tmp_path):
