@@ -231,31 +231,18 @@ class _Folder:
                 p.unlink()
 
 
-class RunDir(_Folder):
-    """``with RunDir(out, force, command) as tmp:`` write into ``tmp``; ``.final(path)`` maps a path.
+class _Staged:
+    """What a staged run shares: its files are written into ``self.tmp`` and moved into
+    ``self._dest()`` by ``self._commit()`` when the run finishes; the temporary folder goes whatever
+    happens, and ``self._release(failed)`` unlocks (and removes a folder it made, when failed)."""
 
-    ``expect``: names the run will write, checked before it starts (a user's folder named
-    ``signals.parquet`` refuses the run before any reading, not after it)."""
-
-    def __init__(self, out, force: bool = False, command: str = "", expect=()):
-        super().__init__(out, force, command, expect)
-        self.tmp: Path | None = None
-        self.files: list[str] = []
-
-    def __enter__(self) -> Path:
-        self._open()
-        try:
-            self.tmp = Path(tempfile.mkdtemp(prefix=TMP_PREFIX, dir=self.out))
-        except OSError as e:
-            self._close(failed=True)
-            raise self._err(f"cannot write into the folder: {e.strerror or e}") from None
-        return self.tmp
+    tmp: Path | None
 
     def final(self, p) -> str:
-        """Where a file written into the temporary folder ends up in the output folder."""
+        """Where a file written into the temporary folder ends up."""
         p = Path(p)
         try:
-            return str(self.out / p.relative_to(self.tmp))
+            return str(self._dest() / p.relative_to(self.tmp))
         except ValueError:
             return str(p)
 
@@ -268,8 +255,35 @@ class RunDir(_Folder):
         finally:
             if self.tmp is not None:
                 shutil.rmtree(self.tmp, ignore_errors=True)
-            self._close(failed=not ok)
+            self._release(failed=not ok)
         return False
+
+
+class RunDir(_Staged, _Folder):
+    """``with RunDir(out, force, command) as tmp:`` write into ``tmp``; ``.final(path)`` maps a path.
+
+    ``expect``: names the run will write, checked before it starts (a user's folder named
+    ``signals.parquet`` refuses the run before any reading, not after it)."""
+
+    def __init__(self, out, force: bool = False, command: str = "", expect=()):
+        super().__init__(out, force, command, expect)
+        self.tmp: Path | None = None
+        self.files: list[str] = []
+
+    def _dest(self) -> Path:
+        return self.out
+
+    def _release(self, failed: bool) -> None:
+        self._close(failed=failed)
+
+    def __enter__(self) -> Path:
+        self._open()
+        try:
+            self.tmp = Path(tempfile.mkdtemp(prefix=TMP_PREFIX, dir=self.out))
+        except OSError as e:
+            self._close(failed=True)
+            raise self._err(f"cannot write into the folder: {e.strerror or e}") from None
+        return self.tmp
 
     def _commit(self) -> None:
         new = {}
@@ -298,7 +312,7 @@ class RunDir(_Folder):
             COMMITTED.add(str(self.out))
 
 
-class RunFiles:
+class RunFiles(_Staged):
     """``with RunFiles(path, names, command) as tmp:`` a run whose ``-o`` names a file (``synth -o
     CAPTURE``): it writes ``names`` (the file's own name and the files named after it) into ``tmp``;
     when it has finished they move into the file's folder, each rename atomic. Refused before the
@@ -355,25 +369,11 @@ class RunFiles:
             raise self._err(f"cannot write into the folder {o}: {e.strerror or e}") from None
         return self.tmp
 
-    def final(self, p) -> str:
-        """Where a file written into the temporary folder ends up."""
-        p = Path(p)
-        try:
-            return str(self._folder.out / p.relative_to(self.tmp))
-        except ValueError:
-            return str(p)
+    def _dest(self) -> Path:
+        return self._folder.out
 
-    def __exit__(self, et, ev, tb):
-        ok = False
-        try:
-            if et is None:
-                self._commit()
-                ok = True
-        finally:
-            if self.tmp is not None:
-                shutil.rmtree(self.tmp, ignore_errors=True)
-            self._folder._close(failed=not ok)
-        return False
+    def _release(self, failed: bool) -> None:
+        self._folder._close(failed=failed)
 
     def _commit(self) -> None:
         new = sorted(p.name for p in self.tmp.iterdir())
