@@ -10,6 +10,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+import pytest
 
 from tcdiag.capture import read_capture
 from tcdiag.live import LiveCapture, replay
@@ -57,36 +58,27 @@ def test_a_full_receive_buffer_refuses_frames_and_counts_every_one(tmp_path):
     np.testing.assert_array_equal(rec.data, src.data[:cap])
 
 
-def test_a_backlog_longer_than_any_fixed_wait_is_recorded_whole(tmp_path):
-    """Stopped with seconds of backlog in the socket (a loaded or emulated machine reads slowly):
-    the capture waits for its receive thread to read it all, never for a fixed time (it once gave
-    it 2 s and lost 2,538 of 5,496 frames in a CI run under emulation)."""
+@pytest.mark.parametrize("read_s", [0.0, 0.005], ids=["fast", "slow-reader"])
+def test_what_the_bus_holds_when_the_stop_comes_is_recorded_whole(tmp_path, read_s):
+    """Stopped with frames still in the socket: the receive thread reads them all before the run
+    ends. With a slow reader (5 ms a frame: a loaded or emulated machine, the backlog takes 3 s) the
+    capture waits for it, never for a fixed time (it once gave it 2 s and lost 2,538 of 5,496
+    frames in a CI run under emulation)."""
     import time
 
-    rx, tx = _pair("live-backlog")
+    rx, tx = _pair(f"live-drain-{read_s}")
     n = 600
     replay(CAP, bus=tx, rate=0, max_frames=n)
-    recv = rx.recv
+    if read_s:
+        recv = rx.recv
 
-    def slow_recv(timeout=None):  # 5 ms a frame: the backlog takes 3 s to read
-        m = recv(timeout)
-        if m is not None:
-            time.sleep(0.005)
-        return m
+        def slow_recv(timeout=None):
+            m = recv(timeout)
+            if m is not None:
+                time.sleep(read_s)
+            return m
 
-    rx.recv = slow_recv
-    lc = LiveCapture(bus=rx, record=tmp_path / "rec.log")
-    lc.stop()
-    s = lc.run(install_signals=False)["stats"]
-    tx.shutdown()
-    assert s["received"] == s["recorded"] == len(read_capture(tmp_path / "rec.log")) == n
-    assert s["overflow_drops"] == 0
-
-
-def test_what_the_bus_holds_when_the_stop_comes_is_still_recorded(tmp_path):
-    rx, tx = _pair("live-drain")
-    n = 700
-    replay(CAP, bus=tx, rate=0, max_frames=n)
+        rx.recv = slow_recv
     lc = LiveCapture(bus=rx, record=tmp_path / "rec.log")
     lc.stop()
     s = lc.run(install_signals=False)["stats"]
