@@ -505,3 +505,18 @@ def test_gap_against_the_districts_own_calibration(fleet, tmp_path):
     assert s3["gap"]["baseline"] == "preset" and s3["gap"]["done"] == 3 and s3["gap"]["calibrated"] == {}
     with pytest.raises(FleetError, match="gap baseline"):
         ingest([src], store, workers=2, gap="fleet")
+
+
+def test_a_district_that_cannot_be_calibrated_falls_back_to_the_preset(tmp_path):
+    """A district whose trips cannot be read (gone since they were ingested) is not calibrated: the
+    reason is returned, no calibration is kept, and the caller diagnoses its buses against the
+    preset; a district of two buses is not calibrated at all."""
+    from tcdiag.fleet.ingest import _district_calibrations, _NoProgress, default_settings
+    from tcdiag.fleet.store import Store
+
+    store = Store(tmp_path / "store", create=True)
+    runs = {("gone", f"b{k}"): [{"key": f"k{k}", "source": str(tmp_path / f"missing{k}.log")}] for k in range(3)}
+    runs.update({("small", f"s{k}"): [{"key": f"s{k}", "source": str(tmp_path / "x.log")}] for k in range(2)})
+    cals, failed = _district_calibrations(store, default_settings(), "{}", runs, 1, _NoProgress())
+    assert cals == {} and set(failed) == {"gone"} and "missing0.log" in failed["gone"]
+    assert not (store.root / "calibration" / "district=gone" / "key").exists()

@@ -78,6 +78,8 @@ def _print_ingest(s: dict) -> None:
         for d, c in (g.get("calibrated") or {}).items():
             out.print(f"    district {d}: its {c['buses']} buses calibrated the type (STORE/calibration/); "
                       "its buses diagnosed against it")
+        for d, why in (g.get("calibration_failed") or {}).items():
+            out.print(f"    district {d}: not calibrated ({why}); its buses diagnosed against the preset")
         for b in g["buses"]:
             out.print(f"    {b['district']}/{b['bus']}: " + (b["effects"] or "") + (f" [red]{b['error']}[/]" if b["error"] else ""))
 

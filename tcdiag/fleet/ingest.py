@@ -227,10 +227,10 @@ def _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, worker
     failed = [r for r in results if r["status"] != "done"]
     store.remove_rows("errors", {error_id(r["source"]) for r in done})  # an earlier failure of a capture now done
 
-    gap_results, gap_skipped, gap_cal = [], 0, {}
+    gap_results, gap_skipped, gap_cal, gap_cal_failed = [], 0, {}, {}
     gap_baseline = "district" if gap == "district" else "preset"
     if gap:
-        gap_results, gap_skipped, gap_cal = _run_gap(store, settings, sjson, workers, scheduler, progress, baseline=gap_baseline)
+        gap_results, gap_skipped, gap_cal, gap_cal_failed = _run_gap(store, settings, sjson, workers, scheduler, progress, baseline=gap_baseline)
     t1 = time.time()
     comp = store.compact(progress=progress)
     comp["seconds"] = time.time() - t1
@@ -258,7 +258,7 @@ def _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, worker
         "compaction": comp,
         "gap": {"done": sum(r["status"] == "done" for r in gap_results), "failed": sum(r["status"] != "done" for r in gap_results),
                 "skipped": gap_skipped, "buses": [{k: r.get(k) for k in ("district", "bus", "effects", "error")} for r in gap_results],
-                "baseline": gap_baseline, "calibrated": gap_cal}
+                "baseline": gap_baseline, "calibrated": gap_cal, "calibration_failed": gap_cal_failed}
         if gap else None,
         "settings": settings,
     }
@@ -281,7 +281,7 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
         rs = [r for r in sorted(rs, key=lambda r: (r["date"], r["start_utc"] or "", r["key"])) if Path(r["source"]).exists()]
         if rs:
             runs[(district, bus)] = rs
-    cals = _district_calibrations(store, settings, sjson, runs, workers, progress) if baseline == "district" else {}
+    cals, cal_failed = _district_calibrations(store, settings, sjson, runs, workers, progress) if baseline == "district" else ({}, {})
     specs, skipped = [], 0
     for (district, bus), rs in runs.items():
         keys = [r["key"] for r in rs]
@@ -298,22 +298,22 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
     new = {(s["district"], s["bus"]): s["key"] for s in specs}
     old = {k for k, r in have.items() if (r["district"], r["bus"]) in new and new[(r["district"], r["bus"])] != k}
     store.remove_rows("gap", old)  # a bus diagnosed again: its earlier diagnosis goes
-    return res, skipped, {d: {k: v for k, v in c.items() if k != "key"} for d, c in cals.items()}
+    return res, skipped, {d: {k: v for k, v in c.items() if k != "key"} for d, c in cals.items()}, cal_failed
 
 
 def _district_calibrations(store: Store, settings: dict, sjson: str, runs: dict, workers, progress) -> dict:
     """Each district's type calibrated on its own buses (:mod:`tcdiag.gap.calibrate`: per-bus fits, the
     median over buses), kept in ``STORE/calibration/district=D/`` under a key of the district's trips
     and the settings (an unchanged district is not calibrated again). A district with fewer buses
-    than a calibration needs is diagnosed against the preset: {district: {key, vehicle, buses,
-    values}} only for the calibrated ones."""
+    than a calibration needs, or whose calibration fails, is diagnosed against the preset. Returns
+    ({district: {key, vehicle, buses, values}} of the calibrated ones, {district: why} of the failed)."""
     from ..gap.calibrate import MIN_BUSES, calibrate, write_calibration
     from .store import seg
 
     by_district: dict = {}
     for (district, bus), rs in runs.items():
         by_district.setdefault(district, {})[bus] = rs
-    out = {}
+    out, failed = {}, {}
     todo = [(d, b) for d, b in sorted(by_district.items()) if len(b) >= MIN_BUSES]
     if todo:
         progress.start("district calibration", len(todo))
@@ -323,14 +323,19 @@ def _district_calibrations(store: Store, settings: dict, sjson: str, runs: dict,
         vpath = cdir / "vehicle.toml"
         done = cdir / "key"
         if not (done.exists() and done.read_text().strip() == ckey and vpath.exists()):
-            veh, report = calibrate({b: [r["source"] for r in rs] for b, rs in buses.items()}, vehicle=settings.get("vehicle"),
-                                    dbc_paths=settings.get("dbc") or None, workers=workers or None)
+            try:
+                veh, report = calibrate({b: [r["source"] for r in rs] for b, rs in buses.items()}, vehicle=settings.get("vehicle"),
+                                        dbc_paths=settings.get("dbc") or None, workers=workers or None)
+            except (ValueError, OSError) as e:  # CalibrationError, a trip that cannot be read or simulated
+                failed[district] = f"{type(e).__name__}: {e}".splitlines()[0]
+                progress.advance()
+                continue  # its buses are diagnosed against the preset; the other districts go on
             write_calibration(veh, report, cdir)
             atomic_write_text(ckey, done)  # last: a calibration cut short is done again
         rep = json.loads((cdir / "calibration.json").read_text())
         out[district] = {"key": ckey, "vehicle": str(vpath), "buses": rep["buses"], "values": rep["values"]}
         progress.advance()
-    return out
+    return out, failed
 
 
 def migrate(store: Store, progress=None) -> int:
