@@ -92,3 +92,23 @@ def test_the_lag_of_the_speed_is_found(monkeypatch):
     assert D._speed_lag(tr, None) == pytest.approx(lag * DT)
     tr.logged["motor_torque_nm"] = base[:n]  # no lag: none found
     assert D._speed_lag(tr, None) == 0.0
+
+
+def test_battery_power_weighs_less_where_the_motor_turns_fast():
+    """Battery power's scale: √(1.5 kW² + (15 N·m · ω_m)²), ω_m the logged motor speed of the
+    observation (a torque mismatch reaches the battery as power through the speed); the other
+    channels keep their scales, and without a logged motor speed the power keeps 1.5 kW."""
+    n = 1000
+    rpm = np.repeat(np.linspace(0.0, 2400.0, 100), 10)  # one speed per 1-s observation
+    tr = _trip(n, motor_rpm=rpm)
+    tr.logged["battery_terminal_power_w"] = np.zeros(n)
+    tr.logged["motor_torque_nm"] = np.zeros(n)
+    w = D._weights([tr], [100])
+    wm = np.linspace(0.0, 2400.0, 100) * np.pi / 30.0
+    want = 1.0 / np.sqrt(D.OBJECTIVE["battery_terminal_power_w"] ** 2 + (D.POWER_VIA_TORQUE_NM * wm) ** 2)
+    np.testing.assert_allclose(w[:, D.ALL_CHANNELS.index("battery_terminal_power_w")], want, rtol=1e-12)
+    assert w[-1, D.ALL_CHANNELS.index("battery_terminal_power_w")] == pytest.approx(1 / np.hypot(1500.0, 15 * 2400 * np.pi / 30))
+    assert (w[:, D.ALL_CHANNELS.index("motor_torque_nm")] == 1 / 15.0).all()
+    tr2 = _trip(n)
+    tr2.logged["battery_terminal_power_w"] = np.zeros(n)
+    assert (D._weights([tr2], [100])[:, D.ALL_CHANNELS.index("battery_terminal_power_w")] == 1 / 1500.0).all()
