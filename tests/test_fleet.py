@@ -520,3 +520,25 @@ def test_a_district_that_cannot_be_calibrated_falls_back_to_the_preset(tmp_path)
     cals, failed = _district_calibrations(store, default_settings(), "{}", runs, 1, _NoProgress())
     assert cals == {} and set(failed) == {"gone"} and "missing0.log" in failed["gone"]
     assert not (store.root / "calibration" / "district=gone" / "key").exists()
+
+
+def test_a_districts_calibration_reads_a_sample_of_a_big_district(tmp_path, monkeypatch):
+    """A district of 40 buses with 10 trips each calibrates on each sampled bus's latest
+    CAL_TRIPS_PER_BUS trips of CAL_MAX_BUSES buses spread over the names, the first and last among
+    them: what a calibration costs does not grow with the district's year."""
+    import tcdiag.gap.calibrate as C
+    from tcdiag.fleet import ingest as I
+    from tcdiag.fleet.store import Store
+
+    seen = {}
+
+    def calibrate(buses, **kw):  # records what it was given, then fails as a real one on missing files
+        seen.update(buses)
+        raise C.CalibrationError("recorded")
+
+    monkeypatch.setattr(C, "calibrate", calibrate)
+    runs = {("big", f"b{k:02d}"): [{"key": f"k{k}-{j}", "source": f"/x/b{k:02d}-{j}.log"} for j in range(10)] for k in range(40)}
+    cals, failed = I._district_calibrations(Store(tmp_path / "s", create=True), I.default_settings(), "{}", runs, 1, I._NoProgress())
+    assert failed == {"big": "CalibrationError: recorded"} and cals == {}
+    assert len(seen) == I.CAL_MAX_BUSES and {"b00", "b39"} <= set(seen)
+    assert all(v == [f"/x/{b}-{j}.log" for j in range(10 - I.CAL_TRIPS_PER_BUS, 10)] for b, v in seen.items())

@@ -301,10 +301,16 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
     return res, skipped, {d: {k: v for k, v in c.items() if k != "key"} for d, c in cals.items()}, cal_failed
 
 
+CAL_TRIPS_PER_BUS = 3   # a district's calibration reads each bus's latest trips, not all of a year
+CAL_MAX_BUSES = 15      # and at most this many buses (the median over them is the type)
+
+
 def _district_calibrations(store: Store, settings: dict, sjson: str, runs: dict, workers, progress) -> dict:
     """Each district's type calibrated on its own buses (:mod:`tcdiag.gap.calibrate`: per-bus fits, the
     median over buses), kept in ``STORE/calibration/district=D/`` under a key of the district's trips
-    and the settings (an unchanged district is not calibrated again). A district with fewer buses
+    and the settings (an unchanged district is not calibrated again). Each bus's latest
+    :data:`CAL_TRIPS_PER_BUS` trips, of at most :data:`CAL_MAX_BUSES` buses: a calibration costs
+    some 30 simulations a trip, and a district's year of trips would take days. A district with fewer buses
     than a calibration needs, or whose calibration fails, is diagnosed against the preset. Returns
     ({district: {key, vehicle, buses, values}} of the calibrated ones, {district: why} of the failed)."""
     from ..gap.calibrate import MIN_BUSES, calibrate, write_calibration
@@ -312,7 +318,12 @@ def _district_calibrations(store: Store, settings: dict, sjson: str, runs: dict,
 
     by_district: dict = {}
     for (district, bus), rs in runs.items():
-        by_district.setdefault(district, {})[bus] = rs
+        by_district.setdefault(district, {})[bus] = rs[-CAL_TRIPS_PER_BUS:]  # its latest trips
+    for district, buses in by_district.items():
+        if len(buses) > CAL_MAX_BUSES:  # evenly over the buses by name: the median needs a sample, not all
+            names = sorted(buses)
+            pick = {names[round(i * (len(names) - 1) / (CAL_MAX_BUSES - 1))] for i in range(CAL_MAX_BUSES)}
+            by_district[district] = {b: buses[b] for b in names if b in pick}
     out, failed = {}, {}
     todo = [(d, b) for d, b in sorted(by_district.items()) if len(b) >= MIN_BUSES]
     if todo:
