@@ -22,6 +22,7 @@ WH_PER_KWH = 1000.0            # Wh per kWh
 W_PER_KW = 1000.0              # W per kW
 L_PER_GAL = 3.785411784        # litres per US gallon (exact)
 NM_PER_LBFT = 0.3048 * 0.45359237 * G  # N·m per pound-force foot (international foot and pound)
+C_TO_K = 273.15                # kelvin at 0 °C (exact)
 
 
 def rpm_to_rad_s(rpm):

@@ -103,7 +103,7 @@ def sim_channels(trip: Trip, veh: Vehicle, items, formulation="physical") -> dic
 
     cfg = apply_effects(RunConfig(vehicle=_trip_vehicle(veh, trip), formulation=formulation), _effect_args(items))
     r = simulate_trace(trip.t, trip.v, gear=trip.gear, locked=trip.locked, config=cfg, name=trip.name, grade_pct=trip.grade,
-                      engine=trip.engine)
+                      engine=trip.engine, battery_temp_c=trip.battery_temp_c)
     tr = r.trace
     ms = tr.motor_speed_rpm.to_numpy()
     vk = 0.5 * (trip.v[1:] + trip.v[:-1]) * M_S_TO_KPH

@@ -42,7 +42,7 @@ SIGNALS = sorted({s for v in CHANNELS.values() for s in v} | {"vehicle_speed_kph
                                                                  "trans_input_speed_rpm", "trans_output_speed_rpm",
                                                                  "shift_in_process", "engine_torque_pct",
                                                                  "engine_friction_torque_pct", "accelerator_pedal_pct"}
-                 | set(GRADE_SIGNALS) | {"engine_reference_torque_nm"})
+                 | set(GRADE_SIGNALS) | {"engine_reference_torque_nm", "battery_temp_c"})
 SMOOTH_S = 0.3  # moving-average window on the logged speed (s)
 RATIO_MIN_KPH = 10.0  # the motor/vehicle speed ratio only where the bus moves
 
@@ -68,6 +68,7 @@ class Trip:
     notes: list = field(default_factory=list)
     grade: np.ndarray | None = None  # road grade per step (%, + uphill) where the capture carries it
     engine: dict | None = None  # the logged engine per step: speed_rpm, net_torque_nm (the split follows it)
+    battery_temp_c: np.ndarray | None = None  # the pack's logged temperature per step (°C): its resistance follows it
 
     @property
     def n_steps(self) -> int:
@@ -170,11 +171,18 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         notes.append("lockup (ETC1) not logged: the simulation locks by the preset's schedule")
     grade = _grade(col, v, tt, grid_s, notes)
     engine = _engine(col, vehicle, notes)
+    tb = col("battery_temp_c")
+    tb = _fill(tb) if tb is not None else None
+    if tb is None:
+        notes.append("pack temperature (battery_temp_c) not logged: the model's pack resistance is its value at the reference temperature throughout")
+    else:
+        tb = _mid(tb)
     an = analyze_wide(w, vehicle=vehicle, ledger=False, as_frame=False)
     st = np.asarray(an.states["state_code"], np.int8)[:-1]
     accel = np.diff(v) / np.diff(tt)
     return Trip(name=p.name, path=str(p), t=tt - tt[0], v=v, logged=logged, gear=gear, locked=locked, state=st,
-                accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes, grade=grade, engine=engine)
+                accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes, grade=grade, engine=engine,
+                battery_temp_c=tb)
 
 
 def _smooth(x, k):

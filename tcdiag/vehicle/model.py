@@ -34,7 +34,7 @@ from ..converter import get_model
 from ..converter.states import classify
 from ..defaults import DEFAULT_GEOMETRY
 from ..cycles import load_cycle
-from ..units import G, J_PER_WH, L_PER_GAL, M_S_TO_KPH, MPH, RAD_S_TO_RPM, RPM, W_PER_KW, WH_PER_KWH
+from ..units import C_TO_K, G, J_PER_WH, L_PER_GAL, M_S_TO_KPH, MPH, RAD_S_TO_RPM, RPM, W_PER_KW, WH_PER_KWH
 from .effects import RunConfig, apply_effects
 from .params import Vehicle, load_vehicle
 
@@ -154,6 +154,7 @@ class BusModel:
         self.idle = self.veh.engine.idle_rpm * RPM
         self.grade_pct = None  # per-step road grade (%), set from a logged trace; else the body's constant
         self.engine_log = None  # per-step logged engine (simulate_trace(engine=...)): followed where it delivers
+        self.battery_temp_c = None  # per-step logged pack temperature (°C): the resistance follows it (Battery)
 
     # -- converter with the engine not commanded ---------------------------------------------
     def idle_state(self, wt, stopped, locked):
@@ -347,13 +348,22 @@ class BusModel:
         regen_out = t_regen * m.reduction
         return cap_out, regen_out
 
+    def _resistance_factor(self, n):
+        """The pack resistance's factor per step from the logged temperature (Arrhenius, Battery); 1
+        without a logged temperature."""
+        bat, tc = self.veh.battery, self.battery_temp_c
+        if tc is None or bat.resistance_temp_k == 0 or np.size(tc) != n:
+            return 1.0
+        tk = np.clip(np.asarray(tc, float), -30.0, 70.0) + C_TO_K
+        return np.exp(bat.resistance_temp_k * (1.0 / tk - 1.0 / (bat.resistance_ref_c + C_TO_K)))
+
     def _battery(self, p_term, dt):
         """Step 6: pack current (A), SOC (0-1), open-circuit and terminal voltage (V), chemical power
         and resistance loss (W) for the terminal power ``p_term`` (W) over steps ``dt`` (s)."""
         bat = self.veh.battery
         # battery: OCV from SOC (one fixed-point pass on the charge drawn)
         cap_c = bat.capacity_kwh * 3.6e6 / (0.5 * (bat.ocv_empty_v + bat.ocv_full_v))  # coulombs
-        R = bat.resistance_ohm
+        R = bat.resistance_ohm * self._resistance_factor(p_term.size)
         soc = np.full(p_term.size, bat.soc_initial)
         for _ in range(2):
             ocv = bat.ocv_empty_v + (bat.ocv_full_v - bat.ocv_empty_v) * np.clip(soc, 0, 1)
@@ -643,7 +653,7 @@ def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, ge
 
 def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None, formulation="physical",
                    geometry=DEFAULT_GEOMETRY, config: RunConfig | None = None, name: str = "logged trace",
-                   grade_pct=None, engine=None) -> SimResult:
+                   grade_pct=None, engine=None, battery_temp_c=None) -> SimResult:
     """Run the bus on a logged speed trace at the trace's own resolution (no resampling).
 
     Parameters
@@ -658,6 +668,9 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
         demand otherwise than the model's does not pose as an effect.
     grade_pct : array_like, optional
         Road grade (%, + uphill) per *step*, from a logged pitch or altitude; else the body's constant.
+    battery_temp_c : array_like, optional
+        The pack's logged temperature (°C) per *step*: its resistance follows it (``Battery``); NaN
+        steps take the reference temperature.
     gear, locked : array_like, optional
         The logged gear (1-based; NaN or 0 where unknown) and lockup state (0/1) per *step*:
         followed instead of the preset's shift and lockup schedule, so that a calibration differing
@@ -684,8 +697,13 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
         ok = np.isfinite(w) & np.isfinite(tq)
         model.engine_log = {"w_e": np.where(ok, w, 0.0) * RPM, "t_e": np.where(ok, tq, 0.0),
                             "delivers": ok & (tq > ENGINE_DELIVERS_NM)}
+    if battery_temp_c is not None:
+        tb = np.asarray(battery_temp_c, float)
+        if tb.size != t_nodes.size - 1:
+            raise ValueError(f"battery_temp_c has {tb.size} values for {t_nodes.size - 1} steps")
+        model.battery_temp_c = np.where(np.isfinite(tb), tb, config.vehicle.battery.resistance_ref_c)
     r, v_act = _track(model, t_nodes, v_trace, gear_log=gear, locked_log=locked)
-    trace = _trace(r, config.vehicle, v_trace)
+    trace = _trace(r, config.vehicle, v_trace, battery_temp_c=model.battery_temp_c)
     return SimResult(trace, _ledger(r, trace, v_trace, v_act, config, name), config)
 
 
@@ -744,7 +762,7 @@ def _ledger(r, trace, v_trace, v_act, cfg: RunConfig, cycle_name: str) -> dict:
     }
 
 
-def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
+def _trace(r, veh: Vehicle, v_trace, battery_temp_c=None) -> pd.DataFrame:
     e = veh.engine
     ref = e.reference_torque_nm
     w = RAD_S_TO_RPM
@@ -767,7 +785,8 @@ def _trace(r, veh: Vehicle, v_trace) -> pd.DataFrame:
         "battery_voltage_v": r["v_term"],
         "battery_current_a": r["I"],
         "battery_soc_pct": 100.0 * r["soc"],
-        "battery_temp_c": np.full(r["t"].size, 28.0),
+        # the pack at its resistance's reference temperature unless a logged one was followed
+        "battery_temp_c": np.full(r["t"].size, veh.battery.resistance_ref_c) if battery_temp_c is None else np.asarray(battery_temp_c, float),
         "motor_temp_c": np.full(r["t"].size, 60.0),
         "inverter_temp_c": np.full(r["t"].size, 50.0),
         "hybrid_mode": mode.astype(float),

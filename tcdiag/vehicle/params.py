@@ -78,13 +78,20 @@ class Motor:
 
 @dataclass(frozen=True)
 class Battery:
-    """Capacity (kWh), open-circuit voltage at 0 and 100 % SOC (V), internal resistance (Ω), initial
-    SOC (0-1)."""
+    """Capacity (kWh), open-circuit voltage at 0 and 100 % SOC (V), internal resistance (Ω) at
+    ``resistance_ref_c``, initial SOC (0-1). Where a run is given the pack's logged temperature
+    (``simulate_trace(battery_temp_c=...)``) the resistance follows it by Arrhenius's law,
+    R(T) = R · exp(B (1/T − 1/T_ref)), with ``resistance_temp_k`` = B = E_a/R_gas; elsewhere it is
+    ``resistance_ohm``. B = 3,000 K is E_a ≈ 25 kJ/mol, within the 20-35 kJ/mol published Arrhenius
+    fits of Li-ion cells' DC (pulse) resistance report: the resistance about doubles from 25 to 5 °C
+    and falls by a third from 25 to 40 °C."""
     capacity_kwh: float
     ocv_empty_v: float
     ocv_full_v: float
     resistance_ohm: float
     soc_initial: float
+    resistance_temp_k: float = 3000.0
+    resistance_ref_c: float = 25.0
 
 
 @dataclass(frozen=True)
