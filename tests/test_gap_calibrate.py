@@ -94,3 +94,43 @@ def test_cli_calibrate_groups_by_bus_and_writes_the_vehicle(district, tmp_path):
     r = subprocess.run([sys.executable, "-m", "tcdiag", "gap", "calibrate", *caps[:4], "-o", str(tmp_path / "two")],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "at least 3 buses" in r.stderr
+
+
+def test_the_calibration_measures_the_types_floor_and_the_diagnosis_reads_it(district, tmp_path):
+    """What the model's form leaves on the type's buses against the calibrated type (gap/floor.py):
+    written with the calibration, read back with its vehicle.toml, used and reported by the diagnosis."""
+    from tcdiag.gap.calibrate import read_floor
+    from tcdiag.gap.diagnose import diagnose
+
+    _, veh, report, d = district
+    fl = report["floor"]
+    assert fl["buses"] == 3 and fl["overall"] > 0 and fl["bins"]
+    assert set(fl["clean_ratio_loo"]) == {"bus-0", "bus-1", "bus-2"}
+    # a bin's rate is the median over the buses: never outside their range
+    assert all(v >= 0 for v in fl["bins"].values())
+    paths = write_calibration(veh, report, tmp_path)
+    assert read_floor(paths["vehicle"]) == json.loads(json.dumps(fl))
+    assert read_floor(None) is None and read_floor("ic_bus_phev") is None
+    g = diagnose([d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"], vehicle=paths["vehicle"], workers=1,
+                 effects=["accessory_load", "payload_mass"], pairs=False)
+    gp = g.summary["gap"]
+    assert gp["objective_floor_heldout"] is not None and gp["objective_floor_heldout"] > 0
+    assert sum(t["objective_floor"] for t in g.summary["trips"]) == pytest.approx(gp["objective_floor_heldout"])
+    assert any("objective floor" in n for n in g.summary["notes"])
+    # the same vehicle as a Vehicle object: no floor unless given
+    g2 = diagnose([d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"], vehicle=veh, workers=1,
+                  effects=["accessory_load", "payload_mass"], pairs=False)
+    assert g2.summary["gap"]["objective_floor_heldout"] is None
+    assert g2.summary["gap"]["objective_before"] == pytest.approx(gp["objective_before"])
+
+
+def test_a_broken_floor_in_a_calibration_is_named(tmp_path, district):
+    from tcdiag.gap.calibrate import read_floor
+
+    _, veh, report, _ = district
+    paths = write_calibration(veh, {**report, "floor": {"bins": {}}}, tmp_path)
+    with pytest.raises(CalibrationError, match="calibration.json: the objective floor needs"):
+        read_floor(paths["vehicle"])
+    (tmp_path / "calibration.json").write_text("{not json")
+    with pytest.raises(CalibrationError, match="cannot be read"):
+        read_floor(paths["vehicle"])

@@ -384,3 +384,68 @@ def test_trips_of_two_buses_are_refused():
     D._check_one_bus([a, b])
     with pytest.raises(D.GapError, match="different buses"):
         D._check_one_bus([a, b, c])
+
+
+@pytest.mark.parametrize("heldout, floor, effects", [
+    (0.40, None, ["unexplained"]),         # 40 % of the objective, no floor: not the cause
+    (0.40, 0.30, ["accessory_load"]),      # 40 of the 70 % above the type's floor: 57 %, the cause
+    (0.40, 0.10, ["unexplained"]),         # 40 of 90 %: 44 %, not
+    (0.40, 1.20, ["unexplained"]),         # the bus is within its type's floor: the plain share decides
+])
+def test_with_the_types_floor_an_answer_explains_half_of_what_lies_above_it(heldout, floor, effects):
+    trips = [_trip("a", np.full(361, 8.0)), _trip("b", np.full(361, 8.0))]
+    d = _data(trips=trips)
+    R0 = _R(np.full(d.trip_of.size, 3000.0))
+    J0b = D._J_blocks(R0, d)
+    after_b = J0b * (1 - heldout)
+    Fb = None if floor is None else J0b * floor
+    ranking = [{"effect": "accessory_load", "params": {"kw": 3.0}, "param_interval": {"kw": [2.5, 3.5]},
+                "heldout_shrink": heldout, "train_shrink": heldout, "accepted": True}]
+    s = D._summary(trips=trips, d=d, R0=R0, R1=R0, J0b=J0b, J1b=J0b, after_b=after_b, test_all=np.ones(J0b.size, bool),
+                   ranking=ranking, pair_rows=[], chosen=["accessory_load"], final_items=(("accessory_load", 3.0),),
+                   metric="battery_energy", heldout_shrink_total=heldout, fold_kind="leave-one-trip-out", notes=[], failed=[],
+                   veh=VEH, cands=["accessory_load"], second=None, calib=None, Fb=Fb)
+    assert s["effects"] == effects, s["notes"]
+    g = s["gap"]
+    if floor is None or floor >= 1:
+        assert g["objective_shrink_heldout_above_floor"] is None
+    else:
+        want = heldout / (1 - floor)
+        assert g["objective_shrink_heldout_above_floor"] == pytest.approx(want)
+        assert s["ranking"][0]["heldout_shrink_above_floor"] == pytest.approx(want)
+        assert g["objective_floor_heldout"] == pytest.approx(floor * J0b.sum())
+    assert g["objective_shrink_heldout"] == heldout
+
+
+def test_with_the_types_floor_a_second_effect_is_scored_on_what_lies_above_it(monkeypatch):
+    """The second of a pair must remove MIN_SHRINK of what the first leaves *above the type's floor*
+    (what model-form error leaves on a clean bus of the type, which no effect reaches): a sliver of
+    the whole remainder can be half of what lies above the floor, and then it is accepted; with a
+    lower floor the same gain is not."""
+    d = _data()
+    w = World(d, crr_true=[0.0090625] * 2, kw_true=[8.0, 8.0], noise=7000.0, seed=7, offset=0.0)
+    monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    folds, test_all = _folds(d), np.ones(J0b.size, bool)
+    m2 = maps["accessory_load"]
+    v2 = float(m2.fine[D._fit_idx(m2.Jb, test_all)])
+    after1_b = dbs["accessory_load"][1]
+
+    def back():
+        return D._with_first(m2, v2, "accessory_load", "rolling_resistance", d, J0b, folds, test_all, [None, None], 1,
+                             np.random.default_rng(0), VEH, after1_b)
+
+    plain = back()
+    rs = plain["remainder_shrink"]
+    assert 0 < rs < D.MIN_SHRINK and not plain["accepted"] and plain["p05"] > 0
+    assert plain["remainder_shrink_above_floor"] is None
+    for above, accepted in ((0.5, True), (0.2, False)):
+        d.floor_b = after1_b * (1 - rs / above)  # the floor under which `above` of the rest is the gain
+        c = back()
+        assert c["remainder_shrink_above_floor"] == pytest.approx(above)
+        assert c["remainder_shrink"] == pytest.approx(rs)  # the plain share is unchanged, and reported
+        assert c["accepted"] is accepted
+    d.floor_b = after1_b * 1.5  # the first left less than the floor: the plain share decides
+    c = back()
+    assert c["remainder_shrink_above_floor"] is None and not c["accepted"]

@@ -180,7 +180,9 @@ def gap_validate(
         out.print(f"  causes outside the library answered unexplained or none {pct(summ['outside_unexplained'])}")
     mh = summ["median_heldout_shrink_true_effect"]
     me = summ["median_param_rel_error"]
-    out.print(f"  median held-out shrink with the true effect {pct(mh)}; parameter error median {pct(me)}, within 15 % {pct(summ['param_within_15pct'])}")
+    mf = summ.get("median_heldout_shrink_true_effect_above_floor")
+    out.print(f"  median held-out shrink with the true effect {pct(mh)}" + (f" ({pct(mf)} of what lies above the type's floor)" if mf is not None else "")
+              + f"; parameter error median {pct(me)}, within 15 % {pct(summ['param_within_15pct'])}")
     conf = summ["confusion"]
     cols = sorted({a for row in conf.values() for a in row})
     t = Table(title="confusion (rows: hidden, columns: answer)")

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..vehicle.effects import SPECS, RunConfig, apply_effects
+from . import floor as F
 from ..vehicle.params import Vehicle, load_vehicle
 
 PARAMS = ("payload_mass", "rolling_resistance", "aero_drag", "accessory_load", "battery_resistance", "motor_degradation",
@@ -112,18 +113,21 @@ def calibrate(buses: dict, vehicle=None, dbc_paths=None, workers: int | None = N
         raise CalibrationError(f"{len(buses)} bus(es): a calibration needs at least {MIN_BUSES} buses of the type "
                                "(the median over buses is what keeps one bus's effect out of the type)")
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
-    per_bus = {}
+    per_bus, trips_of = {}, {}
     for k, (bus, trips) in enumerate(sorted(buses.items())):
         loaded = [t if isinstance(t, Trip) else load_trip(t, dbc_paths, vehicle=veh) for t in trips]
+        trips_of[bus] = loaded
         per_bus[bus] = _fit_bus(loaded, veh, workers)
         if progress:
             progress(k + 1, len(buses), bus)
     med = {n: float(np.median([v[n] for v in per_bus.values()])) for n in PARAMS}
     cal = calibrated_vehicle(veh, med)
+    # what the model's form leaves on the type's buses against the calibrated type (gap/floor.py)
+    bins = {bus: F.bus_bins(trips_of[bus], cal, workers) for bus in sorted(trips_of)}
     report = {"vehicle": veh.name, "buses": len(per_bus), "values": med,
               "preset": {n: float(SPECS[n].null(veh)) for n in PARAMS},
               "units": {n: SPECS[n].unit for n in PARAMS}, "params": {n: SPECS[n].param for n in PARAMS},
-              "per_bus": per_bus}
+              "per_bus": per_bus, "floor": F.rates(bins)}
     return cal, report
 
 
@@ -150,6 +154,30 @@ def vehicle_toml(v: Vehicle) -> str:
     return "\n".join(lines)
 
 
+def read_floor(vehicle_path) -> dict | None:
+    """The objective floor of the calibration a ``vehicle.toml`` was written with (its folder's
+    ``calibration.json``), or None (a preset, a hand-written vehicle, a calibration without one)."""
+    import json
+
+    if vehicle_path is None:
+        return None
+    p = Path(str(vehicle_path))
+    cj = p.with_name("calibration.json")
+    if p.suffix != ".toml" or not cj.exists():
+        return None
+    try:
+        rep = json.loads(cj.read_text())
+    except (OSError, ValueError) as e:
+        raise CalibrationError(f"{cj}: cannot be read: {e}") from None
+    fl = rep.get("floor") if isinstance(rep, dict) else None
+    if fl is None:
+        return None
+    try:
+        return F.check(fl)
+    except ValueError as e:
+        raise CalibrationError(f"{cj}: {e}") from None
+
+
 def write_calibration(v: Vehicle, report: dict, out_dir) -> dict:
     """vehicle.toml and calibration.json into ``out_dir``; their paths."""
     import json
@@ -161,4 +189,5 @@ def write_calibration(v: Vehicle, report: dict, out_dir) -> dict:
     return {"vehicle": str(out / "vehicle.toml"), "calibration": str(out / "calibration.json")}
 
 
-__all__ = ["group_by_bus", "calibrate", "calibrated_vehicle", "write_calibration", "vehicle_toml", "PARAMS", "CalibrationError"]
+__all__ = ["group_by_bus", "calibrate", "calibrated_vehicle", "write_calibration", "read_floor", "vehicle_toml", "PARAMS",
+           "CalibrationError"]

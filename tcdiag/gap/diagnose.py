@@ -193,6 +193,7 @@ class _Data:
     block_trip: np.ndarray  # per block
     weights: np.ndarray     # per observation × channel: 1/scale (0 off the objective)
     base: np.ndarray        # residual of the baseline (n_obs_total, channels)
+    floor_b: np.ndarray | None = None  # per block: the type's objective floor (gap/floor.py), if known
 
 
 def _weights(trips, n_obs):
@@ -388,6 +389,7 @@ def _score_single(m: _Map, d: _Data, J0b, folds, rng, veh):
             in_band_frac = float(inside.mean()) if (blo <= p <= bhi) is False else 1.0
             row["null_band"] = [float(blo), float(bhi) if bhi < 1e8 else None]
             row["param_outside_null_band"] = bool(not (blo <= p <= bhi))
+    row["null_band_boot_share"] = in_band_frac
     row["accepted"] = bool(p05 > 0 and shrink >= MIN_SHRINK and in_band_frac <= 0.1)
     return row, d_b, after_b, fold_idx
 
@@ -546,15 +548,23 @@ def _nuisance_fit(maps, R0, d, veh) -> dict:
 
 
 def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery_energy", dbc_paths=None,
-             workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None, calibrate: bool = True, align: bool = True) -> GapResult:
+             workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None, calibrate: bool = True, align: bool = True,
+             floor="auto") -> GapResult:
     """Diagnose the gap between the model and the logged trips of one bus.
 
     ``trips``: capture paths or :class:`Trip` objects; ``effects``: "all" or names; ``holdout``:
     "auto", "leave-one-out", "blocks" or a list of trip files to hold out; ``metric``: the headline
     quantity (battery_energy, motor_energy); ``workers``: simulation processes (default: cores);
     ``align``: move each trip's logged speed earlier by the lag it shows against the baseline
-    simulation (:func:`_speed_lag`).
+    simulation (:func:`_speed_lag`); ``floor``: the type's objective floor (:mod:`tcdiag.gap.floor`):
+    an answer must then explain half of the held-out objective *above* it, and the shrink above it
+    is reported beside the plain one. "auto": the floor of the calibration a ``vehicle.toml`` path
+    was written with (``tcdiag gap calibrate``), none for a preset; None: none.
     """
+    if isinstance(floor, str) and floor == "auto":
+        from .calibrate import read_floor
+
+        floor = read_floor(vehicle) if isinstance(vehicle, (str, os.PathLike)) else None
     veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
     if metric not in METRICS:
         raise GapError(f"{option('metric')} {metric!r}: choose from {', '.join(METRICS)}")
@@ -619,6 +629,14 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     d.base = R0
     J0b = _J_blocks(R0, d)
     folds, fold_kind = _folds(d, holdout, trips_k)
+    Fb = None
+    if floor is not None:
+        from .floor import floor_obs
+
+        Fb = np.bincount(d.block_of, weights=floor_obs(trips_k, n_obs, floor), minlength=J0b.size)
+        d.floor_b = Fb
+        notes.append(f"the type's objective floor (its district calibration, {floor.get('buses', '?')} buses): "
+                     f"{Fb.sum():.4g} of the baseline's {J0b.sum():.4g}")
 
     maps = {}
     for name in mapped:
@@ -712,7 +730,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                      f"the final simulation of the pair {real_shrink:.2f} (all trips)")
 
     summary = _summary(trips_k, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
-                       heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib)
+                       heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib, Fb)
     resid = _residual_table(trips_k, d, R0, R1)
     traces = {}
     for i, tr in enumerate(trips_k):
@@ -762,6 +780,8 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     gain_b = after1_b - after_b
     rem = after1_b[test_all].sum()
     gshr = float(gain_b[test_all].sum() / rem) if rem > 0 else 0.0
+    # with the type's floor, the share of the first's remainder *above* it (what an effect can reach)
+    g_rule, g_above = _explained(rem, rem - gain_b[test_all].sum(), None if d.floor_b is None else d.floor_b[test_all].sum())
     C = _boot_counts(J0b.size, rng, blocks=test_all)
     p05 = float(np.percentile(C @ gain_b, 5))
     ka = _fit_idx(cm.Jb, np.ones(J0b.size, bool))
@@ -770,8 +790,8 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     if spec2.param and spec2.band is not None:
         blo, bhi = spec2.band(veh)
         ok_band = not (blo <= p2 <= bhi)
-    return {"effect": name, "with": first_name, "remainder_shrink": gshr, "p05": p05,
-            "accepted": bool(p05 > 0 and gshr >= MIN_SHRINK and ok_band), "v1": v1, "v2": p2, "after_b": after_b,
+    return {"effect": name, "with": first_name, "remainder_shrink": gshr, "remainder_shrink_above_floor": g_above, "p05": p05,
+            "accepted": bool(p05 > 0 and g_rule >= MIN_SHRINK and ok_band), "v1": v1, "v2": p2, "after_b": after_b,
             "fold_params": fold_p2}
 
 
@@ -820,8 +840,14 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         back = _with_first(m2, float(m2.fine[_fit_idx(m2.Jb, np.ones(nb, bool))]) if SPECS[sec].param else None,
                            sec, first, d, J0b, folds, test_all, trips_k, workers, rng, veh, dbs[sec][1])
         keep_first = back is not None and back["accepted"]
-        tried.append(f"{first}+{sec}: second's gain {cand['remainder_shrink']:.2f}, first's gain given the second "
-                     f"{back['remainder_shrink'] if back else float('nan'):.2f}" + ("" if keep_first else " (first not needed)"))
+        def gain(c):
+            if c is None:
+                return "nan"
+            a = c.get("remainder_shrink_above_floor")
+            return f"{c['remainder_shrink']:.2f}" + (f" ({a:.2f} above the floor)" if a is not None else "")
+
+        tried.append(f"{first}+{sec}: second's gain {gain(cand)}, first's gain given the second {gain(back)}"
+                     + ("" if keep_first else " (first not needed)"))
         if not keep_first:
             continue
         sh = 1 - cand["after_b"][test_all].sum() / tot0 if tot0 > 0 else 0.0
@@ -942,7 +968,7 @@ def _logged_energy(trips, ch):
 
 
 def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
-             heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib=None):
+             heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib=None, Fb=None):
     ch = METRICS[metric]
     have = sorted({c for t in trips for c in t.logged})
     if not any(ch in t.logged for t in trips):
@@ -974,6 +1000,7 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
                          "kwh_per_mile_sim_before": (le - b) / WH_PER_KWH / mi if (le is not None and mi > 0) else None,
                          "kwh_per_mile_sim_after": (le - a) / WH_PER_KWH / mi if (le is not None and mi > 0) else None,
                          "objective_before": float(J0_obs[sl].sum()), "objective_after": float(J1_obs[sl].sum()),
+                         "objective_floor": float(Fb[d.block_trip == i].sum()) if Fb is not None else None,
                          "notes": t.notes})
         off += n
     J0_per_obs = float(J0b.sum() / max(sum(d.n_obs), 1))
@@ -1003,14 +1030,25 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
                      f"{cal_pct:+.1f} % ({desc}): " + ("beyond" if effects == ["unexplained"] else "within")
                      + f" the {UNEXPLAINED_PCT:.0f} % that `unexplained` needs")
     # a cause the library lacks must not come out as the library effect that looks most like it: an
-    # accepted model that leaves most of the held-out objective is not the cause, only its shadow
+    # accepted model that leaves most of the held-out objective is not the cause, only its shadow.
+    # With the type's floor (what the model's form leaves on its clean buses) "most" is of the part
+    # above the floor: no effect reaches the floor itself (gap/floor.py)
+    J0_t, A_t = float(J0b[test_all].sum()), float(after_b[test_all].sum())
+    F_t = float(Fb[test_all].sum()) if Fb is not None else None
+    _, above = _explained(J0_t, A_t, F_t)
+    explained = above if above is not None else heldout_shrink_total
+    if above is not None:
+        for r in ranking:
+            r["heldout_shrink_above_floor"] = _explained(J0_t, J0_t * (1 - r["heldout_shrink"]), F_t)[1]
+    elif F_t is not None:
+        notes.append(f"the held-out objective ({J0_t:.4g}) is within the type's floor ({F_t:.4g}): the plain shrink decides")
     partial = []
-    if chosen and heldout_shrink_total < EXPLAINS_MOST:
+    if chosen and explained < EXPLAINS_MOST:
         # not the cause; and the gap is `none` when what the bus's own variation reaches covers it
         small = cal_pct is None or abs(cal_pct) <= UNEXPLAINED_PCT
         partial, effects = list(chosen), (["none"] if small else ["unexplained"])
-        notes.append(f"the best the library has ({' + '.join(chosen)}) removes only {100 * heldout_shrink_total:.0f} % of the "
-                     f"held-out objective (a cause needs {100 * EXPLAINS_MOST:.0f} %): "
+        notes.append(f"the best the library has ({' + '.join(chosen)}) removes only {100 * explained:.0f} % of the "
+                     f"held-out objective{' above the type’s floor' if above is not None else ''} (a cause needs {100 * EXPLAINS_MOST:.0f} %): "
                      + (f"not a diagnosis, and the gap that remains within the null bands ({cal_pct if cal_pct is not None else float('nan'):+.1f} %) "
                         f"is under the {UNEXPLAINED_PCT:.0f} % that `unexplained` needs" if small else
                         "the gap is unexplained by the library; where_after shows where the remainder lies"))
@@ -1023,7 +1061,7 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
                         "interval": r["param_interval"].get(spec.param) if spec.param else None}
     return {
         "effects": effects,
-        "answer": _answer(effects, fitted, heldout_shrink_total, where_after if partial and where_after else where, partial),
+        "answer": _answer(effects, fitted, heldout_shrink_total, where_after if partial and where_after else where, partial, above),
         "partial_effects": partial,
         "ranking": [{k: v for k, v in r.items()} for r in ranking],
         "pairs": pair_rows[:10],
@@ -1035,7 +1073,8 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
                 "kwh_per_mile_sim_before": (logged_e - before) / WH_PER_KWH / miles if (logged_e is not None and miles > 0) else None,
                 "kwh_per_mile_sim_after": (logged_e - after) / WH_PER_KWH / miles if (logged_e is not None and miles > 0) else None,
                 "objective_before": float(J0b[test_all].sum()), "objective_after_heldout": float(after_b[test_all].sum()),
-                "objective_shrink_heldout": heldout_shrink_total, "objective_per_obs_before": J0_per_obs},
+                "objective_shrink_heldout": heldout_shrink_total, "objective_per_obs_before": J0_per_obs,
+                "objective_floor_heldout": F_t, "objective_shrink_heldout_above_floor": above},
         "where": where[:12],
         "where_after": where_after[:8] if where_after else None,
         "segments": _segments(trips, d, R0),
@@ -1052,13 +1091,26 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     }
 
 
-def _answer(effects, fitted, shrink, where, partial=()):
+def _explained(J0, after, floor=None) -> tuple:
+    """The share of the held-out objective ``J0`` an answer removes (``after`` left), and the share of
+    the part above the type's ``floor`` (None without a floor, or when J0 does not exceed it; at most
+    1: an answer that goes below the floor removed all there was above it): (the one the rule of
+    :data:`EXPLAINS_MOST` reads, the share above the floor)."""
+    plain = float(1 - after / J0) if J0 > 0 else 0.0
+    if floor is None or not J0 > floor:
+        return plain, None
+    above = min(float((J0 - after) / (J0 - floor)), 1.0)
+    return above, above
+
+
+def _answer(effects, fitted, shrink, where, partial=(), above=None):
     if effects == ["none"]:
         return "no effect of the library explains a gap beyond the noise floor: none"
     if effects == ["unexplained"]:
         top = where[0] if where else None
         return ("the gap is unexplained by the library"
-                + (f" (the closest, {' + '.join(partial)}, removes only {100 * shrink:.0f} % of it)" if partial else "") + (f"; it lies above all in {top['by']} = {top['bin']} "
+                + (f" (the closest, {' + '.join(partial)}, removes only {100 * (shrink if above is None else above):.0f} % of it"
+                   + (" above the type's floor" if above is not None else "") + ")" if partial else "") + (f"; it lies above all in {top['by']} = {top['bin']} "
                                                           f"({100 * top['share_of_gap']:.0f} % of the gap in {100 * top['share_of_time']:.0f} % of the time)" if top else ""))
     parts = []
     for e in effects:
@@ -1067,7 +1119,8 @@ def _answer(effects, fitted, shrink, where, partial=()):
             parts.append(f"{e} ({f['param']} = {f['value']:.4g}{(' ' + f['unit']) if f['unit'] else ''})")
         else:
             parts.append(e)
-    return f"{' + '.join(parts)}: the held-out gap shrinks by {100 * shrink:.0f} %"
+    tail = f" ({100 * above:.0f} % of what lies above the type's floor)" if above is not None else ""
+    return f"{' + '.join(parts)}: the held-out gap shrinks by {100 * shrink:.0f} %{tail}"
 
 
 def _residual_table(trips, d, R0, R1):

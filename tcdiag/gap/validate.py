@@ -249,7 +249,8 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
             case = make_case_independent(k, crng, base, cycles=cycles, noise=noise, kind=kind, effect=name)
         else:
             case = make_case(k, crng, base, cycles=cycles, noise=noise, kind=kind, vehicle=vehicle, effect=name)
-        g = diagnose(case["trips"], vehicle=diag_vehicle, workers=workers, effects=case.get("candidates") or "all", holdout=holdout)
+        g = diagnose(case["trips"], vehicle=diag_vehicle, workers=workers, effects=case.get("candidates") or "all", holdout=holdout,
+                     floor=calibration.get("floor") if calibration else None)
         s = g.summary
         answer = [e for e in s["effects"] if e not in ("none", "unexplained")]
         true_row = next((r for r in s["ranking"] if case["effects"] and r["effect"] == case["effects"][0]), None)
@@ -261,6 +262,7 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
                "answer": s["effects"], "top1": s["ranking"][0]["effect"],
                "truth_label": _label(case["effects"]), "answer_label": _label(answer) if answer else s["effects"][0],
                "true_effect_heldout_shrink": (true_row["heldout_shrink"] if true_row else None),
+               "true_effect_heldout_shrink_above_floor": (true_row.get("heldout_shrink_above_floor") if true_row else None),
                "objective_shrink": s["gap"]["objective_shrink_heldout"], "energy_gap_before_pct": s["gap"]["before_pct"],
                "energy_gap_after_pct": s["gap"]["after_pct"], "param_rel_error": perr,
                "top_where": (s["where"][0]["by"] + "=" + s["where"][0]["bin"]) if s["where"] else None,
@@ -288,7 +290,12 @@ def _resim_check(s: dict):
         return None
     before = sum(t["objective_before"] for t in s["trips"])
     after = sum(t["objective_after"] for t in s["trips"])
-    return {"reported": g["objective_shrink_heldout"], "resimulated": (1 - after / before) if before > 0 else None}
+    out = {"reported": g["objective_shrink_heldout"], "resimulated": (1 - after / before) if before > 0 else None}
+    fl = [t.get("objective_floor") for t in s["trips"]]
+    if g.get("objective_shrink_heldout_above_floor") is not None and all(f is not None for f in fl) and before > sum(fl):
+        out["reported_above_floor"] = g["objective_shrink_heldout_above_floor"]
+        out["resimulated_above_floor"] = min((before - after) / (before - sum(fl)), 1.0)
+    return out
 
 
 def score(results: list) -> dict:
@@ -302,6 +309,7 @@ def score(results: list) -> dict:
     for r in results:
         conf[r["truth_label"]][r["answer_label"]] += 1
     shr = [r["true_effect_heldout_shrink"] for r in singles if r["true_effect_heldout_shrink"] is not None]
+    shr_f = [r["true_effect_heldout_shrink_above_floor"] for r in singles if r.get("true_effect_heldout_shrink_above_floor") is not None]
     perr = [v for r in results for e, v in r["param_rel_error"].items() if e in r["effects"]]
     frac = lambda xs: (float(np.mean(xs)) if xs else None)  # noqa: E731
     return {
@@ -312,6 +320,8 @@ def score(results: list) -> dict:
         "clean_none": frac([r["answer"] == ["none"] for r in clean]),
         "false_positive_rate": frac([r["answer"] not in (["none"],) for r in clean]),
         "median_heldout_shrink_true_effect": float(np.median(shr)) if shr else None,
+        # of the part of the objective above the type's floor (with a district calibration only)
+        "median_heldout_shrink_true_effect_above_floor": float(np.median(shr_f)) if shr_f else None,
         "median_param_rel_error": float(np.median(perr)) if perr else None,
         "param_within_15pct": frac([v <= 0.15 for v in perr]),
         "outside_unexplained": frac([not any(e in EFFECTS for e in r["answer"]) for r in outside]),
