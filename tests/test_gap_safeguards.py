@@ -449,3 +449,26 @@ def test_with_the_types_floor_a_second_effect_is_scored_on_what_lies_above_it(mo
     d.floor_b = after1_b * 1.5  # the first left less than the floor: the plain share decides
     c = back()
     assert c["remainder_shrink_above_floor"] is None and not c["accepted"]
+
+
+def test_every_switch_is_tried_as_a_second_effect_whatever_superposition_says(monkeypatch):
+    """Forward selection simulates, with each first effect on, its best partners by superposition
+    and every switch (an effect without a parameter): a switch changes the regimes the first acts
+    in, which superposition cannot see. Here the superposed pairs never name the converter."""
+    d = _data()
+    w = World(d, crr_true=[0.013, 0.013], kw_true=[6.0, 6.0], noise=300.0, seed=8, offset=0.0)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    R = maps["accessory_load"].R[:1]
+    maps["converter_overrun"] = D._Map("converter_overrun", np.array([np.nan]), R, np.array([np.nan]), D._J_blocks(R, d))
+    dbs["converter_overrun"] = (np.zeros(J0b.size), J0b.copy(), [0, 0])
+    tried = []
+    monkeypatch.setattr(D, "_with_first", lambda m1, v1, first, name, *a, **k: tried.append((first, name)))
+    pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
+    folds, test_all = _folds(d), np.ones(J0b.size, bool)
+    D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1, np.random.default_rng(0), VEH, [], pair_rows)
+    firsts = [r["effect"] for r in ranking if r["heldout_shrink"] > 0][:D.BEAM]
+    assert set(firsts) == set(names)
+    for f in firsts:
+        assert (f, "converter_overrun") in tried, tried
+    assert ("accessory_load", "rolling_resistance") in tried and ("rolling_resistance", "accessory_load") in tried

@@ -101,3 +101,31 @@ def test_a_trip_carries_the_logged_pack_temperature(tmp_path):
     tr2 = load_trip(p)
     assert tr2.battery_temp_c is None
     assert any("pack temperature (battery_temp_c) not logged" in n for n in tr2.notes)
+
+
+def test_the_diagnosis_simulates_the_pack_at_its_logged_temperature():
+    """sim_channels (every simulation of the gap diagnosis) runs the pack at the trip's logged
+    temperature: the same trip logged colder sags more under the same current."""
+    import dataclasses
+    from pathlib import Path
+
+    from tcdiag.gap.diagnose import sim_channels
+    from tcdiag.gap.trips import load_trip
+
+    fix = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "wvu_suburban_baseline.log.xz"
+    tr = load_trip(fix)
+    veh = load_vehicle()
+    warm = sim_channels(dataclasses.replace(tr, battery_temp_c=np.full(tr.n_steps, 25.0)), veh, ())
+    cold = sim_channels(dataclasses.replace(tr, battery_temp_c=np.full(tr.n_steps, 5.0)), veh, ())
+    i = warm["battery_current_a"]
+    ok = np.abs(i) > 50.0
+    f5 = np.exp(veh.battery.resistance_temp_k * (1 / 278.15 - 1 / 298.15))
+    # OCV - V = I R: the sag at 5 °C is f5 times the sag at 25 °C (same OCV path within a step's charge)
+    bat = veh.battery
+
+    def sag(s):
+        ocv = bat.ocv_empty_v + (bat.ocv_full_v - bat.ocv_empty_v) * s["battery_soc_pct"] / 100.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (ocv - s["battery_voltage_v"]) / s["battery_current_a"]
+
+    assert np.median(sag(cold)[ok] / sag(warm)[ok]) == pytest.approx(f5, rel=0.01)

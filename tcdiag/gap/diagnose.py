@@ -826,6 +826,12 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         # the seconds worth real simulations: the best by superposition with this first (the
         # superposed pairs cost no simulation; an interaction they miss still ranks its partner high)
         seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first][:SECONDS]
+        # and every switch (one simulation per trip): a switch changes the regimes the first acts in
+        # (the overrun converter sets the impeller balance engine braking drags through), which is
+        # what superposition cannot see. Measured on the independent plant's seed pair (overrun +
+        # engine braking 28.6 N·m, New York bus + an urban route): the superposed ranking put the
+        # converter 12th of engine braking's partners, and engine braking alone was fitted at 40 N·m
+        seconds += [e for e in maps if SPECS[e].param is None and e != first and e not in seconds]
         for name in seconds:
             c = _with_first(m1, v1, first, name, d, J0b, folds, test_all, trips_k, workers, rng, veh, after1_b)
             if c is not None and c["accepted"] and (cand is None or c["remainder_shrink"] > cand["remainder_shrink"]):
