@@ -472,3 +472,30 @@ def test_every_switch_is_tried_as_a_second_effect_whatever_superposition_says(mo
     for f in firsts:
         assert (f, "converter_overrun") in tried, tried
     assert ("accessory_load", "rolling_resistance") in tried and ("rolling_resistance", "accessory_load") in tried
+
+
+@pytest.mark.parametrize("pair_shrink, kept", [(0.18, False), (0.30, True)])
+def test_a_pair_must_remove_a_quarter_of_the_objective_as_a_single_must(monkeypatch, pair_shrink, kept):
+    """Each effect of a pair earning its place on the other's remainder (above the type's floor) is
+    not enough: the pair as a model must remove MIN_SHRINK of the held-out objective."""
+    d = _data()
+    w = World(d, crr_true=[0.013, 0.013], kw_true=[6.0, 6.0], noise=300.0, seed=8, offset=0.0)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    for r in ranking:
+        r["accepted"] = False  # neither accepted alone: only the pair could be the answer
+
+    def fake(m1, v1, first, name, *a, **k):
+        return {"effect": name, "with": first, "remainder_shrink": 0.3, "remainder_shrink_above_floor": 0.6, "p05": 1.0,
+                "accepted": True, "v1": v1, "v2": 1.0, "after_b": J0b * (1 - pair_shrink), "fold_params": []}
+
+    monkeypatch.setattr(D, "_with_first", fake)
+    pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
+    notes = []
+    chosen, second, _ = D._select(maps, dbs, ranking, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
+                                  np.random.default_rng(0), VEH, notes, pair_rows)
+    if kept:
+        assert sorted(chosen) == sorted(names) and second is not None
+    else:
+        assert chosen == [] and second is None
+        assert any("under 0.25" in n for n in notes), notes

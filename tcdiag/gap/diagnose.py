@@ -857,6 +857,14 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         if not keep_first:
             continue
         sh = 1 - cand["after_b"][test_all].sum() / tot0 if tot0 > 0 else 0.0
+        # a pair is a model like a single: it must remove MIN_SHRINK of the held-out objective.
+        # Its effects each earning their place on the other's remainder is not enough where that
+        # remainder is close to the type's floor (on the independent plant an ambient-following HVAC
+        # load, a cause outside the library, came out as accessory load + rolling resistance, 0.18
+        # of the held-out objective, 0.57 of the part above the floor; every real pair there: 0.70-0.91)
+        if sh < MIN_SHRINK:
+            tried[-1] += f" (the pair removes {sh:.2f} of the held-out objective: under {MIN_SHRINK:.2f})"
+            continue
         if best is None or sh > best[0]:
             refined = {sec: cand["v2"], first: back["v2"] if SPECS[first].param else None}
             best = (sh, [first, sec], cand, refined)
