@@ -542,3 +542,44 @@ def test_a_districts_calibration_reads_a_sample_of_a_big_district(tmp_path, monk
     assert failed == {"big": "CalibrationError: recorded"} and cals == {}
     assert len(seen) == I.CAL_MAX_BUSES and {"b00", "b39"} <= set(seen)
     assert all(v == [f"/x/{b}-{j}.log" for j in range(10 - I.CAL_TRIPS_PER_BUS, 10)] for b, v in seen.items())
+
+
+def test_a_buses_gap_diagnosis_reads_its_latest_trips(tmp_path, monkeypatch):
+    """A bus with a school year of trips is diagnosed on its latest GAP_TRIPS_PER_BUS (by date and
+    start), not all of them; the gap row's key is of those trips, so a new trip diagnoses it anew."""
+    import pyarrow as pa
+
+    from tcdiag.fleet import ingest as I
+
+    srcs = []
+    for j in range(10):
+        p = tmp_path / f"t{j}.log"
+        p.write_text("x")
+        srcs.append(p)
+    # stored out of order: the latest are by date, then start
+    rows = [{"key": f"k{j}", "bus": "b1", "district": "d", "date": f"2026-03-{10 + j:02d}", "start_utc": None, "source": str(srcs[j])}
+            for j in reversed(range(10))]
+
+    class FakeStore:
+        root = tmp_path / "store"
+
+        def trips(self, cols):
+            return pa.Table.from_pylist(rows).select(["key", *cols])
+
+        def read_rows(self, table, cols):
+            return pa.Table.from_pylist([], schema=pa.schema([("key", pa.string()), ("bus", pa.string()), ("district", pa.string())]))
+
+        def remove_rows(self, table, keys):
+            pass
+
+    seen = []
+    monkeypatch.setattr(I.executor, "run", lambda fn, specs, **kw: seen.extend(specs) or [])
+    I._run_gap(FakeStore(), I.default_settings(), "{}", 1, None, I._NoProgress())
+    assert len(seen) == 1
+    want = [str(srcs[j]) for j in range(10 - I.GAP_TRIPS_PER_BUS, 10)]
+    assert seen[0]["paths"] == want and seen[0]["trip_keys"] == [f"k{j}" for j in range(10 - I.GAP_TRIPS_PER_BUS, 10)]
+    key = seen[0]["key"]
+    rows.append({"key": "k10", "bus": "b1", "district": "d", "date": "2026-03-20", "start_utc": None, "source": str(srcs[0])})
+    seen.clear()
+    I._run_gap(FakeStore(), I.default_settings(), "{}", 1, None, I._NoProgress())
+    assert seen[0]["trip_keys"][-1] == "k10" and seen[0]["key"] != key

@@ -281,7 +281,11 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
         rs = [r for r in sorted(rs, key=lambda r: (r["date"], r["start_utc"] or "", r["key"])) if Path(r["source"]).exists()]
         if rs:
             runs[(district, bus)] = rs
-    cals, cal_failed = _district_calibrations(store, settings, sjson, runs, workers, progress) if baseline == "district" else ({}, {})
+    cal_runs = runs
+    # each bus is diagnosed on its latest trips: a diagnosis costs ~30 simulations a trip, and a
+    # school year of a bus's trips would take hours; its latest GAP_TRIPS_PER_BUS say how it is now
+    runs = {k: rs[-GAP_TRIPS_PER_BUS:] for k, rs in runs.items()}
+    cals, cal_failed = _district_calibrations(store, settings, sjson, cal_runs, workers, progress) if baseline == "district" else ({}, {})
     specs, skipped = [], 0
     for (district, bus), rs in runs.items():
         keys = [r["key"] for r in rs]
@@ -301,6 +305,7 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
     return res, skipped, {d: {k: v for k, v in c.items() if k != "key"} for d, c in cals.items()}, cal_failed
 
 
+GAP_TRIPS_PER_BUS = 6   # a bus's gap diagnosis reads its latest trips, not all of a year
 CAL_TRIPS_PER_BUS = 3   # a district's calibration reads each bus's latest trips, not all of a year
 CAL_MAX_BUSES = 15      # and at most this many buses (the median over them is the type)
 
