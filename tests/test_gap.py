@@ -154,3 +154,21 @@ def test_cli_gap_diagnose_writes_everything(tmp_path):
     assert (tmp_path / "gap.json").exists() and (tmp_path / "residuals.parquet").exists()
     html = (tmp_path / "report.html").read_text()
     assert "engine_braking" in html and "plot-waterfall" in html and "plot-where" in html
+
+
+def test_blind_validation_small_independent_plant_against_its_district():
+    """CI's small `gap validate --plant independent --district 3`, the recommended use: three clean
+    buses calibrate the type (and measure its objective floor), then a clean bus, a single effect
+    and a cause outside the library, each diagnosed against the type."""
+    s = validate(cases=3, seed=5, plant="independent", district=3)
+    assert (s["n_clean"], s["n_single"], s["n_outside"]) == (1, 1, 1)
+    fl = s["district_calibration"]["floor"]
+    assert fl["buses"] == 3 and fl["overall"] > 0
+    assert s["clean_none"] == 1.0 and s["outside_unexplained"] == 1.0
+    single = next(r for r in s["results"] if r["kind"] == "single")
+    assert single["top1"] == single["effects"][0] and single["answer"] == single["effects"], single
+    # the share above the floor is reported, and it is never less than the plain share
+    assert single["true_effect_heldout_shrink_above_floor"] >= single["true_effect_heldout_shrink"] > 0.25
+    assert s["median_heldout_shrink_true_effect_above_floor"] == single["true_effect_heldout_shrink_above_floor"]
+    c = single["truth_ledger_shrink"]
+    assert abs(c["reported"] - c["resimulated"]) <= 0.05 and abs(c["reported_above_floor"] - c["resimulated_above_floor"]) <= 0.05
