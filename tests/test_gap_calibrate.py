@@ -91,6 +91,14 @@ def test_cli_calibrate_groups_by_bus_and_writes_the_vehicle(district, tmp_path):
     rep = json.loads(r.stdout)
     assert rep["buses"] == 3 and sorted(rep["per_bus"]) == ["bus-0", "bus-1", "bus-2"]  # from the captures' sidecars
     assert load_vehicle(tmp_path / "cal" / "vehicle.toml") == veh  # the same as the library's calibration
+    # the diagnosis reads the type's floor from the calibration beside the vehicle; --no-floor does not
+    bus0 = [str(d / "bus0_new_york_bus.log"), str(d / "bus0_cbd_bus.log")]
+    for flag, has in (([], True), (["--no-floor"], False)):
+        r = subprocess.run([sys.executable, "-m", "tcdiag", "gap", "diagnose", *bus0, "--vehicle", str(tmp_path / "cal" / "vehicle.toml"),
+                            "--effects", "accessory_load,payload_mass", "--workers", "1", "--json", *flag],
+                           capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert (json.loads(r.stdout)["gap"]["objective_floor_heldout"] is not None) is has, flag
     r = subprocess.run([sys.executable, "-m", "tcdiag", "gap", "calibrate", *caps[:4], "-o", str(tmp_path / "two")],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "at least 3 buses" in r.stderr

@@ -30,6 +30,8 @@ def gap_diagnose(
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write gap.json, residuals.parquet and report.html here"),
     force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     workers: Optional[int] = typer.Option(None, "--workers", help="simulation processes (default: one per core, at most 2)", callback=WORKERS),
+    floor: bool = typer.Option(True, "--floor/--no-floor", help="with a --vehicle from `gap calibrate`: judge answers by the "
+                               "objective above the type's floor (its calibration.json)"),
     as_json: bool = typer.Option(False, "--json", help="print gap.json"),
 ):
     """Simulate each trip on its logged speed (gear and lockup as logged), compare every logged
@@ -59,7 +61,7 @@ def gap_diagnose(
             paths = None
             with rd as tmp:
                 g = diagnose([str(t) for t in trips], vehicle=vehicle, effects=effects, holdout=ho, metric=metric,
-                             dbc_paths=dbc or None, workers=workers)
+                             dbc_paths=dbc or None, workers=workers, floor="auto" if floor else None)
                 if tmp is not None:
                     from ..jobs.gap import write_gap
 
