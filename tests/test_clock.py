@@ -200,6 +200,19 @@ def test_a_run_of_up_to_three_bad_timestamps_is_retimed_between_its_neighbours(k
     assert order.tolist() == list(range(100)) and rep["segments"] == 1
 
 
+@pytest.mark.parametrize("gap, retimed", [(JUMP, 1), (JUMP + 0.5, 0)])
+def test_neighbours_exactly_jump_apart_still_agree(gap, retimed):
+    """The rule's boundary, by hand (random clocks reach it only by chance): a frame a week ahead
+    between neighbours exactly JUMP_S apart is a bad timestamp, re-timed between them; neighbours
+    further apart do not agree, and the frame is a stretch of its own."""
+    t = np.concatenate([1000.0 + 0.5 * np.arange(20), [1000.0 + 86400.0 * 7], 1009.5 + gap + 0.5 * np.arange(20)])
+    assert t[21] - t[19] == gap  # exactly: the neighbours of the bad frame
+    t_new, _, rep = repair(t)
+    assert rep["retimed"] == retimed, rep
+    if retimed:
+        assert rep["retimed_at"] == [20] and t[19] <= t_new[20] <= t[21]
+
+
 def test_a_run_of_four_is_no_bad_timestamp():
     t = 1000.0 + 0.1 * np.arange(100)
     t[40:44] -= 3600.0  # four frames an hour back: a stretch of its own, not re-timed
