@@ -142,3 +142,16 @@ def test_a_broken_floor_in_a_calibration_is_named(tmp_path, district):
     (tmp_path / "calibration.json").write_text("{not json")
     with pytest.raises(CalibrationError, match="cannot be read"):
         read_floor(paths["vehicle"])
+
+
+def test_cli_a_broken_calibration_beside_the_vehicle_is_one_line(district, tmp_path):
+    import subprocess
+    import sys
+
+    _, veh, report, d = district
+    paths = write_calibration(veh, report, tmp_path)
+    (tmp_path / "calibration.json").write_text("{broken")
+    r = subprocess.run([sys.executable, "-m", "tcdiag", "gap", "diagnose", str(d / "bus0_cbd_bus.log"), "--vehicle", paths["vehicle"]],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr + r.stdout, r.stderr[-2000:]
+    assert "calibration.json: cannot be read" in r.stderr + r.stdout

@@ -129,3 +129,26 @@ def test_the_diagnosis_simulates_the_pack_at_its_logged_temperature():
             return (ocv - s["battery_voltage_v"]) / s["battery_current_a"]
 
     assert np.median(sag(cold)[ok] / sag(warm)[ok]) == pytest.approx(f5, rel=0.01)
+
+
+def test_an_absurd_pack_temperature_is_not_a_temperature(tmp_path):
+    """THERMAL_STATUS samples a cell cannot survive (0xFF: 215 °C with the DBC's offset, an unmarked
+    not-available byte) are counted and taken as not logged; the good samples around them stay."""
+    import lzma
+    from pathlib import Path
+
+    from tcdiag.gap.trips import load_trip
+
+    fix = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "wvu_suburban_baseline.log.xz"
+    out, k = [], 0
+    for ln in lzma.open(fix, "rt"):
+        if " 320#" in ln and k < 50:
+            head, data = ln.rstrip("\n").split("#")
+            ln = f"{head}#FF{data[2:]}\n"
+            k += 1
+        out.append(ln)
+    p = tmp_path / "faulty_thermal.log"
+    p.write_text("".join(out))
+    tr = load_trip(p)
+    assert "50 pack temperature frames outside -40..90 °C taken as not logged" in tr.notes, tr.notes
+    assert tr.battery_temp_c is not None and np.all(tr.battery_temp_c == 28.0)  # the good samples, held over the bad

@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import TcdiagError
 from ..vehicle.effects import SPECS, RunConfig, apply_effects
-from . import floor as F
 from ..vehicle.params import Vehicle, load_vehicle
+from . import floor as F
 
 PARAMS = ("payload_mass", "rolling_resistance", "aero_drag", "accessory_load", "battery_resistance", "motor_degradation",
           "final_drive", "converter_capacity", "motor_linear_loss")
@@ -37,7 +38,7 @@ ROUNDS = 4
 MIN_BUSES = 3
 
 
-class CalibrationError(ValueError):
+class CalibrationError(TcdiagError, ValueError):
     """The calibration cannot run as asked (the message says why)."""
 
 

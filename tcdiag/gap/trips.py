@@ -44,6 +44,7 @@ SIGNALS = sorted({s for v in CHANNELS.values() for s in v} | {"vehicle_speed_kph
                                                                  "engine_friction_torque_pct", "accelerator_pedal_pct"}
                  | set(GRADE_SIGNALS) | {"engine_reference_torque_nm", "battery_temp_c"})
 SMOOTH_S = 0.3  # moving-average window on the logged speed (s)
+BATTERY_TEMP_C = (-40.0, 90.0)  # a logged pack temperature outside this is a sensor fault, not a temperature
 RATIO_MIN_KPH = 10.0  # the motor/vehicle speed ratio only where the bus moves
 
 
@@ -121,11 +122,23 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         ts = vs.timestamp_s
         grid_s = float(np.median(np.diff(ts))) if ts.size > 2 else 0.1
         grid_s = min(max(round(grid_s, 3), 0.02), 1.0)
+    notes = []
+    bt = dec.signals.get("battery_temp_c")
+    if bt is not None:
+        # a pack outside what a cell survives is a sensor fault (or an unmarked not-available byte:
+        # 0xFF with the DBC's −40 offset is 215 °C): those frames are not a temperature, and are
+        # dropped before the grid so that no interpolation toward them poses as one
+        odd = np.isfinite(bt.value) & ((bt.value < BATTERY_TEMP_C[0]) | (bt.value > BATTERY_TEMP_C[1]))
+        if odd.any():
+            import dataclasses
+
+            dec.signals["battery_temp_c"] = dataclasses.replace(bt, value=np.where(odd, np.nan, bt.value))
+            notes.append(f"{int(odd.sum())} pack temperature frames outside {BATTERY_TEMP_C[0]:g}..{BATTERY_TEMP_C[1]:g} °C "
+                         "taken as not logged")
     w = dec.wide(rate_hz=1.0 / grid_s, signals=[s for s in SIGNALS if s in dec.signals], method="linear", as_frame=False)
     tt = np.asarray(w["timestamp_s"], float)
     if tt.size < 20:
         raise TripError(f"{p}: only {tt.size} samples of logged speed: too short to compare")
-    notes = []
     vk = np.asarray(w["vehicle_speed_kph"], float)
     bad = ~np.isfinite(vk)
     if bad.any():
@@ -172,7 +185,8 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
     grade = _grade(col, v, tt, grid_s, notes)
     engine = _engine(col, vehicle, notes)
     tb = col("battery_temp_c")
-    tb = _fill(tb) if tb is not None else None
+    if tb is not None:
+        tb = _fill(tb)
     if tb is None:
         notes.append("pack temperature (battery_temp_c) not logged: the model's pack resistance is its value at the reference temperature throughout")
     else:
