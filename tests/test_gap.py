@@ -158,12 +158,17 @@ def test_cli_gap_diagnose_writes_everything(tmp_path):
 
 def test_blind_validation_small_independent_plant_against_its_district():
     """CI's small `gap validate --plant independent --district 3`, the recommended use: three clean
-    buses calibrate the type (and measure its objective floor), then a clean bus, a single effect
+    buses calibrate the type (learn its model correction, measure its objective floor), then a clean bus, a single effect
     and a cause outside the library, each diagnosed against the type."""
     s = validate(cases=3, seed=5, plant="independent", district=3)
     assert (s["n_clean"], s["n_single"], s["n_outside"]) == (1, 1, 1)
     fl = s["district_calibration"]["floor"]
     assert fl["buses"] == 3 and fl["overall"] > 0
+    # the independent plant's form error is partly the type's: the correction learns it, and fitted on
+    # two buses it removes part of the third's objective (gap/correction.py)
+    corr = s["district_calibration"]["correction"]
+    assert corr["buses"] == 3 and "motor_torque_nm" in corr["beta"]
+    assert sorted(corr["removed_loo"].values())[1] > 0.1, corr["removed_loo"]
     assert s["clean_none"] == 1.0 and s["outside_unexplained"] == 1.0
     single = next(r for r in s["results"] if r["kind"] == "single")
     assert single["top1"] == single["effects"][0] and single["answer"] == single["effects"], single

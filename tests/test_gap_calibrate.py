@@ -120,7 +120,7 @@ def test_the_calibration_measures_the_types_floor_and_the_diagnosis_reads_it(dis
     assert read_floor(paths["vehicle"]) == json.loads(json.dumps(fl))
     assert read_floor(None) is None and read_floor("ic_bus_phev") is None
     g = diagnose([d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"], vehicle=paths["vehicle"], workers=1,
-                 effects=["accessory_load", "payload_mass"], pairs=False)
+                 effects=["accessory_load", "payload_mass"], pairs=False, correction=None)
     gp = g.summary["gap"]
     assert gp["objective_floor_heldout"] is not None and gp["objective_floor_heldout"] > 0
     assert sum(t["objective_floor"] for t in g.summary["trips"]) == pytest.approx(gp["objective_floor_heldout"])
@@ -130,6 +130,68 @@ def test_the_calibration_measures_the_types_floor_and_the_diagnosis_reads_it(dis
                   effects=["accessory_load", "payload_mass"], pairs=False)
     assert g2.summary["gap"]["objective_floor_heldout"] is None
     assert g2.summary["gap"]["objective_before"] == pytest.approx(gp["objective_before"])
+
+
+def test_the_calibration_learns_the_model_correction_and_the_diagnosis_subtracts_it(district, tmp_path):
+    """The type's model correction (gap/correction.py): chosen bus-out, written with the
+    calibration, read back with its vehicle.toml and subtracted from every simulation's residuals.
+    On buses of the diagnosis's own model there is little form error to share: it removes little."""
+    from tcdiag.gap.calibrate import read_correction
+    from tcdiag.gap.correction import FEATURES
+    from tcdiag.gap.diagnose import diagnose
+
+    _, veh, report, d = district
+    corr = report["correction"]
+    assert corr["buses"] == 3 and corr["features"] == list(FEATURES)
+    assert set(corr["removed_loo"]) == {"bus-0", "bus-1", "bus-2"}
+    assert all(v is not None and -0.05 < v < 0.35 for v in corr["removed_loo"].values()), corr["removed_loo"]
+    assert set(corr["beta"]) == set(corr["ridge"]) and corr["beta"], corr["channels"]
+    paths = write_calibration(veh, report, tmp_path)
+    assert read_correction(paths["vehicle"]) == json.loads(json.dumps(corr))
+    assert read_correction(None) is None and read_correction("ic_bus_phev") is None
+    trips = [d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"]
+    kw = dict(workers=1, effects=["accessory_load", "payload_mass"], pairs=False, floor=None)
+    g = diagnose(trips, vehicle=paths["vehicle"], **kw)
+    g0 = diagnose(trips, vehicle=paths["vehicle"], correction=None, **kw)
+    assert any("model correction" in n for n in g.summary["notes"])
+    assert not any("model correction" in n for n in g0.summary["notes"])
+    J, J0 = g.summary["gap"]["objective_before"], g0.summary["gap"]["objective_before"]
+    assert J < J0  # bus-0 is one of the district's: the type's form error it shares goes
+    # the same answer on a bus of the model's own type
+    assert g.summary["effects"] == g0.summary["effects"]
+    # projected out of every effect's response on each trip (correction.project), it moves no
+    # effect's fit on a training trip and no effect's gain on a held-out one: only the objective
+    # the gain is a share of (two trips, each held out once: the held-out objective is all of it)
+    rows0 = {r["effect"]: r for r in g0.summary["ranking"]}
+    for r in g.summary["ranking"]:
+        r0 = rows0[r["effect"]]
+        for k, v in r["params"].items():
+            assert v == pytest.approx(r0["params"][k], rel=1e-6, abs=1e-9), (r["effect"], k)
+        assert r["heldout_shrink"] * J == pytest.approx(r0["heldout_shrink"] * J0, rel=0.02, abs=1e-3 * J0), r["effect"]
+
+
+def test_a_correction_along_an_effects_response_does_not_move_its_fit(district):
+    """A correction made by hand to look like a payload (motor torque in proportion to the
+    acceleration, 150 N·m per m/s²): projected out of the library's responses it leaves the payload's
+    fit and held-out gain as they are without it. Subtracted as it is, it would be fitted as a
+    payload of about minus a tonne and a half."""
+    from tcdiag.gap.correction import FEATURES, check
+    from tcdiag.gap.diagnose import diagnose
+
+    _, veh, _, d = district
+    k = len(FEATURES)
+    beta = [0.0] * k
+    beta[FEATURES.index("a")] = 150.0
+    corr = check({"features": list(FEATURES), "mean": [0.0] * k, "scale": [1.0] * k, "lo": [-1e9] * k, "hi": [1e9] * k,
+                  "beta": {"motor_torque_nm": beta}, "buses": 0})
+    trips = [d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"]
+    kw = dict(workers=1, effects=["payload_mass"], pairs=False, floor=None, calibrate=False)
+    g = diagnose(trips, vehicle=veh, correction=corr, **kw).summary
+    g0 = diagnose(trips, vehicle=veh, correction=None, **kw).summary
+    r, r0 = g["ranking"][0], g0["ranking"][0]
+    assert r["params"]["kg"] == pytest.approx(r0["params"]["kg"], abs=60.0)
+    J, J0 = g["gap"]["objective_before"], g0["gap"]["objective_before"]
+    assert r["heldout_shrink"] * J == pytest.approx(r0["heldout_shrink"] * J0, rel=0.02, abs=1e-3 * J0)
 
 
 def test_a_broken_floor_in_a_calibration_is_named(tmp_path, district):

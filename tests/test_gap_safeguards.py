@@ -499,3 +499,48 @@ def test_a_pair_must_remove_a_quarter_of_the_objective_as_a_single_must(monkeypa
     else:
         assert chosen == [] and second is None
         assert any("under 0.25" in n for n in notes), notes
+
+
+@pytest.mark.parametrize("factor, accepted", [(0.6, False), (1.6, True)])
+def test_an_effect_counts_only_beyond_its_band_on_the_causes_side(factor, accepted):
+    """A rolling resistance 40 % *under* the preset's fits as well as one 60 % over it, and removes as
+    much of the objective; but newer tyres are the type's spread, not the dragging or under-inflated
+    tyre the effect stands for (EffectSpec.fault): only the one over it is a diagnosis."""
+    d = _data()
+    w = World(d, crr_true=[CRR0 * factor] * 2, kw_true=[0.0, 0.0], noise=300.0, seed=9)
+    maps, dbs, ranking, J0b = _scored(w, ["rolling_resistance"], d)
+    row = ranking[0]
+    assert row["params"]["crr"] == pytest.approx(CRR0 * factor, rel=0.05)
+    assert row["heldout_shrink"] > 0.9 and row["heldout_improvement_p05"] > 0  # it explains the gap either way
+    assert row["accepted"] is accepted and row["param_outside_null_band"] is accepted
+
+
+def test_the_causes_side_of_each_effect():
+    sp = D.SPECS
+    lo, hi = sp["rolling_resistance"].band(VEH)
+    assert sp["rolling_resistance"].beyond_band(VEH, hi * 1.01) and not sp["rolling_resistance"].beyond_band(VEH, lo * 0.9)
+    np.testing.assert_array_equal(sp["rolling_resistance"].beyond_band(VEH, np.array([lo * 0.9, CRR0, hi * 1.01])), [False, False, True])
+    lo, hi = sp["regen_limit"].band(VEH)
+    assert sp["regen_limit"].beyond_band(VEH, lo * 0.9) and not sp["regen_limit"].beyond_band(VEH, VEH.control.regen_max_kw)
+    lo, hi = sp["final_drive"].band(VEH)  # an axle ratio is a cause either way
+    assert sp["final_drive"].beyond_band(VEH, lo * 0.95) and sp["final_drive"].beyond_band(VEH, hi * 1.05)
+    assert sp["engine_braking"].beyond_band(VEH, 0.0)  # no band: the held-out gain decides
+    assert {n for n in D.LIBRARY if sp[n].param and sp[n].fault == 0} == {"final_drive"}
+
+
+@pytest.mark.parametrize("factor, accepted", [(0.6, False), (1.6, True)])
+def test_a_second_effect_counts_only_beyond_its_band_on_the_causes_side(monkeypatch, factor, accepted):
+    """The same for the second effect of a pair: beside an accessory load, a rolling resistance
+    under the type's removes the remainder as well as one over it, and is not named."""
+    d = _data()
+    w = World(d, crr_true=[CRR0 * factor] * 2, kw_true=[6.0, 6.0], noise=300.0, seed=10, offset=0.0)
+    monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
+    maps, dbs, ranking, J0b = _scored(w, ["rolling_resistance", "accessory_load"], d)
+    folds, test_all = _folds(d), np.ones(J0b.size, bool)
+    m1 = maps["accessory_load"]
+    v1 = float(m1.fine[D._fit_idx(m1.Jb, test_all)])
+    c = D._with_first(m1, v1, "accessory_load", "rolling_resistance", d, J0b, folds, test_all, [None, None], 1,
+                      np.random.default_rng(0), VEH, dbs["accessory_load"][1])
+    assert c["v2"] == pytest.approx(CRR0 * factor, rel=0.05)
+    assert c["remainder_shrink"] > 0.9 and c["p05"] > 0
+    assert c["accepted"] is accepted

@@ -32,6 +32,8 @@ def gap_diagnose(
     workers: Optional[int] = typer.Option(None, "--workers", help="simulation processes (default: one per core, at most 2)", callback=WORKERS),
     floor: bool = typer.Option(True, "--floor/--no-floor", help="with a --vehicle from `gap calibrate`: judge answers by the "
                                "objective above the type's floor (its calibration.json)"),
+    correction: bool = typer.Option(True, "--correction/--no-correction", help="with a --vehicle from `gap calibrate`: subtract "
+                                    "the type's model correction (its calibration.json) from every simulation's residuals"),
     as_json: bool = typer.Option(False, "--json", help="print gap.json"),
 ):
     """Simulate each trip on its logged speed (gear and lockup as logged), compare every logged
@@ -61,7 +63,8 @@ def gap_diagnose(
             paths = None
             with rd as tmp:
                 g = diagnose([str(t) for t in trips], vehicle=vehicle, effects=effects, holdout=ho, metric=metric,
-                             dbc_paths=dbc or None, workers=workers, floor="auto" if floor else None)
+                             dbc_paths=dbc or None, workers=workers, floor="auto" if floor else None,
+                             correction="auto" if correction else None)
                 if tmp is not None:
                     from ..jobs.gap import write_gap
 
@@ -205,14 +208,18 @@ def gap_calibrate(
     out_dir: Path = typer.Option(..., "-o", "--out", help="write vehicle.toml and calibration.json here"),
     force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     workers: Optional[int] = typer.Option(None, "--workers", help="simulation processes (default: one per core, at most 2)", callback=WORKERS),
+    correction: bool = typer.Option(True, "--correction/--no-correction", help="also learn the type's model correction "
+                                    "(the part of the model's form error its buses share)"),
     as_json: bool = typer.Option(False, "--json", help="print calibration.json"),
 ):
     """Calibrate the model on a district's buses of one type: the baseline each bus is diagnosed against.
 
     Fits mass, rolling resistance, drag, base load, pack resistance, motor losses and axle ratio per
     bus on all its trips, takes the median over the buses (a minority with a real effect does not
-    move it) and writes the calibrated vehicle, which `gap diagnose --vehicle` takes. At least three
-    buses.
+    move it) and writes the calibrated vehicle, which `gap diagnose --vehicle` takes. Then learns
+    the type's model correction (what the model's form gets wrong alike on every bus, chosen bus-out)
+    and measures the type's objective floor; both go into calibration.json beside the vehicle, and
+    `gap diagnose` reads them. At least three buses.
 
     [bold]Examples[/]
 
@@ -228,7 +235,7 @@ def gap_calibrate(
 
         rd = RunDir(out_dir, force, " ".join(["tcdiag"] + sys.argv[1:]), expect=("vehicle.toml", "calibration.json"))
         with rd as tmp, console.status(f"calibrating on {len(buses)} bus(es), {len(trips)} trip(s) ..."):
-            veh, report = calibrate(buses, vehicle=vehicle, dbc_paths=dbc or None, workers=workers)
+            veh, report = calibrate(buses, vehicle=vehicle, dbc_paths=dbc or None, workers=workers, correction=correction)
             paths = write_calibration(veh, report, tmp)
         paths = {k: rd.final(v) for k, v in paths.items()}
     except (TcdiagError, CalibrationError, FileNotFoundError) as e:
@@ -246,4 +253,9 @@ def gap_calibrate(
     for n, v in report["values"].items():
         t.add_row(f"{n} ({report['params'][n]})", f"{report['preset'][n]:.4g}", f"{v:.4g}", report["units"][n])
     out.print(t)
+    corr = report.get("correction")
+    if corr:
+        rm = [v for v in corr["removed_loo"].values() if v is not None]
+        out.print(f"  model correction on {', '.join(corr['ridge']) or 'no channel'}: removes {min(rm):.0%}-{max(rm):.0%} of a "
+                  "bus's objective when fitted on the other buses" if rm else "  model correction: none")
     out.print(f"  wrote {paths['vehicle']}, {paths['calibration']}")

@@ -308,6 +308,8 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
 GAP_TRIPS_PER_BUS = 6   # a bus's gap diagnosis reads its latest trips, not all of a year
 CAL_TRIPS_PER_BUS = 3   # a district's calibration reads each bus's latest trips, not all of a year
 CAL_MAX_BUSES = 15      # and at most this many buses (the median over them is the type)
+CAL_METHOD = "3"        # the calibration's method (2: + the type's floor, 3: + the model correction): in its key,
+#                         so a store's district is calibrated again when the method changes
 
 
 def _district_calibrations(store: Store, settings: dict, sjson: str, runs: dict, workers, progress) -> dict:
@@ -334,7 +336,7 @@ def _district_calibrations(store: Store, settings: dict, sjson: str, runs: dict,
     if todo:
         progress.start("district calibration", len(todo))
     for district, buses in todo:
-        ckey = _key("calibration", district, *sorted(r["key"] for rs in buses.values() for r in rs), sjson)
+        ckey = _key("calibration", CAL_METHOD, district, *sorted(r["key"] for rs in buses.values() for r in rs), sjson)
         cdir = store.root / "calibration" / f"district={seg(district)}"
         vpath = cdir / "vehicle.toml"
         done = cdir / "key"

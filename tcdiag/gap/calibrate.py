@@ -24,6 +24,7 @@ import numpy as np
 from ..errors import TcdiagError
 from ..vehicle.effects import SPECS, RunConfig, apply_effects
 from ..vehicle.params import Vehicle, load_vehicle
+from . import correction as C
 from . import floor as F
 
 PARAMS = ("payload_mass", "rolling_resistance", "aero_drag", "accessory_load", "battery_resistance", "motor_degradation",
@@ -47,6 +48,7 @@ def _fit_bus(trips, veh: Vehicle, workers: int) -> dict:
     from . import diagnose as D
 
     trips = [D.advance_speed(t, D._speed_lag(t, veh)) for t in trips]
+    D._CTX.clear()  # nothing of an earlier call (its trips' corrections) stays
     D._CTX.update(trips=trips, vehicle=veh, formulation="physical")
     tasks = [(i, ()) for i in range(len(trips))]
     for name in PARAMS:
@@ -105,8 +107,10 @@ def group_by_bus(paths) -> dict:
     return out
 
 
-def calibrate(buses: dict, vehicle=None, dbc_paths=None, workers: int | None = None, progress=None) -> tuple:
-    """Calibrate the preset on ``buses`` ({bus: [trip paths or Trips]}); returns (vehicle, report)."""
+def calibrate(buses: dict, vehicle=None, dbc_paths=None, workers: int | None = None, progress=None,
+              correction: bool = True) -> tuple:
+    """Calibrate the preset on ``buses`` ({bus: [trip paths or Trips]}); returns (vehicle, report).
+    ``correction``: also learn the type's model correction (:mod:`tcdiag.gap.correction`)."""
     from .trips import Trip, load_trip
 
     veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
@@ -123,12 +127,22 @@ def calibrate(buses: dict, vehicle=None, dbc_paths=None, workers: int | None = N
             progress(k + 1, len(buses), bus)
     med = {n: float(np.median([v[n] for v in per_bus.values()])) for n in PARAMS}
     cal = calibrated_vehicle(veh, med)
-    # what the model's form leaves on the type's buses against the calibrated type (gap/floor.py)
-    bins = {bus: F.bus_bins(trips_of[bus], cal, workers) for bus in sorted(trips_of)}
+    # the part of the model's form error the type's buses share (gap/correction.py), then what the
+    # model's form leaves on them against the calibrated, corrected type (gap/floor.py)
+    from .diagnose import ALL_CHANNELS
+
+    corr = None
+    if correction:
+        rows = C.district_rows(trips_of, cal, workers)
+        corr = C.fit(rows, ALL_CHANNELS)
+    # each bus's floor with the correction fitted on the *other* buses: the floor a bus the
+    # correction has not seen meets (in-sample it would be lower than any diagnosed bus's)
+    bins = {bus: F.bus_bins(trips_of[bus], cal, workers, correction=C.leave_out(rows, ALL_CHANNELS, corr, bus) if corr else None)
+            for bus in sorted(trips_of)}
     report = {"vehicle": veh.name, "buses": len(per_bus), "values": med,
               "preset": {n: float(SPECS[n].null(veh)) for n in PARAMS},
               "units": {n: SPECS[n].unit for n in PARAMS}, "params": {n: SPECS[n].param for n in PARAMS},
-              "per_bus": per_bus, "floor": F.rates(bins)}
+              "per_bus": per_bus, "floor": F.rates(bins), "correction": corr}
     return cal, report
 
 
@@ -158,6 +172,15 @@ def vehicle_toml(v: Vehicle) -> str:
 def read_floor(vehicle_path) -> dict | None:
     """The objective floor of the calibration a ``vehicle.toml`` was written with (its folder's
     ``calibration.json``), or None (a preset, a hand-written vehicle, a calibration without one)."""
+    return _read_part(vehicle_path, "floor", F.check)
+
+
+def read_correction(vehicle_path) -> dict | None:
+    """The model correction of the calibration a ``vehicle.toml`` was written with, or None."""
+    return _read_part(vehicle_path, "correction", C.check)
+
+
+def _read_part(vehicle_path, key, check):
     import json
 
     if vehicle_path is None:
@@ -170,11 +193,11 @@ def read_floor(vehicle_path) -> dict | None:
         rep = json.loads(cj.read_text())
     except (OSError, ValueError) as e:
         raise CalibrationError(f"{cj}: cannot be read: {e}") from None
-    fl = rep.get("floor") if isinstance(rep, dict) else None
+    fl = rep.get(key) if isinstance(rep, dict) else None
     if fl is None:
         return None
     try:
-        return F.check(fl)
+        return check(fl)
     except ValueError as e:
         raise CalibrationError(f"{cj}: {e}") from None
 
@@ -190,5 +213,5 @@ def write_calibration(v: Vehicle, report: dict, out_dir) -> dict:
     return {"vehicle": str(out / "vehicle.toml"), "calibration": str(out / "calibration.json")}
 
 
-__all__ = ["group_by_bus", "calibrate", "calibrated_vehicle", "write_calibration", "read_floor", "vehicle_toml", "PARAMS",
+__all__ = ["group_by_bus", "calibrate", "calibrated_vehicle", "write_calibration", "read_floor", "read_correction", "vehicle_toml", "PARAMS",
            "CalibrationError"]

@@ -170,7 +170,71 @@ def _task(args):
         sim = sim_channels(trip, veh, items, form)
     except Exception as e:  # a trip the model cannot run: reported, the others go on
         return ti, items, None, f"{type(e).__name__}: {e}"
-    return ti, items, (residual_obs(trip, sim), sim), None
+    R = residual_obs(trip, sim)
+    delta = _CTX.get("delta", {}).get(id(trip))
+    if delta is not None:  # the type's model correction of this trip's drive (gap/correction.py)
+        R = R - delta
+    return ti, items, (R, sim), None
+
+
+def _make_data(out: dict, trips) -> "_Data":
+    """The observations' bookkeeping (blocks, weights) of the baseline simulations in ``out``."""
+    n_obs = [out[(i, ())][0].shape[0] for i in range(len(trips))]
+    trip_of = np.concatenate([np.full(n, i) for i, n in enumerate(n_obs)])
+    blk, btrip, off = [], [], 0
+    for i, n in enumerate(n_obs):
+        b = np.arange(n) // int(BLOCK_S / OBS_S)
+        blk.append(b + off)
+        btrip += [i] * (int(b[-1]) + 1)
+        off += int(b[-1]) + 1
+    return _Data(trips, n_obs, trip_of, np.concatenate(blk), np.array(btrip), _weights(trips, n_obs), None)
+
+
+def _refine_tasks(maps: dict, nb: int, n_trips: int) -> list:
+    """One simulation per trip at each parameterized map's fitted optimum off its grid."""
+    refine = []
+    for name, m in maps.items():
+        if SPECS[name].param is None:
+            continue
+        p = float(m.fine[_fit_idx(m.Jb, np.ones(nb, bool))])
+        if np.min(np.abs(m.values - p)) > 1e-9 * max(1.0, abs(p)):
+            refine += [(i, ((name, p),)) for i in range(n_trips)]
+    return refine
+
+
+def _apply_correction(out: dict, trips, cands, d, stack, workers) -> None:
+    """Subtract the type's model correction (:mod:`tcdiag.gap.correction`) from every residual of
+    ``out``, in place, kept out of every response of the library the trip's simulations show
+    (:func:`tcdiag.gap.correction.project`): then each effect's fit and held-out gain are those
+    without the correction, and only the objective they are a share of is lower. The refined
+    optima are simulated first (they are where the fits land, with or without the projected
+    correction), so their responses are kept out too. Later simulations of the trip (pairs, the
+    final one) get the same correction."""
+    from .correction import PROJECT, project
+
+    raw = _CTX["delta_raw"]
+    if PROJECT:
+        maps = {}
+        for name in cands:
+            spec = SPECS[name]
+            if spec.param is not None:
+                maps[name] = _build_map(name, list(spec.grid), np.stack([stack(((name, v),)) for v in spec.grid]), d)
+        refine = [t for t in _refine_tasks(maps, d.block_trip.size, len(trips)) if t not in out]
+        for ti, items, o, err in _run_tasks(refine, workers) if refine else []:
+            if o is not None:
+                out[(ti, items)] = o
+    _CTX["delta"] = {}
+    for i, t in enumerate(trips):
+        delta = raw.get(id(t))
+        if delta is None:
+            continue
+        R0 = out[(i, ())][0]
+        if PROJECT:
+            diffs = [o[0] - R0 for (ti, items), o in out.items() if ti == i and items]
+            delta = project(delta, diffs, _weights([t], [R0.shape[0]]))
+        for key in [k for k in out if k[0] == i]:
+            out[key] = (out[key][0] - delta, out[key][1])
+        _CTX["delta"][id(t)] = delta
 
 
 def _run_tasks(tasks, workers):
@@ -384,11 +448,13 @@ def _score_single(m: _Map, d: _Data, J0b, folds, rng, veh):
         row["param_unit"] = spec.unit
         row["fold_params"] = [float(m.fine[k]) for k in fold_idx]
         if spec.band is not None:
+            # a value counts only beyond the band on the cause's side (EffectSpec.fault): a crr under
+            # the type's is its spread, not a dragging tyre
             blo, bhi = spec.band(veh)
-            inside = (pb >= blo) & (pb <= bhi)
-            in_band_frac = float(inside.mean()) if (blo <= p <= bhi) is False else 1.0
+            beyond = spec.beyond_band(veh, p)
+            in_band_frac = float((~spec.beyond_band(veh, pb)).mean()) if beyond else 1.0
             row["null_band"] = [float(blo), float(bhi) if bhi < 1e8 else None]
-            row["param_outside_null_band"] = bool(not (blo <= p <= bhi))
+            row["param_outside_null_band"] = bool(beyond)
     row["null_band_boot_share"] = in_band_frac
     row["accepted"] = bool(p05 > 0 and shrink >= MIN_SHRINK and in_band_frac <= 0.1)
     return row, d_b, after_b, fold_idx
@@ -549,7 +615,7 @@ def _nuisance_fit(maps, R0, d, veh) -> dict:
 
 def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery_energy", dbc_paths=None,
              workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None, calibrate: bool = True, align: bool = True,
-             floor="auto") -> GapResult:
+             floor="auto", correction="auto") -> GapResult:
     """Diagnose the gap between the model and the logged trips of one bus.
 
     ``trips``: capture paths or :class:`Trip` objects; ``effects``: "all" or names; ``holdout``:
@@ -559,12 +625,18 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     simulation (:func:`_speed_lag`); ``floor``: the type's objective floor (:mod:`tcdiag.gap.floor`):
     an answer must then explain half of the held-out objective *above* it, and the shrink above it
     is reported beside the plain one. "auto": the floor of the calibration a ``vehicle.toml`` path
-    was written with (``tcdiag gap calibrate``), none for a preset; None: none.
+    was written with (``tcdiag gap calibrate``), none for a preset; None: none. ``correction``: the
+    type's model correction (:mod:`tcdiag.gap.correction`), subtracted from every simulation's
+    residuals; "auto" and None as for ``floor``.
     """
     if isinstance(floor, str) and floor == "auto":
         from .calibrate import read_floor
 
         floor = read_floor(vehicle) if isinstance(vehicle, (str, os.PathLike)) else None
+    if isinstance(correction, str) and correction == "auto":
+        from .calibrate import read_correction
+
+        correction = read_correction(vehicle) if isinstance(vehicle, (str, os.PathLike)) else None
     veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
     if metric not in METRICS:
         raise GapError(f"{option('metric')} {metric!r}: choose from {', '.join(METRICS)}")
@@ -587,7 +659,14 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     cands = _candidates(effects)
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
     rng = np.random.default_rng(seed)
+    _CTX.clear()  # nothing of an earlier call (its trips' corrections) stays
     _CTX.update(trips=loaded, vehicle=veh, formulation="physical")
+    if correction:
+        from .correction import deltas
+
+        _CTX["delta_raw"] = deltas(loaded, veh, correction)  # subtracted after the maps (_apply_correction)
+        notes.append(f"the type's model correction (its district calibration, {correction.get('buses', '?')} buses) "
+                     "is subtracted from every simulation's residuals")
     mapped = list(cands) + ([n for n in _nuisance_names() if n not in cands] if calibrate else [])
 
     # baseline and the response maps: all simulations at once
@@ -611,19 +690,14 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     trips_k = [loaded[i] for i in keep]
     _CTX["trips"] = trips_k
     out = {(remap[ti], items): o for ti, items, o, _ in res if ti in remap}
-
-    n_obs = [out[(i, ())][0].shape[0] for i in range(len(trips_k))]
-    trip_of = np.concatenate([np.full(n, i) for i, n in enumerate(n_obs)])
-    blk, btrip, off = [], [], 0
-    for i, n in enumerate(n_obs):
-        b = np.arange(n) // int(BLOCK_S / OBS_S)
-        blk.append(b + off)
-        btrip += [i] * (int(b[-1]) + 1)
-        off += int(b[-1]) + 1
-    d = _Data(trips_k, n_obs, trip_of, np.concatenate(blk), np.array(btrip), _weights(trips_k, n_obs), None)
+    d = _make_data(out, trips_k)
+    n_obs = d.n_obs
 
     def stack(items):
         return np.concatenate([out[(i, items)][0] for i in range(len(trips_k))])
+
+    if _CTX.get("delta_raw"):
+        _apply_correction(out, trips_k, cands, d, stack, workers)
 
     R0 = stack(())
     d.base = R0
@@ -653,24 +727,19 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         calib = {"nuisance": nuis, "R": R_cal}
     maps = {n: m for n, m in maps.items() if n in cands}
     # refine each parameterized map with one simulation at its fitted optimum
-    refine = []
-    for name, m in maps.items():
-        if SPECS[name].param is None:
-            continue
-        p = float(m.fine[_fit_idx(m.Jb, np.ones(J0b.size, bool))])
-        if np.min(np.abs(m.values - p)) > 1e-9 * max(1.0, abs(p)):
-            refine += [(i, ((name, p),)) for i in range(len(trips_k))]
+    # (with a correction, simulated before it: _apply_correction)
+    refine = [t for t in _refine_tasks(maps, J0b.size, len(trips_k)) if t not in out]
     if refine:
         for ti, items, o, err in _run_tasks(refine, workers):
             if o is not None:
                 out[(ti, items)] = o
-        for name, m in list(maps.items()):
-            extra = sorted({items[0][1] for (ti, items) in out if items and items[0][0] == name and len(items) == 1
-                            and not np.isnan(items[0][1] if items[0][1] is not None else np.nan)} - set(m.values.tolist()))
-            if extra and all((i, ((name, extra[0]),)) in out for i in range(len(trips_k))):
-                vals = np.concatenate([m.values, extra[:1]])
-                Rs = np.concatenate([m.R, stack(((name, extra[0]),))[None]])
-                maps[name] = _build_map(name, vals, Rs, d)
+    for name, m in list(maps.items()):
+        extra = sorted({items[0][1] for (ti, items) in out if items and items[0][0] == name and len(items) == 1
+                        and not np.isnan(items[0][1] if items[0][1] is not None else np.nan)} - set(m.values.tolist()))
+        if extra and all((i, ((name, extra[0]),)) in out for i in range(len(trips_k))):
+            vals = np.concatenate([m.values, extra[:1]])
+            Rs = np.concatenate([m.R, stack(((name, extra[0]),))[None]])
+            maps[name] = _build_map(name, vals, Rs, d)
 
     ranking, dbs = [], {}
     for name, m in maps.items():
@@ -788,8 +857,7 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     p2 = float(cm.fine[ka]) if spec2.param else None
     ok_band = True
     if spec2.param and spec2.band is not None:
-        blo, bhi = spec2.band(veh)
-        ok_band = not (blo <= p2 <= bhi)
+        ok_band = spec2.beyond_band(veh, p2)  # beyond the band on the cause's side
     return {"effect": name, "with": first_name, "remainder_shrink": gshr, "remainder_shrink_above_floor": g_above, "p05": p05,
             "accepted": bool(p05 > 0 and g_rule >= MIN_SHRINK and ok_band), "v1": v1, "v2": p2, "after_b": after_b,
             "fold_params": fold_p2}

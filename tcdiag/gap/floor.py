@@ -29,14 +29,20 @@ def _labels(trip) -> np.ndarray:
     return np.char.add(np.char.add(b["vehicle_phase"].astype(str), SEP), b["speed_band"].astype(str))
 
 
-def bus_bins(trips, veh, workers: int = 1, align: bool = True) -> dict:
+def bus_bins(trips, veh, workers: int = 1, align: bool = True, correction: dict | None = None) -> dict:
     """One bus's baseline objective against ``veh`` per operating bin: {"phase|band": [sum, count]}.
-    The trips are conditioned as the diagnosis conditions them (the speed's lag, the shift mask)."""
+    The trips are conditioned as the diagnosis conditions them (the speed's lag, the shift mask, the
+    type's model ``correction`` if it has one)."""
     from . import diagnose as D
 
     if align:
         trips = [D.advance_speed(t, D._speed_lag(t, veh)) for t in trips]
+    D._CTX.clear()  # nothing of an earlier call (its trips' corrections) stays
     D._CTX.update(trips=trips, vehicle=veh, formulation="physical")
+    if correction:
+        from .correction import deltas
+
+        D._CTX["delta"] = deltas(trips, veh, correction)
     try:
         res = D._run_tasks([(i, ()) for i in range(len(trips))], workers)
     finally:

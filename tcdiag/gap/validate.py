@@ -250,7 +250,8 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
         else:
             case = make_case(k, crng, base, cycles=cycles, noise=noise, kind=kind, vehicle=vehicle, effect=name)
         g = diagnose(case["trips"], vehicle=diag_vehicle, workers=workers, effects=case.get("candidates") or "all", holdout=holdout,
-                     floor=calibration.get("floor") if calibration else None)
+                     floor=calibration.get("floor") if calibration else None,
+                     correction=calibration.get("correction") if calibration else None)
         s = g.summary
         answer = [e for e in s["effects"] if e not in ("none", "unexplained")]
         true_row = next((r for r in s["ranking"] if case["effects"] and r["effect"] == case["effects"][0]), None)

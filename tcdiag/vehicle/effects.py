@@ -37,6 +37,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from ..errors import TcdiagError
 from .params import Vehicle
 from ..defaults import DEFAULT_GEOMETRY
@@ -189,6 +191,18 @@ class EffectSpec:
     realistic: tuple = ()
     signature: str = ""
     calibration_only: bool = False  # a bus type's model form (gap calibrate), never a diagnosis of one bus
+    fault: int = 0  # the side of the null band the cause lies on: +1 above, -1 below, 0 either (see beyond_band)
+
+    def beyond_band(self, veh, value) -> np.ndarray | bool:
+        """Whether ``value`` (a number or an array) lies beyond the null band on the cause's side
+        (:attr:`fault`): a rolling resistance 20 % *under* the type's is the type's spread (newer
+        tyres), not the dragging or under-inflated tyre the effect stands for. Without a band: True."""
+        if self.band is None:
+            return True if np.ndim(value) == 0 else np.ones(np.shape(value), bool)
+        blo, bhi = self.band(veh)
+        v = np.asarray(value, float)
+        out = v > bhi if self.fault > 0 else (v < blo if self.fault < 0 else (v < blo) | (v > bhi))
+        return bool(out) if np.ndim(value) == 0 else out
 
 
 def _rel_band(get, rel):
@@ -198,31 +212,31 @@ def _rel_band(get, rel):
 SPECS = {
     "converter_overrun": EffectSpec("converter_overrun", None, signature="motor drag in overrun (regime 3) at low gears"),
     "engine_braking": EffectSpec("engine_braking", "retarder_spin_nm", "N·m", 0.0, 40.0, (0.0, 20.0, 40.0),
-                                 null=lambda v: 0.0, band=None, realistic=(5.0, 30.0),
+                                 null=lambda v: 0.0, band=None, realistic=(5.0, 30.0), fault=+1,
                                  signature="motor drag while locked and in overrun, engine speed above idle when coasting"),
     "accessory_load": EffectSpec("accessory_load", "kw", "kW", 0.0, 10.0, (0.0, 5.0, 10.0),
                                  null=lambda v: v.control.accessory_kw, band=lambda v: (v.control.accessory_kw - 0.6, v.control.accessory_kw + 0.6),
-                                 realistic=(1.5, 6.0), signature="battery power without motor power, at stops above all"),
+                                 realistic=(1.5, 6.0), fault=+1, signature="battery power without motor power, at stops above all"),
     "regen_limit": EffectSpec("regen_limit", "kw", "kW", 10.0, 70.0, (10.0, 30.0, 50.0, 70.0),
                               null=lambda v: v.control.regen_max_kw, band=lambda v: (v.control.regen_max_kw * 0.88, 1e9),
-                              realistic=(15.0, 40.0), signature="regeneration clipped while braking"),
+                              realistic=(15.0, 40.0), fault=-1, signature="regeneration clipped while braking"),
     "rolling_resistance": EffectSpec("rolling_resistance", "crr", "", 0.005, 0.018, (0.005, 0.0115, 0.018),
                                      null=lambda v: v.body.crr, band=_rel_band(lambda v: v.body.crr, 0.12),
-                                     realistic=(0.0105, 0.015), signature="motor torque while moving, at every speed"),
+                                     realistic=(0.0105, 0.015), fault=+1, signature="motor torque while moving, at every speed"),
     "payload_mass": EffectSpec("payload_mass", "kg", "kg", -2000.0, 6000.0, (-2000.0, 2000.0, 6000.0),
                                null=lambda v: 0.0, band=lambda v: (-0.08 * v.body.mass_kg, 0.08 * v.body.mass_kg),
-                               realistic=(1800.0, 4500.0), signature="motor torque while accelerating and braking"),
+                               realistic=(1800.0, 4500.0), fault=+1, signature="motor torque while accelerating and braking"),
     "battery_resistance": EffectSpec("battery_resistance", "factor", "×", 0.5, 4.0, (0.5, 2.0, 4.0),
-                                     null=lambda v: 1.0, band=lambda v: (0.8, 1.25), realistic=(1.6, 3.0),
+                                     null=lambda v: 1.0, band=lambda v: (0.8, 1.25), realistic=(1.6, 3.0), fault=+1,
                                      signature="battery voltage sag under current"),
     "final_drive": EffectSpec("final_drive", "ratio", "", 3.6, 6.6, (3.6, 4.6, 5.6, 6.6),
                               null=lambda v: v.driveline.final_drive, band=_rel_band(lambda v: v.driveline.final_drive, 0.03),
                               realistic=(4.1, 5.9), signature="motor speed over vehicle speed"),
     "aero_drag": EffectSpec("aero_drag", "cda_m2", "m²", 3.0, 10.0, (3.0, 6.5, 10.0),
                             null=lambda v: v.body.cda_m2, band=_rel_band(lambda v: v.body.cda_m2, 0.15),
-                            realistic=(6.2, 8.5), signature="motor torque growing with the square of speed, at cruise above all"),
+                            realistic=(6.2, 8.5), fault=+1, signature="motor torque growing with the square of speed, at cruise above all"),
     "motor_degradation": EffectSpec("motor_degradation", "loss_factor", "×", 0.5, 4.0, (0.5, 2.0, 4.0),
-                                    null=lambda v: 1.0, band=lambda v: (0.7, 1.4), realistic=(1.8, 3.5),
+                                    null=lambda v: 1.0, band=lambda v: (0.7, 1.4), realistic=(1.8, 3.5), fault=+1,
                                     signature="battery power beyond the motor's shaft power, growing with torque and speed"),
     # a bus type's model form, fitted by `gap calibrate` on a district's buses, never named as one bus's cause
     "converter_capacity": EffectSpec("converter_capacity", "factor", "×", 0.6, 2.0, (0.6, 1.0, 1.4, 2.0),
