@@ -159,39 +159,33 @@ def test_the_calibration_learns_the_model_correction_and_the_diagnosis_subtracts
     assert J < J0  # bus-0 is one of the district's: the type's form error it shares goes
     # the same answer on a bus of the model's own type
     assert g.summary["effects"] == g0.summary["effects"]
-    # projected out of every effect's response on each trip (correction.project), it moves no
-    # effect's fit on a training trip and no effect's gain on a held-out one: only the objective
-    # the gain is a share of (two trips, each held out once: the held-out objective is all of it)
-    rows0 = {r["effect"]: r for r in g0.summary["ranking"]}
-    for r in g.summary["ranking"]:
-        r0 = rows0[r["effect"]]
-        for k, v in r["params"].items():
-            assert v == pytest.approx(r0["params"][k], rel=1e-6, abs=1e-9), (r["effect"], k)
-        assert r["heldout_shrink"] * J == pytest.approx(r0["heldout_shrink"] * J0, rel=0.02, abs=1e-3 * J0), r["effect"]
 
 
-def test_a_correction_along_an_effects_response_does_not_move_its_fit(district):
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_correction_of_the_drive_is_subtracted_from_every_simulation_alike(district, sign):
     """A correction made by hand to look like a payload (motor torque in proportion to the
-    acceleration, 150 N·m per m/s²): projected out of the library's responses it leaves the payload's
-    fit and held-out gain as they are without it. Subtracted as it is, it would be fitted as a
-    payload of about minus a tonne and a half."""
+    acceleration, ±150 N·m per m/s²) is the type's form error on this drive: subtracted alike from
+    every simulation of the trip, it moves the payload the bus is fitted with the other way (the
+    model is told it under-reads the torque an acceleration takes, so the bus needs less mass),
+    and by about the mass it stands for."""
     from tcdiag.gap.correction import FEATURES, check
     from tcdiag.gap.diagnose import diagnose
 
     _, veh, _, d = district
     k = len(FEATURES)
     beta = [0.0] * k
-    beta[FEATURES.index("a")] = 150.0
+    beta[FEATURES.index("a")] = sign * 150.0
     corr = check({"features": list(FEATURES), "mean": [0.0] * k, "scale": [1.0] * k, "lo": [-1e9] * k, "hi": [1e9] * k,
                   "beta": {"motor_torque_nm": beta}, "buses": 0})
     trips = [d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"]
     kw = dict(workers=1, effects=["payload_mass"], pairs=False, floor=None, calibrate=False)
     g = diagnose(trips, vehicle=veh, correction=corr, **kw).summary
     g0 = diagnose(trips, vehicle=veh, correction=None, **kw).summary
-    r, r0 = g["ranking"][0], g0["ranking"][0]
-    assert r["params"]["kg"] == pytest.approx(r0["params"]["kg"], abs=60.0)
-    J, J0 = g["gap"]["objective_before"], g0["gap"]["objective_before"]
-    assert r["heldout_shrink"] * J == pytest.approx(r0["heldout_shrink"] * J0, rel=0.02, abs=1e-3 * J0)
+    kg, kg0 = g["ranking"][0]["params"]["kg"], g0["ranking"][0]["params"]["kg"]
+    # 150 N·m at the motor per m/s²: the motor's torque to the wheel (its ratio over the wheel radius)
+    # divided by the acceleration is the mass it stands for
+    assert sign * (kg0 - kg) > 500.0, (kg, kg0)
+    assert abs(kg0 - kg) == pytest.approx(150.0 * veh.driveline.final_drive / veh.body.wheel_radius_m, rel=0.5)
 
 
 def test_a_broken_floor_in_a_calibration_is_named(tmp_path, district):

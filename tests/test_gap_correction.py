@@ -130,24 +130,3 @@ def test_features_of_a_trip_have_one_row_per_observation():
     assert np.isfinite(X).all()
     assert np.all(X[:, 0] == 1.0)
 
-
-def test_the_correction_keeps_out_of_what_the_effects_do():
-    """Projected, the correction is orthogonal (in the objective's metric) to every response of the
-    library on the trip: an effect's fit meets the same cross-term with and without it, so the
-    correction cannot lend one effect a shape to fit. What is orthogonal already stays."""
-    rng = np.random.default_rng(3)
-    n, k = 600, 3
-    W = rng.uniform(0.5, 2.0, (n, k))
-    W[rng.random(n) < 0.1] = 0.0
-    diffs = [rng.normal(0, 1, (n, k)) for _ in range(4)]
-    diffs.append(2.0 * diffs[0])  # a map's grid values are nearly collinear: no harm
-    delta = rng.normal(0, 1, (n, k)) + 0.7 * diffs[1]
-    out = C.project(delta, diffs, W)
-    for x in diffs:
-        assert abs(np.sum(out * W * x * W)) < 1e-8 * np.sum((delta * W) ** 2)
-    # the part along the responses went, the rest stayed
-    assert np.sum((out * W) ** 2) < np.sum((delta * W) ** 2)
-    assert np.sum((out * W) ** 2) > 0.9 * np.sum(((delta - 0.7 * diffs[1]) * W) ** 2)
-    assert np.array_equal(out[W == 0], delta[W == 0])
-    assert C.project(out, diffs, W) == pytest.approx(out)  # idempotent
-    assert C.project(delta, [], W) is delta

@@ -212,33 +212,6 @@ def deltas(trips, veh, corr: dict) -> dict:
     return out
 
 
-PROJECT = True  # the correction keeps out of what the library's effects do (see project)
-
-
-def project(delta: np.ndarray, diffs, W: np.ndarray) -> np.ndarray:
-    """``delta`` (n_obs, channels) less its part along the library's responses on the trip:
-    ``diffs``, each effect's simulated residual change at each value of its map against the baseline,
-    in the objective's metric (weights ``W``). What stays is orthogonal to every response, so an
-    effect's fit meets the same cross-term with and without the correction (to first order the same
-    value, the same gain): the correction takes only form error that no effect reaches, and cannot
-    lend a bus's trip a shape that one effect then fits (an aerodynamic drag fitted on the slow
-    trip against the correction's error there). Where a weight is 0 the correction is not changed."""
-    w = np.nan_to_num(W)
-    d = np.nan_to_num(delta * w).ravel()
-    cols = [np.nan_to_num(x * w).ravel() for x in diffs]
-    cols = [c for c in cols if np.any(c)]
-    if not cols or not np.any(d):
-        return delta
-    A = np.stack(cols, axis=1)
-    # an orthonormal basis of the responses' span (their grid values are nearly collinear)
-    U, sv, _ = np.linalg.svd(A, full_matrices=False)
-    U = U[:, sv > sv[0] * 1e-8]
-    along = (U @ (U.T @ d)).reshape(delta.shape)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        back = np.where(w > 0, along / np.where(w > 0, w, 1.0), 0.0)
-    return delta - back
-
-
 def apply(R: np.ndarray, trip, sim: dict, corr: dict | None, channels) -> np.ndarray:
     """The residuals ``R`` (n_obs, channels) of ``trip`` whose baseline simulation is ``sim``, corrected."""
     if not corr:
@@ -261,4 +234,4 @@ def check(corr) -> dict:
     return corr
 
 
-__all__ = ["features", "district_rows", "fit", "leave_out", "deltas", "project", "predict", "apply", "check", "FEATURES", "RIDGES"]
+__all__ = ["features", "district_rows", "fit", "leave_out", "deltas", "predict", "apply", "check", "FEATURES", "RIDGES"]

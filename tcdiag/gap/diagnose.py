@@ -202,41 +202,6 @@ def _refine_tasks(maps: dict, nb: int, n_trips: int) -> list:
     return refine
 
 
-def _apply_correction(out: dict, trips, cands, d, stack, workers) -> None:
-    """Subtract the type's model correction (:mod:`tcdiag.gap.correction`) from every residual of
-    ``out``, in place, kept out of every response of the library the trip's simulations show
-    (:func:`tcdiag.gap.correction.project`): then each effect's fit and held-out gain are those
-    without the correction, and only the objective they are a share of is lower. The refined
-    optima are simulated first (they are where the fits land, with or without the projected
-    correction), so their responses are kept out too. Later simulations of the trip (pairs, the
-    final one) get the same correction."""
-    from .correction import PROJECT, project
-
-    raw = _CTX["delta_raw"]
-    if PROJECT:
-        maps = {}
-        for name in cands:
-            spec = SPECS[name]
-            if spec.param is not None:
-                maps[name] = _build_map(name, list(spec.grid), np.stack([stack(((name, v),)) for v in spec.grid]), d)
-        refine = [t for t in _refine_tasks(maps, d.block_trip.size, len(trips)) if t not in out]
-        for ti, items, o, err in _run_tasks(refine, workers) if refine else []:
-            if o is not None:
-                out[(ti, items)] = o
-    _CTX["delta"] = {}
-    for i, t in enumerate(trips):
-        delta = raw.get(id(t))
-        if delta is None:
-            continue
-        R0 = out[(i, ())][0]
-        if PROJECT:
-            diffs = [o[0] - R0 for (ti, items), o in out.items() if ti == i and items]
-            delta = project(delta, diffs, _weights([t], [R0.shape[0]]))
-        for key in [k for k in out if k[0] == i]:
-            out[key] = (out[key][0] - delta, out[key][1])
-        _CTX["delta"][id(t)] = delta
-
-
 def _run_tasks(tasks, workers):
     if workers <= 1 or len(tasks) < 4:
         return [_task(t) for t in tasks]
@@ -664,7 +629,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     if correction:
         from .correction import deltas
 
-        _CTX["delta_raw"] = deltas(loaded, veh, correction)  # subtracted after the maps (_apply_correction)
+        _CTX["delta"] = deltas(loaded, veh, correction)
         notes.append(f"the type's model correction (its district calibration, {correction.get('buses', '?')} buses) "
                      "is subtracted from every simulation's residuals")
     mapped = list(cands) + ([n for n in _nuisance_names() if n not in cands] if calibrate else [])
@@ -696,9 +661,6 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     def stack(items):
         return np.concatenate([out[(i, items)][0] for i in range(len(trips_k))])
 
-    if _CTX.get("delta_raw"):
-        _apply_correction(out, trips_k, cands, d, stack, workers)
-
     R0 = stack(())
     d.base = R0
     J0b = _J_blocks(R0, d)
@@ -727,8 +689,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         calib = {"nuisance": nuis, "R": R_cal}
     maps = {n: m for n, m in maps.items() if n in cands}
     # refine each parameterized map with one simulation at its fitted optimum
-    # (with a correction, simulated before it: _apply_correction)
-    refine = [t for t in _refine_tasks(maps, J0b.size, len(trips_k)) if t not in out]
+    refine = _refine_tasks(maps, J0b.size, len(trips_k))
     if refine:
         for ti, items, o, err in _run_tasks(refine, workers):
             if o is not None:
