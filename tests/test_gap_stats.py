@@ -128,19 +128,20 @@ def test_each_acceptance_condition_is_the_reason_a_case_is_rejected():
     assert 0.1 < small["heldout_shrink"] < D.MIN_SHRINK, small["heldout_shrink"]
     assert small["heldout_improvement_p05"] > 0 and small["param_outside_null_band"] and not small["accepted"]
     # (3) the bootstrap: the whole improvement sits in one block of each trip; every other block wants
-    # a value below the band and gets worse at the fitted one. Shrink, band (every refit lands
-    # outside it, above or below) pass: only the bootstrap's 5th percentile says no
+    # a smaller value (still above the band) and gets worse at the fitted one. Shrink, band (every
+    # refit lands beyond it on the cause's side) pass: only the bootstrap's 5th percentile says no
     spike = np.zeros(n)
     spike[(d.block_of == 2)] = 1.0
     spike[(d.block_of == 8)] = 1.0
 
     def lumpy(c):
-        return 8e7 * spike * (0.013 - c) + 1.25e5 * (1 - spike) * (0.005 - c) + noise
+        return 8e7 * spike * (0.016 - c) + 1.25e5 * (1 - spike) * (0.0105 - c) + noise
     lump = _single(d, "rolling_resistance", lumpy, lumpy(VEH.body.crr))
     assert lump["heldout_shrink"] >= D.MIN_SHRINK and lump["param_outside_null_band"]
     lo, hi = lump["param_interval"]["crr"]
     band = D.SPECS["rolling_resistance"].band(VEH)
-    assert hi < band[0] or lo > band[1] or (lo < band[0] and hi > band[1]), (lo, hi, band)
+    assert lo > band[1], (lo, hi, band)
+    assert lump["null_band_boot_share"] <= 0.1
     boot = lump["heldout_improvement_p05"]
     assert boot <= 0 and not lump["accepted"], boot
 
