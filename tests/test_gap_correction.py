@@ -64,12 +64,14 @@ def test_no_shared_structure_no_correction():
     assert "own" not in corr["beta"]
 
 
-def test_applied_residuals_are_the_residuals_less_the_prediction():
+def test_corrected_residuals_are_the_noise():
     rows = _rows(shared=_shared())
     corr = C.fit(rows, CH)
     X, R = rows[1][1], rows[1][2]
-    assert np.allclose(R - C.predict(corr, X, CH), R - C.predict(corr, X, CH))
-    assert C.apply(R, None, None, None, CH) is R  # no correction: the residuals untouched
+    P = C.predict(corr, X, CH)
+    assert P.shape == R.shape and np.all(P[:, 2] == 0)
+    # what is left of the shared channels is the noise (sd 1), not the structure (sd ~10)
+    assert np.std(R[:, 0] - P[:, 0]) < 1.2 < 5 < np.std(R[:, 0])
 
 
 def test_it_does_not_extrapolate_beyond_what_the_district_drove():

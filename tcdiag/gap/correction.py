@@ -212,13 +212,6 @@ def deltas(trips, veh, corr: dict) -> dict:
     return out
 
 
-def apply(R: np.ndarray, trip, sim: dict, corr: dict | None, channels) -> np.ndarray:
-    """The residuals ``R`` (n_obs, channels) of ``trip`` whose baseline simulation is ``sim``, corrected."""
-    if not corr:
-        return R
-    return R - predict(corr, features(trip, sim, R.shape[0]), channels)
-
-
 def check(corr) -> dict:
     """A correction as read from a calibration.json, checked (ValueError naming what is wrong)."""
     need = {"features", "mean", "scale", "lo", "hi", "beta"}
@@ -234,4 +227,4 @@ def check(corr) -> dict:
     return corr
 
 
-__all__ = ["features", "district_rows", "fit", "leave_out", "deltas", "predict", "apply", "check", "FEATURES", "RIDGES"]
+__all__ = ["features", "district_rows", "fit", "leave_out", "deltas", "predict", "check", "FEATURES", "RIDGES"]
