@@ -583,3 +583,32 @@ def test_a_buses_gap_diagnosis_reads_its_latest_trips(tmp_path, monkeypatch):
     seen.clear()
     I._run_gap(FakeStore(), I.default_settings(), "{}", 1, None, I._NoProgress())
     assert seen[0]["trip_keys"][-1] == "k10" and seen[0]["key"] != key
+
+
+def test_a_district_calibrated_by_an_older_method_is_calibrated_again(tmp_path, monkeypatch):
+    """The calibration's key carries its method (CAL_METHOD): a store calibrated before the type's
+    model correction existed is calibrated again, one calibrated by this method is not."""
+    import tcdiag.gap.calibrate as C
+    from tcdiag.fleet import ingest as I
+    from tcdiag.fleet.store import Store
+
+    calls = []
+
+    def calibrate(buses, **kw):
+        calls.append(sorted(buses))
+        raise C.CalibrationError("recorded")
+
+    monkeypatch.setattr(C, "calibrate", calibrate)
+    store = Store(tmp_path / "s", create=True)
+    runs = {("d", f"b{k}"): [{"key": f"k{k}", "source": f"/x/b{k}.log"}] for k in range(3)}
+    cdir = store.root / "calibration" / "district=d"
+    cdir.mkdir(parents=True)
+    (cdir / "vehicle.toml").write_text("")
+    (cdir / "calibration.json").write_text(json.dumps({"buses": 3, "values": {}}))
+    keys = sorted(f"k{k}" for k in range(3))
+    for method, calibrated in (("2", True), (I.CAL_METHOD, False)):
+        calls.clear()
+        (cdir / "key").write_text(I._key("calibration", method, "d", *keys, "{}"))
+        cals, failed = I._district_calibrations(store, I.default_settings(), "{}", runs, 1, I._NoProgress())
+        assert bool(calls) is calibrated, method
+        assert (set(failed) == {"d"}) is calibrated and (set(cals) == {"d"}) is not calibrated
