@@ -498,11 +498,19 @@ def test_gap_against_the_districts_own_calibration(fleet, tmp_path):
     for bus, eff in truth.items():
         if eff:
             assert got[bus] == "+".join(sorted(eff)), (bus, got)
+    from tcdiag.fleet.store import Store
+
+    rows = Store(store).gaps().to_pylist()
+    assert len(rows) == 3 and all(r["objective_floor_heldout"] and r["objective_floor_heldout"] > 0 for r in rows), rows
+    above = [r["objective_shrink_heldout_above_floor"] for r in rows]
+    # the bus with the effect lies above its type's floor (a clean one may not: then the plain rule, and null)
+    assert any(a is not None for a in above) and all(a is None or a <= 1.0 for a in above), above
     stamp = (cdir / "key").stat().st_mtime_ns
     s2 = ingest([src], store, workers=2, gap="district")
     assert s2["gap"]["done"] == 0 and s2["gap"]["skipped"] == 3 and (cdir / "key").stat().st_mtime_ns == stamp
     s3 = ingest([src], store, workers=2, gap=True)
     assert s3["gap"]["baseline"] == "preset" and s3["gap"]["done"] == 3 and s3["gap"]["calibrated"] == {}
+    assert all(r["objective_floor_heldout"] is None for r in Store(store).gaps().to_pylist())  # the preset has no floor
     with pytest.raises(FleetError, match="gap baseline"):
         ingest([src], store, workers=2, gap="fleet")
 

@@ -109,6 +109,8 @@ def bus_table(trips, gaps: dict) -> tuple[list[dict], dict]:
         r["gap_effects"] = gp["effects"] if gp else None
         r["gap_answer"] = (gp["answer"] if not gp["error"] else f"diagnosis failed: {gp['error']}") if gp else None
         r["gap_shrink_pct"] = 100 * gp["objective_shrink_heldout"] if gp and gp["objective_shrink_heldout"] is not None else None
+        above = gp.get("objective_shrink_heldout_above_floor") if gp else None  # null in a store of an older version
+        r["gap_shrink_above_floor_pct"] = 100 * above if above is not None else None
         r["gap_before_pct"] = gp["gap_before_pct"] if gp else None
         if gp and gp["effects"] and gp["effects"] not in ("none",):
             reasons.append(f"gap: {gp['effects']}")
@@ -273,7 +275,7 @@ Table: <a href="districts.csv">districts.csv</a>.</p>
 
 BUS_COLS = ["rank", "bus", "trips", "miles", "hours", "pack_kwh_per_mile", "kwh_per_mile", "vs_district_pct", "robust_z",
             "converter_loss_share_of_traction_pct", "engine_braking_share_of_traction_pct", "overrun_time_share_pct", "stands_out", "gap_effects",
-            "gap_shrink_pct", "gap_before_pct", "gap_answer", "first_date", "last_date"]
+            "gap_shrink_pct", "gap_shrink_above_floor_pct", "gap_before_pct", "gap_answer", "first_date", "last_date"]
 TRIP_COLS = ["bus", "date", "week", "start_utc", "source_rel", "duration_s", "distance_mi", "pack_kwh_per_mile", "kwh_per_mile",
              "battery_energy_wh", "pack_energy_wh", "converter_loss_wh", "engine_braking_wh", "overrun_time_share", "frames",
              "skipped_lines", "missing_signals", "key"]

@@ -87,7 +87,8 @@ GAP_SCHEMA = pa.schema([
     ("key", pa.string()), ("bus", pa.string()), ("district", pa.string()), ("trips", pa.int64()),
     ("trip_keys", pa.string()), ("effects", pa.string()), ("answer", pa.string()), ("fitted", pa.string()),
     ("gap_before_pct", pa.float64()), ("gap_after_pct", pa.float64()), ("shrink", pa.float64()),
-    ("objective_shrink_heldout", pa.float64()), ("kwh_per_mile_logged", pa.float64()),
+    ("objective_shrink_heldout", pa.float64()), ("objective_floor_heldout", pa.float64()),
+    ("objective_shrink_heldout_above_floor", pa.float64()), ("kwh_per_mile_logged", pa.float64()),
     ("kwh_per_mile_sim_before", pa.float64()), ("kwh_per_mile_sim_after", pa.float64()),
     ("holdout", pa.string()), ("error", pa.string()),
 ])

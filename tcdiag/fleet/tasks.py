@@ -207,6 +207,8 @@ def gap_task(spec: dict) -> dict:
         row.update(effects="+".join(S["effects"]), answer=S["answer"], fitted=json.dumps(S["fitted"], default=float),
                    gap_before_pct=gp.get("before_pct"), gap_after_pct=gp.get("after_pct"), shrink=gp.get("shrink"),
                    objective_shrink_heldout=gp.get("objective_shrink_heldout"),
+                   objective_floor_heldout=gp.get("objective_floor_heldout"),
+                   objective_shrink_heldout_above_floor=gp.get("objective_shrink_heldout_above_floor"),
                    kwh_per_mile_logged=gp.get("kwh_per_mile_logged"), kwh_per_mile_sim_before=gp.get("kwh_per_mile_sim_before"),
                    kwh_per_mile_sim_after=gp.get("kwh_per_mile_sim_after"), holdout=S.get("holdout"))
         status = "done"
