@@ -34,6 +34,8 @@ def gap_diagnose(
                                "objective above the type's floor (its calibration.json)"),
     correction: bool = typer.Option(True, "--correction/--no-correction", help="with a --vehicle from `gap calibrate`: subtract "
                                     "the type's model correction (its calibration.json) from every simulation's residuals"),
+    fit_form: bool = typer.Option(True, "--fit-form/--no-fit-form", help="without a --vehicle from `gap calibrate`: fit the "
+                                  "type's model form (converter capacity, inverter loss linear in torque) on these trips first"),
     as_json: bool = typer.Option(False, "--json", help="print gap.json"),
 ):
     """Simulate each trip on its logged speed (gear and lockup as logged), compare every logged
@@ -64,7 +66,7 @@ def gap_diagnose(
             with rd as tmp:
                 g = diagnose([str(t) for t in trips], vehicle=vehicle, effects=effects, holdout=ho, metric=metric,
                              dbc_paths=dbc or None, workers=workers, floor="auto" if floor else None,
-                             correction="auto" if correction else None)
+                             correction="auto" if correction else None, form="auto" if fit_form else None)
                 if tmp is not None:
                     from ..jobs.gap import write_gap
 

@@ -45,13 +45,22 @@ class CalibrationError(TcdiagError, ValueError):
 
 def _fit_bus(trips, veh: Vehicle, workers: int) -> dict:
     """The joint fit of :data:`PARAMS` on one bus's trips: {effect: value}."""
+    return fit_joint(trips, veh, PARAMS, workers)
+
+
+def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True) -> dict:
+    """The parameters ``names`` fitted jointly on all of one bus's trips over their whole search
+    ranges (response maps at each parameter's grid, superposed, coordinate descent): {name: value}.
+    ``align``: first move each trip's logged speed earlier by its lag (as the diagnosis does)."""
     from . import diagnose as D
 
-    trips = [D.advance_speed(t, D._speed_lag(t, veh)) for t in trips]
+    names = tuple(names)
+    if align:
+        trips = [D.advance_speed(t, D._speed_lag(t, veh)) for t in trips]
     D._CTX.clear()  # nothing of an earlier call (its trips' corrections) stays
     D._CTX.update(trips=trips, vehicle=veh, formulation="physical")
     tasks = [(i, ()) for i in range(len(trips))]
-    for name in PARAMS:
+    for name in names:
         tasks += [(i, ((name, v),)) for v in SPECS[name].grid for i in range(len(trips))]
     out = {}
     for ti, items, o, err in D._run_tasks(tasks, workers):
@@ -69,16 +78,16 @@ def _fit_bus(trips, veh: Vehicle, workers: int) -> dict:
                 np.array(btrip), D._weights(trips, n_obs), None)
     R0 = np.concatenate([out[(i, ())] for i in range(len(trips))])
     maps = {}
-    for name in PARAMS:
+    for name in names:
         grid = SPECS[name].grid
         Rs = np.stack([np.concatenate([out[(i, ((name, v),))] for i in range(len(trips))]) for v in grid])
         maps[name] = D._build_map(name, list(grid), Rs, d)
-    val = {n: float(SPECS[n].null(veh)) for n in PARAMS}
-    delta = {n: np.zeros_like(R0) for n in PARAMS}
+    val = {n: float(SPECS[n].null(veh)) for n in names}
+    delta = {n: np.zeros_like(R0) for n in names}
     for _ in range(ROUNDS):
-        for n in PARAMS:
+        for n in names:
             m = maps[n]
-            rest = R0 + sum(delta[k] for k in PARAMS if k != n)
+            rest = R0 + sum(delta[k] for k in names if k != n)
             J = np.array([float(D._J_blocks(rest + (m.at(q) - R0), d).sum()) for q in m.fine])
             q = float(m.fine[int(np.argmin(J))])
             val[n], delta[n] = q, m.at(q) - R0

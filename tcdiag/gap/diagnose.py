@@ -544,6 +544,48 @@ def _speed_lag(trip: Trip, veh: Vehicle) -> float:
     return best * dt
 
 
+# -- the type's model form, fitted on the bus when no district tells it ----------------------------
+
+FORM_PARAMS = ("converter_capacity", "motor_linear_loss")
+"""The parameters of a bus type's model form that are no effect of one bus (``calibration_only``
+in :data:`SPECS`): the drive converter's capacity and the inverter's loss linear in torque. A
+district calibration fits them on its buses; without one, :func:`_fit_form` fits them on the bus
+itself (docs/gap.md, method step 14)."""
+
+
+def _is_district(veh: Vehicle) -> bool:
+    """A vehicle written by ``gap calibrate`` (its description says so)."""
+    return "(tcdiag gap calibrate)" in (veh.description or "")
+
+
+def _fit_form(trips, veh: Vehicle, workers: int, notes: list) -> tuple:
+    """The type's model form (:data:`FORM_PARAMS`) on the bus's own trips: ``gap calibrate``'s
+    joint fit of one bus (the form *and* the library's parameters, over their whole ranges), of
+    which only the form is kept; the vehicle with it, and {name: {param, value, unit, preset}}
+    (None when a trip cannot be simulated: the vehicle stays). The library's parameters are fitted
+    beside it so that the form does not take what is theirs: fitted alone, the converter's capacity
+    took a 2.5 t payload on two low-speed trips whole (capacity 0.69, the payload then fitted at
+    −200 kg), since where the engine drives through the converter both set the motor's torque.
+    The effects are then mapped, fitted and scored as always, against that vehicle."""
+    from .calibrate import PARAMS, CalibrationError, calibrated_vehicle, fit_joint
+
+    try:
+        joint = fit_joint(trips, veh, PARAMS, workers, align=False)
+        vals = {n: joint[n] for n in FORM_PARAMS}
+    except CalibrationError as e:
+        notes.append(f"the type's model form is not fitted ({e}): the vehicle's own is used")
+        return veh, None
+    out = {n: {"param": SPECS[n].param, "value": float(v), "unit": SPECS[n].unit, "preset": float(SPECS[n].null(veh))}
+           for n, v in vals.items()}
+    notes.append("no district calibration: the type's model form is fitted on this bus's trips first ("
+                 + ", ".join(f"{n} {v:.3g} {SPECS[n].unit} (vehicle {float(SPECS[n].null(veh)):.3g})" for n, v in vals.items())
+                 + "); `gap calibrate` on the bus type's fleet fits it, and more, on the clean majority")
+    v2 = calibrated_vehicle(veh, vals, name=veh.name)
+    import dataclasses
+
+    return dataclasses.replace(v2, description=veh.description), out
+
+
 # -- the bus's own calibration: nuisance parameters within their null bands ----------------------
 
 NUISANCE_ROUNDS = 3
@@ -580,7 +622,7 @@ def _nuisance_fit(maps, R0, d, veh) -> dict:
 
 def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery_energy", dbc_paths=None,
              workers: int | None = None, seed: int = 0, pairs: bool = True, progress=None, calibrate: bool = True, align: bool = True,
-             floor="auto", correction="auto") -> GapResult:
+             floor="auto", correction="auto", form="auto") -> GapResult:
     """Diagnose the gap between the model and the logged trips of one bus.
 
     ``trips``: capture paths or :class:`Trip` objects; ``effects``: "all" or names; ``holdout``:
@@ -592,7 +634,10 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     is reported beside the plain one. "auto": the floor of the calibration a ``vehicle.toml`` path
     was written with (``tcdiag gap calibrate``), none for a preset; None: none. ``correction``: the
     type's model correction (:mod:`tcdiag.gap.correction`), subtracted from every simulation's
-    residuals; "auto" and None as for ``floor``.
+    residuals; "auto" and None as for ``floor``. ``form``: the type's model-form parameters
+    (:data:`FORM_PARAMS`, effects of no bus) fitted on the bus's own trips before any effect is
+    mapped, when no district calibration tells them (:func:`_fit_form`); "auto": unless a floor or a
+    correction is in use or the vehicle is a district calibration; True: always; None: never.
     """
     if isinstance(floor, str) and floor == "auto":
         from .calibrate import read_floor
@@ -623,6 +668,11 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         notes.append("one trip only: parameters are fitted and scored on contiguous time folds of it (no trip held out)")
     cands = _candidates(effects)
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
+    if isinstance(form, str) and form == "auto":
+        form = floor is None and not correction and not _is_district(veh)
+    form_fit = None
+    if form:
+        veh, form_fit = _fit_form(loaded, veh, workers, notes)
     rng = np.random.default_rng(seed)
     _CTX.clear()  # nothing of an earlier call (its trips' corrections) stays
     _CTX.update(trips=loaded, vehicle=veh, formulation="physical")
@@ -761,6 +811,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
 
     summary = _summary(trips_k, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
                        heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib, Fb)
+    summary["model_form"] = form_fit
     resid = _residual_table(trips_k, d, R0, R1)
     traces = {}
     for i, tr in enumerate(trips_k):
