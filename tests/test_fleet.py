@@ -620,3 +620,30 @@ def test_a_district_calibrated_by_an_older_method_is_calibrated_again(tmp_path, 
         cals, failed = I._district_calibrations(store, I.default_settings(), "{}", runs, 1, I._NoProgress())
         assert bool(calls) is calibrated, method
         assert (set(failed) == {"d"}) is calibrated and (set(cals) == {"d"}) is not calibrated
+
+
+def test_a_bus_diagnosed_by_an_older_method_is_diagnosed_again(tmp_path, monkeypatch):
+    """A bus's gap key carries the diagnosis's method (GAP_METHOD): a store whose buses were
+    diagnosed before a method change diagnoses them again; one diagnosed by this method does not."""
+    import pyarrow as pa
+
+    from tcdiag.fleet import ingest as I
+    from tcdiag.fleet.store import GAP_SCHEMA, TRIP_SCHEMA, Store, atomic_write_table
+
+    store = Store(tmp_path / "s", create=True)
+    src = tmp_path / "b0.log"
+    src.write_text("")
+    atomic_write_table(pa.Table.from_pylist([{"key": "k0", "bus": "b0", "district": "d", "date": "2025-10-01",
+                                              "start_utc": "2025-10-01T07:00:00Z", "source": str(src)}], schema=TRIP_SCHEMA),
+                       store.trip_path("k0"))
+    seen = []
+    monkeypatch.setattr(I.executor, "run", lambda fn, specs, **kw: seen.extend(specs) or [])
+    for method, again in (("3", True), (I.GAP_METHOD, False)):
+        old = I._key("gap", method, "k0", "{}")
+        for p in (store.root / "gap").glob("*.parquet"):
+            p.unlink()
+        atomic_write_table(pa.Table.from_pylist([{"key": old, "bus": "b0", "district": "d", "trips": 1}], schema=GAP_SCHEMA),
+                           store.gap_path(old))
+        seen.clear()
+        _, skipped, _, _ = I._run_gap(store, I.default_settings(), "{}", 1, None, I._NoProgress())
+        assert bool(seen) is again and skipped == (0 if again else 1), method

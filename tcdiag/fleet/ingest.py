@@ -290,7 +290,7 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
     for (district, bus), rs in runs.items():
         keys = [r["key"] for r in rs]
         cal = cals.get(district)
-        key = _key("gap", *keys, sjson) if cal is None else _key("gap", *keys, sjson, "district", cal["key"])
+        key = _key("gap", GAP_METHOD, *keys, sjson) if cal is None else _key("gap", GAP_METHOD, *keys, sjson, "district", cal["key"])
         if key in have:
             skipped += 1
             continue
@@ -308,6 +308,8 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
 GAP_TRIPS_PER_BUS = 6   # a bus's gap diagnosis reads its latest trips, not all of a year
 CAL_TRIPS_PER_BUS = 3   # a district's calibration reads each bus's latest trips, not all of a year
 CAL_MAX_BUSES = 15      # and at most this many buses (the median over them is the type)
+GAP_METHOD = "4"        # the diagnosis's method (4: the type's form fitted on a bus without a district): in a bus's
+#                         gap key, so a store's buses are diagnosed again when the method changes
 CAL_METHOD = "3"        # the calibration's method (2: + the type's floor, 3: + the model correction): in its key,
 #                         so a store's district is calibrated again when the method changes
 
