@@ -578,7 +578,7 @@ def _fit_form(trips, veh: Vehicle, workers: int, notes: list) -> tuple:
     out = {n: {"param": SPECS[n].param, "value": float(v), "unit": SPECS[n].unit, "preset": float(SPECS[n].null(veh))}
            for n, v in vals.items()}
     notes.append("no district calibration: the type's model form is fitted on this bus's trips first ("
-                 + ", ".join(f"{n} {v:.3g} {SPECS[n].unit} (vehicle {float(SPECS[n].null(veh)):.3g})" for n, v in vals.items())
+                 + ", ".join(f"{n} {v:.2f} {SPECS[n].unit} (the vehicle's {float(SPECS[n].null(veh)):.2f})" for n, v in vals.items())
                  + "); `gap calibrate` on the bus type's fleet fits it, and more, on the clean majority")
     v2 = calibrated_vehicle(veh, vals, name=veh.name)
     import dataclasses
