@@ -43,11 +43,6 @@ class CalibrationError(TcdiagError, ValueError):
     """The calibration cannot run as asked (the message says why)."""
 
 
-def _fit_bus(trips, veh: Vehicle, workers: int) -> dict:
-    """The joint fit of :data:`PARAMS` on one bus's trips: {effect: value}."""
-    return fit_joint(trips, veh, PARAMS, workers)
-
-
 def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True) -> dict:
     """The parameters ``names`` fitted jointly on all of one bus's trips over their whole search
     ranges (response maps at each parameter's grid, superposed, coordinate descent): {name: value}.
@@ -131,7 +126,7 @@ def calibrate(buses: dict, vehicle=None, dbc_paths=None, workers: int | None = N
     for k, (bus, trips) in enumerate(sorted(buses.items())):
         loaded = [t if isinstance(t, Trip) else load_trip(t, dbc_paths, vehicle=veh) for t in trips]
         trips_of[bus] = loaded
-        per_bus[bus] = _fit_bus(loaded, veh, workers)
+        per_bus[bus] = fit_joint(loaded, veh, PARAMS, workers)
         if progress:
             progress(k + 1, len(buses), bus)
     med = {n: float(np.median([v[n] for v in per_bus.values()])) for n in PARAMS}
@@ -222,5 +217,5 @@ def write_calibration(v: Vehicle, report: dict, out_dir) -> dict:
     return {"vehicle": str(out / "vehicle.toml"), "calibration": str(out / "calibration.json")}
 
 
-__all__ = ["group_by_bus", "calibrate", "calibrated_vehicle", "write_calibration", "read_floor", "read_correction", "vehicle_toml", "PARAMS",
+__all__ = ["group_by_bus", "calibrate", "fit_joint", "calibrated_vehicle", "write_calibration", "read_floor", "read_correction", "vehicle_toml", "PARAMS",
            "CalibrationError"]
