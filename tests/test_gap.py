@@ -47,7 +47,7 @@ def test_overrun_and_braking_named_and_the_gap_shrinks(ob):
     # the signature: the gap lies where the engine is dragged, locked coasting and overrun
     top = [(w["by"], w["bin"]) for w in s["where"][:3]]
     assert ("converter_state", "locked") in top
-    assert s["holdout"] == "leave-one-trip-out"
+    assert s["holdout"] == "four contiguous time folds"
     # the residuals table: per observation, both trips, logged and simulated before/after
     r = ob.residuals
     assert set(r.trip.unique()) == {p.name for p in OB}

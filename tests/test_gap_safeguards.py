@@ -338,12 +338,22 @@ def test_a_trip_with_too_little_driving_is_left_out_and_noted():
 # -- the folds, the singles' choice, one bus ------------------------------------------------------
 
 def test_folds_never_train_on_what_they_test():
-    """Leave-one-trip-out: each trip tested once, trained on the others only; one trip: four contiguous
-    time folds (neighbouring minutes are alike: an interleaved fold would score on its own neighbours);
-    named held-out files: those trips tested, the rest trained."""
+    """By default (auto), four contiguous time folds of every trip: each fold tests the same quarter
+    of each trip and trains on the other three quarters of all of them (neighbouring minutes are
+    alike: an interleaved fold would score on its own neighbours); leave-one-out: each trip tested
+    once, trained on the others only; named held-out files: those trips tested, the rest trained."""
     trips = [_trip(n, np.full(10, 5.0)) for n in ("a", "b", "c")]
-    d = _data((3, 4, 5), trips=trips)
-    folds, kind = D._folds(d, "auto", trips)
+    d = _data((4, 8, 5), trips=trips)
+    for ho in ("auto", "blocks"):
+        folds, kind = D._folds(d, ho, trips)
+        assert kind == "four contiguous time folds" and len(folds) == 4
+        for f, (train, test) in enumerate(folds):
+            assert not (train & test).any() and (train | test).all()
+            for i, nb in enumerate((4, 8, 5)):
+                own = np.flatnonzero(test & (d.block_trip == i)) - np.flatnonzero(d.block_trip == i)[0]
+                assert own.size >= 1 and (np.diff(own) == 1).all()  # a contiguous piece of every trip
+                assert own.tolist() == [k for k in range(nb) if min(k * 4 // nb, 3) == f]
+    folds, kind = D._folds(d, "leave-one-out", trips)
     assert kind == "leave-one-trip-out" and len(folds) == 3
     for i, (train, test) in enumerate(folds):
         assert not (train & test).any() and (train | test).all()
@@ -356,6 +366,8 @@ def test_folds_never_train_on_what_they_test():
     assert tests == [[0, 1], [2, 3], [4, 5], [6, 7]]
     for train, test in folds:
         assert not (train & test).any() and (train | test).all()
+    with pytest.raises(D.GapError, match="at least two trips"):
+        D._folds(d1, "leave-one-out", one)
     (train, test), = D._folds(d, ["/captures/b.log"], trips)[0]
     assert (test == (d.block_trip == 1)).all() and (train == (d.block_trip != 1)).all()
     with pytest.raises(D.GapError, match="some but not all"):
@@ -544,3 +556,56 @@ def test_a_second_effect_counts_only_beyond_its_band_on_the_causes_side(monkeypa
     assert c["v2"] == pytest.approx(CRR0 * factor, rel=0.05)
     assert c["remainder_shrink"] > 0.9 and c["p05"] > 0
     assert c["accepted"] is accepted
+
+
+# -- the ranking: each effect with the null bands' help ---------------------------------------------
+
+@pytest.mark.parametrize("crr_true, kw_true, offset", [(0.0089, 3.0, 0.6), (0.0086, 2.0, 0.6), (0.0086, 2.0, 1.0)])
+def test_effects_are_ranked_with_the_other_parameters_free_within_their_null_bands(crr_true, kw_true, offset):
+    """An accessory load of 2-3 kW on a bus whose tyres are at the type's upper edge (crr within the
+    null band): alone, rolling resistance takes the constant draw through its own mean and the tyres'
+    part and ranks first; with the other parameter free within its band beside each candidate, the
+    accessories rank first. The helped score is the world's own objective at the fold's fitted
+    values (the candidate over its range, the other within its band), on the held-out trip."""
+    d = _data()
+    w = World(d, crr_true=[crr_true] * 2, kw_true=[kw_true] * 2, noise=300.0, seed=3, offset=offset)
+    names = ("rolling_resistance", "accessory_load")
+    key = {"rolling_resistance": "crr", "accessory_load": "kw"}
+    maps = {n: w.map(n) for n in names}
+    R0 = _R(w())
+    J0b = D._J_blocks(R0, d)
+    rows = []
+    for n in names:
+        row, *_ = D._score_single(maps[n], d, J0b, _folds(d), np.random.default_rng(0), VEH)
+        rows.append(dict(row))
+    assert max(rows, key=lambda r: r["heldout_shrink"])["effect"] == "rolling_resistance"  # the plain score misranks
+    for row in rows:
+        n = row["effect"]
+        o = next(x for x in names if x != n)
+        row["heldout_shrink_helped"], after_b, fold_vals = D._helped_heldout(n, maps, R0, d, J0b, _folds(d), VEH)
+        lo, hi = D.SPECS[o].band(VEH)
+        after, tot = 0.0, 0.0
+        for i, vals in enumerate(fold_vals):  # fold i tests trip i
+            assert lo - 1e-12 <= vals[o] <= hi + 1e-12, (o, vals)
+            test = w.trip_of == i
+            after += w.J(test, **{key[k]: v for k, v in vals.items()})
+            tot += w.J(test)
+        assert row["heldout_shrink_helped"] == pytest.approx(1 - after / tot, rel=1e-6)
+        assert after_b[d.block_trip == 0].sum() == pytest.approx(w.J(w.trip_of == 0, **{key[k]: v for k, v in fold_vals[0].items()}), rel=1e-6)
+    assert D._rank(rows)[0]["effect"] == "accessory_load"
+
+
+def test_the_bands_help_is_fitted_on_the_training_trips_only():
+    """Two buses alike on trip 0 and unlike on trip 1 (tyres at either edge of their band, another
+    accessory load): the fold that trains on trip 0 fits the same values on both, the one that trains
+    on trip 1 does not."""
+    d = _data()
+    a = World(d, crr_true=[0.0089, 0.0089], kw_true=[3.0, 3.0], noise=300.0, seed=3, offset=0.6)
+    b = World(d, crr_true=[0.0089, 0.0072], kw_true=[3.0, 1.5], noise=300.0, seed=3, offset=0.6)
+    got = []
+    for w in (a, b):
+        maps = {n: w.map(n) for n in ("rolling_resistance", "accessory_load")}
+        R0 = _R(w())
+        got.append(D._helped_heldout("accessory_load", maps, R0, d, D._J_blocks(R0, d), _folds(d), VEH)[2])
+    assert got[0][0] != got[1][0], got  # fold 0 trains on trip 1: the buses differ there
+    assert got[0][1] == got[1][1], got  # fold 1 trains on trip 0, alike on both

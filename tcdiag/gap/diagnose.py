@@ -51,6 +51,8 @@ SHIFT_MASK_S = 1.5  # observations this close to a logged gear change are left o
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
+AUTO_HOLDOUT = os.environ.get("TCDIAG_AUTO_HOLDOUT", "blocks")  # "auto" holdout with two trips or more (see _folds)
+RANK_HELPED = os.environ.get("TCDIAG_RANK_HELPED", "1") == "1"  # rank by the held-out shrink with the null bands' help (_helped_heldout)
 EXPLAINS_MOST = 0.5  # an answer naming effects must remove at least half the held-out objective
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
@@ -345,7 +347,7 @@ def _folds(d: _Data, holdout, trips):
         return [(~test, test)], "held-out files"
     mode = holdout or "auto"
     if mode == "auto":
-        mode = "leave-one-out" if ntrip >= 2 else "blocks"
+        mode = AUTO_HOLDOUT if ntrip >= 2 else "blocks"
     if mode == "leave-one-out":
         if ntrip < 2:
             raise GapError("leave-one-out needs at least two trips")
@@ -425,9 +427,49 @@ def _score_single(m: _Map, d: _Data, J0b, folds, rng, veh):
     return row, d_b, after_b, fold_idx
 
 
+def _helped_heldout(name, maps, R0, d, J0b, folds, veh, rounds=2):
+    """The held-out shrink of ``name`` with the null bands' help: per fold, on its training blocks
+    only, ``name`` fitted over its whole range together with every *other* null-band parameter
+    within its band (superposed response maps, coordinate descent), the model then scored on the
+    fold's test blocks. What a candidate is ranked by (:func:`_rank`): a type's offsets within its
+    bands (tyres at the top of their spread, a drag area a tenth above the preset's) are then no
+    candidate's, and the candidate that wins is the one that explains what they leave. Returns the
+    shrink, the held-out J per block and, per fold, the fitted {effect: value}."""
+    others = [n for n in _nuisance_names() if n in maps and n != name]
+    m0, sp0 = maps[name], SPECS[name]
+    after_b = np.zeros(J0b.size)
+    test_all = np.zeros(J0b.size, bool)
+    fold_vals = []
+    for train, test in folds:
+        test_all |= test
+        delta = {n: np.zeros_like(R0) for n in others}
+        val = {n: float(SPECS[n].null(veh)) for n in others}
+        p0 = float(m0.fine[_fit_idx(m0.Jb, train)]) if sp0.param is not None else None
+        d0 = (m0.at(p0) if sp0.param is not None else m0.R[0]) - R0
+        for _ in range(rounds):
+            for n in others:
+                m, sp = maps[n], SPECS[n]
+                blo, bhi = sp.band(veh)
+                grid = m.fine[(m.fine >= max(blo, sp.lo)) & (m.fine <= min(bhi, sp.hi))]
+                grid = np.unique(np.concatenate([grid, [min(max(float(sp.null(veh)), sp.lo), sp.hi)]]))
+                rest = R0 + d0 + sum((delta[o] for o in others if o != n), np.zeros_like(R0))
+                J = [float(_J_blocks(rest + (m.at(q) - R0), d)[train].sum()) for q in grid]
+                val[n] = float(grid[int(np.argmin(J))])
+                delta[n] = m.at(val[n]) - R0
+            if sp0.param is not None:
+                rest = R0 + sum(delta.values(), np.zeros_like(R0))
+                J = [float(_J_blocks(rest + (m0.at(q) - R0), d)[train].sum()) for q in m0.fine]
+                p0 = float(m0.fine[int(np.argmin(J))])
+                d0 = m0.at(p0) - R0
+        after_b[test] = _J_blocks(R0 + d0 + sum(delta.values(), np.zeros_like(R0)), d)[test]
+        fold_vals.append({**({name: p0} if p0 is not None else {}), **val})
+    tot = J0b[test_all].sum()
+    return (float(1 - after_b[test_all].sum() / tot) if tot > 0 else 0.0), after_b, fold_vals
+
+
 def _rank(rows: list) -> list:
     """Candidates by their held-out shrink, best first (never by what they did on their own fit)."""
-    return sorted(rows, key=lambda r: -r["heldout_shrink"])
+    return sorted(rows, key=lambda r: -r.get("heldout_shrink_helped", r["heldout_shrink"]))
 
 
 def _pair_Jb(m1: _Map, m2: _Map, k1: int, d: _Data, R0):
@@ -737,6 +779,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         nuis = _nuisance_fit(maps, R0, d, veh)
         R_cal = R0 + sum((maps[n].at(v) - R0 for n, v in nuis.items()), np.zeros_like(R0))
         calib = {"nuisance": nuis, "R": R_cal}
+    allmaps = dict(maps)
     maps = {n: m for n, m in maps.items() if n in cands}
     # refine each parameterized map with one simulation at its fitted optimum
     refine = _refine_tasks(maps, J0b.size, len(trips_k))
@@ -755,6 +798,8 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     ranking, dbs = [], {}
     for name, m in maps.items():
         row, d_b, after_b, fidx = _score_single(m, d, J0b, folds, rng, veh)
+        if RANK_HELPED:
+            row["heldout_shrink_helped"], _, _ = _helped_heldout(name, {**allmaps, **maps}, R0, d, J0b, folds, veh)
         ranking.append(row)
         dbs[name] = (d_b, after_b, fidx)
     ranking = _rank(ranking)
