@@ -390,6 +390,27 @@ def test_a_rejected_single_is_never_the_answer_however_much_it_explains():
     assert chosen == ["accessory_load"] and second is None
 
 
+def test_the_answers_single_is_the_rankings_first_accepted_not_the_largest_alone():
+    """Both singles accepted; rolling resistance removes more held out alone, the accessory load ranks
+    first with the bands' help (as in the ranking test above): the answer follows the ranking, and
+    with the ranking reversed it follows that."""
+    d = _data()
+    w = World(d, crr_true=[0.0089] * 2, kw_true=[3.0] * 2, noise=300.0, seed=3, offset=0.6)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    by = {r["effect"]: r for r in ranking}
+    assert all(r["accepted"] for r in ranking)
+    assert by["rolling_resistance"]["heldout_shrink"] > by["accessory_load"]["heldout_shrink"]
+    for r in ranking:
+        r["heldout_shrink_helped"], _, _ = D._helped_heldout(r["effect"], maps, _R(w()), d, J0b, _folds(d), VEH)
+    ranking = D._rank(ranking)
+    assert ranking[0]["effect"] == "accessory_load"
+    for order in (ranking, ranking[::-1]):
+        chosen, second, _ = D._select(maps, dbs, order, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
+                                      np.random.default_rng(0), VEH, [], None)
+        assert chosen == [order[0]["effect"]] and second is None
+
+
 def test_trips_of_two_buses_are_refused():
     a, b, c = (_trip(n, np.full(10, 5.0)) for n in "abc")
     a.bus, b.bus, c.bus = "bus-1", "bus-1", "bus-2"

@@ -936,11 +936,13 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
     tot0 = J0b[test_all].sum()
     best = None  # (shrink, chosen, second, refined)
     by_name = {r["effect"]: r for r in ranking}
+    # the single: the first accepted in the ranking's order (step 15: with the bands' help), scored
+    # against the pairs by its own held-out shrink
     for r in ranking:
         if r["accepted"]:
             sh = 1 - dbs[r["effect"]][1][test_all].sum() / tot0 if tot0 > 0 else 0.0
-            if best is None or sh > best[0]:
-                best = (sh, [r["effect"]], None, {})
+            best = (sh, [r["effect"]], None, {})
+            break
     firsts = [r["effect"] for r in ranking[:BEAM] if r["heldout_shrink"] > 0] if pair_rows is not None else []
     tried, seen = [], set()
     for first in firsts:
