@@ -95,11 +95,15 @@ def gap_diagnose(
                   f"{gp['kwh_per_mile_sim_before']:.3f} -> {gp['kwh_per_mile_sim_after']:.3f}")
     t = Table(title="candidates (fitted on training trips, scored on held-out ones)")
     above = any(r.get("heldout_shrink_above_floor") is not None for r in s["ranking"])
-    for c in ("effect", "fitted", "held-out shrink") + (("above the type's floor",) if above else ()) + ("accepted",):
+    helped = any(r.get("heldout_shrink_helped") is not None for r in s["ranking"])
+    for c in ("effect", "fitted", "held-out shrink") + (("above the type's floor",) if above else ()) \
+            + (("ranked by: with the bands' help",) if helped else ()) + ("accepted",):
         t.add_column(c)
     for r in s["ranking"]:
         t.add_row(r["effect"], ", ".join(f"{k}={v:.4g}" for k, v in r["params"].items()) or "-", f"{r['heldout_shrink']:.2f}",
-                  *((f"{r['heldout_shrink_above_floor']:.2f}",) if above else ()), "yes" if r["accepted"] else "no")
+                  *((f"{r['heldout_shrink_above_floor']:.2f}",) if above else ()),
+                  *((f"{r['heldout_shrink_helped']:.2f}" if r.get("heldout_shrink_helped") is not None else "-",) if helped else ()),
+                  "yes" if r["accepted"] else "no")
     out.print(t)
     for w in s["where"][:3]:
         out.print(f"  where: {w['by']} = {w['bin']}: {100 * w['share_of_gap']:.0f} % of the gap in {100 * w['share_of_time']:.0f} % of the time")

@@ -104,7 +104,8 @@ def render(g, figs) -> str:
     rows = "\n".join(
         f"<tr><td>{html.escape(r['effect'])}</td><td>{html.escape(', '.join(f'{k} = {v:.4g}' for k, v in r['params'].items()) or '—')}</td>"
         f"<td>{html.escape(', '.join(f'[{a:.4g}, {b:.4g}]' for a, b in r['param_interval'].values()) or '—')}</td>"
-        f"<td>{r['train_shrink']:.2f}</td><td>{r['heldout_shrink']:.2f}</td><td>{'yes' if r['accepted'] else 'no'}</td></tr>"
+        f"<td>{r['train_shrink']:.2f}</td><td>{r['heldout_shrink']:.2f}</td><td>{_f(r.get('heldout_shrink_helped'), 2)}</td>"
+        f"<td>{'yes' if r['accepted'] else 'no'}</td></tr>"
         for r in s["ranking"])
     trips = "\n".join(
         f"<tr><td>{html.escape(t['trip'])}</td><td>{_f(t['miles'], 2)}</td><td>{_f(t['logged_wh'], 0)}</td><td>{_f(t['before_wh'], 0)}</td>"
@@ -129,7 +130,7 @@ Compared channels: {html.escape(', '.join(s['channels_compared']))}.</p>
 <tr><td>kWh/mi logged / simulated</td><td>{_f(gap['kwh_per_mile_logged'], 3)} / {_f(gap['kwh_per_mile_sim_before'], 3)}</td><td>{_f(gap['kwh_per_mile_logged'], 3)} / {_f(gap['kwh_per_mile_sim_after'], 3)}</td></tr>
 <tr><td>objective J (held out)</td><td>{_f(gap['objective_before'], 0)}</td><td>{_f(gap['objective_after_heldout'], 0)}</td></tr></table>
 <h2>Per trip</h2><table><tr><th>trip</th><th>mi</th><th>logged Wh</th><th>gap before Wh</th><th>gap after Wh</th><th>kWh/mi logged</th><th>sim before</th><th>sim after</th></tr>{trips}</table>
-<h2>Which effect</h2><table id="ranking"><tr><th>effect</th><th>fitted</th><th>90 % interval</th><th>train shrink</th><th>held-out shrink</th><th>accepted</th></tr>{rows}</table>
+<h2>Which effect</h2><table id="ranking"><tr><th>effect</th><th>fitted</th><th>90 % interval</th><th>train shrink</th><th>held-out shrink</th><th>held-out, with the bands' help (the ranking)</th><th>accepted</th></tr>{rows}</table>
 <h2>Where</h2><table id="where"><tr><th>by</th><th>bin</th><th>share of gap</th><th>share of time</th><th>battery Wh</th></tr>{where}</table>
 <h2>Top segments</h2><table><tr><th>trip</th><th>start s</th><th>end s</th><th>battery Wh</th></tr>{segs}</table>
 {''.join(fig_html)}
