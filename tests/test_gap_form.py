@@ -72,11 +72,15 @@ def test_the_form_fit_leaves_an_effect_to_the_library(buses):
     assert s["model_form"]["converter_capacity"]["value"] == pytest.approx(1.0, abs=0.12)
     assert s["effects"] == ["payload_mass"], s["ranking"][:3]
     assert s["fitted"]["payload_mass"]["value"] == pytest.approx(2500.0, rel=0.25)
+    # without a district the candidates are ranked with the null bands' help (step 15)
+    assert all(r.get("heldout_shrink_helped") is not None for r in s["ranking"])
+    assert [r["effect"] for r in s["ranking"]] == [r["effect"] for r in sorted(s["ranking"], key=lambda r: -r["heldout_shrink_helped"])]
 
 
 def test_a_district_calibration_keeps_its_own_form(buses, tmp_path):
     """A vehicle from `gap calibrate` carries the type's form, fitted on its clean majority: the
-    diagnosis does not fit it again on one bus (a floor or a correction in use says the same)."""
+    diagnosis does not fit it again on one bus (a floor or a correction in use says the same), nor
+    ranks its candidates with the null bands' help."""
     from tcdiag.gap.calibrate import calibrated_vehicle, vehicle_toml
     from tcdiag.gap.diagnose import _is_district, diagnose
 
@@ -88,5 +92,7 @@ def test_a_district_calibration_keeps_its_own_form(buses, tmp_path):
     assert _is_district(load_vehicle(p))
     s = diagnose(buses["wide"], vehicle=str(p), effects=["payload_mass"], **KW).summary
     assert s["model_form"] is None
+    # nor ranks with the bands' help, which stands in for the type's offsets a district knows
+    assert all(r.get("heldout_shrink_helped") is None for r in s["ranking"])
     s = diagnose(buses["wide"], vehicle=str(p), effects=["payload_mass"], form=True, **KW).summary
     assert s["model_form"] is not None

@@ -51,8 +51,8 @@ SHIFT_MASK_S = 1.5  # observations this close to a logged gear change are left o
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
-AUTO_HOLDOUT = os.environ.get("TCDIAG_AUTO_HOLDOUT", "blocks")  # "auto" holdout with two trips or more (see _folds)
-RANK_HELPED = os.environ.get("TCDIAG_RANK_HELPED", "1") == "1"  # rank by the held-out shrink with the null bands' help (_helped_heldout)
+AUTO_HOLDOUT = "blocks"  # "auto" holdout with two trips or more (see _folds)
+RANK_HELPED = True  # without a district, rank by the held-out shrink with the null bands' help (_helped_heldout)
 EXPLAINS_MOST = 0.5  # an answer naming effects must remove at least half the held-out objective
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
@@ -712,6 +712,9 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
     if isinstance(form, str) and form == "auto":
         form = floor is None and not correction and not _is_district(veh)
+    # the bands' help in the ranking (step 15) stands in for the type's calibration: a district's
+    # vehicle carries the type's offsets already, and there the help only adds free parameters
+    helped = RANK_HELPED and floor is None and not correction and not _is_district(veh)
     form_fit = None
     if form:
         veh, form_fit = _fit_form(loaded, veh, workers, notes)
@@ -798,7 +801,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     ranking, dbs = [], {}
     for name, m in maps.items():
         row, d_b, after_b, fidx = _score_single(m, d, J0b, folds, rng, veh)
-        if RANK_HELPED:
+        if helped:
             row["heldout_shrink_helped"], _, _ = _helped_heldout(name, {**allmaps, **maps}, R0, d, J0b, folds, veh)
         ranking.append(row)
         dbs[name] = (d_b, after_b, fidx)
