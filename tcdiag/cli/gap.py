@@ -24,7 +24,7 @@ def gap_diagnose(
     trips: List[Path] = typer.Argument(..., help="captures of one bus (any supported format); one is allowed (time folds)"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML the model starts from"),
     effects: str = typer.Option("all", "--effects", help="candidate effects: all, or names separated by commas"),
-    holdout: List[str] = typer.Option(["auto"], "--holdout", help="auto | leave-one-out | blocks | a trip file to hold out (repeat)"),
+    holdout: List[str] = typer.Option(["auto"], "--holdout", help="auto (= blocks: four time folds of every trip) | leave-one-out (whole trips) | blocks | a trip file to hold out (repeat)"),
     metric: str = typer.Option("battery_energy", "--metric", help="headline quantity: battery_energy or motor_energy"),
     dbc: List[Path] = typer.Option([], "--dbc", help="DBC file; repeat (default: the bundled DBCs)"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write gap.json, residuals.parquet and report.html here"),
@@ -124,7 +124,7 @@ def gap_validate(
                               "a bus simulator written apart from it (tcdiag.plant, docs/plant.md)"),
     district: int = typer.Option(0, "--district", help="calibrate on this many clean buses of the plant first and diagnose "
                                  "every case against the calibrated vehicle (gap calibrate; 0: the preset)", callback=_num(lo=0, hi=1000)),
-    holdout: str = typer.Option("auto", "--holdout", help="the diagnosis's held-out scheme: auto | leave-one-out | blocks"),
+    holdout: str = typer.Option("auto", "--holdout", help="the diagnosis's held-out scheme: auto (= blocks) | leave-one-out | blocks"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write validation.json here"),
     force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     as_json: bool = typer.Option(False, "--json", help="print the validation summary as JSON"),

@@ -18,8 +18,10 @@ Method (docs/gap.md):
    interpolated linearly between them, so the fit is a search over a fine grid of cheap
    evaluations; one more simulation at the optimum refines the map. Pairs use superposition of
    the single-effect changes (coordinate descent), verified by a real simulation of the pair.
-4. **Held out.** Parameters are fitted on training trips and scored on the held-out ones
-   (leave-one-trip-out; with one trip, four contiguous time folds). The held-out improvement is
+4. **Held out.** Parameters are fitted on training blocks and scored on the held-out ones (by
+   default four contiguous time folds of every trip; leave-one-trip-out on request; without a
+   district the candidates are ranked with the other null-band parameters free within their
+   bands, :func:`_helped_heldout`). The held-out improvement is
    tested by a bootstrap over 60-s blocks; the parameter's interval by a bootstrap of the fit.
 5. **Accepted** only when the held-out improvement's 5th percentile is above zero, it removes at
    least :data:`MIN_SHRINK` of the held-out J, and the fitted parameter lies outside the effect's
@@ -668,7 +670,8 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     """Diagnose the gap between the model and the logged trips of one bus.
 
     ``trips``: capture paths or :class:`Trip` objects; ``effects``: "all" or names; ``holdout``:
-    "auto", "leave-one-out", "blocks" or a list of trip files to hold out; ``metric``: the headline
+    "auto" (= "blocks": four contiguous time folds of every trip), "leave-one-out" or a list of
+    trip files to hold out; ``metric``: the headline
     quantity (battery_energy, motor_energy); ``workers``: simulation processes (default: cores);
     ``align``: move each trip's logged speed earlier by the lag it shows against the baseline
     simulation (:func:`_speed_lag`); ``floor``: the type's objective floor (:mod:`tcdiag.gap.floor`):
