@@ -419,6 +419,7 @@ def test_signals_written_during_the_decode_equal_one_write(tmp_path, monkeypatch
     decode — the same schema with its metadata, the same rows — also cut into many row groups."""
     import hashlib
 
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     import tcdiag.jobs.decode as jd
@@ -431,7 +432,17 @@ def test_signals_written_during_the_decode_equal_one_write(tmp_path, monkeypatch
     b = pq.read_table(tmp_path / "one" / "signals.parquet")
     assert a.schema.equals(b.schema, check_metadata=True)
     assert summary["rows_long"] == a.num_rows == b.num_rows > 10_000
-    pd.testing.assert_frame_equal(a.to_pandas(), b.to_pandas(), check_categorical=False)
+    # the same rows, column by column, dictionaries decoded (Arrow compares whole columns at once;
+    # pandas' assert_frame_equal walks 2.4 M categorical rows one by one: 100 s per case)
+    for name in b.column_names:
+        ca, cb = a.column(name), b.column(name)
+        if pa.types.is_dictionary(cb.type):
+            ca, cb = ca.cast(cb.type.value_type), cb.cast(cb.type.value_type)
+        assert ca.type == cb.type and ca.null_count == cb.null_count, name
+        if pa.types.is_floating(cb.type):  # NaN is a value here (Arrow's equals counts it unequal)
+            assert np.array_equal(ca.to_numpy(), cb.to_numpy(), equal_nan=True), name
+        else:
+            assert ca.equals(cb), name
     groups = pq.ParquetFile(tmp_path / "streamed" / "signals.parquet").metadata.num_row_groups
     assert groups >= (8 if flush_rows else 1)  # one per message when the flush size is small
     md = a.schema.metadata

@@ -292,7 +292,9 @@ def _near_shift(trip: Trip, n: int) -> np.ndarray:
 
 def _J_blocks(R, d: _Data):
     """J of each block for residual matrices R (..., n_obs, channels) -> (..., n_blocks)."""
-    z = np.nan_to_num(R * d.weights) ** 2
+    z = R * d.weights
+    np.multiply(z, z, out=z)
+    z[np.isnan(z)] = 0.0  # a channel not logged, a dropout (as np.nan_to_num, 4x faster: the fits' inner loop)
     per_obs = z.sum(axis=-1)
     nb = d.block_trip.size
     if per_obs.ndim == 1:
