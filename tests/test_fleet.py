@@ -505,6 +505,12 @@ def test_gap_against_the_districts_own_calibration(fleet, tmp_path):
     above = [r["objective_shrink_heldout_above_floor"] for r in rows]
     # the bus with the effect lies above its type's floor (a clean one may not: then the plain rule, and null)
     assert any(a is not None for a in above) and all(a is None or a <= 1.0 for a in above), above
+    # the district's report shows each bus's share above the floor, in per cent of the store's share
+    rep = report(store, tmp_path / "report")
+    table = {b["bus"]: b for d in rep["districts"] for b in d["buses_table"]}
+    for r in rows:
+        a, got = r["objective_shrink_heldout_above_floor"], table[r["bus"]]["gap_shrink_above_floor_pct"]
+        assert (got is None) if a is None else got == pytest.approx(100 * a), (r["bus"], a, got)
     stamp = (cdir / "key").stat().st_mtime_ns
     s2 = ingest([src], store, workers=2, gap="district")
     assert s2["gap"]["done"] == 0 and s2["gap"]["skipped"] == 3 and (cdir / "key").stat().st_mtime_ns == stamp

@@ -96,3 +96,26 @@ def test_a_district_calibration_keeps_its_own_form(buses, tmp_path):
     assert all(r.get("heldout_shrink_helped") is None for r in s["ranking"])
     s = diagnose(buses["wide"], vehicle=str(p), effects=["payload_mass"], form=True, **KW).summary
     assert s["model_form"] is not None
+
+
+def test_a_trip_the_model_cannot_run_leaves_the_vehicles_form_and_the_other_trip_diagnosed(buses):
+    """One of two trips carries a pack temperature one sample short of its drive (what a truncated
+    log can leave): the model refuses it. The form fit, which needs every trip, falls back to the
+    vehicle's own form and says so; the diagnosis leaves the trip out, says why, and goes on with
+    the other one, whose payload it still finds."""
+    import dataclasses
+
+    import numpy as np
+
+    from tcdiag.gap.diagnose import diagnose
+    from tcdiag.gap.trips import load_trip
+
+    base = load_vehicle(None)
+    good, bad = (load_trip(p, vehicle=base) for p in buses["heavy"])
+    bad = dataclasses.replace(bad, battery_temp_c=np.full(bad.n_steps - 1, 25.0))
+    s = diagnose([good, bad], effects=["payload_mass", "rolling_resistance"], **KW).summary
+    assert s["model_form"] is None
+    assert any("model form is not fitted" in n and "battery_temp_c" in n for n in s["notes"]), s["notes"]
+    assert [f["trip"] for f in s["failed_trips"]] == [bad.name] and "battery_temp_c" in s["failed_trips"][0]["error"]
+    assert [t["trip"] for t in s["trips"]] == [good.name]
+    assert s["effects"] == ["payload_mass"], s["ranking"][:2]
