@@ -205,10 +205,13 @@ def _trip(name, v, dt=1.0, p_w=20000.0):
                 None, None, np.zeros(n, int), np.zeros(n), 1.76e9)
 
 
-def _answer(chosen, heldout, r0=3000.0, r_cal=None):
+def _answer(chosen, heldout, r0=3000.0, r_cal=None, floor=None):
     """The summary of two 6-minute trips (2000 Wh logged each) whose baseline leaves ``r0`` W of battery
     power unexplained, an accepted model ``chosen`` removing ``heldout`` of the held-out objective, and a
-    calibration within the null bands leaving ``r_cal`` W: the gap is r0 / 200 % (r0 = 3000: 15 %)."""
+    calibration within the null bands leaving ``r_cal`` W: the gap is r0 / 200 % (r0 = 3000: 15 %).
+    ``floor``: the type's floor as a share of the baseline's objective in every block (None: none).
+    The model's residual is r0 (1 - heldout), so its objective is J0 (1 - heldout)², the share of the
+    part above a floor f is (1 - (1 - heldout)²) / (1 - f)."""
     trips = [_trip("a", np.full(361, 8.0)), _trip("b", np.full(361, 8.0))]
     d = _data(trips=trips)
     R0 = _R(np.full(d.trip_of.size, r0))
@@ -221,7 +224,7 @@ def _answer(chosen, heldout, r0=3000.0, r_cal=None):
     return D._summary(trips=trips, d=d, R0=R0, R1=R1, J0b=J0b, J1b=J1b, after_b=J1b, test_all=np.ones(J0b.size, bool),
                       ranking=ranking, pair_rows=[], chosen=list(chosen), final_items=final, metric="battery_energy",
                       heldout_shrink_total=heldout, fold_kind="leave-one-trip-out", notes=[], failed=[], veh=VEH,
-                      cands=["accessory_load"], second=None, calib=calib)
+                      cands=["accessory_load"], second=None, calib=calib, Fb=None if floor is None else floor * J0b)
 
 
 def test_the_gap_is_what_the_sketch_says():
@@ -229,17 +232,23 @@ def test_the_gap_is_what_the_sketch_says():
     assert s["gap"]["before_pct"] == pytest.approx(15.0) and s["gap"]["logged_wh"] == pytest.approx(4000.0)
 
 
-@pytest.mark.parametrize("heldout, r_cal, effects, partial", [
-    (0.50, None, ["accessory_load"], []),                  # half the held-out objective: a diagnosis
-    (0.90, None, ["accessory_load"], []),
-    (0.49, None, ["unexplained"], ["accessory_load"]),     # less: not the cause; 15 % left: unexplained
-    (0.49, 2380.0, ["none"], ["accessory_load"]),          # ... and the null bands reach 11.9 %: none
-    (0.49, 2420.0, ["unexplained"], ["accessory_load"]),   # ... they reach 12.1 % only: unexplained
+@pytest.mark.parametrize("heldout, r_cal, floor, effects, partial", [
+    # without the type's floor: 35 % of the held-out objective (EXPLAINS_MOST_NO_FLOOR)
+    (0.35, None, None, ["accessory_load"], []),               # a diagnosis
+    (0.90, None, None, ["accessory_load"], []),
+    (0.34, None, None, ["unexplained"], ["accessory_load"]),  # less: not the cause; 15 % left: unexplained
+    (0.34, 2380.0, None, ["none"], ["accessory_load"]),       # ... and the null bands reach 11.9 %: none
+    (0.34, 2420.0, None, ["unexplained"], ["accessory_load"]),  # ... they reach 12.1 % only: unexplained
+    # with a floor: half of what lies above it (EXPLAINS_MOST), whatever the plain share
+    (0.30, None, 0.10, ["accessory_load"], []),               # 0.51 / 0.9 = 0.57 above the floor; 0.30 plain
+    (0.20, None, 0.20, ["unexplained"], ["accessory_load"]),  # 0.36 / 0.8 = 0.45 above it, though over 0.35
 ])
-def test_an_accepted_model_explaining_under_half_is_not_a_diagnosis(heldout, r_cal, effects, partial):
-    s = _answer(["accessory_load"], heldout, r_cal=r_cal)
+def test_an_accepted_model_explaining_too_little_is_not_a_diagnosis(heldout, r_cal, floor, effects, partial):
+    s = _answer(["accessory_load"], heldout, r_cal=r_cal, floor=floor)
     assert s["effects"] == effects and s["partial_effects"] == partial, (s["effects"], s["notes"])
     assert s["unexplained"] == (effects == ["unexplained"])
+    if floor is not None:
+        assert s["gap"]["objective_shrink_heldout_above_floor"] == pytest.approx((1 - (1 - heldout) ** 2) / (1 - floor))
 
 
 @pytest.mark.parametrize("r0, r_cal, effects", [
@@ -420,7 +429,8 @@ def test_trips_of_two_buses_are_refused():
 
 
 @pytest.mark.parametrize("heldout, floor, effects", [
-    (0.40, None, ["unexplained"]),         # 40 % of the objective, no floor: not the cause
+    (0.30, None, ["unexplained"]),         # 30 % of the objective, no floor: not the cause
+    (0.40, None, ["accessory_load"]),      # 40 %, no floor: 35 % of it is enough (EXPLAINS_MOST_NO_FLOOR)
     (0.40, 0.30, ["accessory_load"]),      # 40 of the 70 % above the type's floor: 57 %, the cause
     (0.40, 0.10, ["unexplained"]),         # 40 of 90 %: 44 %, not
     (0.40, 1.20, ["unexplained"]),         # the bus is within its type's floor: the plain share decides

@@ -55,7 +55,8 @@ BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
 AUTO_HOLDOUT = "blocks"  # "auto" holdout with two trips or more (see _folds)
 RANK_HELPED = True  # without a district, rank by the held-out shrink with the null bands' help (_helped_heldout)
-EXPLAINS_MOST = 0.5  # an answer naming effects must remove at least half the held-out objective
+EXPLAINS_MOST = 0.5  # an answer naming effects must remove at least half the held-out objective above the type's floor
+EXPLAINS_MOST_NO_FLOOR = 0.35  # without a floor (no district): of the whole held-out objective (see _summary)
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
 RATIO_CALIBRATION = 0.03  # a tyre's rolling radius varies this much (wear 2-3 %, pressure, load): not an effect
@@ -1192,12 +1193,19 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     elif F_t is not None:
         notes.append(f"the held-out objective ({J0_t:.4g}) is within the type's floor ({F_t:.4g}): the plain shrink decides")
     partial = []
-    if chosen and explained < EXPLAINS_MOST:
+    # Without the type's floor the objective an answer must remove still holds the model-form error
+    # the floor would have taken out (the preset is not the bus's type), and half of all of it is
+    # more than a real effect reaches against the preset: on the independent plant the true single
+    # removes 0.37-0.43 of it (median), and with half, 13 of 43 singles of seeds 7 and 11 were named.
+    # The lower share was chosen on those two seeds: 25 of 43 named, and 14 of 17 causes outside the
+    # library still not named (at 0.30: 27 and 13); seed 13 was checked after (docs/gap.md, sixth session)
+    need = EXPLAINS_MOST if F_t is not None else EXPLAINS_MOST_NO_FLOOR
+    if chosen and explained < need:
         # not the cause; and the gap is `none` when what the bus's own variation reaches covers it
         small = cal_pct is None or abs(cal_pct) <= UNEXPLAINED_PCT
         partial, effects = list(chosen), (["none"] if small else ["unexplained"])
         notes.append(f"the best the library has ({' + '.join(chosen)}) removes only {100 * explained:.0f} % of the "
-                     f"held-out objective{' above the type’s floor' if above is not None else ''} (a cause needs {100 * EXPLAINS_MOST:.0f} %): "
+                     f"held-out objective{' above the type’s floor' if above is not None else ''} (a cause needs {100 * need:.0f} %): "
                      + (f"not a diagnosis, and the gap that remains within the null bands ({cal_pct if cal_pct is not None else float('nan'):+.1f} %) "
                         f"is under the {UNEXPLAINED_PCT:.0f} % that `unexplained` needs" if small else
                         "the gap is unexplained by the library; where_after shows where the remainder lies"))
