@@ -1196,9 +1196,10 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     # Without the type's floor the objective an answer must remove still holds the model-form error
     # the floor would have taken out (the preset is not the bus's type), and half of all of it is
     # more than a real effect reaches against the preset: on the independent plant the true single
-    # removes 0.37-0.43 of it (median), and with half, 13 of 43 singles of seeds 7 and 11 were named.
-    # The lower share was chosen on those two seeds: 25 of 43 named, and 14 of 17 causes outside the
-    # library still not named (at 0.30: 27 and 13); seed 13 was checked after (docs/gap.md, sixth session)
+    # removes 0.37-0.43 of it (median), and with half, 13 of 40 singles of seeds 7 and 11 were named.
+    # The lower share was chosen on those two seeds, the lowest that leaves at least 80 % of the causes
+    # outside the library unnamed: 23 of 40 named, 13 of 16 unnamed (at 0.30: 25 and 12). Seed 13,
+    # checked after: 6 -> 11 of 20 named, 8 of 8 unnamed (docs/gap.md, sixth session)
     need = EXPLAINS_MOST if F_t is not None else EXPLAINS_MOST_NO_FLOOR
     if chosen and explained < need:
         # not the cause; and the gap is `none` when what the bus's own variation reaches covers it
