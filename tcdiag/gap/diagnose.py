@@ -1193,13 +1193,9 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     elif F_t is not None:
         notes.append(f"the held-out objective ({J0_t:.4g}) is within the type's floor ({F_t:.4g}): the plain shrink decides")
     partial = []
-    # Without the type's floor the objective an answer must remove still holds the model-form error
-    # the floor would have taken out (the preset is not the bus's type), and half of all of it is
-    # more than a real effect reaches against the preset: on the independent plant the true single
-    # removes 0.37-0.43 of it (median), and with half, 13 of 40 singles of seeds 7 and 11 were named.
-    # The lower share was chosen on those two seeds, the lowest that leaves at least 80 % of the causes
-    # outside the library unnamed: 23 of 40 named, 13 of 16 unnamed (at 0.30: 25 and 12). Seed 13,
-    # checked after: 6 -> 11 of 20 named, 8 of 8 unnamed (docs/gap.md, sixth session)
+    # Without the type's floor the objective still holds the model-form error a floor would take
+    # out, and half of all of it is more than a real effect reaches against the preset; the lower
+    # share and how it was chosen (seeds 7 and 11, checked on 13): docs/gap.md step 9, sixth session
     need = EXPLAINS_MOST if F_t is not None else EXPLAINS_MOST_NO_FLOOR
     if chosen and explained < need:
         # not the cause; and the gap is `none` when what the bus's own variation reaches covers it
