@@ -138,11 +138,11 @@ def test_pair_heldout_refits_the_first_per_fold_and_fits_the_second_on_training_
 
 @pytest.mark.parametrize("crr_true, noise, why", [
     (0.00825, 300.0, "in its null band"),
-    (0.0090625, 7000.0, "a sliver of the remainder"),
+    (0.0090625, 9000.0, "a sliver of the remainder"),
 ])
 def test_a_pair_whose_first_is_not_needed_given_the_second_is_not_kept(monkeypatch, crr_true, noise, why):
     """An 8 kW accessory load on both trips and a rolling resistance that either lies inside its null
-    band or, outside it, explains under MIN_SHRINK of what the accessories leave. Forward from rolling
+    band or, outside it, explains under MIN_SHRINK_SECOND_NO_FLOOR of what the accessories leave. Forward from rolling
     resistance the accessories earn their place; backward, rolling resistance given the accessories
     does not. The pair scores better held out than the accessories alone, so only the backward check
     keeps it out: the answer is the accessories alone. (crr values on the fine grid.)"""
@@ -169,7 +169,7 @@ def test_a_pair_whose_first_is_not_needed_given_the_second_is_not_kept(monkeypat
         lo, hi = D.SPECS["rolling_resistance"].band(VEH)
         assert lo <= back["v2"] <= hi and back["remainder_shrink"] > D.MIN_SHRINK, back["remainder_shrink"]
     else:
-        assert 0 < back["remainder_shrink"] < D.MIN_SHRINK, back["remainder_shrink"]
+        assert 0 < back["remainder_shrink"] < D.MIN_SHRINK_SECOND_NO_FLOOR, back["remainder_shrink"]
     notes = []
     pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
     chosen, second, refined = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1,
@@ -466,7 +466,7 @@ def test_with_the_types_floor_a_second_effect_is_scored_on_what_lies_above_it(mo
     the whole remainder can be half of what lies above the floor, and then it is accepted; with a
     lower floor the same gain is not."""
     d = _data()
-    w = World(d, crr_true=[0.0090625] * 2, kw_true=[8.0, 8.0], noise=7000.0, seed=7, offset=0.0)
+    w = World(d, crr_true=[0.0090625] * 2, kw_true=[8.0, 8.0], noise=9000.0, seed=7, offset=0.0)
     monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
     names = ["rolling_resistance", "accessory_load"]
     maps, dbs, ranking, J0b = _scored(w, names, d)
@@ -481,7 +481,7 @@ def test_with_the_types_floor_a_second_effect_is_scored_on_what_lies_above_it(mo
 
     plain = back()
     rs = plain["remainder_shrink"]
-    assert 0 < rs < D.MIN_SHRINK and not plain["accepted"] and plain["p05"] > 0
+    assert 0 < rs < D.MIN_SHRINK_SECOND_NO_FLOOR and not plain["accepted"] and plain["p05"] > 0
     assert plain["remainder_shrink_above_floor"] is None
     for above, accepted in ((0.5, True), (0.2, False)):
         d.floor_b = after1_b * (1 - rs / above)  # the floor under which `above` of the rest is the gain
@@ -492,6 +492,34 @@ def test_with_the_types_floor_a_second_effect_is_scored_on_what_lies_above_it(mo
     d.floor_b = after1_b * 1.5  # the first left less than the floor: the plain share decides
     c = back()
     assert c["remainder_shrink_above_floor"] is None and not c["accepted"]
+
+
+@pytest.mark.parametrize("noise", [7000.0, 8000.0])
+def test_without_a_floor_a_second_effect_needs_less_of_the_whole_remainder(monkeypatch, noise):
+    """A gain between the two shares (0.175 and 0.25 of what the accessories leave): without the
+    type's floor the remainder still holds the model-form error, and the second effect's share is
+    MIN_SHRINK_SECOND_NO_FLOOR of all of it, so it is accepted; with a floor of zero the same gain
+    is the share above the floor, and the floor's rule, MIN_SHRINK, refuses it."""
+    d = _data()
+    w = World(d, crr_true=[0.0090625] * 2, kw_true=[8.0, 8.0], noise=noise, seed=7, offset=0.0)
+    monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
+    maps, dbs, ranking, J0b = _scored(w, ["rolling_resistance", "accessory_load"], d)
+    folds, test_all = _folds(d), np.ones(J0b.size, bool)
+    m2 = maps["accessory_load"]
+    v2 = float(m2.fine[D._fit_idx(m2.Jb, test_all)])
+
+    def back():
+        return D._with_first(m2, v2, "accessory_load", "rolling_resistance", d, J0b, folds, test_all, [None, None], 1,
+                             np.random.default_rng(0), VEH, dbs["accessory_load"][1])
+
+    assert D.MIN_SHRINK_SECOND_NO_FLOOR == pytest.approx(D.MIN_SHRINK * D.EXPLAINS_MOST_NO_FLOOR / D.EXPLAINS_MOST)
+    plain = back()
+    rs = plain["remainder_shrink"]
+    assert D.MIN_SHRINK_SECOND_NO_FLOOR <= rs < D.MIN_SHRINK and plain["p05"] > 0, rs
+    assert plain["accepted"] and plain["remainder_shrink_above_floor"] is None
+    d.floor_b = np.zeros(J0b.size)
+    c = back()
+    assert c["remainder_shrink_above_floor"] == pytest.approx(rs) and not c["accepted"]
 
 
 def test_every_switch_is_tried_as_a_second_effect_whatever_superposition_says(monkeypatch):

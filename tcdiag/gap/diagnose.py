@@ -53,6 +53,7 @@ SHIFT_MASK_S = 1.5  # observations this close to a logged gear change are left o
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
+MIN_SHRINK_SECOND_NO_FLOOR = 0.175  # a pair's second effect without a floor: of the first's whole remainder (see _with_first)
 AUTO_HOLDOUT = "blocks"  # "auto" holdout with two trips or more (see _folds)
 RANK_HELPED = True  # without a district, rank by the held-out shrink with the null bands' help (_helped_heldout)
 EXPLAINS_MOST = 0.5  # an answer naming effects must remove at least half the held-out objective above the type's floor
@@ -917,6 +918,10 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     gshr = float(gain_b[test_all].sum() / rem) if rem > 0 else 0.0
     # with the type's floor, the share of the first's remainder *above* it (what an effect can reach)
     g_rule, g_above = _explained(rem, rem - gain_b[test_all].sum(), None if d.floor_b is None else d.floor_b[test_all].sum())
+    # Without the type's floor the remainder still holds the model-form error the floor would take
+    # out, most of it once the first effect is fitted: the share is scaled as the answer's rule is
+    # (EXPLAINS_MOST_NO_FLOOR / EXPLAINS_MOST); docs/gap.md step 4, seventh session
+    need = MIN_SHRINK if d.floor_b is not None else MIN_SHRINK_SECOND_NO_FLOOR
     C = _boot_counts(J0b.size, rng, blocks=test_all)
     p05 = float(np.percentile(C @ gain_b, 5))
     ka = _fit_idx(cm.Jb, np.ones(J0b.size, bool))
@@ -925,15 +930,16 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     if spec2.param and spec2.band is not None:
         ok_band = spec2.beyond_band(veh, p2)  # beyond the band on the cause's side
     return {"effect": name, "with": first_name, "remainder_shrink": gshr, "remainder_shrink_above_floor": g_above, "p05": p05,
-            "accepted": bool(p05 > 0 and g_rule >= MIN_SHRINK and ok_band), "v1": v1, "v2": p2, "after_b": after_b,
+            "accepted": bool(p05 > 0 and g_rule >= need and ok_band), "v1": v1, "v2": p2, "after_b": after_b,
             "fold_params": fold_p2}
 
 
 def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh, notes, pair_rows=None):
     """Forward selection from each of the :data:`BEAM` best singles, then backward: a pair is kept
     only when each of its effects earns its place given the other (held-out gain on the other's
-    remainder, p05 > 0, at least MIN_SHRINK, parameter outside the null band); among the models
-    that pass (singles accepted on their own, pairs), the one with the largest held-out shrink of J.
+    remainder, p05 > 0, at least MIN_SHRINK of it — MIN_SHRINK_SECOND_NO_FLOOR without the type's
+    floor —, parameter outside the null band); among the models that pass (singles accepted on
+    their own, pairs), the one with the largest held-out shrink of J.
 
     Why a beam and not the best single: when the cause is a pair whose effects interact (the overrun
     converter sets the impeller balance that engine braking acts through), neither effect alone
