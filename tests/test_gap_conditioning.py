@@ -112,3 +112,45 @@ def test_battery_power_weighs_less_where_the_motor_turns_fast():
     tr2 = _trip(n)
     tr2.logged["battery_terminal_power_w"] = np.zeros(n)
     assert (D._weights([tr2], [100])[:, D.ALL_CHANNELS.index("battery_terminal_power_w")] == 1 / 1500.0).all()
+
+
+def test_a_capture_without_eec3_takes_the_presets_friction_line(tmp_path):
+    """An engine that sends no EEC3 (nominal friction percent torque, SPN 514): the logged engine
+    is still followed, its net torque the indicated torque (EEC1) less the preset's friction line,
+    as the analysis takes it (analysis.analyze.engine_net_torque), and the trip says so. Before,
+    the engine was dropped and the model's controller decided where it drives (on a clean bus of
+    the independent plant the objective was 4 times larger). The bundled fixture's engine has the
+    preset's friction, so its EEC3 and the line agree within its 1 % quantization; a preset with
+    another line moves the net torque by exactly the difference of the lines."""
+    import dataclasses
+    import lzma
+    from pathlib import Path
+
+    from tcdiag.gap.trips import load_trip
+    from tcdiag.vehicle.params import load_vehicle
+
+    fix = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "wvu_suburban_baseline.log.xz"
+    full = load_trip(fix)
+    lines = [ln for ln in lzma.open(fix, "rt") if " 18FEDF00#" not in ln]  # EEC3 (PGN 65247, SA 0)
+    assert len(lines) < sum(1 for _ in lzma.open(fix, "rt"))
+    p = tmp_path / "no_eec3.log"
+    p.write_text("".join(lines))
+    veh = load_vehicle()
+    tr = load_trip(p, vehicle=veh)
+    assert tr.engine is not None and any("EEC3 SPN 514) not logged" in n for n in tr.notes), tr.notes
+    ref = tr.engine["reference_torque_nm"]
+    assert ref == full.engine["reference_torque_nm"]
+    d = tr.engine["net_torque_nm"] - full.engine["net_torque_nm"]
+    assert np.nanmax(np.abs(d)) < 0.02 * ref, np.nanmax(np.abs(d))
+    e = veh.engine
+    other = dataclasses.replace(veh, engine=dataclasses.replace(e, friction_a_nm=e.friction_a_nm + 30.0,
+                                                                  friction_b_nm_per_rpm=e.friction_b_nm_per_rpm * 2))
+    tr2 = load_trip(p, vehicle=other)
+    w = tr.engine["speed_rpm"]
+    np.testing.assert_allclose(tr.engine["net_torque_nm"] - tr2.engine["net_torque_nm"],
+                               30.0 + e.friction_b_nm_per_rpm * w, rtol=1e-9, atol=1e-9)
+    # without EEC1 (the indicated torque) there is no logged engine to follow
+    lines = [ln for ln in lines if " 0CF00400#" not in ln]
+    p.write_text("".join(lines))
+    tr3 = load_trip(p, vehicle=veh)
+    assert tr3.engine is None and any("EEC1) not logged" in n for n in tr3.notes), tr3.notes

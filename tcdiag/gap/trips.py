@@ -183,7 +183,7 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
     if locked is None:
         notes.append("lockup (ETC1) not logged: the simulation locks by the preset's schedule")
     grade = _grade(col, v, tt, grid_s, notes)
-    engine = _engine(col, vehicle, notes)
+    engine = _engine(col, w, vehicle, notes)
     tb = col("battery_temp_c")
     if tb is not None:
         tb = _fill(tb)
@@ -220,24 +220,34 @@ def _fill(x):
     return out
 
 
-def _engine(col, vehicle, notes):
+def _engine(col, w, vehicle, notes):
     """The logged engine per step: speed and net (brake) torque, actual minus friction percent torque
-    (EEC1 SPN 513, EEC3 SPN 514) of the reference torque (EC1 SPN 544, else the preset's); None
-    without them (then the model's controller decides where the engine drives, noted)."""
-    w, ind, fr = col("engine_speed_rpm"), col("engine_torque_pct"), col("engine_friction_torque_pct")
-    if w is None or ind is None or fr is None or not (np.isfinite(ind).any() and np.isfinite(fr).any()):
-        notes.append("engine percent torques (EEC1/EEC3) not logged: the model's controller decides where the engine drives")
-        return None
-    ref = col("engine_reference_torque_nm")
-    if ref is not None and np.isfinite(ref).any():
-        r = float(np.nanmedian(ref))
-    else:
-        from ..vehicle.params import load_vehicle
+    (EEC1 SPN 513, EEC3 SPN 514) of the reference torque (EC1 SPN 544, else the preset's: the
+    analysis's :func:`~tcdiag.analysis.analyze.reference_torque`, one definition for both). Without
+    EEC3 the preset's friction line stands in, as in the analysis's
+    :func:`~tcdiag.analysis.analyze.engine_net_torque`; None without EEC1 (then the model's
+    controller decides where the engine drives, noted)."""
+    from ..analysis.analyze import reference_torque
 
-        veh = vehicle if vehicle is not None and not isinstance(vehicle, str) else load_vehicle(vehicle)
-        r = float(veh.engine.reference_torque_nm)
-    net = (ind - fr) * r / 100.0
-    return {"speed_rpm": _mid(w), "net_torque_nm": _mid(net), "reference_torque_nm": r}
+    sp, ind, fr = col("engine_speed_rpm"), col("engine_torque_pct"), col("engine_friction_torque_pct")
+    if sp is None or ind is None or not np.isfinite(ind).any():
+        notes.append("engine percent torque (EEC1) not logged: the model's controller decides where the engine drives")
+        return None
+    from ..vehicle.params import load_vehicle
+
+    veh = vehicle if vehicle is not None and not isinstance(vehicle, str) else load_vehicle(vehicle)
+    r, _ = reference_torque(w, veh)
+    if fr is None or not np.isfinite(fr).any():
+        # an engine that does not broadcast EEC3 (or sends SPN 514 as not available): without the
+        # friction the indicated torque is not what the engine delivers, and dropping the engine
+        # altogether left the model's controller to decide (a clean bus's objective 4x larger)
+        e = veh.engine
+        net = ind * r / 100.0 - (e.friction_a_nm + e.friction_b_nm_per_rpm * sp)
+        notes.append("nominal friction torque (EEC3 SPN 514) not logged: net engine torque = indicated torque "
+                     "(EEC1) − the preset's friction line")
+    else:
+        net = (ind - fr) * r / 100.0
+    return {"speed_rpm": _mid(sp), "net_torque_nm": _mid(net), "reference_torque_nm": r}
 
 
 def _grade(col, v, tt, grid_s, notes):
