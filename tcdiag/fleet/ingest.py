@@ -309,7 +309,7 @@ GAP_TRIPS_PER_BUS = 6   # a bus's gap diagnosis reads its latest trips, not all 
 CAL_TRIPS_PER_BUS = 3   # a district's calibration reads each bus's latest trips, not all of a year
 CAL_MAX_BUSES = 15      # and at most this many buses (the median over them is the type)
 GAP_METHOD = "7"        # the diagnosis's method (5: time folds, ranked with the bands' help; 6: 35 % without a floor;
-#                         7: a second effect's 17.5 % without a floor): in a bus's
+#                         7: a second effect's 17.5 % without a floor, the engine followed without EEC3): in a bus's
 #                         gap key, so a store's buses are diagnosed again when the method changes
 CAL_METHOD = "3"        # the calibration's method (2: + the type's floor, 3: + the model correction): in its key,
 #                         so a store's district is calibrated again when the method changes
