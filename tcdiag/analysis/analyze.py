@@ -258,6 +258,13 @@ def reference_torque(w, veh: Vehicle, notes: list | None = None):
     return preset, f"vehicle preset: {preset:.0f} N·m (no EC1 on the bus)"
 
 
+def friction_line_nm(veh: Vehicle, rpm):
+    """The preset engine's friction line a + b·rpm (N·m): what stands in for EEC3's nominal friction
+    torque (SPN 514) when a capture lacks it (here and in the gap diagnosis's trips)."""
+    e = veh.engine
+    return e.friction_a_nm + e.friction_b_nm_per_rpm * rpm
+
+
 def engine_net_torque(w, veh: Vehicle, notes: list):
     """Net (brake) engine torque from J1939, N·m, or None.
 
@@ -274,8 +281,7 @@ def engine_net_torque(w, veh: Vehicle, notes: list):
     if fric is not None:
         return (etq - np.nan_to_num(fric, nan=0.0)) * ref / 100.0, "EEC1 indicated − EEC3 friction (SPN 513 − 514)"
     eng = _col(w, "engine_speed_rpm")
-    e = veh.engine
-    f_nm = (e.friction_a_nm + e.friction_b_nm_per_rpm * np.nan_to_num(eng, nan=0.0)) if eng is not None else 0.0
+    f_nm = friction_line_nm(veh, np.nan_to_num(eng, nan=0.0)) if eng is not None else 0.0
     notes.append("nominal friction torque (EEC3 SPN 514) missing: net engine torque = indicated torque − the preset's friction line")
     return etq * ref / 100.0 - f_nm, "EEC1 indicated − preset friction"
 

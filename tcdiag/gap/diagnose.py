@@ -920,7 +920,7 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     g_rule, g_above = _explained(rem, rem - gain_b[test_all].sum(), None if d.floor_b is None else d.floor_b[test_all].sum())
     # Without the type's floor the remainder still holds the model-form error the floor would take
     # out, most of it once the first effect is fitted: the share is scaled as the answer's rule is
-    # (EXPLAINS_MOST_NO_FLOOR / EXPLAINS_MOST); docs/gap.md step 4, seventh session
+    # (EXPLAINS_MOST_NO_FLOOR / EXPLAINS_MOST); docs/gap.md step 6
     need = MIN_SHRINK if d.floor_b is not None else MIN_SHRINK_SECOND_NO_FLOOR
     C = _boot_counts(J0b.size, rng, blocks=test_all)
     p05 = float(np.percentile(C @ gain_b, 5))

@@ -227,7 +227,7 @@ def _engine(col, w, vehicle, notes):
     EEC3 the preset's friction line stands in, as in the analysis's
     :func:`~tcdiag.analysis.analyze.engine_net_torque`; None without EEC1 (then the model's
     controller decides where the engine drives, noted)."""
-    from ..analysis.analyze import reference_torque
+    from ..analysis.analyze import friction_line_nm, reference_torque
 
     sp, ind, fr = col("engine_speed_rpm"), col("engine_torque_pct"), col("engine_friction_torque_pct")
     if sp is None or ind is None or not np.isfinite(ind).any():
@@ -238,11 +238,9 @@ def _engine(col, w, vehicle, notes):
     veh = vehicle if vehicle is not None and not isinstance(vehicle, str) else load_vehicle(vehicle)
     r, _ = reference_torque(w, veh)
     if fr is None or not np.isfinite(fr).any():
-        # an engine that does not broadcast EEC3 (or sends SPN 514 as not available): without the
-        # friction the indicated torque is not what the engine delivers, and dropping the engine
-        # altogether left the model's controller to decide (a clean bus's objective 4x larger)
-        e = veh.engine
-        net = ind * r / 100.0 - (e.friction_a_nm + e.friction_b_nm_per_rpm * sp)
+        # an engine that does not broadcast EEC3 (or sends SPN 514 as not available): the indicated
+        # torque less the preset's friction line, not the engine dropped (docs/gap.md step 1)
+        net = ind * r / 100.0 - friction_line_nm(veh, sp)
         notes.append("nominal friction torque (EEC3 SPN 514) not logged: net engine torque = indicated torque "
                      "(EEC1) − the preset's friction line")
     else:
