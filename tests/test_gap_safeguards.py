@@ -512,7 +512,7 @@ def test_without_a_floor_a_second_effect_needs_less_of_the_whole_remainder(monke
         return D._with_first(m2, v2, "accessory_load", "rolling_resistance", d, J0b, folds, test_all, [None, None], 1,
                              np.random.default_rng(0), VEH, dbs["accessory_load"][1])
 
-    assert D.MIN_SHRINK_SECOND_NO_FLOOR == pytest.approx(D.MIN_SHRINK * D.EXPLAINS_MOST_NO_FLOOR / D.EXPLAINS_MOST)
+    assert D.MIN_SHRINK_SECOND_NO_FLOOR == pytest.approx(0.175)  # a quarter, scaled as the answer's half (0.35 / 0.5)
     plain = back()
     rs = plain["remainder_shrink"]
     assert D.MIN_SHRINK_SECOND_NO_FLOOR <= rs < D.MIN_SHRINK and plain["p05"] > 0, rs

@@ -53,11 +53,13 @@ SHIFT_MASK_S = 1.5  # observations this close to a logged gear change are left o
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
-MIN_SHRINK_SECOND_NO_FLOOR = 0.175  # a pair's second effect without a floor: of the first's whole remainder (see _with_first)
 AUTO_HOLDOUT = "blocks"  # "auto" holdout with two trips or more (see _folds)
 RANK_HELPED = True  # without a district, rank by the held-out shrink with the null bands' help (_helped_heldout)
 EXPLAINS_MOST = 0.5  # an answer naming effects must remove at least half the held-out objective above the type's floor
 EXPLAINS_MOST_NO_FLOOR = 0.35  # without a floor (no district): of the whole held-out objective (see _summary)
+# a pair's second effect without a floor: of the first's whole remainder, the quarter scaled as the
+# answer's half is (0.175; see _with_first)
+MIN_SHRINK_SECOND_NO_FLOOR = MIN_SHRINK * EXPLAINS_MOST_NO_FLOOR / EXPLAINS_MOST
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
 RATIO_CALIBRATION = 0.03  # a tyre's rolling radius varies this much (wear 2-3 %, pressure, load): not an effect
