@@ -72,6 +72,44 @@ def test_missing_signals_are_worked_around(name):
     assert _accuracy(a2, t, sim) >= acc_full - 0.02
 
 
+
+def test_without_the_transmissions_gear_or_lockup_the_speeds_tell_them(name="wvu_suburban_overrun_braking"):
+    """No ETC2: the gear is the one ETC1's input/output shaft ratio matches; no ETC1 at all (no
+    lockup bit, no shaft speeds): the output speed is the motor's over its reduction, and lockup is
+    where the engine turns with the turbine (within 1 % for 1 s, above idle). Before, a capture
+    without ETC1 had no sample classified locked: its states agreed with the truth in 63-66 % of
+    the samples and its engine braking was 13-28 % of the truth's (WVU suburban, UDDS-HDV; the
+    test runs the first, docs/analysis.md gives both)."""
+    t, sim = _truth(name)
+    conv = t["ledger"]["converter"]
+    kw = dict(drive_model=conv["drive"], overrun_model=conv["overrun"])
+    full, _, _ = analyze_capture(FIX / f"{name}.log.xz", **kw)
+    acc_full = _accuracy(full, t, sim)
+    eb = t["ledger"]["sinks"]["engine_braking_wh"]
+    a, _, _ = analyze_capture(FIX / f"{name}.log.xz", drop=("gear_current",), **kw)
+    assert a.capabilities["gear"] == "inferred (input/output shaft speed ratio)"
+    moving = full.states.vehicle_speed_kph.to_numpy() > 5
+    assert np.mean(a.states.gear.to_numpy()[moving] == full.states.gear.to_numpy()[moving]) > 0.97
+    assert _accuracy(a, t, sim) >= acc_full - 0.002
+    etc1 = ("tc_lockup_engaged", "trans_input_speed_rpm", "trans_output_speed_rpm", "shift_in_process")
+    b, _, _ = analyze_capture(FIX / f"{name}.log.xz", drop=etc1, **kw)
+    assert b.capabilities["lockup"].startswith("inferred")
+    assert any("lockup state (ETC1) missing: inferred" in n for n in b.notes), b.notes
+    lk, lk0 = b.states.locked.to_numpy(), full.states.locked.to_numpy()
+    assert lk0.mean() > 0.1 and np.mean(lk == lk0) > 0.98
+    # an idling engine that meets the turbine's speed (a no-flow moment, overrun's start) is not locked
+    from tcdiag.vehicle.params import load_vehicle
+    idle = load_vehicle().engine.idle_rpm
+    assert not (lk & ~lk0 & (full.states.engine_speed_rpm.to_numpy() < idle + 100)).any()
+    assert _accuracy(b, t, sim) >= acc_full - 0.02
+    assert b.ledger["engine_braking_wh"] == pytest.approx(eb, rel=0.05)
+    # with no gear either, the gear a lockup matches is taken: still within a few % of the truth
+    c, _, _ = analyze_capture(FIX / f"{name}.log.xz", drop=etc1 + ("gear_current",), **kw)
+    assert c.capabilities["lockup"].startswith("inferred (engine speed = output speed")
+    assert _accuracy(c, t, sim) >= acc_full - 0.03
+    assert c.ledger["engine_braking_wh"] == pytest.approx(eb, rel=0.10)
+
+
 @needs_shared(not (REAL / "j1939_truck_1.log").exists(), reason=f"the real truck capture is not at {REAL / 'j1939_truck_1.log'} (the shared data beside the checkout)")
 def test_real_truck_capture_gives_a_clear_report(tmp_path):
     # the bundled J1939 DBC matches the truck by PGN: engine speed, vehicle speed, no converter signals
@@ -202,8 +240,9 @@ def test_eec1_is_indicated_torque_and_engine_braking_still_found():
 def test_accuracy_where_the_analysis_could_be_wrong(tmp_path):
     """A bus whose shift and lockup calibration is not the preset's (+3 mph, lockup at 30 mph),
     with 0.3 ms send jitter and 0.2 % dropped frames, analyzed with the CLI's default converter
-    models. Measured (docs/analysis.md): with the logged gear the states agree 98-99 %; without
-    gear and input speed (gear inferred from the preset's schedule, which is wrong for this bus)
+    models. Measured (docs/analysis.md): with the logged gear the states agree 98-99 %, and the same
+    without ETC2 (the gear from the shaft speeds); without gear and input speed (gear inferred from
+    the preset's schedule, which is wrong for this bus)
     88-92 %, engine braking -15 %; the model choice moves the loss by about +20-35 %."""
     from tcdiag.vehicle.params import load_vehicle
     from tcdiag.synth.capture import synth_capture
@@ -230,6 +269,11 @@ def test_accuracy_where_the_analysis_could_be_wrong(tmp_path):
     assert agree(a) >= 0.97
     assert a.ledger["converter_loss_wh"] == pytest.approx(T["converter_loss_wh"], rel=0.05)
     assert a.ledger["engine_braking_wh"] == pytest.approx(T["sinks"]["engine_braking_wh"], rel=0.05)
+    # without ETC2 the input/output shaft ratio gives this bus's own gear, where its schedule is not the preset's
+    own = analyze_capture(tmp_path / "c.log", drop=("gear_current",), **truth_models)[0]
+    assert own.capabilities["gear"] == "inferred (input/output shaft speed ratio)"
+    assert agree(own) >= agree(a) - 0.002
+    assert own.ledger["engine_braking_wh"] == pytest.approx(T["sinks"]["engine_braking_wh"], rel=0.05)
     blind = analyze_capture(tmp_path / "c.log", drop=("trans_input_speed_rpm", "gear_current"), **truth_models)[0]
     assert any("inferred" in n for n in blind.notes)  # the analysis says its gear is a guess
     assert 0.80 <= agree(blind) < agree(a)
@@ -238,3 +282,37 @@ def test_accuracy_where_the_analysis_could_be_wrong(tmp_path):
     assert agree(default) >= 0.97
     shift = default.ledger["converter_loss_wh"] / T["converter_loss_wh"] - 1
     assert 0.10 < shift < 0.50, shift  # the analysis's main uncertainty: which converter model
+
+
+def test_an_eec3_missing_at_some_samples_takes_the_friction_line_there():
+    """EEC3's nominal friction (SPN 514) missing at some samples (before its first frame, a gap in
+    its frames, a not-available value) while EEC1's indicated torque is there: the preset's friction
+    line stands in at those samples, as it does for a capture with no EEC3 at all, and the gap
+    diagnosis's logged engine is the same torque (one definition). Before, the analysis took the
+    friction as 0 there (the net torque overstated by 60-100 N·m) and the gap left the engine out."""
+    from tcdiag.analysis.analyze import engine_net_torque, friction_line_nm
+    from tcdiag.gap.trips import _engine
+    from tcdiag.vehicle.params import load_vehicle
+
+    veh = load_vehicle()
+    n = 400
+    rpm = np.linspace(800.0, 2000.0, n)
+    ind = np.linspace(10.0, 90.0, n)
+    fric = np.full(n, 8.0)
+    fric[100:160] = np.nan  # frames lost
+    fric[:5] = np.nan  # before the first frame
+    w = {"timestamp_s": np.arange(n) * 0.1, "engine_speed_rpm": rpm, "engine_torque_pct": ind,
+         "engine_friction_torque_pct": fric}
+    notes = []
+    net, src = engine_net_torque(w, veh, notes)
+    ref = veh.engine.reference_torque_nm
+    ok = np.isfinite(fric)
+    np.testing.assert_allclose(net[ok], (ind[ok] - 8.0) * ref / 100.0)
+    np.testing.assert_allclose(net[~ok], ind[~ok] * ref / 100.0 - friction_line_nm(veh, rpm[~ok]))
+    assert np.all(friction_line_nm(veh, rpm[~ok]) > 20.0)  # what taking 0 would have overstated
+    assert src.startswith("EEC1 indicated − EEC3") and any("missing at 16.2%" in x for x in notes), notes
+    gap_notes = []
+    eng = _engine(lambda c: np.asarray(w[c], float) if c in w else None, w, veh, gap_notes)
+    mid = 0.5 * (net[1:] + net[:-1])
+    np.testing.assert_allclose(eng["net_torque_nm"], mid)
+    assert any("missing at 16.2%" in x for x in gap_notes), gap_notes

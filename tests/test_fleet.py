@@ -653,3 +653,21 @@ def test_a_bus_diagnosed_by_an_older_method_is_diagnosed_again(tmp_path, monkeyp
         seen.clear()
         _, skipped, _, _ = I._run_gap(store, I.default_settings(), "{}", 1, None, I._NoProgress())
         assert bool(seen) is again and skipped == (0 if again else 1), method
+
+
+def test_a_trip_analyzed_by_an_older_method_is_analyzed_again(small, tmp_path, monkeypatch):
+    """A trip's key carries the analysis's method (ANALYSIS_METHOD): after a change of method a
+    store's trips are analyzed again (the gear and lockup a capture without ETC2 or ETC1's bit is
+    given changed its states); by the same method they are skipped."""
+    from tcdiag.fleet import ingest as I
+
+    src, ref = small
+    seen = []
+    monkeypatch.setattr(I.executor, "run", lambda fn, specs, **kw: seen.extend(specs) or [])
+    for method, again in ((I.ANALYSIS_METHOD, False), (I.ANALYSIS_METHOD + "-next", True)):
+        store = tmp_path / f"store-{again}"
+        shutil.copytree(ref, store)
+        monkeypatch.setattr(I, "ANALYSIS_METHOD", method)
+        seen.clear()
+        s = ingest([src], store, workers=1)
+        assert len(seen) == (9 if again else 0) and s["skipped"] == (0 if again else 9), (method, s["skipped"])

@@ -154,3 +154,49 @@ def test_a_capture_without_eec3_takes_the_presets_friction_line(tmp_path):
     p.write_text("".join(lines))
     tr3 = load_trip(p, vehicle=veh)
     assert tr3.engine is None and any("EEC1) not logged" in n for n in tr3.notes), tr3.notes
+
+
+def test_without_etc2_or_the_lockup_bit_the_simulation_follows_the_logged_speeds(tmp_path):
+    """A capture without ETC2 (the current gear) or without ETC1 (the lockup bit): the gap's
+    simulation follows what the logged speeds say, not the preset's schedule. The gear is the one
+    ETC1's input/output shaft speed ratio matches (held through a shift), lockup is where the engine
+    turns with the turbine. Checked against the capture's own ETC2 and ETC1 on a vehicle whose shift
+    schedule is not the bus's (upshifts 4 mph later), where the schedule would be wrong between
+    shift points; outside 1.5 s of a logged gear change (what the objective leaves out, step 2c)
+    the gear is the logged one."""
+    import dataclasses
+    import lzma
+    from pathlib import Path
+
+    from tcdiag.gap.trips import load_trip
+    from tcdiag.vehicle.params import load_vehicle
+
+    fix = Path(__file__).resolve().parents[1] / "fixtures" / "candumps" / "udds_hdv_overrun_braking.log.xz"
+    veh = load_vehicle()
+    d = veh.driveline
+    other = dataclasses.replace(veh, driveline=dataclasses.replace(
+        d, upshift_mph=tuple(u + 4.0 for u in d.upshift_mph), downshift_mph=tuple(x + 4.0 for x in d.downshift_mph)))
+    full = load_trip(fix, vehicle=other)
+    lines = list(lzma.open(fix, "rt"))
+    (tmp_path / "no_etc2.log").write_text("".join(ln for ln in lines if " 18F00503#" not in ln))  # ETC2, SA 3
+    (tmp_path / "no_etc1.log").write_text("".join(ln for ln in lines if " 0CF00203#" not in ln))  # ETC1, SA 3
+    g0 = np.nan_to_num(full.gear)
+    moving = full.v[:-1] > 1.0
+    ch = np.flatnonzero(np.diff(g0) != 0)
+    far = np.min(np.abs(np.arange(g0.size)[:, None] - ch[None, :]), axis=1) * np.median(np.diff(full.t)) > 1.5
+    sel = moving & far
+    tr = load_trip(tmp_path / "no_etc2.log", vehicle=other)
+    assert any("input/output shaft speed ratio" in n for n in tr.notes), tr.notes
+    assert np.mean(np.round(tr.gear[sel]) == g0[sel]) > 0.999
+    assert (np.round(tr.gear[moving]) != g0[moving]).mean() < 0.03  # the rest: within a shift
+    # what the schedule alone would have given (the simulation before): wrong in a good part of it
+    from tcdiag.analysis.analyze import _schmitt_gear
+    from tcdiag.units import MPH
+    sched = _schmitt_gear(full.v[:-1] / MPH, other)
+    assert (sched[sel] != g0[sel]).mean() > 0.05
+    tr1 = load_trip(tmp_path / "no_etc1.log", vehicle=other)
+    assert any("locks where the engine turns with the turbine" in n for n in tr1.notes), tr1.notes
+    l0 = np.nan_to_num(full.locked) > 0.5
+    l1 = np.nan_to_num(tr1.locked) > 0.5
+    assert l0.mean() > 0.2 and np.mean(l0 == l1) > 0.99
+    np.testing.assert_array_equal(tr1.gear, full.gear)  # ETC2 is there

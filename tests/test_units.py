@@ -146,14 +146,15 @@ def test_net_engine_torque_without_eec3_is_indicated_minus_the_presets_friction(
 
 
 def test_net_engine_torque_with_eec3_is_indicated_minus_the_logged_friction():
-    from tcdiag.analysis.analyze import engine_net_torque
+    from tcdiag.analysis.analyze import engine_net_torque, friction_line_nm
 
     veh = _veh()
     pct = np.array([0.0, 10.0, 50.0, 100.0])
-    fric = np.array([6.0, 7.0, np.nan, 12.0])  # a friction sample missing: none subtracted there
+    fric = np.array([6.0, 7.0, np.nan, 12.0])  # a friction sample missing: the preset's line stands in there
     got, src = engine_net_torque({"engine_torque_pct": pct, "engine_friction_torque_pct": fric,
                                   "engine_speed_rpm": np.full(4, 1200.0)}, veh, [])
     want = (pct - np.array([6.0, 7.0, 0.0, 12.0])) / 100.0 * veh.engine.reference_torque_nm
+    want[2] -= friction_line_nm(veh, 1200.0)
     np.testing.assert_allclose(got, want, rtol=1e-12)
     assert got[0] < 0 and "EEC3" in src
 

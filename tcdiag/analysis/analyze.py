@@ -7,11 +7,18 @@ Input is the decoded wide table (one column per canonical signal on a fixed grid
   motor speed over its reduction) times the gear ratio of the current gear (ETC2); with no gear
   either, the gear is inferred (below). Never from the vehicle speed alone: that would rest on the
   preset's tire radius, final drive and shift schedule at once.
-* **gear inference**: the bus's own shift schedule applied to the vehicle speed (with its hysteresis),
-  corrected wherever the speeds pin the gear: with lockup engaged the engine turns with the turbine,
-  so the gear is the one whose ratio brings the output speed to the engine speed. Failure cases:
-  a different shift schedule (another calibration, kick-down, manual hold), and grade or load shifts;
-  then the inferred gear is wrong between shift points, which shows as a jump of the speed ratio.
+* **gear inference** (no ETC2): where ETC1 logs both shaft speeds, the gear is the one whose ratio the
+  input/output speed ratio matches (within 3 %, output above 100 rpm); during a shift (the ratio
+  between two gears) the last matched gear is held. Without the input speed: the bus's own shift
+  schedule applied to the vehicle speed (with its hysteresis), corrected wherever the speeds pin the
+  gear: with lockup engaged the engine turns with the turbine, so the gear is the one whose ratio
+  brings the output speed to the engine speed. Failure cases of the schedule: a different shift
+  schedule (another calibration, kick-down, manual hold), and grade or load shifts; then the inferred
+  gear is wrong between shift points, which shows as a jump of the speed ratio.
+* **lockup inference** (no ETC1 lockup bit): locked where the engine turns with the turbine, within
+  1 %, for at least 1 s, 200 rpm or more above idle (a converter in drive slips more than that, one
+  in overrun or at idle is not above idle); with the gear inferred too, the turbine is the output
+  speed times any gear's ratio, and the gear matched is the gear.
 * **state** per sample: regime 1 (SR below the coupling point), regime 2, regime 3 (SR above 1),
   locked (ETC1 lockup engaged), no-flow (|SR − 1| below 0.5 %: no torque either way), neutral (gear
   0), unknown (a needed speed is missing); a separate ``shifting`` column flags ETC1's shift in
@@ -144,6 +151,67 @@ class _Speeds:
     sources: dict
 
 
+GEAR_MATCH = 0.03  # a shaft-speed ratio within 3 % of a gear's ratio is that gear (a shift is between two)
+SHAFT_MIN_RPM = 100.0  # output shaft speed below which its ratio is not read (1/8-rpm steps, a stop)
+LOCK_MATCH = 0.01  # engine and turbine within 1 %: a converter in drive slips more, at the coupling point 2-5 %
+LOCK_HOLD_S = 1.0  # ... held this long
+LOCK_ABOVE_IDLE_RPM = 200.0  # ... this far above idle (an idling engine meets a slow turbine in passing)
+
+
+def gear_from_shafts(w_in, w_out, mph, veh: Vehicle):
+    """The gear from ETC1's input and output shaft speeds (rad/s), where their ratio is a gear's
+    (within :data:`GEAR_MATCH`); while the ratio lies between gears (a shift) the last matched gear is
+    held; at a stop, below :data:`SHAFT_MIN_RPM` of output speed and before the first match, the
+    shift schedule's gear. Returns the gear per sample (float, 1-based)."""
+    ratios = np.asarray(veh.driveline.gear_ratios)
+    g = _schmitt_gear(mph, veh) if mph is not None else np.ones(w_out.size)
+    ok = np.isfinite(w_in) & np.isfinite(w_out) & (w_out > SHAFT_MIN_RPM * RPM) & (w_in > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dev = np.abs(np.log(np.where(ok, w_in / np.where(ok, w_out, 1.0), 1.0)[:, None] / ratios[None, :]))
+    best = np.argmin(dev, axis=1)
+    pinned = ok & (dev[np.arange(best.size), best] < np.log1p(GEAR_MATCH))
+    idx = np.maximum.accumulate(np.where(pinned, np.arange(best.size), -1))
+    hold = ok & ~pinned & (idx >= 0)
+    g = g.copy()
+    g[pinned] = best[pinned] + 1
+    g[hold] = best[idx[hold]] + 1
+    return g
+
+
+def _runs_at_least(mask, k: int):
+    """``mask`` with its runs of True shorter than ``k`` samples set False."""
+    m = np.asarray(mask, bool)
+    if k <= 1 or not m.any():
+        return m
+    d = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    out = np.zeros_like(m)
+    for a, b in zip(starts[ends - starts >= k], ends[ends - starts >= k]):
+        out[a:b] = True
+    return out
+
+
+def infer_lockup(w_e, w_t_by_gear, dt_s: float, veh: Vehicle):
+    """Lockup where the engine turns with the turbine (see module doc). ``w_t_by_gear``: the turbine
+    speed per sample, shape (n,) when the gear is known, (n, gears) for every gear when it is not.
+    Returns (locked 0/1 per sample, the matched gear per sample: 1-based, 0 where not locked)."""
+    wt = np.asarray(w_t_by_gear, float)
+    wt2 = wt[:, None] if wt.ndim == 1 else wt
+    ok = np.isfinite(w_e)[:, None] & np.isfinite(wt2) & (wt2 > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dev = np.where(ok, np.abs(np.log(np.where(ok, w_e[:, None] / np.where(ok, wt2, 1.0), 1.0))), np.inf)
+    best = np.argmin(dev, axis=1)
+    close = (dev[np.arange(best.size), best] < np.log1p(LOCK_MATCH)) & \
+        (np.nan_to_num(w_e, nan=0.0) > (veh.engine.idle_rpm + LOCK_ABOVE_IDLE_RPM) * RPM)
+    k = max(int(round(LOCK_HOLD_S / dt_s)), 1) if dt_s > 0 else 1
+    # a run must hold one gear: a change of the matched gear starts a new run
+    locked = np.zeros(best.size, bool)
+    for gi in np.unique(best[close]):
+        locked |= _runs_at_least(close & (best == gi), k)
+    gear = np.where(locked, best + 1, 0) if wt.ndim == 2 else np.where(locked, 1, 0)
+    return locked.astype(float), gear
+
+
 def _speeds(w, veh: Vehicle, n: int, notes: list) -> _Speeds:
     """Step 1: impeller, output and turbine speeds, road speed and gear, with the fallbacks."""
     d = veh.driveline
@@ -166,23 +234,31 @@ def _speeds(w, veh: Vehicle, n: int, notes: list) -> _Speeds:
     if mph is None and w_out is not None:
         mph = w_out / d.final_drive * veh.body.wheel_radius_m / MPH
         notes.append("vehicle speed (CCVS1) missing: taken from the output shaft speed")
+    t = np.asarray(w["timestamp_s"], float) if "timestamp_s" in w else None
+    dt_s = float(np.median(np.diff(t))) if t is not None and t.size > 1 else 0.1
     locked = _col(w, "tc_lockup_engaged")
-    if locked is None:
-        notes.append("lockup state (ETC1) missing: no sample is classified locked")
-    locked_b = (np.nan_to_num(locked, nan=0.0) > 0.5) if locked is not None else np.zeros(n, bool)
+    lock_src = "ETC1 lockup engaged" if locked is not None else None
     sh = _col(w, "shift_in_process")
     shifting = np.nan_to_num(sh, nan=0.0) > 0.5 if sh is not None else np.zeros(n, bool)
+    tis = _col(w, "trans_input_speed_rpm")
     gear = _col(w, "gear_current")
     gear_src = "ETC2 current gear"
     if gear is None:
-        if mph is not None:
+        if tis is not None and w_out is not None:
+            gear = gear_from_shafts(tis * RPM, w_out, mph, veh)
+            gear_src = "inferred (input/output shaft speed ratio)"
+            notes.append("current gear (ETC2) missing: inferred from ETC1's input/output shaft speed ratio "
+                         "(the last matched gear held through a shift)")
+        elif mph is not None:
+            if locked is None and w_e is not None and w_out is not None:
+                locked, lk_gear = infer_lockup(w_e, w_out[:, None] * ratios[None, :], dt_s, veh)
+                lock_src = "inferred (engine speed = output speed × a gear's ratio, held 1 s)"
             gear = infer_gear(w_out, w_e, mph, locked, veh)
             gear_src = "inferred (shift schedule, corrected by lockup speeds)"
             notes.append("current gear (ETC2) missing: inferred from the vehicle speed with the bus's shift schedule, "
                          "corrected by the engine/output speed ratio wherever lockup is engaged")
         else:
             gear_src = None
-    tis = _col(w, "trans_input_speed_rpm")
     if tis is not None:
         w_t, t_src = tis * RPM, "ETC1 input shaft speed"
     elif w_out is not None and gear is not None:
@@ -193,8 +269,17 @@ def _speeds(w, veh: Vehicle, n: int, notes: list) -> _Speeds:
         notes.append("transmission input speed (ETC1) missing: turbine speed = output speed × gear ratio")
     else:
         w_t, t_src = None, None
+    if locked is None and w_e is not None and w_t is not None:
+        locked, _ = infer_lockup(w_e, w_t, dt_s, veh)
+        lock_src = "inferred (engine speed = turbine speed, held 1 s)"
+    if lock_src is None:
+        notes.append("lockup state (ETC1) missing: no sample is classified locked")
+    elif lock_src.startswith("inferred"):
+        notes.append(f"lockup state (ETC1) missing: {lock_src} — locked where the engine turns with the turbine "
+                     f"within {LOCK_MATCH:.0%} for {LOCK_HOLD_S:g} s, {LOCK_ABOVE_IDLE_RPM:.0f} rpm or more above idle")
+    locked_b = (np.nan_to_num(locked, nan=0.0) > 0.5) if locked is not None else np.zeros(n, bool)
     src = {"impeller_speed": "EEC1 engine speed" if w_e is not None else None, "turbine_speed": t_src,
-           "output_speed": out_src, "gear": gear_src}
+           "output_speed": out_src, "gear": gear_src, "lockup": lock_src}
     return _Speeds(w_e, w_out, w_t, mph, gear, locked_b, shifting, src)
 
 
@@ -272,18 +357,25 @@ def engine_net_torque(w, veh: Vehicle, notes: list):
     torque, never negative; EEC3's "nominal friction percent torque" (SPN 514) is the friction and
     pumping the engine overcomes. Net torque = (SPN 513 − SPN 514) × reference torque (SPN 544 from
     EC1, else the vehicle preset's: :func:`reference_torque`). Without SPN 514 the preset's friction
-    line stands in."""
+    line stands in, and so it does at the samples where SPN 514 is missing (before its first frame,
+    a gap in its frames, a not-available value) while SPN 513 is there; the gap diagnosis's logged
+    engine is this same torque (``gap.trips._engine``)."""
     ref, _ = reference_torque(w, veh)
     etq = _col(w, "engine_torque_pct")
     if etq is None:
         return None, None
     fric = _col(w, "engine_friction_torque_pct")
-    if fric is not None:
-        return (etq - np.nan_to_num(fric, nan=0.0)) * ref / 100.0, "EEC1 indicated − EEC3 friction (SPN 513 − 514)"
     eng = _col(w, "engine_speed_rpm")
-    f_nm = friction_line_nm(veh, np.nan_to_num(eng, nan=0.0)) if eng is not None else 0.0
+    line = friction_line_nm(veh, eng) if eng is not None else np.full(etq.shape, friction_line_nm(veh, 0.0))
+    if fric is not None:
+        gaps = ~np.isfinite(fric) & np.isfinite(etq)
+        if gaps.any():
+            notes.append(f"nominal friction torque (EEC3 SPN 514) missing at {gaps.mean():.1%} of the samples with an "
+                         "indicated torque: the preset's friction line stands in there")
+        net = np.where(np.isfinite(fric), (etq - fric) * ref / 100.0, etq * ref / 100.0 - line)
+        return net, "EEC1 indicated − EEC3 friction (SPN 513 − 514)"
     notes.append("nominal friction torque (EEC3 SPN 514) missing: net engine torque = indicated torque − the preset's friction line")
-    return etq * ref / 100.0 - f_nm, "EEC1 indicated − preset friction"
+    return etq * ref / 100.0 - line, "EEC1 indicated − preset friction"
 
 
 def _engine_braking(w, sp: _Speeds, ev: dict, veh: Vehicle, n: int, notes: list):

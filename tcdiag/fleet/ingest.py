@@ -173,7 +173,7 @@ def _ingest_locked(store, lock, waited, sources, ignored, dangling, rows, worker
         if not s.bus:
             continue
         path = str(s.path)
-        key = _key(s.digest, s.bus, s.district, s.date or "", sjson)
+        key = _key(s.digest, s.bus, s.district, s.date or "", sjson, "analysis", ANALYSIS_METHOD)
         for i in by_source.get(path, []):  # the file changed, was reassigned or the settings did: its earlier rows go
             if col["key"][i] != key and col["key"][i] not in remove:
                 remove.add(col["key"][i])
@@ -308,8 +308,11 @@ def _run_gap(store: Store, settings: dict, sjson: str, workers, scheduler, progr
 GAP_TRIPS_PER_BUS = 6   # a bus's gap diagnosis reads its latest trips, not all of a year
 CAL_TRIPS_PER_BUS = 3   # a district's calibration reads each bus's latest trips, not all of a year
 CAL_MAX_BUSES = 15      # and at most this many buses (the median over them is the type)
-GAP_METHOD = "7"        # the diagnosis's method (5: time folds, ranked with the bands' help; 6: 35 % without a floor;
-#                         7: a second effect's 17.5 % without a floor, the engine followed without EEC3): in a bus's
+ANALYSIS_METHOD = "2"   # the analysis's method (2: the gear from ETC1's shaft speeds without ETC2, lockup inferred
+#                         without ETC1's bit): in a trip's key, so a store's trips are analyzed again when it changes
+GAP_METHOD = "8"        # the diagnosis's method (5: time folds, ranked with the bands' help; 6: 35 % without a floor;
+#                         7: a second effect's 17.5 % without a floor, the engine followed without EEC3; 8: the
+#                         gear and lockup the speeds give without ETC2 / ETC1's bit): in a bus's
 #                         gap key, so a store's buses are diagnosed again when the method changes
 CAL_METHOD = "3"        # the calibration's method (2: + the type's floor, 3: + the model correction): in its key,
 #                         so a store's district is calibrated again when the method changes

@@ -174,14 +174,8 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         vmid = _mid(vk)
         with np.errstate(divide="ignore", invalid="ignore"):
             logged["motor_speed_ratio"] = np.where(vmid > RATIO_MIN_KPH, _mid(col("motor_speed_rpm")) / vmid, np.nan)
-    g = col("gear_current")
-    lk = col("tc_lockup_engaged")
-    gear = g[:-1] if g is not None else None
-    locked = lk[:-1] if lk is not None else None
-    if gear is None:
-        notes.append("gear (ETC2) not logged: the simulation shifts by the preset's schedule")
-    if locked is None:
-        notes.append("lockup (ETC1) not logged: the simulation locks by the preset's schedule")
+    an = analyze_wide(w, vehicle=vehicle, ledger=False, as_frame=False)
+    gear, locked = _gear_and_lockup(col, an, notes)
     grade = _grade(col, v, tt, grid_s, notes)
     engine = _engine(col, w, vehicle, notes)
     tb = col("battery_temp_c")
@@ -191,7 +185,6 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         notes.append("pack temperature (battery_temp_c) not logged: the model's pack resistance is its value at the reference temperature throughout")
     else:
         tb = _mid(tb)
-    an = analyze_wide(w, vehicle=vehicle, ledger=False, as_frame=False)
     st = np.asarray(an.states["state_code"], np.int8)[:-1]
     accel = np.diff(v) / np.diff(tt)
     return Trip(name=p.name, path=str(p), t=tt - tt[0], v=v, logged=logged, gear=gear, locked=locked, state=st,
@@ -220,6 +213,36 @@ def _fill(x):
     return out
 
 
+def _gear_and_lockup(col, an, notes):
+    """The gear and lockup the simulation follows, per step: ETC2's gear and ETC1's lockup bit where
+    logged; where not, the analysis's inference from the logged speeds (the gear from ETC1's shaft
+    speed ratio, lockup where the engine turns with the turbine: ``analysis.analyze``), which is the
+    bus's own calibration, not the preset's; with nothing to infer from, None (the preset's schedule)."""
+    g, lk = col("gear_current"), col("tc_lockup_engaged")
+    caps = an.capabilities
+    gear = locked = None
+    if g is not None:
+        gear = g[:-1]
+    elif str(caps.get("gear") or "").startswith("inferred (input/output"):
+        gear = np.asarray(an.states["gear"], float)[:-1]
+        notes.append("gear (ETC2) not logged: the simulation follows the gear of ETC1's input/output shaft speed ratio")
+    elif str(caps.get("gear") or "").startswith("inferred"):
+        gear = np.asarray(an.states["gear"], float)[:-1]
+        notes.append("gear (ETC2) not logged: the simulation follows the preset's shift schedule corrected by the "
+                     "engine/output speed ratio where lockup is engaged (logged or inferred)")
+    else:
+        notes.append("gear (ETC2) not logged: the simulation shifts by the preset's schedule")
+    if lk is not None:
+        locked = lk[:-1]
+    elif str(caps.get("lockup") or "").startswith("inferred"):
+        locked = np.asarray(an.states["locked"], float)[:-1]
+        notes.append("lockup (ETC1) not logged: the simulation locks where the engine turns with the turbine "
+                     "(the analysis's inference)")
+    else:
+        notes.append("lockup (ETC1) not logged: the simulation locks by the preset's schedule")
+    return gear, locked
+
+
 def _engine(col, w, vehicle, notes):
     """The logged engine per step: speed and net (brake) torque, actual minus friction percent torque
     (EEC1 SPN 513, EEC3 SPN 514) of the reference torque (EC1 SPN 544, else the preset's: the
@@ -227,7 +250,7 @@ def _engine(col, w, vehicle, notes):
     EEC3 the preset's friction line stands in, as in the analysis's
     :func:`~tcdiag.analysis.analyze.engine_net_torque`; None without EEC1 (then the model's
     controller decides where the engine drives, noted)."""
-    from ..analysis.analyze import friction_line_nm, reference_torque
+    from ..analysis.analyze import engine_net_torque, reference_torque
 
     sp, ind, fr = col("engine_speed_rpm"), col("engine_torque_pct"), col("engine_friction_torque_pct")
     if sp is None or ind is None or not np.isfinite(ind).any():
@@ -237,14 +260,15 @@ def _engine(col, w, vehicle, notes):
 
     veh = vehicle if vehicle is not None and not isinstance(vehicle, str) else load_vehicle(vehicle)
     r, _ = reference_torque(w, veh)
+    # the analysis's net torque, one definition: without EEC3 (or with SPN 514 not available, at all
+    # or at some samples) the indicated torque less the preset's friction line (docs/gap.md step 1)
+    an_notes: list = []
+    net, _ = engine_net_torque(w, veh, an_notes)
     if fr is None or not np.isfinite(fr).any():
-        # an engine that does not broadcast EEC3 (or sends SPN 514 as not available): the indicated
-        # torque less the preset's friction line, not the engine dropped (docs/gap.md step 1)
-        net = ind * r / 100.0 - friction_line_nm(veh, sp)
         notes.append("nominal friction torque (EEC3 SPN 514) not logged: net engine torque = indicated torque "
                      "(EEC1) − the preset's friction line")
     else:
-        net = (ind - fr) * r / 100.0
+        notes.extend(n for n in an_notes if "SPN 514" in n)
     return {"speed_rpm": _mid(sp), "net_torque_nm": _mid(net), "reference_torque_nm": r}
 
 
