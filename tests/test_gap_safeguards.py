@@ -668,3 +668,35 @@ def test_the_bands_help_is_fitted_on_the_training_trips_only():
         got.append(D._helped_heldout("accessory_load", maps, R0, d, D._J_blocks(R0, d), _folds(d), VEH)[2])
     assert got[0][0] != got[1][0], got  # fold 0 trains on trip 1: the buses differ there
     assert got[0][1] == got[1][1], got  # fold 1 trains on trip 0, alike on both
+
+
+def test_a_single_the_ranking_cannot_tell_from_the_next_is_not_named():
+    """Against the preset (the ranking with the bands' help, no floor), a single ranked less than
+    TIE_MARGIN above the next candidate is not named: on the independent plant below that margin 4
+    of 7 named answers of seeds 7 and 11 were the wrong effect (docs/gap.md step 16). A clear margin,
+    a pair, a floor or a ranking without the bands' help leave the answer as it is."""
+    def row(e, helped):
+        return {"effect": e, "heldout_shrink": helped - 0.02, "heldout_shrink_helped": helped}
+
+    tied = [row("aero_drag", 0.683), row("rolling_resistance", 0.641), row("engine_braking", 0.638)]
+    t = D._tied(["aero_drag"], tied, None)
+    assert t["effects"] == ["aero_drag", "rolling_resistance"] and t["margin"] == pytest.approx(0.042)
+    clear = [row("aero_drag", 0.70), row("rolling_resistance", 0.70 - D.TIE_MARGIN - 1e-9)]
+    assert D._tied(["aero_drag"], clear, None) is None
+    assert D._tied(["aero_drag"], tied, 5000.0) is None  # a district's floor: not measured there, not applied
+    assert D._tied(["aero_drag", "rolling_resistance"], tied, None) is None  # a pair
+    plain = [{k: v for k, v in r.items() if k != "heldout_shrink_helped"} for r in tied]
+    assert D._tied(["aero_drag"], plain, None) is None
+    # the answer says which two and names neither
+    txt = D._answer(["none"], {}, 0.66, [], ["aero_drag"], None, t)
+    assert "aero_drag or rolling_resistance" in txt and txt.endswith("none (within the null bands the bus's own variation leaves under 12 % of the energy gap)")
+    assert D.TIE_MARGIN == 0.05
+    # in the summary's answer: `none` or `unexplained` by the gap within the null bands, the single partial
+    notes = []
+    eff, part, t2 = D._untie(["aero_drag"], ["aero_drag"], [], tied, None, 8.0, notes)
+    assert eff == ["none"] and part == ["aero_drag"] and t2 == t and "do not tell them apart" in notes[0]
+    eff, part, _ = D._untie(["aero_drag"], ["aero_drag"], [], tied, None, -15.0, [])
+    assert eff == ["unexplained"] and part == ["aero_drag"]
+    eff, part, t3 = D._untie(["aero_drag"], ["unexplained"], ["aero_drag"], tied, None, -15.0, [])
+    assert (eff, part, t3) == (["unexplained"], ["aero_drag"], None)  # already not named: no tie to report
+    assert D._untie(["aero_drag"], ["aero_drag"], [], clear, None, 8.0, []) == (["aero_drag"], [], None)

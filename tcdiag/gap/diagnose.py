@@ -60,6 +60,7 @@ EXPLAINS_MOST_NO_FLOOR = 0.35  # without a floor (no district): of the whole hel
 # a pair's second effect without a floor: of the first's whole remainder, the quarter scaled as the
 # answer's half is (0.175; see _with_first)
 MIN_SHRINK_SECOND_NO_FLOOR = MIN_SHRINK * EXPLAINS_MOST_NO_FLOOR / EXPLAINS_MOST
+TIE_MARGIN = 0.05  # without a floor: a single ranked less than this far above the next candidate is not named (_summary)
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
 RATIO_CALIBRATION = 0.03  # a tyre's rolling radius varies this much (wear 2-3 %, pressure, load): not an effect
@@ -1214,6 +1215,7 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
                      + (f"not a diagnosis, and the gap that remains within the null bands ({cal_pct if cal_pct is not None else float('nan'):+.1f} %) "
                         f"is under the {UNEXPLAINED_PCT:.0f} % that `unexplained` needs" if small else
                         "the gap is unexplained by the library; where_after shows where the remainder lies"))
+    effects, partial, tie = _untie(chosen, effects, partial, ranking, F_t, cal_pct, notes)
     unexplained = effects == ["unexplained"]
     fitted = {}
     for name, v in final_items:
@@ -1223,8 +1225,9 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
                         "interval": r["param_interval"].get(spec.param) if spec.param else None}
     return {
         "effects": effects,
-        "answer": _answer(effects, fitted, heldout_shrink_total, where_after if partial and where_after else where, partial, above),
+        "answer": _answer(effects, fitted, heldout_shrink_total, where_after if partial and where_after else where, partial, above, tie),
         "partial_effects": partial,
+        "tie": tie,
         "ranking": [{k: v for k, v in r.items()} for r in ranking],
         "pairs": pair_rows[:10],
         "fitted": fitted,
@@ -1253,6 +1256,41 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     }
 
 
+def _untie(chosen, effects, partial, ranking, floor_t, cal_pct, notes):
+    """A single the ranking cannot tell from the next candidate is not a diagnosis either: against the
+    preset (the ranking with the bands' help, no floor) the lookalikes of the drag family tie under
+    the model-form error: below :data:`TIE_MARGIN` 4 of the 7 answers seeds 7 and 11 named were the
+    wrong effect (docs/gap.md step 16). Then the answer is `none` or `unexplained` as for an answer
+    that explains too little (the gap within the null bands decides), the single is listed as a
+    partial effect and the tie is reported. Returns (effects, partial, tie)."""
+    tie = _tied(chosen, ranking, floor_t) if list(effects) == list(chosen) else None
+    if tie is None:
+        return effects, partial, None
+    small = cal_pct is None or abs(cal_pct) <= UNEXPLAINED_PCT
+    notes.append(f"{chosen[0]} and {tie['effects'][1]} explain the held-out objective alike (ranking scores "
+                 f"{tie['scores'][0]:.3f} and {tie['scores'][1]:.3f}, within the {TIE_MARGIN} a named cause needs): "
+                 "these trips do not tell them apart, so neither is named (their signatures differ by speed and phase: "
+                 "docs/gap.md, the library; a trip in another speed range may separate them)")
+    return (["none"] if small else ["unexplained"]), [chosen[0]], tie
+
+
+def _tied(chosen, ranking, floor_t):
+    """A single answer the ranking cannot tell from the next candidate (docs/gap.md step 16): with
+    the null bands' help in the ranking and no floor, the chosen single's ranking score less than
+    :data:`TIE_MARGIN` above the best other candidate's. Returns {effects: [chosen, runner-up],
+    margin, scores} or None (a pair, a floor, a ranking without the bands' help, a clear margin)."""
+    if len(chosen) != 1 or floor_t is not None:
+        return None
+    ra = next((r for r in ranking if r["effect"] == chosen[0]), None)
+    rb = next((r for r in ranking if r["effect"] != chosen[0]), None)
+    if ra is None or rb is None or "heldout_shrink_helped" not in ra or "heldout_shrink_helped" not in rb:
+        return None
+    sa, sb = float(ra["heldout_shrink_helped"]), float(rb["heldout_shrink_helped"])
+    if sa - sb >= TIE_MARGIN:
+        return None
+    return {"effects": [chosen[0], rb["effect"]], "margin": sa - sb, "scores": [sa, sb]}
+
+
 def _explained(J0, after, floor=None) -> tuple:
     """The share of the held-out objective ``J0`` an answer removes (``after`` left), and the share of
     the part above the type's ``floor`` (None without a floor, or when J0 does not exceed it; at most
@@ -1265,7 +1303,13 @@ def _explained(J0, after, floor=None) -> tuple:
     return above, above
 
 
-def _answer(effects, fitted, shrink, where, partial=(), above=None):
+def _answer(effects, fitted, shrink, where, partial=(), above=None, tie=None):
+    if tie is not None:
+        a, b = tie["effects"]
+        return (f"{a} or {b}: the two explain the held-out gap alike (ranking scores {tie['scores'][0]:.2f} and "
+                f"{tie['scores'][1]:.2f}) and these trips do not tell them apart; neither is named: "
+                + (f"none (within the null bands the bus's own variation leaves under {UNEXPLAINED_PCT:.0f} % of the energy gap)"
+                   if effects == ["none"] else "unexplained"))
     if effects == ["none"]:
         return "no effect of the library explains a gap beyond the noise floor: none"
     if effects == ["unexplained"]:
