@@ -312,7 +312,7 @@ ANALYSIS_METHOD = "2"   # the analysis's method (2: the gear from ETC1's shaft s
 #                         without ETC1's bit): in a trip's key, so a store's trips are analyzed again when it changes
 GAP_METHOD = "8"        # the diagnosis's method (5: time folds, ranked with the bands' help; 6: 35 % without a floor;
 #                         7: a second effect's 17.5 % without a floor, the engine followed without EEC3; 8: the
-#                         gear and lockup the speeds give without ETC2 / ETC1's bit): in a bus's
+#                         gear and lockup the speeds give without ETC2 / ETC1's bit, a tie not named): in a bus's
 #                         gap key, so a store's buses are diagnosed again when the method changes
 CAL_METHOD = "3"        # the calibration's method (2: + the type's floor, 3: + the model correction): in its key,
 #                         so a store's district is calibrated again when the method changes
