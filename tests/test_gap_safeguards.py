@@ -700,3 +700,21 @@ def test_a_single_the_ranking_cannot_tell_from_the_next_is_not_named():
     eff, part, t3 = D._untie(["aero_drag"], ["unexplained"], ["aero_drag"], tied, None, -15.0, [])
     assert (eff, part, t3) == (["unexplained"], ["aero_drag"], None)  # already not named: no tie to report
     assert D._untie(["aero_drag"], ["aero_drag"], [], clear, None, 8.0, []) == (["aero_drag"], [], None)
+
+
+def test_validations_score_counts_wrong_names_and_ties_apart():
+    """`gap validate`'s score: a single named with another effect is counted as named wrongly, and
+    one not named for a tie (step 16) with the hidden effect among the two is counted apart; neither
+    is 'answered exactly'."""
+    from tcdiag.gap.validate import score
+
+    def res(effects, answer, tie=None):
+        return {"kind": "single", "effects": effects, "answer": answer, "top1": (tie or answer)[0],
+                "truth_label": effects[0], "answer_label": answer[0], "true_effect_heldout_shrink": 0.5,
+                "param_rel_error": {}, "energy_gap_before_pct": 5.0, "truth_ledger_shrink": None, "tie": tie}
+
+    s = score([res(["rolling_resistance"], ["rolling_resistance"]),
+               res(["rolling_resistance"], ["aero_drag"]),
+               res(["rolling_resistance"], ["none"], tie=["aero_drag", "rolling_resistance"]),
+               res(["payload_mass"], ["none"], tie=["aero_drag", "engine_braking"])])
+    assert s["single_exact"] == 0.25 and s["single_named_wrong"] == 0.25 and s["single_tie_with_truth"] == 0.25

@@ -186,8 +186,10 @@ def gap_validate(
     pct = lambda x: "—" if x is None else f"{100 * x:.0f} %"  # noqa: E731
     out.print(f"[bold]{summ['cases']} withheld cases ({plant} plant)[/]: {summ['n_single']} single, {summ['n_pair']} pairs, "
               f"{summ['n_clean']} clean, {summ['n_outside']} outside the library")
-    out.print(f"  single effect ranked first {pct(summ['single_top1'])}, answered exactly {pct(summ['single_exact'])}; "
-              f"both of a pair found {pct(summ['pair_both_found'])}; clean answered none {pct(summ['clean_none'])}")
+    out.print(f"  single effect ranked first {pct(summ['single_top1'])}, answered exactly {pct(summ['single_exact'])}, "
+              f"named wrongly {pct(summ.get('single_named_wrong'))}, not named for a tie with its lookalike "
+              f"{pct(summ.get('single_tie_with_truth'))}; both of a pair found {pct(summ['pair_both_found'])}; "
+              f"clean answered none {pct(summ['clean_none'])}")
     if summ["n_outside"]:
         out.print(f"  causes outside the library answered unexplained or none {pct(summ['outside_unexplained'])}")
     mh = summ["median_heldout_shrink_true_effect"]

@@ -268,7 +268,7 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
                "energy_gap_after_pct": s["gap"]["after_pct"], "param_rel_error": perr,
                "top_where": (s["where"][0]["by"] + "=" + s["where"][0]["bin"]) if s["where"] else None,
                "where_after": (s["where_after"][0]["by"] + "=" + s["where_after"][0]["bin"]) if s.get("where_after") else None,
-               "truth_ledger_shrink": _resim_check(s)}
+               "truth_ledger_shrink": _resim_check(s), "tie": (s.get("tie") or {}).get("effects")}
         results.append(res)
         if progress:
             progress(k + 1, cases, res)
@@ -317,6 +317,10 @@ def score(results: list) -> dict:
         "cases": len(results),
         "single_top1": frac([r["top1"] == r["effects"][0] for r in singles]),
         "single_exact": frac([r["answer"] == r["effects"] for r in singles]),
+        # named, but not the hidden effect: the wrong diagnosis a user would act on
+        "single_named_wrong": frac([any(e in EFFECTS for e in r["answer"]) and r["answer"] != r["effects"] for r in singles]),
+        # not named because the ranking could not tell two apart (docs/gap.md step 16), the hidden one among them
+        "single_tie_with_truth": frac([bool(r.get("tie")) and r["effects"][0] in r["tie"] for r in singles]),
         "pair_both_found": frac([set(r["effects"]) <= set(r["answer"]) for r in pairs]),
         "clean_none": frac([r["answer"] == ["none"] for r in clean]),
         "false_positive_rate": frac([r["answer"] not in (["none"],) for r in clean]),
