@@ -316,3 +316,30 @@ def test_an_eec3_missing_at_some_samples_takes_the_friction_line_there():
     mid = 0.5 * (net[1:] + net[:-1])
     np.testing.assert_allclose(eng["net_torque_nm"], mid)
     assert any("missing at 16.2%" in x for x in gap_notes), gap_notes
+
+
+def test_a_gear_that_is_no_forward_gear_is_unknown_not_clipped():
+    """ETC2's current gear outside this transmission's 0..N (reverse is negative, park is 251 raw =
+    126 after the DBC's offset, a fault anything else): counted in the notes and unknown at those
+    samples, never clipped to the top gear (which would put a parked bus in fifth)."""
+    from tcdiag.analysis.analyze import logged_gear
+    from tcdiag.vehicle.params import load_vehicle
+
+    veh = load_vehicle()
+    g = np.array([1.0, 2.0, 126.0, -1.0, 9.0, 3.0, np.nan, 0.0, 2.5])
+    notes = []
+    out = logged_gear({"gear_current": g}, veh, notes)
+    np.testing.assert_array_equal(out, [1, 2, np.nan, np.nan, np.nan, 3, np.nan, 0, np.nan])
+    assert any("at 4 samples" in n and "no forward gear" in n for n in notes), notes
+    assert logged_gear({"gear_current": np.full(3, 126.0)}, veh, []) is None  # parked throughout: no gear logged
+    assert logged_gear({}, veh, []) is None
+    # the gap's simulation follows the same gear (gap.trips._gear_and_lockup: per step, the last sample dropped)
+    from tcdiag.gap.trips import _gear_and_lockup
+
+    class _An:
+        capabilities = {"gear": "ETC2 current gear", "lockup": "ETC1 lockup engaged"}
+        states = {}
+
+    cols = {"gear_current": g, "tc_lockup_engaged": np.ones(g.size)}
+    gear, locked = _gear_and_lockup(cols.get, _An(), [], veh)
+    np.testing.assert_array_equal(gear, out[:-1])

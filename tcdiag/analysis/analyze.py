@@ -158,6 +158,26 @@ LOCK_HOLD_S = 1.0  # ... held this long
 LOCK_ABOVE_IDLE_RPM = 200.0  # ... this far above idle (an idling engine meets a slow turbine in passing)
 
 
+def logged_gear(w, veh: Vehicle, notes: list | None = None):
+    """ETC2's current gear (SPN 523) where it is a gear of this transmission (0 = neutral, 1..N
+    forward), NaN elsewhere: reverse (negative), park (251, which the DBC's offset makes 126) and
+    values no gear of the vehicle has are counted in the notes, not clipped to a gear. None when
+    not logged."""
+    g = _col(w, "gear_current")
+    if g is None:
+        return None
+    n_g = len(veh.driveline.gear_ratios)
+    bad = np.isfinite(g) & ((g < 0) | (g > n_g) | (g != np.round(g)))
+    if bad.any():
+        if notes is not None:
+            notes.append(f"current gear (ETC2) at {int(bad.sum())} samples ({bad.mean():.1%}) is no forward gear of "
+                         f"this transmission (0-{n_g}: reverse, park or a fault): unknown there")
+        g = np.where(bad, np.nan, g)
+        if not np.isfinite(g).any():
+            return None
+    return g
+
+
 def gear_from_shafts(w_in, w_out, mph, veh: Vehicle):
     """The gear from ETC1's input and output shaft speeds (rad/s), where their ratio is a gear's
     (within :data:`GEAR_MATCH`); while the ratio lies between gears (a shift) the last matched gear is
@@ -241,7 +261,7 @@ def _speeds(w, veh: Vehicle, n: int, notes: list) -> _Speeds:
     sh = _col(w, "shift_in_process")
     shifting = np.nan_to_num(sh, nan=0.0) > 0.5 if sh is not None else np.zeros(n, bool)
     tis = _col(w, "trans_input_speed_rpm")
-    gear = _col(w, "gear_current")
+    gear = logged_gear(w, veh, notes)
     gear_src = "ETC2 current gear"
     if gear is None:
         if tis is not None and w_out is not None:

@@ -175,7 +175,7 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         with np.errstate(divide="ignore", invalid="ignore"):
             logged["motor_speed_ratio"] = np.where(vmid > RATIO_MIN_KPH, _mid(col("motor_speed_rpm")) / vmid, np.nan)
     an = analyze_wide(w, vehicle=vehicle, ledger=False, as_frame=False)
-    gear, locked = _gear_and_lockup(col, an, notes)
+    gear, locked = _gear_and_lockup(col, an, notes, _vehicle_of(vehicle))
     grade = _grade(col, v, tt, grid_s, notes)
     engine = _engine(col, w, vehicle, notes)
     tb = col("battery_temp_c")
@@ -213,12 +213,22 @@ def _fill(x):
     return out
 
 
-def _gear_and_lockup(col, an, notes):
+def _vehicle_of(vehicle):
+    """The Vehicle of a load_trip argument (None: the preset; a name or path: loaded)."""
+    from ..vehicle.params import load_vehicle
+
+    return vehicle if vehicle is not None and not isinstance(vehicle, str) else load_vehicle(vehicle)
+
+
+def _gear_and_lockup(col, an, notes, vehicle):
     """The gear and lockup the simulation follows, per step: ETC2's gear and ETC1's lockup bit where
     logged; where not, the analysis's inference from the logged speeds (the gear from ETC1's shaft
     speed ratio, lockup where the engine turns with the turbine: ``analysis.analyze``), which is the
     bus's own calibration, not the preset's; with nothing to infer from, None (the preset's schedule)."""
-    g, lk = col("gear_current"), col("tc_lockup_engaged")
+    from ..analysis.analyze import logged_gear
+
+    g, lk = logged_gear({"gear_current": col("gear_current")} if col("gear_current") is not None else {},
+                        vehicle, notes), col("tc_lockup_engaged")
     caps = an.capabilities
     gear = locked = None
     if g is not None:
