@@ -271,7 +271,7 @@ def _speeds(w, veh: Vehicle, n: int, notes: list) -> _Speeds:
                          "(the last matched gear held through a shift)")
         elif mph is not None:
             if locked is None and w_e is not None and w_out is not None:
-                locked, lk_gear = infer_lockup(w_e, w_out[:, None] * ratios[None, :], dt_s, veh)
+                locked, _ = infer_lockup(w_e, w_out[:, None] * ratios[None, :], dt_s, veh)
                 lock_src = "inferred (engine speed = output speed × a gear's ratio, held 1 s)"
             gear = infer_gear(w_out, w_e, mph, locked, veh)
             gear_src = "inferred (shift schedule, corrected by lockup speeds)"
