@@ -333,13 +333,13 @@ def test_a_gear_that_is_no_forward_gear_is_unknown_not_clipped():
     assert any("at 4 samples" in n and "no forward gear" in n for n in notes), notes
     assert logged_gear({"gear_current": np.full(3, 126.0)}, veh, []) is None  # parked throughout: no gear logged
     assert logged_gear({}, veh, []) is None
-    # the gap's simulation follows the same gear (gap.trips._gear_and_lockup: per step, the last sample dropped)
+    # the gap's simulation follows the analysis's gear (gap.trips._gear_and_lockup: per step, the last sample dropped)
+    from tcdiag.analysis.analyze import analyze_wide
     from tcdiag.gap.trips import _gear_and_lockup
 
-    class _An:
-        capabilities = {"gear": "ETC2 current gear", "lockup": "ETC1 lockup engaged"}
-        states = {}
-
-    cols = {"gear_current": g, "tc_lockup_engaged": np.ones(g.size)}
-    gear, locked = _gear_and_lockup(cols.get, _An(), [], veh)
+    w = {"timestamp_s": np.arange(g.size) * 0.1, "gear_current": g, "tc_lockup_engaged": np.ones(g.size),
+         "vehicle_speed_kph": np.full(g.size, 20.0)}
+    gear, locked, gnotes = _gear_and_lockup(w.get, analyze_wide(w, vehicle=veh, ledger=False, as_frame=False))
     np.testing.assert_array_equal(gear, out[:-1])
+    np.testing.assert_array_equal(locked, np.ones(g.size - 1))
+    assert any("at 4 samples" in n for n in gnotes), gnotes

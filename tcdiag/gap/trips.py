@@ -175,7 +175,8 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         with np.errstate(divide="ignore", invalid="ignore"):
             logged["motor_speed_ratio"] = np.where(vmid > RATIO_MIN_KPH, _mid(col("motor_speed_rpm")) / vmid, np.nan)
     an = analyze_wide(w, vehicle=vehicle, ledger=False, as_frame=False)
-    gear, locked = _gear_and_lockup(col, an, notes, _vehicle_of(vehicle))
+    gear, locked, gl_notes = _gear_and_lockup(col, an)
+    notes.extend(gl_notes)
     grade = _grade(col, v, tt, grid_s, notes)
     engine = _engine(col, w, vehicle, notes)
     tb = col("battery_temp_c")
@@ -213,44 +214,39 @@ def _fill(x):
     return out
 
 
-def _vehicle_of(vehicle):
-    """The Vehicle of a load_trip argument (None: the preset; a name or path: loaded)."""
-    from ..vehicle.params import load_vehicle
+_FOLLOWS = {  # what the simulation follows, by the analysis's source of each (its capabilities)
+    "gear": (("ETC2", None),
+             ("inferred (input/output", "gear (ETC2) not logged: the simulation follows the gear of ETC1's input/output "
+                                        "shaft speed ratio"),
+             ("inferred", "gear (ETC2) not logged: the simulation follows the preset's shift schedule corrected by the "
+                          "engine/output speed ratio where lockup is engaged (logged or inferred)")),
+    "lockup": (("ETC1", None),
+               ("inferred", "lockup (ETC1) not logged: the simulation locks where the engine turns with the turbine "
+                            "(the analysis's inference)")),
+}
 
-    return vehicle if vehicle is not None and not isinstance(vehicle, str) else load_vehicle(vehicle)
 
-
-def _gear_and_lockup(col, an, notes, vehicle):
-    """The gear and lockup the simulation follows, per step: ETC2's gear and ETC1's lockup bit where
-    logged; where not, the analysis's inference from the logged speeds (the gear from ETC1's shaft
-    speed ratio, lockup where the engine turns with the turbine: ``analysis.analyze``), which is the
-    bus's own calibration, not the preset's; with nothing to infer from, None (the preset's schedule)."""
-    from ..analysis.analyze import logged_gear
-
-    g, lk = logged_gear({"gear_current": col("gear_current")} if col("gear_current") is not None else {},
-                        vehicle, notes), col("tc_lockup_engaged")
-    caps = an.capabilities
-    gear = locked = None
-    if g is not None:
-        gear = g[:-1]
-    elif str(caps.get("gear") or "").startswith("inferred (input/output"):
-        gear = np.asarray(an.states["gear"], float)[:-1]
-        notes.append("gear (ETC2) not logged: the simulation follows the gear of ETC1's input/output shaft speed ratio")
-    elif str(caps.get("gear") or "").startswith("inferred"):
-        gear = np.asarray(an.states["gear"], float)[:-1]
-        notes.append("gear (ETC2) not logged: the simulation follows the preset's shift schedule corrected by the "
-                     "engine/output speed ratio where lockup is engaged (logged or inferred)")
-    else:
-        notes.append("gear (ETC2) not logged: the simulation shifts by the preset's schedule")
-    if lk is not None:
-        locked = lk[:-1]
-    elif str(caps.get("lockup") or "").startswith("inferred"):
-        locked = np.asarray(an.states["locked"], float)[:-1]
-        notes.append("lockup (ETC1) not logged: the simulation locks where the engine turns with the turbine "
-                     "(the analysis's inference)")
-    else:
-        notes.append("lockup (ETC1) not logged: the simulation locks by the preset's schedule")
-    return gear, locked
+def _gear_and_lockup(col, an):
+    """The gear and lockup the simulation follows, per step: the analysis's (``analysis.analyze``),
+    one reading for both: ETC2's gear where it is a gear of the transmission, else the gear of ETC1's
+    shaft speed ratio or the schedule corrected by lockup; ETC1's lockup bit (as logged, NaN where
+    missing), else where the engine turns with the turbine. The bus's own calibration, not the
+    preset's; with nothing to read it from, None (the preset's schedule). Returns (gear, locked, notes)."""
+    notes = [n for n in an.notes if n.startswith("current gear (ETC2) at")]
+    out = {}
+    for what, column in (("gear", "gear"), ("lockup", "locked")):
+        src = str(an.capabilities.get(what) or "")
+        hit = next(((pre, note) for pre, note in _FOLLOWS[what] if src.startswith(pre)), None)
+        if hit is None:
+            out[what] = None
+            notes.append(f"{'gear (ETC2)' if what == 'gear' else 'lockup (ETC1)'} not logged: the simulation "
+                         f"{'shifts' if what == 'gear' else 'locks'} by the preset's schedule")
+            continue
+        lk = col("tc_lockup_engaged") if what == "lockup" and hit[0] == "ETC1" else None
+        out[what] = (lk if lk is not None else np.asarray(an.states[column], float))[:-1]
+        if hit[1]:
+            notes.append(hit[1])
+    return out["gear"], out["lockup"], notes
 
 
 def _engine(col, w, vehicle, notes):
