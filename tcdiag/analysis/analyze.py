@@ -205,10 +205,11 @@ def _runs_at_least(mask, k: int):
         return m
     d = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-    out = np.zeros_like(m)
-    for a, b in zip(starts[ends - starts >= k], ends[ends - starts >= k]):
-        out[a:b] = True
-    return out
+    keep = ends - starts >= k
+    edge = np.zeros(m.size + 1, np.int64)  # +1 where a kept run starts, -1 where it ends: no loop over runs
+    np.add.at(edge, starts[keep], 1)
+    np.add.at(edge, ends[keep], -1)
+    return np.cumsum(edge[:-1]) > 0
 
 
 def infer_lockup(w_e, w_t_by_gear, dt_s: float, veh: Vehicle):
