@@ -55,6 +55,24 @@ def test_overrun_and_braking_named_and_the_gap_shrinks(ob):
     assert e_before == pytest.approx(g["before"], rel=1e-6)
 
 
+def test_heldout_energy_gap_is_the_headline_gap_split_by_folds(ob):
+    """Each ranking row's held-out energy gap: the baseline's, summed over the folds' test
+    observations, is the whole headline gap (the folds partition the trips), for every effect; with
+    the true effect fitted on training blocks only, the energy gap closes (the fixture's answer
+    removes 98 % of it in-sample, held out it must still remove most)."""
+    s = ob.summary
+    g = s["gap"]
+    for r in s["ranking"]:
+        assert r["heldout_gap_before_wh"] == pytest.approx(g["before"], rel=1e-9)
+        assert r["heldout_gap_shrink"] == pytest.approx(1 - abs(r["heldout_gap_after_wh"]) / abs(g["before"]))
+    eb = next(r for r in s["ranking"] if r["effect"] == "engine_braking")
+    assert eb["heldout_gap_shrink"] >= 0.8
+    # an effect with no energy signature in the battery's terminal power closes none of it
+    br = next(r for r in s["ranking"] if r["effect"] == "battery_resistance")
+    assert abs(br["heldout_gap_shrink"]) < 0.05
+    # the held-out energy gap of the answer is not the in-sample one (the fit saw other blocks)
+    assert eb["heldout_gap_after_wh"] != pytest.approx(g["after"], abs=1.0)
+
 def test_clean_bus_gets_no_diagnosis():
     g = diagnose([str(p) for p in BASE])
     s = g.summary

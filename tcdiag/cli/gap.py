@@ -195,7 +195,9 @@ def gap_validate(
     mh = summ["median_heldout_shrink_true_effect"]
     me = summ["median_param_rel_error"]
     mf = summ.get("median_heldout_shrink_true_effect_above_floor")
+    mg = summ.get("median_heldout_gap_shrink_true_effect")
     out.print(f"  median held-out shrink with the true effect {pct(mh)}" + (f" ({pct(mf)} of what lies above the type's floor)" if mf is not None else "")
+              + (f", of the energy gap {pct(mg)}" if mg is not None else "")
               + f"; parameter error median {pct(me)}, within 15 % {pct(summ['param_within_15pct'])}")
     conf = summ["confusion"]
     cols = sorted({a for row in conf.values() for a in row})

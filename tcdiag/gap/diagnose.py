@@ -436,6 +436,24 @@ def _score_single(m: _Map, d: _Data, J0b, folds, rng, veh):
     return row, d_b, after_b, fold_idx
 
 
+def _heldout_gap(m: _Map, fold_idx, folds, d: _Data, R0, ch) -> dict:
+    """The headline gap (the metric's energy, Wh) held out: per fold the effect at the value fitted
+    on the training blocks, its energy residual summed over the fold's test observations; beside
+    the baseline's over the same observations. ``heldout_gap_shrink`` = 1 − |after| / |before|: how
+    far the sim-to-real gap in energy closes once the effect is added, where the objective's
+    shrink says how far its shape does (the objective also holds the model-form error of every
+    second, which cancels in a trip's energy)."""
+    j = ALL_CHANNELS.index(ch)
+    before = after = 0.0
+    for (_, test), k in zip(folds, fold_idx):
+        obs = test[d.block_of]
+        R = m.R[0] if SPECS[m.name].param is None else m.at(m.fine[k])
+        before += float(np.nansum(R0[obs, j])) * OBS_S / J_PER_WH
+        after += float(np.nansum(R[obs, j])) * OBS_S / J_PER_WH
+    return {"heldout_gap_before_wh": before, "heldout_gap_after_wh": after,
+            "heldout_gap_shrink": float(1 - abs(after) / abs(before)) if abs(before) > 1e-9 else None}
+
+
 def _helped_heldout(name, maps, R0, d, J0b, folds, veh, rounds=2):
     """The held-out shrink of ``name`` with the null bands' help: per fold, on its training blocks
     only, ``name`` fitted over its whole range together with every *other* null-band parameter
@@ -809,8 +827,11 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
             maps[name] = _build_map(name, vals, Rs, d)
 
     ranking, dbs = [], {}
+    gap_ch = METRICS[metric] if METRICS[metric] in ALL_CHANNELS else None
     for name, m in maps.items():
         row, d_b, after_b, fidx = _score_single(m, d, J0b, folds, rng, veh)
+        if gap_ch is not None:
+            row.update(_heldout_gap(m, fidx, folds, d, R0, gap_ch))
         if helped:
             row["heldout_shrink_helped"], _, _ = _helped_heldout(name, {**allmaps, **maps}, R0, d, J0b, folds, veh)
         ranking.append(row)

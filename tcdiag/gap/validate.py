@@ -264,6 +264,7 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
                "truth_label": _label(case["effects"]), "answer_label": _label(answer) if answer else s["effects"][0],
                "true_effect_heldout_shrink": (true_row["heldout_shrink"] if true_row else None),
                "true_effect_heldout_shrink_above_floor": (true_row.get("heldout_shrink_above_floor") if true_row else None),
+               "true_effect_heldout_gap_shrink": (true_row.get("heldout_gap_shrink") if true_row else None),
                "objective_shrink": s["gap"]["objective_shrink_heldout"], "energy_gap_before_pct": s["gap"]["before_pct"],
                "energy_gap_after_pct": s["gap"]["after_pct"], "param_rel_error": perr,
                "top_where": (s["where"][0]["by"] + "=" + s["where"][0]["bin"]) if s["where"] else None,
@@ -311,6 +312,7 @@ def score(results: list) -> dict:
         conf[r["truth_label"]][r["answer_label"]] += 1
     shr = [r["true_effect_heldout_shrink"] for r in singles if r["true_effect_heldout_shrink"] is not None]
     shr_f = [r["true_effect_heldout_shrink_above_floor"] for r in singles if r.get("true_effect_heldout_shrink_above_floor") is not None]
+    shr_g = [r["true_effect_heldout_gap_shrink"] for r in singles if r.get("true_effect_heldout_gap_shrink") is not None]
     perr = [v for r in results for e, v in r["param_rel_error"].items() if e in r["effects"]]
     frac = lambda xs: (float(np.mean(xs)) if xs else None)  # noqa: E731
     return {
@@ -327,6 +329,8 @@ def score(results: list) -> dict:
         "median_heldout_shrink_true_effect": float(np.median(shr)) if shr else None,
         # of the part of the objective above the type's floor (with a district calibration only)
         "median_heldout_shrink_true_effect_above_floor": float(np.median(shr_f)) if shr_f else None,
+        # of the headline energy gap (Wh) rather than the objective: how far the trip's energy closes
+        "median_heldout_gap_shrink_true_effect": float(np.median(shr_g)) if shr_g else None,
         "median_param_rel_error": float(np.median(perr)) if perr else None,
         "param_within_15pct": frac([v <= 0.15 for v in perr]),
         "outside_unexplained": frac([not any(e in EFFECTS for e in r["answer"]) for r in outside]),
