@@ -10,7 +10,7 @@ from tcdiag.capture import read_capture
 from tcdiag.decode import Decoder, load_dbcs
 from tcdiag.errors import TcdiagError
 from tcdiag.vehicle.effects import EFFECTS, parse_effect
-from tcdiag.vehicle.model import simulate
+from tcdiag.vehicle.model import simulate, simulate_trace
 from tcdiag.vehicle.params import VehicleConfigError, load_vehicle
 from tcdiag.synth.capture import synth_capture
 
@@ -281,3 +281,31 @@ def test_converter_capacity_scales_the_drive_converters_torques_at_given_speeds(
     base = simulate("udds_hdv").ledger
     cap = simulate("udds_hdv", effects=["converter_capacity:factor=1.5"]).ledger
     assert cap != base
+
+
+def test_a_logged_engine_that_does_not_drive_is_not_driven_by_the_model():
+    """Where the capture shows the engine not delivering (a valid net torque at or below the
+    threshold), the model's own split must not run it, even where the motor's power envelope would
+    have handed the engine the rest: the motor takes the demand. Where the log is missing (NaN) the
+    model's controller decides; a log of the model's own engine reproduces it. Found on the
+    independent plant: on an interstate trip of a clean bus the model's engine delivered 75 N·m on
+    average in 811 s the log showed it not driving, the motor's torque 16 % short."""
+    t = np.arange(0, 400.0, 0.5)
+    v = np.minimum(t * 0.8, 85 / 3.6)  # to 85 km/h, then cruise up a 2 % grade: beyond the envelope
+    n = t.size - 1
+    g = np.full(n, 2.0)
+    own = simulate_trace(t, v, grade_pct=g)
+    tr = own.trace
+    cru = (tr.time_s > 100).to_numpy()
+    assert tr.impeller_torque_nm[cru].mean() > 150  # the model's engine drives here
+    idle_log = {"speed_rpm": tr.engine_speed_rpm.to_numpy(), "net_torque_nm": np.zeros(n)}
+    r = simulate_trace(t, v, grade_pct=g, engine=idle_log)
+    assert np.abs(r.trace.impeller_torque_nm[cru]).max() < 1e-9
+    # the motor takes what the engine had: the output torque it lost, through the gear, at the motor
+    assert r.trace.motor_torque_nm[cru].mean() > tr.motor_torque_nm[cru].mean() + 100
+    assert r.ledger["battery_energy_wh"] > own.ledger["battery_energy_wh"] * 1.3
+    missing = {"speed_rpm": np.full(n, np.nan), "net_torque_nm": np.full(n, np.nan)}
+    assert simulate_trace(t, v, grade_pct=g, engine=missing).trace.impeller_torque_nm[cru].mean() > 150
+    same = {"speed_rpm": tr.engine_speed_rpm.to_numpy(), "net_torque_nm": tr.impeller_torque_nm.to_numpy()}
+    np.testing.assert_allclose(simulate_trace(t, v, grade_pct=g, engine=same).trace.impeller_torque_nm[cru],
+                               tr.impeller_torque_nm[cru], rtol=1e-6)

@@ -392,6 +392,9 @@ class BusModel:
             wi[locked] = w_t[locked]
         else:
             wi, ti, tt = self.idle_state(w_t, stopped, locked)
+        # the engine not driving (copies: the split below writes into wi, ti, tt): what a log that
+        # shows it not driving is followed with
+        idle = (wi.copy(), ti.copy(), tt.copy()) if self.engine_log is not None else None
         T_conv_out = _gear_turbine_to_out(tt, ratio, d.gear_efficiency)
         T_m_out = T_out_target - (T_conv_out - T_ret)
         if c.strategy == "advisor_parallel":
@@ -428,21 +431,30 @@ class BusModel:
             T_m_out[j] = np.minimum(cap_out[j], T_out_target[j] - (T_conv_out[j] - T_ret[j]))
         if self.engine_log is not None:
             return self._follow_engine(stopped, locked, ratio, w_t, moving, T_out_target, T_ret, cap_out, regen_out,
-                                       wi, ti, tt)
+                                       wi, ti, tt, idle)
         T_m_out = np.clip(T_m_out, -regen_out, cap_out)
         T_out = T_m_out + T_conv_out - T_ret
         return wi, ti, tt, T_conv_out, T_m_out, T_out, engine_on
 
-    def _follow_engine(self, stopped, locked, ratio, w_t, moving, T_out_target, T_ret, cap_out, regen_out, wi, ti, tt):
+    def _follow_engine(self, stopped, locked, ratio, w_t, moving, T_out_target, T_ret, cap_out, regen_out, wi, ti, tt,
+                       idle=None):
         """The split as the bus logged it: where the logged engine delivers torque (moving, its net
         torque above :data:`ENGINE_DELIVERS_NM`), it turns at its logged speed and the converter
         passes what the model's converter passes at the logged engine and the model's turbine
         speeds (in lockup, the engine's net torque itself); the motor takes the rest of the demand,
         within its torque rating (the bus did it: a power envelope of the model's would hand the
-        rest to an engine the log shows idling). Elsewhere the engine is the model's: idling,
-        stalled or dragged (converter overrun and engine braking stay the model's physics)."""
+        rest to an engine the log shows idling). Where the log is there and shows the engine *not*
+        delivering, the engine does not drive, whatever the model's controller would have it do
+        (``idle``: the converter's state with the engine idling, dragged or locked at zero brake
+        torque, so converter overrun and engine braking stay the model's physics); only where the
+        log is missing (NaN) does the model's own controller decide."""
         d, m = self.veh.driveline, self.veh.motor
         log = self.engine_log
+        if idle is not None and "ok" in log:
+            off = log["ok"] & ~log["delivers"]
+            if off.any():
+                wi, ti, tt = wi.copy(), ti.copy(), tt.copy()
+                wi[off], ti[off], tt[off] = idle[0][off], idle[1][off], idle[2][off]
         on = log["delivers"] & moving & ~stopped
         if on.any():
             j = np.flatnonzero(on)
@@ -695,7 +707,7 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
         if w.size != t_nodes.size - 1 or tq.size != w.size:
             raise ValueError(f"engine log has {w.size} values for {t_nodes.size - 1} steps")
         ok = np.isfinite(w) & np.isfinite(tq)
-        model.engine_log = {"w_e": np.where(ok, w, 0.0) * RPM, "t_e": np.where(ok, tq, 0.0),
+        model.engine_log = {"w_e": np.where(ok, w, 0.0) * RPM, "t_e": np.where(ok, tq, 0.0), "ok": ok,
                             "delivers": ok & (tq > ENGINE_DELIVERS_NM)}
     if battery_temp_c is not None:
         tb = np.asarray(battery_temp_c, float)
