@@ -444,14 +444,17 @@ class BusModel:
         speeds (in lockup, the engine's net torque itself); the motor takes the rest of the demand,
         within its torque rating (the bus did it: a power envelope of the model's would hand the
         rest to an engine the log shows idling). Where the log is there and shows the engine *not*
-        delivering, the engine does not drive, whatever the model's controller would have it do
+        delivering while the model's split would have it give more than :data:`ENGINE_DELIVERS_NM`
+        beyond the logged torque, the engine does not drive, whatever the model's controller says
         (``idle``: the converter's state with the engine idling, dragged or locked at zero brake
         torque, so converter overrun and engine braking stay the model's physics); only where the
         log is missing (NaN) does the model's own controller decide."""
         d, m = self.veh.driveline, self.veh.motor
         log = self.engine_log
         if idle is not None and "ok" in log:
-            off = log["ok"] & ~log["delivers"]
+            # the log shows the engine not driving where the model's split has it give more than
+            # the threshold beyond the logged torque: the bus did not, the engine idles
+            off = log["ok"] & ~log["delivers"] & (ti - log["t_e"] > ENGINE_DELIVERS_NM)
             if off.any():
                 wi, ti, tt = wi.copy(), ti.copy(), tt.copy()
                 wi[off], ti[off], tt[off] = idle[0][off], idle[1][off], idle[2][off]
