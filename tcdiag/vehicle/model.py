@@ -437,7 +437,7 @@ class BusModel:
         return wi, ti, tt, T_conv_out, T_m_out, T_out, engine_on
 
     def _follow_engine(self, stopped, locked, ratio, w_t, moving, T_out_target, T_ret, cap_out, regen_out, wi, ti, tt,
-                       idle=None):
+                       idle):
         """The split as the bus logged it: where the logged engine delivers torque (moving, its net
         torque above :data:`ENGINE_DELIVERS_NM`), it turns at its logged speed and the converter
         passes what the model's converter passes at the logged engine and the model's turbine
@@ -451,13 +451,12 @@ class BusModel:
         log is missing (NaN) does the model's own controller decide."""
         d, m = self.veh.driveline, self.veh.motor
         log = self.engine_log
-        if idle is not None and "ok" in log:
-            # the log shows the engine not driving where the model's split has it give more than
-            # the threshold beyond the logged torque: the bus did not, the engine idles
-            off = log["ok"] & ~log["delivers"] & (ti - log["t_e"] > ENGINE_DELIVERS_NM)
-            if off.any():
-                wi, ti, tt = wi.copy(), ti.copy(), tt.copy()
-                wi[off], ti[off], tt[off] = idle[0][off], idle[1][off], idle[2][off]
+        # the log shows the engine not driving where the model's split has it give more than the
+        # threshold beyond the logged torque: the bus did not, the engine idles
+        off = log["ok"] & ~log["delivers"] & (ti - log["t_e"] > ENGINE_DELIVERS_NM)
+        if off.any():
+            wi, ti, tt = wi.copy(), ti.copy(), tt.copy()
+            wi[off], ti[off], tt[off] = idle[0][off], idle[1][off], idle[2][off]
         on = log["delivers"] & moving & ~stopped
         if on.any():
             j = np.flatnonzero(on)
