@@ -200,3 +200,65 @@ def test_without_etc2_or_the_lockup_bit_the_simulation_follows_the_logged_speeds
     l1 = np.nan_to_num(tr1.locked) > 0.5
     assert l0.mean() > 0.2 and np.mean(l0 == l1) > 0.99
     np.testing.assert_array_equal(tr1.gear, full.gear)  # ETC2 is there
+
+
+def test_the_engine_driving_through_the_unlocked_converter_weighs_nothing_outside_the_form_fit():
+    n = 1000  # 100 s: 100 observations
+    v = np.full(n + 1, 8.0)
+    v[:101] = 0.0   # a stop for the first 10 s (the engine holds the converter's stall torque there)
+    net = np.full(n, 10.0)
+    net[0:100] = 60.0    # at the stop: not marked
+    net[200:300] = 150.0  # driving, unlocked: marked
+    net[400:500] = 150.0  # driving, locked: not marked
+    net[600:700] = 35.0   # below 40 N·m: not delivering
+    net[800:850] = np.nan  # not logged: not marked
+    locked = np.zeros(n)
+    locked[400:500] = 1.0
+    tr = _trip(n, v=v)
+    tr.logged["battery_terminal_power_w"] = np.zeros(n)
+    tr.engine = {"speed_rpm": np.full(n, 1200.0), "net_torque_nm": net, "reference_torque_nm": 1000.0}
+    tr.locked = locked
+    m = D._converter_drive(tr, 100)
+    want = np.zeros(100, bool)
+    want[20:30] = True
+    assert (m == want).all()
+    j = D.ALL_CHANNELS.index("battery_terminal_power_w")
+    w, wf = D._weights([tr], [100]), D._weights([tr], [100], form=True)
+    assert (w[m, j] == D.DRIVE_WEIGHT / 1500.0).all() and (w[~m, j] == 1 / 1500.0).all()
+    assert (wf[:, j] == 1 / 1500.0).all()  # the form fit reads the converter's capacity there
+    tr.engine = None
+    assert not D._converter_drive(tr, 100).any()
+
+
+def test_the_form_fit_reads_the_converters_drive(monkeypatch):
+    """`gap calibrate`'s joint fit (the type's model form, on a district or on the bus itself) keeps
+    the observations the diagnosis leaves out: a parameter whose only evidence lies where the engine
+    drives through the unlocked converter is found there (the converter's capacity is read so)."""
+    from tcdiag.gap.calibrate import fit_joint
+    from tcdiag.vehicle.params import load_vehicle
+
+    n = 1000
+    v = np.full(n + 1, 8.0)
+    net = np.full(n, 10.0)
+    net[200:500] = 150.0  # 30 s of the engine driving through the unlocked converter
+    tr = _trip(n, v=v)
+    tr.logged["battery_terminal_power_w"] = np.zeros(n)
+    tr.engine = {"speed_rpm": np.full(n, 1200.0), "net_torque_nm": net, "reference_torque_nm": 1000.0}
+    tr.locked = np.zeros(n)
+    drive = D._converter_drive(tr, 100)
+    assert drive.sum() == 30
+    rng = np.random.default_rng(3)
+    noise = rng.normal(0.0, 200.0, 100)
+
+    def run_tasks(tasks, workers):
+        out = []
+        for ti, items in tasks:
+            kw = dict((nm, val) for nm, val in items).get("accessory_load", 0.0)
+            R = np.full((100, len(D.ALL_CHANNELS)), np.nan)
+            R[:, D.ALL_CHANNELS.index("battery_terminal_power_w")] = np.where(drive, 1000.0 * (4.0 - kw), 0.0) + noise
+            out.append((ti, items, (R, None), None))
+        return out
+
+    monkeypatch.setattr(D, "_run_tasks", run_tasks)
+    got = fit_joint([tr], load_vehicle(None), ["accessory_load"], workers=1, align=False)
+    assert got["accessory_load"] == pytest.approx(4.0, abs=0.2)

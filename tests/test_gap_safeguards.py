@@ -172,7 +172,7 @@ def test_a_pair_whose_first_is_not_needed_given_the_second_is_not_kept(monkeypat
         assert 0 < back["remainder_shrink"] < D.MIN_SHRINK_SECOND_NO_FLOOR, back["remainder_shrink"]
     notes = []
     pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
-    chosen, second, refined = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1,
+    chosen, second, refined, _ = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1,
                                         np.random.default_rng(0), VEH, notes, pair_rows)
     assert chosen == ["accessory_load"] and second is None, (chosen, notes)
     assert any("first not needed" in n for n in notes), notes
@@ -188,7 +188,7 @@ def test_a_pair_that_each_effect_needs_is_kept(monkeypatch):
     maps, dbs, ranking, J0b = _scored(w, names, d)
     folds, test_all = _folds(d), np.ones(J0b.size, bool)
     pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
-    chosen, second, refined = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1,
+    chosen, second, refined, _ = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1,
                                         np.random.default_rng(0), VEH, [], pair_rows)
     assert chosen == [r["effect"] for r in ranking] and second is not None
     assert refined["rolling_resistance"] == pytest.approx(0.013, abs=3e-4)
@@ -394,7 +394,7 @@ def test_a_rejected_single_is_never_the_answer_however_much_it_explains():
     by = {r["effect"]: r for r in ranking}
     assert ranking[0]["effect"] == "rolling_resistance" and not by["rolling_resistance"]["accepted"]
     assert by["accessory_load"]["accepted"]
-    chosen, second, _ = D._select(maps, dbs, ranking, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
+    chosen, second, _, _ = D._select(maps, dbs, ranking, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
                                   np.random.default_rng(0), VEH, [], None)
     assert chosen == ["accessory_load"] and second is None
 
@@ -415,9 +415,45 @@ def test_the_answers_single_is_the_rankings_first_accepted_not_the_largest_alone
     ranking = D._rank(ranking)
     assert ranking[0]["effect"] == "accessory_load"
     for order in (ranking, ranking[::-1]):
-        chosen, second, _ = D._select(maps, dbs, order, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
+        chosen, second, _, _ = D._select(maps, dbs, order, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
                                       np.random.default_rng(0), VEH, [], None)
         assert chosen == [order[0]["effect"]] and second is None
+
+
+def test_a_single_another_makes_redundant_gives_way_to_it(monkeypatch):
+    """Stepwise selection's backward step. The bus has a 12 kW accessory load and no tyre change;
+    rolling resistance, whose shape here carries a constant part, takes two thirds of it alone (and
+    is accepted, beyond its band). With rolling resistance first in the ranking, the forward step
+    finds the accessories given it, the backward step finds rolling resistance adding nothing given
+    the accessories: it gives way, and the answer is the accessories, not the lookalike; a runner-up
+    the answer makes redundant is no tie either."""
+    d = _data()
+    w = World(d, crr_true=[CRR0] * 2, kw_true=[12.0] * 2, noise=300.0, seed=4, offset=1.0)
+    monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    by = {r["effect"]: r for r in ranking}
+    assert by["rolling_resistance"]["accepted"] and by["accessory_load"]["accepted"]
+    assert 0.5 < by["rolling_resistance"]["heldout_shrink"] < by["accessory_load"]["heldout_shrink"]
+    order = [by["rolling_resistance"], by["accessory_load"]]  # as if the bands' help had put it first
+    pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
+    notes = []
+    chosen, second, _, dominant = D._select(maps, dbs, order, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
+                                            np.random.default_rng(0), VEH, notes, pair_rows)
+    assert chosen == ["accessory_load"] and second is None, notes
+    assert dominant == {"rolling_resistance": "accessory_load"}
+    assert any("rolling_resistance gives way to accessory_load" in n for n in notes), notes
+    # the tie rule: the runner-up the answer makes redundant is no tie, an undecided one is
+    rows = [{"effect": "accessory_load", "heldout_shrink_helped": 0.80, "accepted": True},
+            {"effect": "rolling_resistance", "heldout_shrink_helped": 0.79, "accepted": True}]
+    assert D._tied(["accessory_load"], rows, None, dominant) is None
+    assert D._tied(["accessory_load"], rows, None, {})["effects"] == ["accessory_load", "rolling_resistance"]
+    # a runner-up the data do not accept: redundancy over it says nothing, still a tie
+    rows[1]["accepted"] = False
+    assert D._tied(["accessory_load"], rows, None, dominant)["effects"] == ["accessory_load", "rolling_resistance"]
+    # ranked below the runner-up, the answer's lead is not established: still a tie
+    rows[1]["accepted"], rows[0]["heldout_shrink_helped"] = True, 0.78
+    assert D._tied(["accessory_load"], rows, None, dominant)["effects"] == ["accessory_load", "rolling_resistance"]
 
 
 def test_trips_of_two_buses_are_refused():
@@ -563,7 +599,7 @@ def test_a_pair_must_remove_a_quarter_of_the_objective_as_a_single_must(monkeypa
     monkeypatch.setattr(D, "_with_first", fake)
     pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
     notes = []
-    chosen, second, _ = D._select(maps, dbs, ranking, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
+    chosen, second, _, _ = D._select(maps, dbs, ranking, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
                                   np.random.default_rng(0), VEH, notes, pair_rows)
     if kept:
         assert sorted(chosen) == sorted(names) and second is not None

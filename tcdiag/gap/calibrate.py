@@ -70,7 +70,7 @@ def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True) -> d
         btrip += [i] * (int(b[-1]) + 1)
         off += int(b[-1]) + 1
     d = D._Data(trips, n_obs, np.concatenate([np.full(n, i) for i, n in enumerate(n_obs)]), np.concatenate(blk),
-                np.array(btrip), D._weights(trips, n_obs), None)
+                np.array(btrip), D._weights(trips, n_obs, form=True), None)
     R0 = np.concatenate([out[(i, ())] for i in range(len(trips))])
     maps = {}
     for name in names:

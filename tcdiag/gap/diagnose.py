@@ -50,6 +50,8 @@ OBJECTIVE = {"battery_terminal_power_w": 1500.0, "battery_voltage_v": 1.5, "moto
 RELATIVE = {"motor_torque_nm": 0.0, "battery_terminal_power_w": 0.0}  # proportional part of the scales (see _weights)
 POWER_VIA_TORQUE_NM = 15.0  # battery power's scale widened by the motor torque's (see _weights); 0: off
 SHIFT_MASK_S = 1.5  # observations this close to a logged gear change are left out of the objective (_near_shift)
+DRIVE_WEIGHT = 0.0  # weight of observations where the logged engine drives through the unlocked converter (_converter_drive)
+ENGINE_DRIVES_NM = 40.0  # a logged net engine torque above this drives (as the model's ENGINE_DELIVERS_NM)
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
@@ -234,11 +236,13 @@ class _Data:
     floor_b: np.ndarray | None = None  # per block: the type's objective floor (gap/floor.py), if known
 
 
-def _weights(trips, n_obs):
+def _weights(trips, n_obs, form: bool = False):
     """1/scale per observation and channel: the channel's scale of ordinary disagreement, widened
     where the logged value is large by the sensor's proportional error (:data:`RELATIVE`): a torque
     estimate 3 % off at 500 N·m is 15 N·m of residual no effect is responsible for. The widening
-    is taken from the *logged* value, so every simulation is scored on the same weights."""
+    is taken from the *logged* value, so every simulation is scored on the same weights.
+    ``form``: the weights of the type's model-form fit (:mod:`tcdiag.gap.calibrate`), which keeps
+    the converter's drive observations (:func:`_converter_drive`): its capacity is read there."""
     rows = []
     for tr, n in zip(trips, n_obs):
         w = np.zeros((n, len(ALL_CHANNELS)))
@@ -271,8 +275,32 @@ def _weights(trips, n_obs):
                     w[:, ALL_CHANNELS.index(c)] = 1.0 / sc
         if SHIFT_MASK_S > 0 and tr.gear is not None:
             w[_near_shift(tr, n)] = 0.0
+        if not form and DRIVE_WEIGHT != 1.0:
+            w[_converter_drive(tr, n)] *= DRIVE_WEIGHT
         rows.append(w)
     return np.concatenate(rows)
+
+
+def _converter_drive(trip: Trip, n: int) -> np.ndarray:
+    """Observations where the logged engine drives (net torque above :data:`ENGINE_DRIVES_NM`) through
+    the unlocked converter (ETC1's lockup, or the lockup the trip infers): the converter's torque
+    multiplication, the part of a bus's model that is least known (its K-factor and torque-ratio
+    curves are the transmission maker's; the model has ADVISOR's table scaled by one capacity).
+    No effect of the library lives there alone: the overrun converter and engine braking act where
+    the engine does not drive, a payload in every acceleration, the road load in all motion. On the
+    independent plant's clean buses these observations held 27-43 % of the objective in 7-18 % of
+    the time (seed 7, cases 0, 6, 10). Stops are not marked. Without a logged engine torque nothing is."""
+    eng = trip.engine
+    if eng is None or trip.locked is None:
+        return np.zeros(n, bool)
+    ob, nn = _obs_index(trip)
+    net = np.asarray(eng["net_torque_nm"], float)[:ob.size]
+    lk = np.asarray(trip.locked, float)[:ob.size]
+    vm = 0.5 * (trip.v[1:] + trip.v[:-1])[:net.size]
+    # moving: at a stop in gear the idling engine holds the converter's stall torque (40-50 N·m),
+    # and there an accessory load is read
+    mark = (np.nan_to_num(net, nan=0.0) > ENGINE_DRIVES_NM) & (np.nan_to_num(lk, nan=1.0) < 0.5) & (vm > MOVING_M_S)
+    return (np.bincount(ob[:net.size], weights=mark.astype(float), minlength=nn) > 0)[:n]
 
 
 def _near_shift(trip: Trip, n: int) -> np.ndarray:
@@ -855,8 +883,8 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                        "train_shrink": float(1 - Jp.sum() / J0b.sum()) if J0b.sum() > 0 else 0.0}
                 pair_rows.append(row)
         pair_rows.sort(key=lambda r: -r["train_shrink"])
-    chosen, second, refined = _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh, notes,
-                                      pair_rows if pairs else None)
+    chosen, second, refined, dominant = _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh,
+                                                notes, pair_rows if pairs else None)
 
     # the final model: accepted effects at their fitted values (all trips), simulated for real
     final_items = []
@@ -889,7 +917,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                      f"the final simulation of the pair {real_shrink:.2f} (all trips)")
 
     summary = _summary(trips_k, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
-                       heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib, Fb)
+                       heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib, Fb, dominant)
     summary["model_form"] = form_fit
     resid = _residual_table(trips_k, d, R0, R1)
     traces = {}
@@ -984,6 +1012,7 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             break
     firsts = [r["effect"] for r in ranking[:BEAM] if r["heldout_shrink"] > 0] if pair_rows is not None else []
     tried, seen = [], set()
+    dominant = {}  # first -> the second that makes it redundant (stepwise selection's backward step)
     for first in firsts:
         m1 = maps[first]
         v1 = float(m1.fine[_fit_idx(m1.Jb, np.ones(nb, bool))]) if SPECS[first].param else None
@@ -1021,6 +1050,8 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         tried.append(f"{first}+{sec}: second's gain {gain(cand)}, first's gain given the second {gain(back)}"
                      + ("" if keep_first else " (first not needed)"))
         if not keep_first:
+            if back is not None:
+                dominant[first] = sec
             continue
         sh = 1 - cand["after_b"][test_all].sum() / tot0 if tot0 > 0 else 0.0
         # a pair is a model like a single: it must remove MIN_SHRINK of the held-out objective.
@@ -1037,8 +1068,19 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
     if tried:
         notes.append("forward selection from the best singles, each pair checked backward: " + "; ".join(tried))
     if best is None:
-        return [], None, {}
+        return [], None, {}, dominant
     _, chosen, second, refined = best
+    # backward elimination, as stepwise selection does it: a single made redundant by another
+    # accepted single (it adds nothing given the other, the other a cause's share given it) gives
+    # way to it, unless the two are redundant both ways (then the ranking's order stands and the
+    # tie rule decides)
+    if second is None and len(chosen) == 1:
+        b = dominant.get(chosen[0])
+        if b is not None and by_name.get(b, {}).get("accepted") and dominant.get(b) != chosen[0]:
+            notes.append(f"{chosen[0]} gives way to {b}: given {b} it adds nothing a cause needs, {b} given it does "
+                         "(the backward check above)")
+            chosen = [b]
+            dominant.pop(b, None)
     rank = {r["effect"]: i for i, r in enumerate(ranking)}
     chosen = sorted(chosen, key=lambda e: rank[e])  # the answer lists a pair's effects in their single ranking
     if second is not None:
@@ -1047,7 +1089,7 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         for a, b in ((chosen[0], chosen[1]), (chosen[1], chosen[0])):
             if not by_name[a]["accepted"]:
                 notes.append(f"{a} explains little alone; with {b} each earns its place (an interaction)")
-    return chosen, second, refined
+    return chosen, second, refined, dominant
 
 
 # -- where the gap lies ----------------------------------------------------------------------------
@@ -1148,7 +1190,7 @@ def _logged_energy(trips, ch):
 
 
 def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, chosen, final_items, metric,
-             heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib=None, Fb=None):
+             heldout_shrink_total, fold_kind, notes, failed, veh, cands, second, calib=None, Fb=None, dominant=None):
     ch = METRICS[metric]
     have = sorted({c for t in trips for c in t.logged})
     if not any(ch in t.logged for t in trips):
@@ -1236,7 +1278,7 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
                      + (f"not a diagnosis, and the gap that remains within the null bands ({cal_pct if cal_pct is not None else float('nan'):+.1f} %) "
                         f"is under the {UNEXPLAINED_PCT:.0f} % that `unexplained` needs" if small else
                         "the gap is unexplained by the library; where_after shows where the remainder lies"))
-    effects, partial, tie = _untie(chosen, effects, partial, ranking, F_t, cal_pct, notes)
+    effects, partial, tie = _untie(chosen, effects, partial, ranking, F_t, cal_pct, notes, dominant)
     unexplained = effects == ["unexplained"]
     fitted = {}
     for name, v in final_items:
@@ -1277,14 +1319,16 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     }
 
 
-def _untie(chosen, effects, partial, ranking, floor_t, cal_pct, notes):
+def _untie(chosen, effects, partial, ranking, floor_t, cal_pct, notes, dominant=None):
     """A single the ranking cannot tell from the next candidate is not a diagnosis either: against the
     preset (the ranking with the bands' help, no floor) the lookalikes of the drag family tie under
     the model-form error: below :data:`TIE_MARGIN` 4 of the 7 answers seeds 7 and 11 named were the
     wrong effect (docs/gap.md step 16). Then the answer is `none` or `unexplained` as for an answer
     that explains too little (the gap within the null bands decides), the single is listed as a
-    partial effect and the tie is reported. Returns (effects, partial, tie)."""
-    tie = _tied(chosen, ranking, floor_t) if list(effects) == list(chosen) else None
+    partial effect and the tie is reported. A runner-up the chosen single dominates (``dominant``,
+    from :func:`_select`'s backward checks: it adds nothing given the chosen, the chosen adds a
+    cause's share given it) is no tie when the chosen ranks first. Returns (effects, partial, tie)."""
+    tie = _tied(chosen, ranking, floor_t, dominant) if list(effects) == list(chosen) else None
     if tie is None:
         return effects, partial, None
     small = cal_pct is None or abs(cal_pct) <= UNEXPLAINED_PCT
@@ -1295,7 +1339,7 @@ def _untie(chosen, effects, partial, ranking, floor_t, cal_pct, notes):
     return (["none"] if small else ["unexplained"]), [chosen[0]], tie
 
 
-def _tied(chosen, ranking, floor_t):
+def _tied(chosen, ranking, floor_t, dominant=None):
     """A single answer the ranking cannot tell from the next candidate (docs/gap.md step 16): with
     the null bands' help in the ranking and no floor, the chosen single's ranking score less than
     :data:`TIE_MARGIN` above the best other candidate's. Returns {effects: [chosen, runner-up],
@@ -1307,7 +1351,13 @@ def _tied(chosen, ranking, floor_t):
     if ra is None or rb is None or "heldout_shrink_helped" not in ra or "heldout_shrink_helped" not in rb:
         return None
     sa, sb = float(ra["heldout_shrink_helped"]), float(rb["heldout_shrink_helped"])
-    if sa - sb >= TIE_MARGIN:
+    # an accepted runner-up the chosen single makes redundant (step 17) is no tie, where the chosen
+    # ranks first: two causes the data accept, of which one leaves the other nothing to add. Ranked
+    # below it, the chosen's lead is not established (a clean interstate bus of the independent
+    # plant, seed 7 case 26: rolling resistance, accepted, below a final drive that was not, would
+    # have been named); over a runner-up that is no cause, redundancy says nothing (seed 13 case 8:
+    # a withheld drag area, rolling resistance over a pack not accepted, would have been named)
+    if sa - sb >= TIE_MARGIN or (sa >= sb and rb.get("accepted") and (dominant or {}).get(rb["effect"]) == chosen[0]):
         return None
     return {"effects": [chosen[0], rb["effect"]], "margin": sa - sb, "scores": [sa, sb]}
 
