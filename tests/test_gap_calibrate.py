@@ -167,7 +167,10 @@ def test_a_correction_of_the_drive_is_subtracted_from_every_simulation_alike(dis
     acceleration, ±150 N·m per m/s²) is the type's form error on this drive: subtracted alike from
     every simulation of the trip, it moves the payload the bus is fitted with the other way (the
     model is told it under-reads the torque an acceleration takes, so the bus needs less mass),
-    and by about the mass it stands for."""
+    and by a good part of the mass it stands for: the correction moves the motor's torque only,
+    while a payload also moves the battery's power wherever the motor accelerates the bus, so the
+    fit settles between the two (with the converter's drive out of the objective, docs/gap.md step
+    2d, 600 kg of the 1,460 each way; 1,100-1,200 kg with it weighed)."""
     from tcdiag.gap.correction import FEATURES, check
     from tcdiag.gap.diagnose import diagnose
 
@@ -185,7 +188,8 @@ def test_a_correction_of_the_drive_is_subtracted_from_every_simulation_alike(dis
     # 150 N·m at the motor per m/s²: the motor's torque to the wheel (its ratio over the wheel radius)
     # divided by the acceleration is the mass it stands for
     assert sign * (kg0 - kg) > 500.0, (kg, kg0)
-    assert abs(kg0 - kg) == pytest.approx(150.0 * veh.driveline.final_drive / veh.body.wheel_radius_m, rel=0.5)
+    stands_for = 150.0 * veh.driveline.final_drive / veh.body.wheel_radius_m
+    assert 0.3 * stands_for < abs(kg0 - kg) < 1.2 * stands_for, (kg, kg0, stands_for)
 
 
 def test_a_broken_floor_in_a_calibration_is_named(tmp_path, district):
