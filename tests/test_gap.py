@@ -40,7 +40,7 @@ def test_overrun_and_braking_named_and_the_gap_shrinks(ob):
     assert sorted(s["effects"]) == ["converter_overrun", "engine_braking"]
     assert s["ranking"][0]["effect"] == "engine_braking"
     # within 20 %: with the converter's drive out of the objective (docs/gap.md step 2d) the spin is
-    # read where the motor drives alone, and fitted at 17.5 N·m (15.0-15.5 with the drive weighed)
+    # read where the motor drives alone, and fitted at 17.5 N·m (17.0 with the drive weighed)
     assert s["fitted"]["engine_braking"]["value"] == pytest.approx(15.0, rel=0.2)
     g = s["gap"]
     assert g["before_pct"] > 15  # the baseline (lookup converter, idle floor) misses a fifth of the energy

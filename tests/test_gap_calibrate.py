@@ -170,7 +170,7 @@ def test_a_correction_of_the_drive_is_subtracted_from_every_simulation_alike(dis
     and by a good part of the mass it stands for: the correction moves the motor's torque only,
     while a payload also moves the battery's power wherever the motor accelerates the bus, so the
     fit settles between the two (with the converter's drive out of the objective, docs/gap.md step
-    2d, 600 kg of the 1,460 each way; 1,100-1,200 kg with it weighed)."""
+    2d, 600 kg of the 1,460 each way; 1,100 kg with it weighed)."""
     from tcdiag.gap.correction import FEATURES, check
     from tcdiag.gap.diagnose import diagnose
 

@@ -41,6 +41,7 @@ from ..converter.states import STATE_NAMES
 from ..errors import TcdiagError, option
 from ..units import J_PER_WH, M_S_TO_KPH, RPM, WH_PER_KWH, rpm_to_rad_s
 from ..vehicle.effects import LIBRARY, SPECS, RunConfig, apply_effects
+from ..vehicle.model import ENGINE_DELIVERS_NM
 from ..vehicle.params import Vehicle, load_vehicle
 from .trips import CHANNELS, Trip, TripError, advance_speed, load_trip
 
@@ -51,7 +52,6 @@ RELATIVE = {"motor_torque_nm": 0.0, "battery_terminal_power_w": 0.0}  # proporti
 POWER_VIA_TORQUE_NM = 15.0  # battery power's scale widened by the motor torque's (see _weights); 0: off
 SHIFT_MASK_S = 1.5  # observations this close to a logged gear change are left out of the objective (_near_shift)
 DRIVE_WEIGHT = 0.0  # weight of observations where the logged engine drives through the unlocked converter (_converter_drive)
-ENGINE_DRIVES_NM = 40.0  # a logged net engine torque above this drives (as the model's ENGINE_DELIVERS_NM)
 OBS_S = 1.0     # observation length (s): residuals are averaged over it
 BLOCK_S = 60.0  # bootstrap / time-fold block (s)
 MIN_SHRINK = 0.25
@@ -282,9 +282,9 @@ def _weights(trips, n_obs, form: bool = False):
 
 
 def _converter_drive(trip: Trip, n: int) -> np.ndarray:
-    """Observations where the logged engine drives (net torque above :data:`ENGINE_DRIVES_NM`) through
-    the unlocked converter (ETC1's lockup, or the lockup the trip infers): the converter's torque
-    multiplication, the part of a bus's model that is least known (its K-factor and torque-ratio
+    """Observations where the logged engine drives (net torque above the model's
+    :data:`~tcdiag.vehicle.model.ENGINE_DELIVERS_NM`) through the unlocked converter (ETC1's
+    lockup, or the lockup the trip infers): the converter's torque multiplication, the part of a bus's model that is least known (its K-factor and torque-ratio
     curves are the transmission maker's; the model has ADVISOR's table scaled by one capacity).
     No effect of the library lives there alone: the overrun converter and engine braking act where
     the engine does not drive, a payload in every acceleration, the road load in all motion. On the
@@ -299,7 +299,7 @@ def _converter_drive(trip: Trip, n: int) -> np.ndarray:
     vm = 0.5 * (trip.v[1:] + trip.v[:-1])[:net.size]
     # moving: at a stop in gear the idling engine holds the converter's stall torque (40-50 N·m),
     # and there an accessory load is read
-    mark = (np.nan_to_num(net, nan=0.0) > ENGINE_DRIVES_NM) & (np.nan_to_num(lk, nan=1.0) < 0.5) & (vm > MOVING_M_S)
+    mark = (np.nan_to_num(net, nan=0.0) > ENGINE_DELIVERS_NM) & (np.nan_to_num(lk, nan=1.0) < 0.5) & (vm > MOVING_M_S)
     return (np.bincount(ob[:net.size], weights=mark.astype(float), minlength=nn) > 0)[:n]
 
 
@@ -1080,7 +1080,6 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             notes.append(f"{chosen[0]} gives way to {b}: given {b} it adds nothing a cause needs, {b} given it does "
                          "(the backward check above)")
             chosen = [b]
-            dominant.pop(b, None)
     rank = {r["effect"]: i for i, r in enumerate(ranking)}
     chosen = sorted(chosen, key=lambda e: rank[e])  # the answer lists a pair's effects in their single ranking
     if second is not None:
