@@ -142,7 +142,7 @@ def test_capture_decodes_without_unknowns_or_errors(capture):
     assert st["transport"]["complete"] >= 0.9 * info["messages"]["EC1_BAM_sessions"] > 0
     assert st["messages"]["EC1"] == st["transport"]["complete"]
     for name in ("EEC1", "EEC2", "EEC3", "ETC1", "ETC2", "CCVS1", "ERC1", "VDS", "SSI", "MOTOR_STATUS", "BATTERY_STATUS",
-                 "THERMAL_STATUS"):
+                 "THERMAL_STATUS", "AMB"):
         assert st["messages"][name] > 0, name
     truth = json.loads((d / "trip.truth.json").read_text())
     assert truth["effects"] == {"road_grade": {"amplitude_pct": 4.0}} and truth["bus"] == "bus-7"
@@ -176,6 +176,7 @@ def _decoded(out, name):
     ("dc_bus_voltage_v", "dc_bus_voltage_v", 1.0, 1.5, 0.012),
     ("vehicle_speed_kph", "speed_mps", 3.6, 0.5, 0.035),
     ("slope_pitch_deg", "grade", None, 0.6, 0.0),
+    ("ambient_temp_c", "ambient_c", 1.0, 1.6, 0.0),  # the sensor's offset: 0.5 °C sd
 ])
 def test_decoded_values_match_truth(capture, signal, col, conv, tol, rel):
     res, info, summary, out, d = capture

@@ -95,7 +95,7 @@ def test_physics_converter_costs_the_motor_more_in_overrun():
 def test_every_effect_changes_the_run():
     base = simulate("udds_hdv").ledger
     for name in EFFECTS:
-        L = simulate("udds_hdv", effects=[name]).ledger
+        L = simulate("udds_hdv", effects=[name], ambient_c=32.0 if name == "hvac_ambient" else None).ledger
         assert L["battery_cell_kwh"] != pytest.approx(base["battery_cell_kwh"], rel=1e-6) or L["fuel_gal"] != pytest.approx(base["fuel_gal"], rel=1e-6), name
     heavy = simulate("udds_hdv", effects=["payload_mass:kg=4000"]).ledger
     assert heavy["battery_cell_kwh"] > simulate("udds_hdv", effects=["payload_mass:kg=1000"]).ledger["battery_cell_kwh"]

@@ -114,7 +114,7 @@ def sim_channels(trip: Trip, veh: Vehicle, items, formulation="physical") -> dic
 
     cfg = apply_effects(RunConfig(vehicle=_trip_vehicle(veh, trip), formulation=formulation), _effect_args(items))
     r = simulate_trace(trip.t, trip.v, gear=trip.gear, locked=trip.locked, config=cfg, name=trip.name, grade_pct=trip.grade,
-                      engine=trip.engine, battery_temp_c=trip.battery_temp_c)
+                      engine=trip.engine, battery_temp_c=trip.battery_temp_c, ambient_c=trip.ambient_c)
     tr = r.trace
     ms = tr.motor_speed_rpm.to_numpy()
     vk = 0.5 * (trip.v[1:] + trip.v[:-1]) * M_S_TO_KPH
@@ -566,6 +566,27 @@ def _candidates(effects):
     return names
 
 
+HVAC_MIN_EXCESS_K = 2.0  # hvac_ambient is a candidate where some trip's logged ambient exceeds the setpoint this much
+
+
+def _unsupported(name: str, trips, veh: Vehicle) -> str | None:
+    """Why effect ``name`` cannot act on these trips (None: it can): the logged input it acts through
+    (:attr:`EffectSpec.needs`) is in no trip, or, for an HVAC load, the air never gets warm enough
+    for it to cool. A candidate that cannot act has no signature; mapping it only costs simulations."""
+    need = SPECS[name].needs
+    if not need:
+        return None
+    have = [t for t in trips if getattr(t, need, None) is not None]
+    if not have:
+        return f"{name} left out: no trip logs the ambient air temperature (J1939 AMB, PGN 65269, SPN 171)"
+    if name == "hvac_ambient":
+        top = max(float(np.nanmax(t.ambient_c)) for t in have)
+        if top < veh.control.hvac_setpoint_c + HVAC_MIN_EXCESS_K:
+            return (f"{name} left out: the logged ambient air stays at or under {top:.1f} °C, within "
+                    f"{HVAC_MIN_EXCESS_K:g} K of the cabin setpoint ({veh.control.hvac_setpoint_c:g} °C): an air conditioner has little to cool")
+    return None
+
+
 MIN_DRIVING_S = 120.0   # moving time a diagnosis needs in all (s): below it the data cannot decide
 MIN_DRIVING_MI = 0.25   # and distance (mi)
 MOVING_M_S = 1.0        # a step counts as driving above this road speed (m/s)
@@ -765,6 +786,13 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     if len(loaded) == 1:
         notes.append("one trip only: parameters are fitted and scored on contiguous time folds of it (no trip held out)")
     cands = _candidates(effects)
+    for name in list(cands):
+        why = _unsupported(name, loaded, veh)
+        if why:
+            cands.remove(name)
+            notes.append(why)
+    if not cands:
+        raise GapError("no candidate effect can act on these trips: " + "; ".join(notes[-3:]))
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
     if isinstance(form, str) and form == "auto":
         form = floor is None and not correction and not _is_district(veh)
@@ -783,7 +811,8 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         _CTX["delta"] = deltas(loaded, veh, correction)
         notes.append(f"the type's model correction (its district calibration, {correction.get('buses', '?')} buses) "
                      "is subtracted from every simulation's residuals")
-    mapped = list(cands) + ([n for n in _nuisance_names() if n not in cands] if calibrate else [])
+    mapped = list(cands) + ([n for n in _nuisance_names() if n not in cands and not _unsupported(n, loaded, veh)]
+                            if calibrate else [])
 
     # baseline and the response maps: all simulations at once
     tasks = [(i, ()) for i in range(len(loaded))]

@@ -42,9 +42,10 @@ SIGNALS = sorted({s for v in CHANNELS.values() for s in v} | {"vehicle_speed_kph
                                                                  "trans_input_speed_rpm", "trans_output_speed_rpm",
                                                                  "shift_in_process", "engine_torque_pct",
                                                                  "engine_friction_torque_pct", "accelerator_pedal_pct"}
-                 | set(GRADE_SIGNALS) | {"engine_reference_torque_nm", "battery_temp_c"})
+                 | set(GRADE_SIGNALS) | {"engine_reference_torque_nm", "battery_temp_c", "ambient_temp_c"})
 SMOOTH_S = 0.3  # moving-average window on the logged speed (s)
 BATTERY_TEMP_C = (-40.0, 90.0)  # a logged pack temperature outside this is a sensor fault, not a temperature
+AMBIENT_C = (-50.0, 60.0)  # likewise the ambient air (J1939 AMB, SPN 171; 0xFFFF not-available decodes to 1775 °C)
 RATIO_MIN_KPH = 10.0  # the motor/vehicle speed ratio only where the bus moves
 
 
@@ -70,6 +71,7 @@ class Trip:
     grade: np.ndarray | None = None  # road grade per step (%, + uphill) where the capture carries it
     engine: dict | None = None  # the logged engine per step: speed_rpm, net_torque_nm (the split follows it)
     battery_temp_c: np.ndarray | None = None  # the pack's logged temperature per step (°C): its resistance follows it
+    ambient_c: np.ndarray | None = None  # the logged ambient air temperature per step (°C): an HVAC load follows it
 
     @property
     def n_steps(self) -> int:
@@ -135,6 +137,15 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
             dec.signals["battery_temp_c"] = dataclasses.replace(bt, value=np.where(odd, np.nan, bt.value))
             notes.append(f"{int(odd.sum())} pack temperature frames outside {BATTERY_TEMP_C[0]:g}..{BATTERY_TEMP_C[1]:g} °C "
                          "taken as not logged")
+    at = dec.signals.get("ambient_temp_c")
+    if at is not None:
+        odd = np.isfinite(at.value) & ((at.value < AMBIENT_C[0]) | (at.value > AMBIENT_C[1]))
+        if odd.any():
+            import dataclasses
+
+            dec.signals["ambient_temp_c"] = dataclasses.replace(at, value=np.where(odd, np.nan, at.value))
+            notes.append(f"{int(odd.sum())} ambient temperature frames outside {AMBIENT_C[0]:g}..{AMBIENT_C[1]:g} °C "
+                         "taken as not logged")
     w = dec.wide(rate_hz=1.0 / grid_s, signals=[s for s in SIGNALS if s in dec.signals], method="linear", as_frame=False)
     tt = np.asarray(w["timestamp_s"], float)
     if tt.size < 20:
@@ -186,11 +197,13 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         notes.append("pack temperature (battery_temp_c) not logged: the model's pack resistance is its value at the reference temperature throughout")
     else:
         tb = _mid(tb)
+    ta = col("ambient_temp_c")
+    ta = _mid(_fill(ta)) if ta is not None and np.isfinite(ta).any() else None
     st = np.asarray(an.states["state_code"], np.int8)[:-1]
     accel = np.diff(v) / np.diff(tt)
     return Trip(name=p.name, path=str(p), t=tt - tt[0], v=v, logged=logged, gear=gear, locked=locked, state=st,
                 accel=accel, t0=float(tt[0]), bus=_bus_of(p), notes=notes, grade=grade, engine=engine,
-                battery_temp_c=tb)
+                battery_temp_c=tb, ambient_c=ta)
 
 
 def _smooth(x, k):

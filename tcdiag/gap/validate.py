@@ -25,8 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..vehicle.effects import LIBRARY as EFFECTS, SPECS
+from ..vehicle.effects import LIBRARY, SPECS
 from ..vehicle.params import load_vehicle
+
+EFFECTS = tuple(e for e in LIBRARY if not SPECS[e].needs)
+"""The library effects validate's cases draw and offer as candidates. One that acts through a logged
+input the model plant's captures lack (hvac_ambient: the ambient temperature, J1939 AMB) is left out;
+the independent plant's `hvac_ambient` cause is then outside the candidates (:data:`OUTSIDE`)."""
 
 CYCLES = ("wvu_suburban", "udds_hdv", "wvu_city", "cbd_bus", "new_york_bus", "bus_route")
 BASE_NOISE = {"engine_speed_rpm": 1.0, "trans_input_speed_rpm": 1.0, "motor_torque_nm": 2.0, "motor_speed_rpm": 1.0,
@@ -121,8 +126,9 @@ def make_case(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kin
 # tcdiag.vehicle): its cases, and the causes it can produce that the library lacks
 ROUTE_KINDS = ("urban", "suburban", "rural", "interstate")
 OUTSIDE = ("road_grade", "control_strategy", "hvac_ambient", "motor_degradation", "aero_drag")
-"""Out-of-library causes of `--plant independent`. The last two are library effects *withheld from the
-candidate list* of their case, so that `unexplained` stays tested however the library grows."""
+"""Out-of-library causes of `--plant independent`. The last three are library effects *withheld from the
+candidate list* of their case, so that `unexplained` stays tested however the library grows (the
+plant's HVAC takes the day's peak ambient temperature as its parameter, the library's a draw per kelvin)."""
 
 
 def make_case_independent(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kind: str | None = None,
@@ -142,16 +148,16 @@ def make_case_independent(k: int, rng, out_dir: Path, cycles=CYCLES, noise: floa
         hidden = list(PAIRS[int(rng.integers(len(PAIRS)))])
     else:  # outside the library (or withheld from the candidates)
         hidden = [effect or str(rng.choice(OUTSIDE))]
-        if hidden[0] in EFFECTS:
+        if hidden[0] in LIBRARY:
             cands = [c for c in cands if c != hidden[0]]
     preset = load_vehicle(None)
     params, plant_effects = {}, {}
     for e in hidden:
-        if e in SPECS and SPECS[e].param is not None:
+        if e in SPECS and SPECS[e].param is not None and SPECS[e].param in plant.EFFECTS.get(e, {}):
             p = _draw_param(rng, e, preset)
             params[e] = p
             plant_effects[e] = {SPECS[e].param: p}
-        elif e in SPECS:
+        elif e in SPECS and SPECS[e].param is None:
             params[e] = None
             plant_effects[e] = {}
         else:
@@ -166,9 +172,13 @@ def make_case_independent(k: int, rng, out_dir: Path, cycles=CYCLES, noise: floa
     trips = []
     day = int(rng.integers(1, 28))
     for j, (nm, cyc) in enumerate(routes):
-        res = plant.simulate_trip(cyc, unit, effects=plant_effects, seed=int(rng.integers(1 << 30)))
+        hour = 7 + 7 * j
+        trip_effects = plant_effects
+        if "hvac_ambient" in plant_effects:  # its parameter is the day's peak; the morning trip runs cooler
+            trip_effects = {**plant_effects, "hvac_ambient": {"ambient_c": plant.ambient_at_hour(plant_effects["hvac_ambient"]["ambient_c"], hour)}}
+        res = plant.simulate_trip(cyc, unit, effects=trip_effects, seed=int(rng.integers(1 << 30)))
         pth = out_dir / f"case{k:03d}_trip{j}_{nm}.log"
-        plant.write_trip(res, pth, seed=int(rng.integers(1 << 30)), start_utc=f"2025-10-{day:02d}T{7 + 7 * j:02d}:00:00Z",
+        plant.write_trip(res, pth, seed=int(rng.integers(1 << 30)), start_utc=f"2025-10-{day:02d}T{hour:02d}:00:00Z",
                          bus=f"case-{k:03d}", district="validate", sensor_noise=noise)
         trips.append(str(pth))
     return {"case": k, "kind": kind, "effects": hidden, "params": params, "unit": unit.as_dict(),
@@ -320,7 +330,7 @@ def score(results: list) -> dict:
         "single_top1": frac([r["top1"] == r["effects"][0] for r in singles]),
         "single_exact": frac([r["answer"] == r["effects"] for r in singles]),
         # named, but not the hidden effect: the wrong diagnosis a user would act on
-        "single_named_wrong": frac([any(e in EFFECTS for e in r["answer"]) and r["answer"] != r["effects"] for r in singles]),
+        "single_named_wrong": frac([any(e in LIBRARY for e in r["answer"]) and r["answer"] != r["effects"] for r in singles]),
         # not named because the ranking could not tell two apart (docs/gap.md step 16), the hidden one among them
         "single_tie_with_truth": frac([bool(r.get("tie")) and r["effects"][0] in r["tie"] for r in singles]),
         "pair_both_found": frac([set(r["effects"]) <= set(r["answer"]) for r in pairs]),
@@ -333,7 +343,7 @@ def score(results: list) -> dict:
         "median_heldout_gap_shrink_true_effect": float(np.median(shr_g)) if shr_g else None,
         "median_param_rel_error": float(np.median(perr)) if perr else None,
         "param_within_15pct": frac([v <= 0.15 for v in perr]),
-        "outside_unexplained": frac([not any(e in EFFECTS for e in r["answer"]) for r in outside]),
+        "outside_unexplained": frac([not any(e in LIBRARY for e in r["answer"]) for r in outside]),
         "n_single": len(singles), "n_pair": len(pairs), "n_clean": len(clean), "n_outside": len(outside),
         "clean_energy_gap_pct": sorted(r["energy_gap_before_pct"] for r in clean if r["energy_gap_before_pct"] is not None),
         "resim_agreement": [r["truth_label"] + ": " + (f"{c['reported']:.2f} vs {c['resimulated']:.2f}" if c["resimulated"] is not None else "-")

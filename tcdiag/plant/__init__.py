@@ -6,12 +6,12 @@ from physics and public sources (not from tcdiag.vehicle), and the CAN captures 
 See docs/plant.md.
 """
 
-from .effects import EFFECTS, draw_effect_params, resolve_effects
+from .effects import EFFECTS, ambient_at_hour, draw_effect_params, resolve_effects
 from .routes import Cycle, cycle_names, load_cycle, random_route
 from .sim import TripResult, energy_balance, simulate_trip
 from .unit import Unit, draw_unit, nominal_unit
 
-__all__ = ["EFFECTS", "Cycle", "TripResult", "Unit", "cycle_names", "draw_effect_params", "draw_unit", "energy_balance",
+__all__ = ["EFFECTS", "ambient_at_hour", "Cycle", "TripResult", "Unit", "cycle_names", "draw_effect_params", "draw_unit", "energy_balance",
            "load_cycle", "nominal_unit", "random_route", "resolve_effects", "simulate_trip", "write_trip"]
 
 

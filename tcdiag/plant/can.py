@@ -277,8 +277,29 @@ def build_frames_for_trip(res, seed: int = 0, grade_signals: bool = False, senso
     report["dropped_frames"] = int((~keep).sum())
     report["bursts"] = bursts
     report["power_up_na_s"] = power_up_na_s
-    o = np.argsort(t[keep], kind="stable")
-    idx = np.flatnonzero(keep)[o]
+    # ---- AMB (1 s, the engine controller): ambient air temperature from its own sensor (an offset
+    # of its own, 0.1 °C noise), drawn from a stream of its own so that adding it left every other
+    # frame and every drop of a trip as it was; it loses frames as the rest do
+    arng = np.random.default_rng([int(seed), 0xA3B])
+    ta = _times(arng, 0, t_end, 1.0, J)
+    amb_off = float(arng.normal(0, 0.5)) * sn
+    amb = _interp(tr, "ambient_c", ta) + amb_off + (arng.normal(0, 0.1 * sn, len(ta)) if sn > 0 else 0.0)
+    amb_msg = jdb.get_message_by_name("AMB")
+    amb_d = pack_message(amb_msg, {"ambient_temp_c": amb, "barometric_pressure_kpa": np.full(len(ta), 101.0)}, fill=0xFF)
+    amb_keep = arng.random(len(ta)) >= 3e-4 * min(sn, 3.0)
+    for b0, blen, c in bursts:
+        if c == 0:
+            amb_keep &= ~((ta >= b0) & (ta < b0 + blen))
+    report["messages"]["AMB"] = int(len(ta))
+    report["sensor_errors"]["ambient_offset_c"] = amb_off
+    report["dropped_frames"] += int((~amb_keep).sum())
+    t = np.concatenate([t[keep], ta[amb_keep]])
+    ch = np.concatenate([ch[keep], np.zeros(int(amb_keep.sum()), np.int16)])
+    ids = np.concatenate([ids[keep], np.full(int(amb_keep.sum()), amb_msg.frame_id, np.uint32)])
+    ext = np.concatenate([ext[keep], np.ones(int(amb_keep.sum()), bool)])
+    data = np.concatenate([data[keep], amb_d[amb_keep]])
+    dlc = np.concatenate([dlc[keep], np.full(int(amb_keep.sum()), 8, np.uint8)])
+    idx = np.argsort(t, kind="stable")
     fr = build_frames(t[idx] + t_offset, ch[idx], ["can0", "can1"], ids[idx], ext[idx], np.zeros(len(idx), bool),
                       np.zeros(len(idx), bool), np.zeros(len(idx), bool), dlc[idx], data[idx])
     return fr, report

@@ -48,3 +48,15 @@ def resolve_effects(effects: dict | None) -> dict:
 def draw_effect_params(rng: np.random.Generator, name: str) -> dict:
     """Parameters of an effect drawn uniformly in its realistic range."""
     return {k: float(rng.uniform(lo, hi)) for k, (_d, lo, hi, _u) in EFFECTS[name].items()}
+
+
+DIURNAL_SWING_C = 10.0  # a clear summer day's range of air temperature, minimum near sunrise, maximum mid-afternoon
+PEAK_HOUR = 15.0
+
+
+def ambient_at_hour(peak_c: float, hour: float, swing_c: float = DIURNAL_SWING_C) -> float:
+    """The air temperature (°C) at a local ``hour`` of a day whose afternoon maximum is ``peak_c``:
+    a cosine over the day, its minimum ``swing_c`` below the maximum, 12 h from it. A bus's morning
+    trip (07:00) runs 7.5 °C cooler than its afternoon one (14:00) on a 10 °C day, which is why an HVAC
+    load that follows the ambient temperature is not the same load on both."""
+    return float(peak_c - swing_c * (1.0 - np.cos(2.0 * np.pi * (hour - PEAK_HOUR) / 24.0)) / 2.0)

@@ -16,6 +16,7 @@ the vehicle parameters of the preset. Each effect changes one thing:
 | final_drive | another axle ratio | ratio (5.57) |
 | aero_drag | more aerodynamic drag (a roof rack, open windows, a damaged fairing) | cda_m2 (6.5) |
 | motor_degradation | a degraded motor/inverter (weakened magnets, worn bearings, aged power stage): every loss term times a factor | loss_factor (2.0) |
+| hvac_ambient | an air conditioner whose electric draw follows the logged ambient temperature (J1939 AMB, PGN 65269): w_per_k per kelvin above the cabin setpoint (22 °C); a candidate only where a trip logs an ambient above it | w_per_k (350) |
 
 Two more are a bus *type's* model form, fitted on a district's buses by `tcdiag gap calibrate` and
 never a diagnosis of one bus (:data:`LIBRARY` leaves them out):
@@ -27,9 +28,9 @@ Causes real buses have that are *not* effects here, and why: a dragging brake is
 while moving, the signature of rolling resistance in every signal a bus logs (the two cannot be told
 apart from the logs: the diagnosis names rolling resistance and says so); road grade is an input, not
 an effect (the logged pitch or altitude drives the model where the capture carries them, J1939 PGN
-65256 / 61459; without them a hilly route is outside the library and comes out `unexplained`); an
-HVAC load that follows the ambient temperature needs the ambient temperature logged (J1939 AMB,
-PGN 65269, not in the bundled DBCs): without it, it is an accessory load that differs from trip to trip.
+65256 / 61459; without them a hilly route is outside the library and comes out `unexplained`). An
+HVAC load that follows the ambient temperature is `hvac_ambient` where the capture logs the ambient
+(AMB); without it, it is an accessory load that differs from trip to trip.
 """
 
 from __future__ import annotations
@@ -106,6 +107,10 @@ def _motor_degradation(cfg: RunConfig, loss_factor: float = 2.0) -> RunConfig:
                                                  loss_iron_w_per_rad_s=m.loss_iron_w_per_rad_s * f))
 
 
+def _hvac_ambient(cfg: RunConfig, w_per_k: float = 350.0) -> RunConfig:
+    return cfg.with_(vehicle=cfg.vehicle.replace("control", hvac_w_per_k=float(w_per_k)))
+
+
 def _converter_capacity(cfg: RunConfig, factor: float = 1.4) -> RunConfig:
     return cfg.with_(vehicle=cfg.vehicle.replace("driveline", converter_capacity_factor=float(factor)))
 
@@ -125,6 +130,7 @@ EFFECTS = {
     "final_drive": _final_drive,
     "aero_drag": _aero_drag,
     "motor_degradation": _motor_degradation,
+    "hvac_ambient": _hvac_ambient,
     "converter_capacity": _converter_capacity,
     "motor_linear_loss": _motor_linear_loss,
 }
@@ -192,6 +198,7 @@ class EffectSpec:
     signature: str = ""
     calibration_only: bool = False  # a bus type's model form (gap calibrate), never a diagnosis of one bus
     fault: int = 0  # the side of the null band the cause lies on: +1 above, -1 below, 0 either (see beyond_band)
+    needs: str = ""  # a logged input the effect acts through (a Trip attribute): without it in any trip, no candidate
 
     def beyond_band(self, veh, value) -> np.ndarray | bool:
         """Whether ``value`` (a number or an array) lies beyond the null band on the cause's side
@@ -238,6 +245,12 @@ SPECS = {
     "motor_degradation": EffectSpec("motor_degradation", "loss_factor", "×", 0.5, 4.0, (0.5, 2.0, 4.0),
                                     null=lambda v: 1.0, band=lambda v: (0.7, 1.4), realistic=(1.8, 3.5), fault=+1,
                                     signature="battery power beyond the motor's shaft power, growing with torque and speed"),
+    "hvac_ambient": EffectSpec("hvac_ambient", "w_per_k", "W/K", 0.0, 1000.0, (0.0, 500.0, 1000.0),
+                               null=lambda v: v.control.hvac_w_per_k,
+                               band=lambda v: (v.control.hvac_w_per_k - 60.0, v.control.hvac_w_per_k + 60.0),
+                               realistic=(200.0, 600.0), fault=+1, needs="ambient_c",
+                               signature="battery power without motor power that grows with the logged ambient temperature, "
+                                         "the afternoon's trips above the morning's"),
     # a bus type's model form, fitted by `gap calibrate` on a district's buses, never named as one bus's cause
     "converter_capacity": EffectSpec("converter_capacity", "factor", "×", 0.6, 2.0, (0.6, 1.0, 1.4, 2.0),
                                      null=lambda v: v.driveline.converter_capacity_factor, calibration_only=True,

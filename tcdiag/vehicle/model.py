@@ -155,6 +155,7 @@ class BusModel:
         self.grade_pct = None  # per-step road grade (%), set from a logged trace; else the body's constant
         self.engine_log = None  # per-step logged engine (simulate_trace(engine=...)): followed where it delivers
         self.battery_temp_c = None  # per-step logged pack temperature (°C): the resistance follows it (Battery)
+        self.ambient_c = None  # per-step logged ambient air temperature (°C): an HVAC load follows it (Control)
 
     # -- converter with the engine not commanded ---------------------------------------------
     def idle_state(self, wt, stopped, locked):
@@ -516,6 +517,8 @@ class BusModel:
             p_mloss = p_mloss + m.loss_linear_w_per_nm * np.abs(tau_m)
         p_elec = p_mech + p_mloss
         p_acc = np.full(n, c.accessory_kw * W_PER_KW)
+        if c.hvac_w_per_k and self.ambient_c is not None and np.size(self.ambient_c) == n:
+            p_acc = p_acc + c.hvac_w_per_k * np.maximum(np.asarray(self.ambient_c, float) - c.hvac_setpoint_c, 0.0)
         p_term = p_elec + p_acc
         I, soc, ocv, v_term, p_chem, p_r = self._battery(p_term, dt)
         # converter state: the one classification, exact speeds (no band); the engine fuelled to
@@ -639,7 +642,8 @@ def _track(model: BusModel, t_nodes, v_trace, max_iter: int = 4, gear_log=None, 
     return r, v_cur
 
 
-def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, geometry=DEFAULT_GEOMETRY) -> SimResult:
+def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, geometry=DEFAULT_GEOMETRY,
+             ambient_c: float | None = None) -> SimResult:
     """Run the bus on a drive cycle.
 
     Parameters
@@ -651,6 +655,9 @@ def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, ge
     effects : iterable of str
         Effect names, optionally with parameters: ``"payload_mass:kg=3000"``.
     formulation : "physical" or "seed"
+    ambient_c : float, optional
+        The air temperature (°C) of the run, for an HVAC load (``hvac_ambient``); without it that
+        load draws nothing.
     """
     veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
     cfg = apply_effects(RunConfig(vehicle=veh, formulation=formulation, geometry=geometry), effects)
@@ -660,6 +667,8 @@ def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, ge
     t_nodes = np.arange(t0, t1 + dt / 2, dt)
     v_trace = np.interp(t_nodes, cyc.time_s.to_numpy(float), cyc.speed_mph.to_numpy(float)) * MPH
     model = BusModel(cfg)
+    if ambient_c is not None:
+        model.ambient_c = np.full(t_nodes.size - 1, float(ambient_c))
     r, v_act = _track(model, t_nodes, v_trace)
     trace = _trace(r, veh, v_trace)
     return SimResult(trace, _ledger(r, trace, v_trace, v_act, cfg, name), cfg)
@@ -667,7 +676,7 @@ def simulate(cycle, vehicle=None, effects=(), formulation="physical", dt=0.1, ge
 
 def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None, formulation="physical",
                    geometry=DEFAULT_GEOMETRY, config: RunConfig | None = None, name: str = "logged trace",
-                   grade_pct=None, engine=None, battery_temp_c=None) -> SimResult:
+                   grade_pct=None, engine=None, battery_temp_c=None, ambient_c=None) -> SimResult:
     """Run the bus on a logged speed trace at the trace's own resolution (no resampling).
 
     Parameters
@@ -685,6 +694,10 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
     battery_temp_c : array_like, optional
         The pack's logged temperature (°C) per *step*: its resistance follows it (``Battery``); NaN
         steps take the reference temperature.
+    ambient_c : array_like, optional
+        The logged ambient air temperature (°C) per *step* (J1939 AMB): an HVAC load
+        (``Control.hvac_w_per_k``) draws in proportion to its excess over the cabin setpoint; NaN
+        steps draw nothing. Without it the HVAC load is off.
     gear, locked : array_like, optional
         The logged gear (1-based; NaN or 0 where unknown) and lockup state (0/1) per *step*:
         followed instead of the preset's shift and lockup schedule, so that a calibration differing
@@ -716,6 +729,11 @@ def simulate_trace(t_s, v_m_s, vehicle=None, effects=(), gear=None, locked=None,
         if tb.size != t_nodes.size - 1:
             raise ValueError(f"battery_temp_c has {tb.size} values for {t_nodes.size - 1} steps")
         model.battery_temp_c = np.where(np.isfinite(tb), tb, config.vehicle.battery.resistance_ref_c)
+    if ambient_c is not None:
+        ta = np.asarray(ambient_c, float)
+        if ta.size != t_nodes.size - 1:
+            raise ValueError(f"ambient_c has {ta.size} values for {t_nodes.size - 1} steps")
+        model.ambient_c = np.where(np.isfinite(ta), ta, -np.inf)  # unknown: no HVAC draw
     r, v_act = _track(model, t_nodes, v_trace, gear_log=gear, locked_log=locked)
     trace = _trace(r, config.vehicle, v_trace, battery_temp_c=model.battery_temp_c)
     return SimResult(trace, _ledger(r, trace, v_trace, v_act, config, name), config)

@@ -99,7 +99,10 @@ class Control:
     """Energy management. ``strategy``: ``charge_depleting`` (the motor takes the demand up to its
     continuous rating, the engine what remains) or ``advisor_parallel`` (ADVISOR's parallel
     electric-assist strategy, its ``cs_*`` parameters below with ADVISOR's PTC_PAR_AUTO defaults;
-    docs/vehicle-model.md). ``acc_mech_kw``: accessories driven by the engine (ADVISOR ``acc_mech_pwr``)."""
+    docs/vehicle-model.md). ``acc_mech_kw``: accessories driven by the engine (ADVISOR ``acc_mech_pwr``).
+    ``hvac_w_per_k``: an air conditioner's electric draw per kelvin of logged ambient temperature above
+    ``hvac_setpoint_c`` (the cooling load through the body and the fresh air grows with that difference;
+    the compressor's power with the load); 0 without an HVAC load, and off where no ambient is logged."""
 
     regen_max_kw: float
     regen_min_mph: float
@@ -114,6 +117,8 @@ class Control:
     cs_charge_trq_nm: float = 0.0
     cs_charge_deplete: bool = False
     acc_mech_kw: float = 0.0
+    hvac_w_per_k: float = 0.0
+    hvac_setpoint_c: float = 22.0
 
 
 @dataclass(frozen=True)
