@@ -754,3 +754,27 @@ def test_validations_score_counts_wrong_names_and_ties_apart():
                res(["rolling_resistance"], ["none"], tie=["aero_drag", "rolling_resistance"]),
                res(["payload_mass"], ["none"], tie=["aero_drag", "engine_braking"])])
     assert s["single_exact"] == 0.25 and s["single_named_wrong"] == 0.25 and s["single_tie_with_truth"] == 0.25
+
+
+def test_the_energy_readings_median_leaves_out_an_effect_that_cannot_move_the_energy():
+    """The energy-gap shrink of an aged pack is 0 by construction (its resistance never changes the
+    terminal energy V·I the metric counts): the second median leaves such singles out, and only
+    them; the plain one keeps them."""
+    from tcdiag.gap.validate import _moves_energy, score
+
+    assert _moves_energy({"heldout_gap_before_wh": 800.0, "heldout_gap_after_wh": 800.0}) is False
+    assert _moves_energy({"heldout_gap_before_wh": 800.0, "heldout_gap_after_wh": 120.0}) is True
+    assert _moves_energy({"heldout_gap_before_wh": -50.0, "heldout_gap_after_wh": -51.0}) is True
+    assert _moves_energy(None) is None
+
+    def res(effect, gap_shrink, moves):
+        return {"kind": "single", "effects": [effect], "answer": [effect], "top1": effect, "truth_label": effect,
+                "answer_label": effect, "true_effect_heldout_shrink": 0.5, "true_effect_heldout_gap_shrink": gap_shrink,
+                "true_effect_moves_energy": moves, "param_rel_error": {}, "energy_gap_before_pct": 5.0,
+                "truth_ledger_shrink": None, "tie": None}
+
+    rows = [res("battery_resistance", 0.0, False), res("battery_resistance", 0.0, False), res("payload_mass", 0.7, True),
+            res("aero_drag", 0.9, True), res("accessory_load", 0.95, True)]
+    s = score(rows)
+    assert s["median_heldout_gap_shrink_true_effect"] == 0.7
+    assert s["median_heldout_gap_shrink_true_effect_on_energy"] == 0.9 and s["n_single_on_energy"] == 3

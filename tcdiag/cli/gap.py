@@ -198,6 +198,8 @@ def gap_validate(
     mg = summ.get("median_heldout_gap_shrink_true_effect")
     out.print(f"  median held-out shrink with the true effect {pct(mh)}" + (f" ({pct(mf)} of what lies above the type's floor)" if mf is not None else "")
               + (f", of the energy gap {pct(mg)}" if mg is not None else "")
+              + (f" ({pct(summ['median_heldout_gap_shrink_true_effect_on_energy'])} over the {summ['n_single_on_energy']} "
+                 "whose effect acts on that energy)" if summ.get("median_heldout_gap_shrink_true_effect_on_energy") is not None else "")
               + f"; parameter error median {pct(me)}, within 15 % {pct(summ['param_within_15pct'])}")
     conf = summ["confusion"]
     cols = sorted({a for row in conf.values() for a in row})

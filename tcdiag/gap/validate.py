@@ -275,6 +275,7 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
                "true_effect_heldout_shrink": (true_row["heldout_shrink"] if true_row else None),
                "true_effect_heldout_shrink_above_floor": (true_row.get("heldout_shrink_above_floor") if true_row else None),
                "true_effect_heldout_gap_shrink": (true_row.get("heldout_gap_shrink") if true_row else None),
+               "true_effect_moves_energy": _moves_energy(true_row),
                "objective_shrink": s["gap"]["objective_shrink_heldout"], "energy_gap_before_pct": s["gap"]["before_pct"],
                "energy_gap_after_pct": s["gap"]["after_pct"], "param_rel_error": perr,
                "top_where": (s["where"][0]["by"] + "=" + s["where"][0]["bin"]) if s["where"] else None,
@@ -292,6 +293,17 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
     if calibration is not None:
         out["district_calibration"] = {k: v for k, v in calibration.items() if k != "per_bus"}
     return out
+
+
+def _moves_energy(row) -> bool | None:
+    """Whether the fitted effect changes the held-out headline energy at all: an aged pack's
+    resistance changes the pack's voltage and chemical energy, never the terminal energy V·I that
+    the battery metric counts (the motor and the accessories ask the same power of it), so its
+    energy-gap shrink is 0 by construction and says nothing of the diagnosis."""
+    if not row or row.get("heldout_gap_before_wh") is None:
+        return None
+    b, a = row["heldout_gap_before_wh"], row["heldout_gap_after_wh"]
+    return bool(abs(a - b) > 1e-6 * max(abs(b), 1.0))
 
 
 def _resim_check(s: dict):
@@ -323,6 +335,8 @@ def score(results: list) -> dict:
     shr = [r["true_effect_heldout_shrink"] for r in singles if r["true_effect_heldout_shrink"] is not None]
     shr_f = [r["true_effect_heldout_shrink_above_floor"] for r in singles if r.get("true_effect_heldout_shrink_above_floor") is not None]
     shr_g = [r["true_effect_heldout_gap_shrink"] for r in singles if r.get("true_effect_heldout_gap_shrink") is not None]
+    shr_ge = [r["true_effect_heldout_gap_shrink"] for r in singles
+              if r.get("true_effect_heldout_gap_shrink") is not None and r.get("true_effect_moves_energy")]
     perr = [v for r in results for e, v in r["param_rel_error"].items() if e in r["effects"]]
     frac = lambda xs: (float(np.mean(xs)) if xs else None)  # noqa: E731
     return {
@@ -341,6 +355,9 @@ def score(results: list) -> dict:
         "median_heldout_shrink_true_effect_above_floor": float(np.median(shr_f)) if shr_f else None,
         # of the headline energy gap (Wh) rather than the objective: how far the trip's energy closes
         "median_heldout_gap_shrink_true_effect": float(np.median(shr_g)) if shr_g else None,
+        # the same over the singles whose effect acts on that energy at all (not an aged pack: _moves_energy)
+        "median_heldout_gap_shrink_true_effect_on_energy": float(np.median(shr_ge)) if shr_ge else None,
+        "n_single_on_energy": len(shr_ge),
         "median_param_rel_error": float(np.median(perr)) if perr else None,
         "param_within_15pct": frac([v <= 0.15 for v in perr]),
         "outside_unexplained": frac([not any(e in LIBRARY for e in r["answer"]) for r in outside]),
