@@ -162,3 +162,21 @@ def test_the_diagnosis_simulates_the_trip_in_its_logged_air(hot_trip):
     # the pack's terminal power carries the draw, step by step; the motor does not
     np.testing.assert_allclose(hot["battery_terminal_power_w"] - base["battery_terminal_power_w"], want, rtol=1e-9, atol=1e-6)
     np.testing.assert_allclose(hot["motor_torque_nm"], base["motor_torque_nm"], atol=1e-9)
+
+
+def test_validates_hvac_cause_is_withheld_and_each_trip_runs_at_its_hours_air(tmp_path):
+    from tcdiag.gap.validate import EFFECTS as DRAWN, OUTSIDE, make_case_independent
+
+    assert "hvac_ambient" not in DRAWN and "hvac_ambient" in OUTSIDE  # not drawn: the model plant logs no AMB
+    case = make_case_independent(0, np.random.default_rng(4), tmp_path, kind="outside", effect="hvac_ambient")
+    assert "hvac_ambient" not in case["candidates"] and case["effects"] == ["hvac_ambient"]
+    peak = case["params"]["hvac_ambient"]["ambient_c"]
+    assert 28.0 <= peak <= 40.0
+    got = []
+    for p in case["trips"]:
+        truth = json.loads((tmp_path / (p.split("/")[-1].split(".")[0] + ".truth.json")).read_text())
+        got.append(truth["effects"]["hvac_ambient"]["ambient_c"])
+    assert got == pytest.approx([ambient_at_hour(peak, 7.0), ambient_at_hour(peak, 14.0)])
+    # and each trip's capture logs its own air
+    amb = [float(np.median(load_trip(p).ambient_c)) for p in case["trips"]]
+    assert amb[1] - amb[0] == pytest.approx(got[1] - got[0], abs=1.5)
