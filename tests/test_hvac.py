@@ -180,3 +180,17 @@ def test_validates_hvac_cause_is_withheld_and_each_trip_runs_at_its_hours_air(tm
     # and each trip's capture logs its own air
     amb = [float(np.median(load_trip(p).ambient_c)) for p in case["trips"]]
     assert amb[1] - amb[0] == pytest.approx(got[1] - got[0], abs=1.5)
+
+
+def test_simulate_on_a_cycle_asks_for_the_air_and_draws_by_it():
+    import subprocess
+    import sys
+
+    run = lambda *a: subprocess.run([sys.executable, "-c", "from tcdiag.cli import run; run()", "simulate", "--cycle", "udds_hdv", *a],  # noqa: E731
+                                    capture_output=True, text=True)
+    r = run("-e", "hvac_ambient")
+    assert r.returncode != 0 and "--ambient" in r.stderr + r.stdout
+    r = run("-e", "hvac_ambient:w_per_k=400", "--ambient", "33", "--json")
+    assert r.returncode == 0, r.stderr
+    L = json.loads(r.stdout)
+    assert L["sinks"]["accessories_wh"] == pytest.approx(400.0 * 11.0 * L["duration_s"] / 3600.0, rel=1e-9)

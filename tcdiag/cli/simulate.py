@@ -24,6 +24,7 @@ def simulate(
     compare_effect: Optional[str] = typer.Option(None, "--compare", help="run the baseline and the baseline plus this effect, both formulations"),
     formulation: str = typer.Option("physical", "--formulation", help="physical (engine-converter balance) or seed (ADVISOR known-turbine)"),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset or TOML file"),
+    ambient: Optional[float] = typer.Option(None, "--ambient", help="air temperature (°C) of the run, for hvac_ambient"),
     out_dir: Optional[Path] = typer.Option(None, "-o", "--out", help="write trace.parquet and ledger.json here"),
     force: bool = typer.Option(False, "--force", help="write into a non-empty folder no tcdiag run wrote"),
     as_json: bool = typer.Option(False, "--json", help="print the ledger(s) as JSON"),
@@ -39,11 +40,18 @@ def simulate(
       tcdiag simulate --cycle my_route.csv --effect payload_mass:kg=1500 --json
 
       tcdiag simulate --trace logged_route.log -e converter_overrun -e engine_braking
+
+      tcdiag simulate --cycle new_york_bus -e hvac_ambient:w_per_k=400 --ambient 33
     """
     from ..vehicle.compare import compare as run_compare
     from ..vehicle.model import simulate as run_sim
 
     try:
+        hvac = any(e.split(":")[0].strip() == "hvac_ambient" for e in list(effect) + [compare_effect or ""])
+        if hvac and ambient is None:
+            raise TcdiagError("hvac_ambient draws by the air temperature: give it with --ambient C (°C), e.g. --ambient 33")
+        if ambient is not None and compare_effect:
+            raise TcdiagError("--ambient is for a single run, not with --compare")
         if trace is not None:
             from ..decode import cycle_from_capture
 
@@ -61,7 +69,7 @@ def simulate(
                 return
             _print_compare(res)
             return
-        r = run_sim(cycle, vehicle, effects=effect, formulation=formulation)
+        r = run_sim(cycle, vehicle, effects=effect, formulation=formulation, ambient_c=ambient)
         if out_dir is not None:
             from ..jobs.simulate import SIMULATION_FILES, write_simulation
 
