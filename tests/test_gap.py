@@ -83,8 +83,14 @@ def test_clean_bus_gets_no_diagnosis():
     assert abs(s["gap"]["before_pct"]) < 1.0
 
 
-def test_one_trip_uses_time_folds_and_says_so():
+def test_one_trip_uses_time_folds_and_says_so(monkeypatch):
+    import tcdiag.gap.diagnose as D
+
+    seen = []
+    check = D._road_load_check
+    monkeypatch.setattr(D, "_road_load_check", lambda chosen, *a: seen.append(list(chosen)) or check(chosen, *a))
     s = diagnose([str(OB[1])], effects="engine_braking,accessory_load,converter_overrun").summary
+    assert seen == [["engine_braking", "converter_overrun"]]  # step 18 sees every answer (and lets this one be)
     assert s["holdout"] == "four contiguous time folds"
     assert any("one trip only" in n for n in s["notes"])
     # the fixture's bus has both (its truth JSON): found together, listed in their single ranking

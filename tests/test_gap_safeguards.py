@@ -778,3 +778,57 @@ def test_the_energy_readings_median_leaves_out_an_effect_that_cannot_move_the_en
     s = score(rows)
     assert s["median_heldout_gap_shrink_true_effect"] == 0.7
     assert s["median_heldout_gap_shrink_true_effect_on_energy"] == 0.9 and s["n_single_on_energy"] == 3
+
+
+def _road_world(monkeypatch, extra_slow, extra_fast):
+    """A bus whose extra road load, read as a crr, is ``extra_slow`` below 40 km/h and
+    ``extra_fast`` above: the battery-power residual of each observation for a model crr."""
+    d = _data((6, 6))
+    n = d.trip_of.size
+    v = np.where((np.arange(n) // PER_BLOCK) % 2 == 0, 20.0, 70.0)  # blocks at town and at highway speed
+    monkeypatch.setattr(D, "_obs_speed", lambda trips, dd: v)
+    truth = CRR0 + np.where(v < D.SPLIT_KPH, extra_slow, extra_fast)
+    res = lambda crr: _R(K_CRR * (truth - crr))  # noqa: E731
+    grid = D.SPECS["rolling_resistance"].grid
+    maps = {"rolling_resistance": D._build_map("rolling_resistance", list(grid), np.stack([res(g) for g in grid]), d)}
+    R0 = res(CRR0)
+    return d, maps, R0, D._J_blocks(R0, d)
+
+
+def test_the_speed_split_reads_a_rolling_resistance_at_each_speed(monkeypatch):
+    d, maps, R0, J0b = _road_world(monkeypatch, 0.001, 0.005)
+    sp = D._speed_split("rolling_resistance", maps, R0, d, [None, None], [("rolling_resistance", CRR0 + 0.003)])
+    step = (D.SPECS["rolling_resistance"].hi - D.SPECS["rolling_resistance"].lo) / (D.FINE - 1)
+    assert sp["slow"] == pytest.approx(CRR0 + 0.001, abs=step) and sp["fast"] == pytest.approx(CRR0 + 0.005, abs=step)
+    assert sp["slow_obs"] == sp["fast_obs"] == 360
+
+
+@pytest.mark.parametrize("slow,fast,named", [
+    (0.003, 0.004, True),    # a tyre: nearly the same at both speeds
+    (0.003, 0.0085, True),   # growing, under three times
+    (0.001, 0.005, False),   # five times larger at speed: drag's signature
+    (-0.001, 0.004, False),  # there at speed only
+    (0.004, 0.0005, True),   # larger in town (launches): not drag's
+])
+def test_a_rolling_resistance_that_grows_as_drag_does_is_not_named(monkeypatch, slow, fast, named):
+    d, maps, R0, J0b = _road_world(monkeypatch, slow, fast)
+    notes = []
+    val = CRR0 + 0.5 * (slow + fast)
+    chosen, second = D._road_load_check(["rolling_resistance"], None, maps, {"rolling_resistance": val}, d, J0b, R0,
+                                        [None, None], VEH, notes)
+    assert (chosen == ["rolling_resistance"]) is named
+    assert bool(notes) is (not named) and all("step 18" in n for n in notes)
+    # in a pair the other effect stays, and the pair's fit is dropped with the rolling resistance
+    maps["accessory_load"] = D._build_map("accessory_load", [0.0, 5.0, 10.0], np.stack([R0, R0, R0]), d)
+    chosen, second = D._road_load_check(["accessory_load", "rolling_resistance"], {"after_b": J0b}, maps,
+                                        {"rolling_resistance": val, "accessory_load": 0.0}, d, J0b, R0, [None, None], VEH, [])
+    assert chosen == (["accessory_load", "rolling_resistance"] if named else ["accessory_load"])
+    assert (second is not None) is named
+
+
+def test_without_enough_driving_on_either_side_the_split_says_nothing(monkeypatch):
+    d, maps, R0, J0b = _road_world(monkeypatch, -0.001, 0.004)
+    monkeypatch.setattr(D, "_obs_speed", lambda trips, dd: np.full(d.trip_of.size, 20.0))  # a town bus: no fast side
+    assert D._speed_split("rolling_resistance", maps, R0, d, [None, None], [("rolling_resistance", CRR0)]) is None
+    assert D._road_load_check(["rolling_resistance"], None, maps, {"rolling_resistance": CRR0 + 0.002}, d, J0b, R0,
+                              [None, None], VEH, [])[0] == ["rolling_resistance"]

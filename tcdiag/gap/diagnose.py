@@ -914,6 +914,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         pair_rows.sort(key=lambda r: -r["train_shrink"])
     chosen, second, refined, dominant = _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh,
                                                 notes, pair_rows if pairs else None)
+    chosen, second = _road_load_check(chosen, second, maps, refined, d, J0b, R0, trips_k, veh, notes)
 
     # the final model: accepted effects at their fitted values (all trips), simulated for real
     final_items = []
@@ -955,6 +956,83 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                            "after": out[(i, final_items)][1] if final_items and (i, final_items) in out else None}
     _CTX.clear()
     return GapResult(summary, resid, traces)
+
+
+SPLIT_KPH = 40.0  # the speed that parts the slow from the fast observations (_speed_split)
+SPLIT_MIN_OBS = 120  # observations each side needs for the split to say anything
+
+
+def _obs_speed(trips, d: _Data) -> np.ndarray:
+    """Each observation's mean road speed (km/h), in the order of the data's observations."""
+    out = []
+    for i, tr in enumerate(trips):
+        ob, n = _obs_index(tr)
+        v = _obs_mean(0.5 * (tr.v[1:] + tr.v[:-1]) * M_S_TO_KPH, ob, n)
+        out.append(v[: d.n_obs[i]])
+    return np.concatenate(out)
+
+
+def _speed_split(name, maps, R0, d: _Data, trips, items) -> dict | None:
+    """``name``'s parameter fitted on the slow and on the fast observations apart (below and above
+    :data:`SPLIT_KPH`, moving), the other effects of ``items`` held at their values: a rolling
+    resistance reads the same at every speed, a drag area's excess force grows with its square."""
+    m = maps[name]
+    if SPECS[name].param is None:
+        return None
+    v = _obs_speed(trips, d)
+    moving = v > MOVING_M_S * M_S_TO_KPH
+    rest = R0.copy()
+    for n2, val in items:
+        if n2 != name and n2 in maps:
+            rest = rest + ((maps[n2].R[0] if SPECS[n2].param is None else maps[n2].at(val)) - R0)
+    out = {}
+    for side, sel in (("slow", moving & (v < SPLIT_KPH)), ("fast", moving & (v >= SPLIT_KPH))):
+        if sel.sum() < SPLIT_MIN_OBS:
+            return None
+        J = np.array([float(_per_obs_J((rest + (m.at(q) - R0))[sel], _sub(d, sel)).sum()) for q in m.fine])
+        out[side] = float(m.fine[int(np.argmin(J))])
+        out[side + "_obs"] = int(sel.sum())
+    return out
+
+
+ROLLING_GROWTH_MAX = 3.0  # a rolling resistance's excess read above SPLIT_KPH at most this times the one below it
+
+
+def _road_load_check(chosen, second, maps, refined, d: _Data, J0b, R0, trips, veh, notes):
+    """Step 18: a named rolling resistance must read as one at every speed. Its parameter is fitted
+    on the slow and on the fast observations apart (:func:`_speed_split`); a tyre's extra rolling
+    resistance is a force nearly constant in speed (SAE J2452: its coefficient grows a few tens of
+    per cent from town to highway speeds), while a force that grows as drag does is nine times
+    larger at 60 km/h than at 20. When the excess over the vehicle's crr read on the fast
+    observations is more than :data:`ROLLING_GROWTH_MAX` times the one read on the slow, the extra
+    road load is not the tyres': rolling resistance is not named (a pair keeps its other effect)."""
+    name = "rolling_resistance"
+    if name not in chosen or name not in maps:
+        return chosen, second
+    items = []
+    for n in chosen:
+        m = maps[n]
+        items.append((n, None if SPECS[n].param is None else refined.get(n, float(m.fine[_fit_idx(m.Jb, np.ones(J0b.size, bool))]))))
+    sp = _speed_split(name, maps, R0, d, trips, items)
+    if sp is None:
+        return chosen, second
+    null = float(SPECS[name].null(veh))
+    slow, fast = sp["slow"] - null, sp["fast"] - null
+    if fast > 0 and fast > ROLLING_GROWTH_MAX * max(slow, 0.0):
+        notes.append(f"{name} not named: its crr read {sp['fast']:.4f} above {SPLIT_KPH:g} km/h and {sp['slow']:.4f} below "
+                     f"(the vehicle's {null:.4f}): an extra road load {fast / max(slow, 1e-6):.1f} times larger at speed "
+                     f"grows as drag does, not as a tyre's (step 18)" if slow > 0 else
+                     f"{name} not named: its crr read {sp['fast']:.4f} above {SPLIT_KPH:g} km/h and {sp['slow']:.4f} below "
+                     f"(the vehicle's {null:.4f}): the extra road load is there at speed only, as drag's is, not a tyre's (step 18)")
+        return [n for n in chosen if n != name], None
+    return chosen, second
+
+
+def _sub(d: _Data, sel):
+    """The data's weights restricted to the observations ``sel`` (for :func:`_per_obs_J`)."""
+    import dataclasses
+
+    return dataclasses.replace(d, weights=d.weights[sel])
 
 
 BEAM = 3  # first effects tried by forward selection: the best three singles by held-out shrink
