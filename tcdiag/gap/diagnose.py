@@ -566,6 +566,7 @@ def _candidates(effects):
     return names
 
 
+NEEDS_LOGGED = {"ambient_c": "the ambient air temperature (J1939 AMB, PGN 65269, SPN 171)"}  # what a Trip attribute is
 HVAC_MIN_EXCESS_K = 2.0  # hvac_ambient is a candidate where some trip's logged ambient exceeds the setpoint this much
 
 
@@ -578,7 +579,7 @@ def _unsupported(name: str, trips, veh: Vehicle) -> str | None:
         return None
     have = [t for t in trips if getattr(t, need, None) is not None]
     if not have:
-        return f"{name} left out: no trip logs the ambient air temperature (J1939 AMB, PGN 65269, SPN 171)"
+        return f"{name} left out: no trip logs {NEEDS_LOGGED.get(need, need)}"
     if name == "hvac_ambient":
         top = max(float(np.nanmax(t.ambient_c)) for t in have)
         if top < veh.control.hvac_setpoint_c + HVAC_MIN_EXCESS_K:
@@ -917,14 +918,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
     chosen, second = _road_load_check(chosen, second, maps, refined, d, J0b, R0, trips_k, veh, notes)
 
     # the final model: accepted effects at their fitted values (all trips), simulated for real
-    final_items = []
-    for name in chosen:
-        m, spec = maps[name], SPECS[name]
-        if spec.param is None:
-            final_items.append((name, None))
-        else:
-            final_items.append((name, refined.get(name, float(m.fine[_fit_idx(m.Jb, np.ones(J0b.size, bool))]))))
-    final_items = tuple(final_items)
+    final_items = _chosen_items(chosen, maps, refined, J0b)
     if final_items:
         for ti, items, o, err in _run_tasks([(i, final_items) for i in range(len(trips_k))], workers):
             if o is not None:
@@ -981,18 +975,25 @@ def _speed_split(name, maps, R0, d: _Data, trips, items) -> dict | None:
         return None
     v = _obs_speed(trips, d)
     moving = v > MOVING_M_S * M_S_TO_KPH
-    rest = R0.copy()
+    other = np.zeros_like(R0)  # the other named effects' change of the residuals (superposed)
     for n2, val in items:
         if n2 != name and n2 in maps:
-            rest = rest + ((maps[n2].R[0] if SPECS[n2].param is None else maps[n2].at(val)) - R0)
+            other = other + ((maps[n2].R[0] if SPECS[n2].param is None else maps[n2].at(val)) - R0)
     out = {}
     for side, sel in (("slow", moving & (v < SPLIT_KPH)), ("fast", moving & (v >= SPLIT_KPH))):
         if sel.sum() < SPLIT_MIN_OBS:
             return None
-        J = np.array([float(_per_obs_J((rest + (m.at(q) - R0))[sel], _sub(d, sel)).sum()) for q in m.fine])
+        ms, sub, other_s = _Map(m.name, m.values, m.R[:, sel], m.fine, None), _sub(d, sel), other[sel]
+        J = np.array([float(_per_obs_J(other_s + ms.at(q), sub).sum()) for q in m.fine])
         out[side] = float(m.fine[int(np.argmin(J))])
         out[side + "_obs"] = int(sel.sum())
     return out
+
+
+def _chosen_items(chosen, maps, refined, J0b) -> tuple:
+    """(name, value) of each chosen effect: its refined optimum, else its map's fit on all blocks."""
+    return tuple((n, None if SPECS[n].param is None
+                  else refined.get(n, float(maps[n].fine[_fit_idx(maps[n].Jb, np.ones(J0b.size, bool))]))) for n in chosen)
 
 
 ROLLING_GROWTH_MAX = 3.0  # a rolling resistance's excess read above SPLIT_KPH at most this times the one below it
@@ -1009,11 +1010,7 @@ def _road_load_check(chosen, second, maps, refined, d: _Data, J0b, R0, trips, ve
     name = "rolling_resistance"
     if name not in chosen or name not in maps:
         return chosen, second
-    items = []
-    for n in chosen:
-        m = maps[n]
-        items.append((n, None if SPECS[n].param is None else refined.get(n, float(m.fine[_fit_idx(m.Jb, np.ones(J0b.size, bool))]))))
-    sp = _speed_split(name, maps, R0, d, trips, items)
+    sp = _speed_split(name, maps, R0, d, trips, _chosen_items(chosen, maps, refined, J0b))
     if sp is None:
         return chosen, second
     null = float(SPECS[name].null(veh))

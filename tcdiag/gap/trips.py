@@ -125,27 +125,11 @@ def load_trip(path, dbc_paths=None, vehicle=None, grid_s: float | None = None) -
         grid_s = float(np.median(np.diff(ts))) if ts.size > 2 else 0.1
         grid_s = min(max(round(grid_s, 3), 0.02), 1.0)
     notes = []
-    bt = dec.signals.get("battery_temp_c")
-    if bt is not None:
-        # a pack outside what a cell survives is a sensor fault (or an unmarked not-available byte:
-        # 0xFF with the DBC's −40 offset is 215 °C): those frames are not a temperature, and are
-        # dropped before the grid so that no interpolation toward them poses as one
-        odd = np.isfinite(bt.value) & ((bt.value < BATTERY_TEMP_C[0]) | (bt.value > BATTERY_TEMP_C[1]))
-        if odd.any():
-            import dataclasses
-
-            dec.signals["battery_temp_c"] = dataclasses.replace(bt, value=np.where(odd, np.nan, bt.value))
-            notes.append(f"{int(odd.sum())} pack temperature frames outside {BATTERY_TEMP_C[0]:g}..{BATTERY_TEMP_C[1]:g} °C "
-                         "taken as not logged")
-    at = dec.signals.get("ambient_temp_c")
-    if at is not None:
-        odd = np.isfinite(at.value) & ((at.value < AMBIENT_C[0]) | (at.value > AMBIENT_C[1]))
-        if odd.any():
-            import dataclasses
-
-            dec.signals["ambient_temp_c"] = dataclasses.replace(at, value=np.where(odd, np.nan, at.value))
-            notes.append(f"{int(odd.sum())} ambient temperature frames outside {AMBIENT_C[0]:g}..{AMBIENT_C[1]:g} °C "
-                         "taken as not logged")
+    # a temperature outside what a cell survives, or the air a bus drives in, is a sensor fault (or an
+    # unmarked not-available byte: 0xFF with the DBC's −40 offset is 215 °C): those frames are not a
+    # temperature, and are dropped before the grid so that no interpolation toward them poses as one
+    _drop_out_of_range(dec, "battery_temp_c", BATTERY_TEMP_C, "pack temperature", notes)
+    _drop_out_of_range(dec, "ambient_temp_c", AMBIENT_C, "ambient temperature", notes)
     w = dec.wide(rate_hz=1.0 / grid_s, signals=[s for s in SIGNALS if s in dec.signals], method="linear", as_frame=False)
     tt = np.asarray(w["timestamp_s"], float)
     if tt.size < 20:
@@ -212,6 +196,19 @@ def _smooth(x, k):
     pad = k // 2
     ext = np.concatenate([np.full(pad, x[0]), x, np.full(pad, x[-1])])
     return np.convolve(ext, np.ones(k) / k, mode="valid")
+
+
+def _drop_out_of_range(dec, name, limits, what, notes) -> None:
+    """Frames of signal ``name`` outside ``limits`` (lo, hi) made missing in ``dec``, counted in a note."""
+    sig = dec.signals.get(name)
+    if sig is None:
+        return
+    odd = np.isfinite(sig.value) & ((sig.value < limits[0]) | (sig.value > limits[1]))
+    if odd.any():
+        import dataclasses
+
+        dec.signals[name] = dataclasses.replace(sig, value=np.where(odd, np.nan, sig.value))
+        notes.append(f"{int(odd.sum())} {what} frames outside {limits[0]:g}..{limits[1]:g} °C taken as not logged")
 
 
 def _fill(x):
