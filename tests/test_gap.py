@@ -171,6 +171,28 @@ def test_blind_validation_small_independent_plant():
     assert all(r["plant"] == "independent" for r in s["results"])
 
 
+def test_blind_validation_small_second_independent_plant():
+    """CI's small `gap validate --plant independent-b`: a clean bus and a single effect of a bus
+    simulated by tcdiag.plantb, the second plant written apart from the diagnosis's model and from
+    tcdiag.plant. The cases are that plant's (its own unit), and the clean bus is given no library
+    effect against the preset."""
+    s = validate(cases=2, seed=3, plant="independent-b")
+    assert s["n_clean"] == 1 and s["n_single"] == 1 and s["cases"] == 2
+    assert all(r["plant"] == "independent-b" for r in s["results"])
+    assert all("speedo_radius_m" in r["unit"] for r in s["results"])  # plant B's unit, not tcdiag.plant's
+    clean = next(r for r in s["results"] if r["kind"] == "none")
+    assert clean["answer"] in (["none"], ["unexplained"]), clean
+    single = next(r for r in s["results"] if r["kind"] == "single")
+    assert single["true_effect_heldout_shrink"] is not None
+
+
+def test_cli_gap_validate_refuses_an_unknown_plant():
+    r = subprocess.run([sys.executable, "-m", "tcdiag.cli", "gap", "validate", "--plant", "plant-c", "--cases", "1"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "independent-b" in r.stdout + r.stderr
+
+
 def test_cli_gap_diagnose_writes_everything(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tcdiag.cli", "gap", "diagnose", *map(str, OB), "-o", str(tmp_path), "--json"],
                        capture_output=True, text=True)

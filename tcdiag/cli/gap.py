@@ -121,7 +121,8 @@ def gap_validate(
     noise: float = typer.Option(1.0, "--noise", help="sensor-noise level (1 = typical; 0 = none)", callback=_num(lo=0, hi=100)),
     vehicle: str = typer.Option(DEFAULT_VEHICLE, "--vehicle", help="vehicle preset the cases vary around"),
     plant: str = typer.Option("model", "--plant", help="model: tcdiag's own vehicle model, varied per bus; independent: "
-                              "a bus simulator written apart from it (tcdiag.plant, docs/plant.md)"),
+                              "a bus simulator written apart from it (tcdiag.plant, docs/plant.md); independent-b: a second "
+                              "one, written apart from both (tcdiag.plantb, docs/plantb.md)"),
     district: int = typer.Option(0, "--district", help="calibrate on this many clean buses of the plant first and diagnose "
                                  "every case against the calibrated vehicle (gap calibrate; 0: the preset)", callback=_num(lo=0, hi=1000)),
     holdout: str = typer.Option("auto", "--holdout", help="the diagnosis's held-out scheme: auto (= blocks) | leave-one-out | blocks"),
@@ -144,14 +145,16 @@ def gap_validate(
 
       tcdiag gap validate --plant independent --cases 40 --seed 7 --district 5
 
+      tcdiag gap validate --plant independent-b --cases 40 --seed 3
+
       tcdiag gap validate --cases 5 --cycle cbd_bus --cycle new_york_bus --noise 2 --json
     """
     from rich.progress import Progress
 
     from ..gap.validate import CYCLES, validate, write_validation
 
-    if plant not in ("model", "independent"):
-        _fail(TcdiagError(f"--plant {plant!r}: choose model or independent"))
+    if plant not in ("model", "independent", "independent-b"):
+        _fail(TcdiagError(f"--plant {plant!r}: choose model, independent or independent-b"))
     if holdout not in ("auto", "leave-one-out", "blocks"):
         _fail(TcdiagError(f"--holdout {holdout!r}: choose auto, leave-one-out or blocks"))
     if district in (1, 2):

@@ -129,13 +129,24 @@ OUTSIDE = ("road_grade", "control_strategy", "hvac_ambient", "motor_degradation"
 """Out-of-library causes of `--plant independent`. The last three are library effects *withheld from the
 candidate list* of their case, so that `unexplained` stays tested however the library grows (the
 plant's HVAC takes the day's peak ambient temperature as its parameter, the library's a draw per kelvin)."""
+OUTSIDE_B = ("road_grade", "brake_drag", "clutch_slip", "hvac_ambient", "motor_degradation", "aero_drag")
+"""Out-of-library causes of `--plant independent-b` (:mod:`tcdiag.plantb`), the same way."""
+PLANTS = {"independent": ("tcdiag.plant", OUTSIDE), "independent-b": ("tcdiag.plantb", OUTSIDE_B)}
+"""The forward plants written apart from the diagnosis's model: module and out-of-library causes."""
+
+
+def _plant(name: str):
+    import importlib
+
+    return importlib.import_module(PLANTS[name][0])
 
 
 def make_case_independent(k: int, rng, out_dir: Path, cycles=CYCLES, noise: float = 1.0, kind: str | None = None,
-                          effect: str | None = None, candidates=None) -> dict:
-    """One withheld case of the independent plant (two trips of one bus of its own: one on a bundled
-    cycle, one on a random route of its own), written as candump captures; its truth as a dict."""
-    from .. import plant
+                          effect: str | None = None, candidates=None, plant_name: str = "independent") -> dict:
+    """One withheld case of an independent plant (``plant_name``, :data:`PLANTS`: two trips of one bus
+    of its own, one on a bundled cycle, one on a random route of its own), written as candump
+    captures; its truth as a dict."""
+    plant = _plant(plant_name)
 
     unit = plant.draw_unit(rng)
     kind = kind or "single"
@@ -147,7 +158,7 @@ def make_case_independent(k: int, rng, out_dir: Path, cycles=CYCLES, noise: floa
     elif kind == "pair":
         hidden = list(PAIRS[int(rng.integers(len(PAIRS)))])
     else:  # outside the library (or withheld from the candidates)
-        hidden = [effect or str(rng.choice(OUTSIDE))]
+        hidden = [effect or str(rng.choice(PLANTS[plant_name][1]))]
         if hidden[0] in LIBRARY:
             cands = [c for c in cands if c != hidden[0]]
     preset = load_vehicle(None)
@@ -191,6 +202,7 @@ def _label(effects):
 
 MIX = {"model": ("none", "single", "single", "pair", "single"),
        "independent": ("none", "single", "outside", "single", "pair", "single", "none", "single", "outside", "single")}
+MIX["independent-b"] = MIX["independent"]
 """The case mix by plant, repeated: clean controls, singles (the library in turn), pairs, and for the
 independent plant causes outside the library."""
 
@@ -205,8 +217,8 @@ def district_vehicle(buses: int, seed: int, base: Path, plant: str = "model", cy
     trips = {}
     for k in range(buses):
         crng = np.random.default_rng(rng.integers(1 << 32))
-        if plant == "independent":
-            case = make_case_independent(900 + k, crng, base, cycles=cycles, noise=noise, kind="none")
+        if plant in PLANTS:
+            case = make_case_independent(900 + k, crng, base, cycles=cycles, noise=noise, kind="none", plant_name=plant)
         else:
             case = make_case(900 + k, crng, base, cycles=cycles, noise=noise, kind="none", vehicle=vehicle)
         trips[f"district-{k:02d}"] = case["trips"]
@@ -225,7 +237,7 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
     from .diagnose import diagnose
 
     if plant not in MIX:
-        raise ValueError(f"plant {plant!r}: choose model or independent")
+        raise ValueError(f"plant {plant!r}: choose {', '.join(MIX)}")
     calibration = None
     diag_vehicle = vehicle
     if district:
@@ -237,7 +249,7 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
     kinds = [MIX[plant][k % len(MIX[plant])] for k in range(cases)]
     singles = list(EFFECTS)
     rng.shuffle(singles)
-    outside = list(OUTSIDE)
+    outside = list(PLANTS[plant][1] if plant in PLANTS else OUTSIDE)
     rng.shuffle(outside)
     oi = 0
     results = []
@@ -252,11 +264,11 @@ def validate(cases: int = 12, seed: int = 0, cycles=CYCLES, noise: float = 1.0, 
         if kind == "single":  # every effect in turn, so a small run covers the library
             name = singles[si % len(singles)]
             si += 1
-        if plant == "independent":
+        if plant in PLANTS:
             if kind == "outside":
                 name = outside[oi % len(outside)]
                 oi += 1
-            case = make_case_independent(k, crng, base, cycles=cycles, noise=noise, kind=kind, effect=name)
+            case = make_case_independent(k, crng, base, cycles=cycles, noise=noise, kind=kind, effect=name, plant_name=plant)
         else:
             case = make_case(k, crng, base, cycles=cycles, noise=noise, kind=kind, vehicle=vehicle, effect=name)
         g = diagnose(case["trips"], vehicle=diag_vehicle, workers=workers, effects=case.get("candidates") or "all", holdout=holdout,
