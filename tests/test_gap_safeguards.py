@@ -8,6 +8,8 @@ Where the pair stage asks for simulations of both effects on, a "world" answers:
 each observation as an explicit function of the two parameters (linear, so that the response maps'
 interpolation is exact and every fit can be re-done here by brute force on the world itself)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -16,6 +18,9 @@ from tcdiag.gap.trips import Trip
 from tcdiag.vehicle.params import load_vehicle
 
 VEH = load_vehicle(None)
+# the preset as a district's calibration would write it: the null bands between the units of one type
+# (against the preset itself the accessories' band is the type's, STANDBY_TYPE_KW above it)
+VEH_D = dataclasses.replace(VEH, description=VEH.description + " (tcdiag gap calibrate)")
 CH = D.ALL_CHANNELS.index("battery_terminal_power_w")
 SC = D.OBJECTIVE["battery_terminal_power_w"]
 PER_BLOCK = int(D.BLOCK_S / D.OBS_S)
@@ -85,12 +90,12 @@ class World:
         return out
 
 
-def _scored(world, names, d):
+def _scored(world, names, d, veh=VEH):
     J0b = D._J_blocks(_R(world()), d)
     maps, dbs, rows = {}, {}, []
     for n in names:
         m = world.map(n)
-        row, d_b, after_b, fidx = D._score_single(m, d, J0b, _folds(d), np.random.default_rng(0), VEH)
+        row, d_b, after_b, fidx = D._score_single(m, d, J0b, _folds(d), np.random.default_rng(0), veh)
         maps[n], dbs[n] = m, (d_b, after_b, fidx)
         rows.append(row)
     return maps, dbs, D._rank(rows), J0b
@@ -279,7 +284,7 @@ def test_nuisance_fit_stays_within_the_null_bands(crr_true, kw_true):
     got = D._nuisance_fit(maps, _R(w()), d, VEH)
     assert set(got) <= set(maps)
     for name, truth, key in (("rolling_resistance", crr_true, "crr"), ("accessory_load", kw_true, "kw")):
-        lo, hi = D.SPECS[name].band(VEH)
+        lo, hi = D.SPECS[name].null_band(VEH)  # against a preset: the type band where an effect has one
         v = got.get(name, float(D.SPECS[name].null(VEH)))
         assert lo <= v <= hi, (name, v, (lo, hi))
         step = float(np.max(np.diff(_fine(name))))
@@ -390,12 +395,12 @@ def test_a_rejected_single_is_never_the_answer_however_much_it_explains():
     d = _data()
     w = World(d, crr_true=[0.00895] * 2, kw_true=[2.0] * 2, noise=100.0, seed=11, offset=0.0)
     names = ["rolling_resistance", "accessory_load"]
-    maps, dbs, ranking, J0b = _scored(w, names, d)
+    maps, dbs, ranking, J0b = _scored(w, names, d, VEH_D)
     by = {r["effect"]: r for r in ranking}
     assert ranking[0]["effect"] == "rolling_resistance" and not by["rolling_resistance"]["accepted"]
     assert by["accessory_load"]["accepted"]
     chosen, second, _, _ = D._select(maps, dbs, ranking, d, J0b, _folds(d), np.ones(J0b.size, bool), [None, None], 1,
-                                  np.random.default_rng(0), VEH, [], None)
+                                  np.random.default_rng(0), VEH_D, [], None)
     assert chosen == ["accessory_load"] and second is None
 
 
@@ -671,14 +676,14 @@ def test_effects_are_ranked_with_the_other_parameters_free_within_their_null_ban
     J0b = D._J_blocks(R0, d)
     rows = []
     for n in names:
-        row, *_ = D._score_single(maps[n], d, J0b, _folds(d), np.random.default_rng(0), VEH)
+        row, *_ = D._score_single(maps[n], d, J0b, _folds(d), np.random.default_rng(0), VEH_D)
         rows.append(dict(row))
     assert max(rows, key=lambda r: r["heldout_shrink"])["effect"] == "rolling_resistance"  # the plain score misranks
     for row in rows:
         n = row["effect"]
         o = next(x for x in names if x != n)
-        row["heldout_shrink_helped"], after_b, fold_vals = D._helped_heldout(n, maps, R0, d, J0b, _folds(d), VEH)
-        lo, hi = D.SPECS[o].band(VEH)
+        row["heldout_shrink_helped"], after_b, fold_vals = D._helped_heldout(n, maps, R0, d, J0b, _folds(d), VEH_D)
+        lo, hi = D.SPECS[o].band(VEH_D)
         after, tot = 0.0, 0.0
         for i, vals in enumerate(fold_vals):  # fold i tests trip i
             assert lo - 1e-12 <= vals[o] <= hi + 1e-12, (o, vals)
@@ -832,3 +837,28 @@ def test_without_enough_driving_on_either_side_the_split_says_nothing(monkeypatc
     assert D._speed_split("rolling_resistance", maps, R0, d, [None, None], [("rolling_resistance", CRR0)]) is None
     assert D._road_load_check(["rolling_resistance"], None, maps, {"rolling_resistance": CRR0 + 0.002}, d, J0b, R0,
                               [None, None], VEH, [])[0] == ["rolling_resistance"]
+
+
+# -- against a preset, a type's standby draw is not an accessory load -------------------------------
+
+def test_accessories_within_a_types_standby_draw_are_named_against_a_district_not_a_preset():
+    """2 kW more electric draw than the preset: against a district's calibration (its units differ by
+    ±0.6 kW) an accessory load, accepted; against the preset, which carries no standby draw at all,
+    within what a bus type may draw (STANDBY_TYPE_KW) and not accepted, with a note saying why. At
+    4 kW it is beyond both, and accepted against either."""
+    from tcdiag.vehicle.effects import STANDBY_TYPE_KW
+
+    assert D.SPECS["accessory_load"].null_band(VEH) == (-0.6, STANDBY_TYPE_KW)
+    assert D.SPECS["accessory_load"].null_band(VEH_D) == (-0.6, 0.6)
+    d = _data()
+    for kw, preset_ok in ((2.0, False), (4.0, True)):
+        w = World(d, crr_true=[0.008] * 2, kw_true=[kw] * 2, noise=100.0, seed=5, offset=0.0)
+        for veh, want in ((VEH_D, True), (VEH, preset_ok)):
+            _, _, ranking, _ = _scored(w, ["accessory_load"], d, veh)
+            row = ranking[0]
+            assert abs(row["params"]["kw"] - kw) < 0.3, row["params"]
+            assert row["accepted"] is want, (kw, veh.district_calibrated, row)
+            notes = D._type_band_notes(ranking, veh)
+            assert bool(notes) is (not veh.district_calibrated and not preset_ok), notes
+            if notes:
+                assert "within what a bus type may differ from the preset" in notes[0] and "gap calibrate" in notes[0]

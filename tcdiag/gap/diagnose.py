@@ -454,7 +454,7 @@ def _score_single(m: _Map, d: _Data, J0b, folds, rng, veh):
         if spec.band is not None:
             # a value counts only beyond the band on the cause's side (EffectSpec.fault): a crr under
             # the type's is its spread, not a dragging tyre
-            blo, bhi = spec.band(veh)
+            blo, bhi = spec.null_band(veh)
             beyond = spec.beyond_band(veh, p)
             in_band_frac = float((~spec.beyond_band(veh, pb)).mean()) if beyond else 1.0
             row["null_band"] = [float(blo), float(bhi) if bhi < 1e8 else None]
@@ -504,7 +504,7 @@ def _helped_heldout(name, maps, R0, d, J0b, folds, veh, rounds=2):
         for _ in range(rounds):
             for n in others:
                 m, sp = maps[n], SPECS[n]
-                blo, bhi = sp.band(veh)
+                blo, bhi = sp.null_band(veh)
                 grid = m.fine[(m.fine >= max(blo, sp.lo)) & (m.fine <= min(bhi, sp.hi))]
                 grid = np.unique(np.concatenate([grid, [min(max(float(sp.null(veh)), sp.lo), sp.hi)]]))
                 rest = R0 + d0 + sum((delta[o] for o in others if o != n), np.zeros_like(R0))
@@ -674,7 +674,7 @@ itself (docs/gap.md, method step 14)."""
 
 def _is_district(veh: Vehicle) -> bool:
     """A vehicle written by ``gap calibrate`` (its description says so)."""
-    return "(tcdiag gap calibrate)" in (veh.description or "")
+    return veh.district_calibrated
 
 
 def _fit_form(trips, veh: Vehicle, workers: int, notes: list) -> tuple:
@@ -729,7 +729,7 @@ def _nuisance_fit(maps, R0, d, veh) -> dict:
     for _ in range(NUISANCE_ROUNDS):
         for n in names:
             m, sp = maps[n], SPECS[n]
-            blo, bhi = sp.band(veh)
+            blo, bhi = sp.null_band(veh)
             grid = m.fine[(m.fine >= max(blo, sp.lo)) & (m.fine <= min(bhi, sp.hi))]
             grid = np.unique(np.concatenate([grid, [min(max(val[n], sp.lo), sp.hi)]]))
             rest = R0 + sum(delta[k] for k in names if k != n)
@@ -895,6 +895,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         ranking.append(row)
         dbs[name] = (d_b, after_b, fidx)
     ranking = _rank(ranking)
+    notes += _type_band_notes(ranking, veh)
 
     pair_rows = []
     test_all = np.zeros(J0b.size, bool)
@@ -950,6 +951,25 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
                            "after": out[(i, final_items)][1] if final_items and (i, final_items) in out else None}
     _CTX.clear()
     return GapResult(summary, resid, traces)
+
+
+def _type_band_notes(ranking, veh: Vehicle) -> list:
+    """A note for each candidate fitted beyond its band between the units of a type but within what
+    a type may differ from the preset (:attr:`EffectSpec.type_band`): against a preset the two cannot
+    be told apart, against a district's calibration they can."""
+    out = []
+    for r in ranking:
+        sp = SPECS[r["effect"]]
+        if sp.type_band is None or veh.district_calibrated or not r.get("params"):
+            continue
+        p = float(r["params"][sp.param])
+        ulo, uhi = sp.band(veh)
+        tlo, thi = sp.type_band(veh)
+        if (uhi < p <= thi) or (tlo <= p < ulo):
+            out.append(f"{r['effect']} fitted at {p:.3g} {sp.unit}: beyond what the units of one type differ by "
+                       f"({ulo:.3g}-{uhi:.3g}) but within what a bus type may differ from the preset ({tlo:.3g}-{thi:.3g}), "
+                       "so against a preset it is not named; `gap calibrate` on the type's clean buses tells the two apart")
+    return out
 
 
 SPLIT_KPH = 40.0  # the speed that parts the slow from the fast observations (_speed_split)

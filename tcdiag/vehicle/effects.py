@@ -182,8 +182,12 @@ class EffectSpec:
     (the fit interpolates between them and refines at its optimum); ``null(vehicle)``: the
     parameter value that equals the preset; ``band(vehicle)``: (low, high) values within which the
     effect is indistinguishable from unit-to-unit variation (a few % of mass, rolling resistance,
-    drag): a fitted value inside it is not a diagnosis. ``realistic``: the range `gap validate`
-    draws hidden values from. ``signature``: where the effect shows, for the report.
+    drag): a fitted value inside it is not a diagnosis. ``type_band(vehicle)``: where set, the band
+    against a vehicle that is *not* a district's calibration (:attr:`Vehicle.district_calibrated`):
+    a preset stands for a bus type it may not match, and where what a type may differ from the
+    preset exceeds what its units differ from each other, the band is the type's
+    (:meth:`null_band`). ``realistic``: the range `gap validate` draws hidden values from (away from
+    ``band``). ``signature``: where the effect shows, for the report.
     """
 
     name: str
@@ -199,6 +203,15 @@ class EffectSpec:
     calibration_only: bool = False  # a bus type's model form (gap calibrate), never a diagnosis of one bus
     fault: int = 0  # the side of the null band the cause lies on: +1 above, -1 below, 0 either (see beyond_band)
     needs: str = ""  # a logged input the effect acts through (a Trip attribute): without it in any trip, no candidate
+    type_band: object = None  # the band against a preset, not a district's calibration (see null_band)
+
+    def null_band(self, veh) -> tuple:
+        """(low, high): the values within which the effect is not told from what the bus may be
+        without it, against ``veh``: :attr:`type_band` against a preset where it is set, else
+        :attr:`band` (a district's calibration, or an effect whose band is the same for both)."""
+        if self.type_band is not None and not veh.district_calibrated:
+            return self.type_band(veh)
+        return self.band(veh)
 
     def beyond_band(self, veh, value) -> np.ndarray | bool:
         """Whether ``value`` (a number or an array) lies beyond the null band on the cause's side
@@ -206,10 +219,20 @@ class EffectSpec:
         tyres), not the dragging or under-inflated tyre the effect stands for. Without a band: True."""
         if self.band is None:
             return True if np.ndim(value) == 0 else np.ones(np.shape(value), bool)
-        blo, bhi = self.band(veh)
+        blo, bhi = self.null_band(veh)
         v = np.asarray(value, float)
         out = v > bhi if self.fault > 0 else (v < blo if self.fault < 0 else (v < blo) | (v > bhi))
         return bool(out) if np.ndim(value) == 0 else out
+
+
+STANDBY_TYPE_KW = 2.5
+"""How far above a preset's electric base load the standby draw of a bus *type* may lie (kW):
+accessory_load's band against a preset (:attr:`EffectSpec.type_band`). A hybrid school bus's pack
+feeds the 12/24 V loads through the DC/DC (lights, flashers and stop arm, blowers and fans, the
+electronics: 0.5-1.5 kW on average), the high-voltage coolant pumps (0.1-0.4 kW) and, on some
+types, an electric air compressor or steering pump (2-4 kW, cycling): 0.5-3 kW in all, which a preset
+that carries none (``accessory_kw = 0``) cannot know. Between the units of one type the draw varies
+far less (±0.6 kW, the band against a district's calibration, which fits the type's base load)."""
 
 
 def _rel_band(get, rel):
@@ -223,6 +246,7 @@ SPECS = {
                                  signature="motor drag while locked and in overrun, engine speed above idle when coasting"),
     "accessory_load": EffectSpec("accessory_load", "kw", "kW", 0.0, 10.0, (0.0, 5.0, 10.0),
                                  null=lambda v: v.control.accessory_kw, band=lambda v: (v.control.accessory_kw - 0.6, v.control.accessory_kw + 0.6),
+                                 type_band=lambda v: (v.control.accessory_kw - 0.6, v.control.accessory_kw + STANDBY_TYPE_KW),
                                  realistic=(1.5, 6.0), fault=+1, signature="battery power without motor power, at stops above all"),
     "regen_limit": EffectSpec("regen_limit", "kw", "kW", 10.0, 70.0, (10.0, 30.0, 50.0, 70.0),
                               null=lambda v: v.control.regen_max_kw, band=lambda v: (v.control.regen_max_kw * 0.88, 1e9),

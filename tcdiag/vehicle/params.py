@@ -133,6 +133,12 @@ class Vehicle:
     control: Control
     description: str = field(default="", compare=False)
 
+    @property
+    def district_calibrated(self) -> bool:
+        """Written by ``tcdiag gap calibrate`` on a district's clean buses (its description says so):
+        the type's own values, not a preset's."""
+        return "(tcdiag gap calibrate)" in (self.description or "")
+
     def replace(self, section: str, **kw) -> "Vehicle":
         """A copy with fields of one section replaced: ``veh.replace('body', mass_kg=13000)``."""
         return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **kw)})
