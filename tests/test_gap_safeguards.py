@@ -862,3 +862,19 @@ def test_accessories_within_a_types_standby_draw_are_named_against_a_district_no
             assert bool(notes) is (not veh.district_calibrated and not preset_ok), notes
             if notes:
                 assert "within what a bus type may differ from the preset" in notes[0] and "gap calibrate" in notes[0]
+
+
+def test_against_a_preset_the_bands_help_is_the_units_spread_not_the_types():
+    """The ranking's help (step 15) is what one bus's own spread does beside a candidate: against a
+    preset too the accessories help within ±0.6 kW, not the type's STANDBY_TYPE_KW, or a candidate
+    would take half of a real accessory load for free (a final drive ranked above a 5.4 kW load)."""
+    d = _data()
+    w = World(d, crr_true=[0.008] * 2, kw_true=[5.0] * 2, noise=100.0, seed=7, offset=0.0)
+    maps = {n: w.map(n) for n in ("rolling_resistance", "accessory_load")}
+    R0 = _R(w())
+    _, _, fold_vals = D._helped_heldout("rolling_resistance", maps, R0, d, D._J_blocks(R0, d), _folds(d), VEH)
+    lo, hi = D.SPECS["accessory_load"].band(VEH)
+    assert hi < D.SPECS["accessory_load"].null_band(VEH)[1]
+    for vals in fold_vals:
+        assert lo - 1e-12 <= vals["accessory_load"] <= hi + 1e-12, vals
+    assert max(v["accessory_load"] for v in fold_vals) == pytest.approx(hi, abs=0.2)  # it uses the units' edge

@@ -504,7 +504,10 @@ def _helped_heldout(name, maps, R0, d, J0b, folds, veh, rounds=2):
         for _ in range(rounds):
             for n in others:
                 m, sp = maps[n], SPECS[n]
-                blo, bhi = sp.null_band(veh)
+                # the units' band, never the type's (EffectSpec.type_band): the help is what one bus's
+                # own spread does beside the candidate; given a type's 2.5 kW of standby draw free, a
+                # final drive took half of a 5.4 kW accessory load and ranked above it (seed 7 case 33)
+                blo, bhi = sp.band(veh)
                 grid = m.fine[(m.fine >= max(blo, sp.lo)) & (m.fine <= min(bhi, sp.hi))]
                 grid = np.unique(np.concatenate([grid, [min(max(float(sp.null(veh)), sp.lo), sp.hi)]]))
                 rest = R0 + d0 + sum((delta[o] for o in others if o != n), np.zeros_like(R0))
