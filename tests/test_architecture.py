@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "tcdiag"
-DOMAIN = ["capture", "decode", "converter", "vehicle", "analysis", "gap", "synth", "plots", "plant"]
+DOMAIN = ["capture", "decode", "converter", "vehicle", "analysis", "gap", "synth", "plots", "plant", "plantb"]
 ABOVE = {"jobs", "cli", "fleet", "live", "batch", "demo", "outdir"}
 # what each domain package may import of tcdiag's other packages (the arrows of the picture)
 ALLOWED = {
@@ -18,10 +18,12 @@ ALLOWED = {
     "analysis": {"converter", "vehicle", "decode", "capture"},
     "plots": set(),
     "synth": {"vehicle", "decode", "capture"},
-    "gap": {"analysis", "vehicle", "converter", "decode", "capture", "synth", "plots", "plant"},
+    "gap": {"analysis", "vehicle", "converter", "decode", "capture", "synth", "plots", "plant", "plantb"},
     # the independent plant is written apart from the model it validates: the CAN layer only, never
     # the vehicle model, the converter model, the synth or the diagnosis (docs/plant.md)
     "plant": {"capture", "decode"},
+    # the second one, written apart from the model and from the first plant (docs/plantb.md)
+    "plantb": {"capture"},
 }
 SHARED = {"errors", "units", "defaults", "ledger", "trace", "_arrow", "_hashing", "_tuning", "_procs", "cycles", "samples", "fixtures", "__init__"}
 
