@@ -106,6 +106,13 @@ class TripResult:
                 "speed_rms_err_m_s": self.info["speed_rms_err_m_s"]}
 
 
+def _speed_losses(w_m: float, t_m: float) -> tuple:
+    """The motor's iron loss (hysteresis + eddy, scaled with the flux the torque asks) and its
+    windage and bearing loss (W) at rotor speed ``w_m`` (rad/s) and torque ``t_m`` (N·m)."""
+    p_fe = (2.0 * w_m + 0.010 * w_m * w_m) * (0.35 + 0.65 * min(1.0, abs(t_m) / 400.0))
+    return p_fe, 0.02 * w_m + 1.0e-4 * w_m * w_m
+
+
 def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: int = 0) -> TripResult:
     """Drive ``cycle`` with bus ``unit`` under ``effects`` (name -> params; see EFFECTS). Deterministic
     for a seed (the seed sets the trip's small randomness: wind, driver, load noise)."""
@@ -566,8 +573,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
             i_ph = math.sqrt(i_q * i_q + i_mag * i_mag)
         rph = 0.011 * (1.0 + 0.00393 * (t_mot - 20.0))
         p_cu = 3.0 * i_ph * i_ph * rph
-        p_fe = (2.0 * w_m_m + 0.010 * w_m_m * w_m_m) * (0.35 + 0.65 * min(1.0, abs(t_m) / 400.0))
-        p_wind = 0.02 * w_m_m + 1.0e-4 * w_m_m * w_m_m
+        p_fe, p_wind = _speed_losses(w_m_m, t_m)
         p_inv = 60.0 + (60.0 + 1.9 * i_ph * (v_bat_prev / 350.0) + 3.0 * 0.0022 * i_ph * i_ph if i_ph > 0 else 0.0)
         p_mloss = (p_cu + p_fe + p_wind + p_inv) * mlf
         p_mech = t_m * w_m_m
@@ -595,8 +601,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
             t_os = t_to + t_m - l_ret
             l_fd = (0.022 * fd * abs(t_os) + 18.0 + 0.1 * v / r) * min(1.0, v / 0.3)
             f_trac = (fd * t_os - l_fd) / r
-            p_fe = (2.0 * w_m_m + 0.010 * w_m_m * w_m_m) * (0.35 + 0.65 * min(1.0, abs(t_m) / 400.0))
-            p_wind = 0.02 * w_m_m + 1.0e-4 * w_m_m * w_m_m
+            p_fe, p_wind = _speed_losses(w_m_m, t_m)
             p_mloss = (p_cu + p_fe + p_wind + p_inv) * mlf
             p_mech = t_m * w_m_m
             p_mel = p_mech + p_mloss
@@ -615,8 +620,7 @@ def simulate_trip(cycle: Cycle, unit: Unit, effects: dict | None = None, seed: i
                 if locked:
                     w_e1 = rho * v1 / r * fd
                     w_e_m = w_t_m
-                p_fe = (2.0 * w_m_m + 0.010 * w_m_m * w_m_m) * (0.35 + 0.65 * min(1.0, abs(t_m) / 400.0))
-                p_wind = 0.02 * w_m_m + 1.0e-4 * w_m_m * w_m_m
+                p_fe, p_wind = _speed_losses(w_m_m, t_m)
                 p_mloss = (p_cu + p_fe + p_wind + p_inv) * mlf
                 p_mech = t_m * w_m_m
                 p_mel = p_mech + p_mloss
