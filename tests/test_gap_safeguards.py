@@ -878,3 +878,73 @@ def test_against_a_preset_the_bands_help_is_the_units_spread_not_the_types():
     for vals in fold_vals:
         assert lo - 1e-12 <= vals["accessory_load"] <= hi + 1e-12, vals
     assert max(v["accessory_load"] for v in fold_vals) == pytest.approx(hi, abs=0.2)  # it uses the units' edge
+
+
+# -- step 20: an accessory load draws at a stop what it draws moving ---------------------------------
+
+def _stop_world(monkeypatch, at_stop_kw, moving_kw, stop_blocks=None):
+    """A bus whose extra electric draw, read as an accessory load, is ``at_stop_kw`` where it stands
+    and ``moving_kw`` where it drives: alternate minutes at a stop and at 30 km/h (or stops only in
+    the blocks ``stop_blocks``). The battery-power residual of each observation for a model load."""
+    d = _data((6, 6))
+    n = d.trip_of.size
+    blk = np.arange(n) // PER_BLOCK
+    stop = (blk % 2 == 0) if stop_blocks is None else np.isin(blk, stop_blocks)
+    v = np.where(stop, 0.0, 30.0)
+    monkeypatch.setattr(D, "_obs_speed", lambda trips, dd: v)
+    truth = np.where(stop, at_stop_kw, moving_kw)
+    res = lambda kw: _R(1000.0 * (truth - kw))  # noqa: E731
+    grid = D.SPECS["accessory_load"].grid
+    m = D._build_map("accessory_load", list(grid), np.stack([res(g) for g in grid]), d)
+    return d, {"accessory_load": m}, res(0.0)
+
+
+@pytest.mark.parametrize("at_stop, moving, passes", [
+    (4.0, 4.0, True),    # a load on the pack: the same standing and driving
+    (7.7, 5.7, True),    # a 5.5 kW load beside a type's standby draw that the model lacks at stops
+    (2.4, 7.2, False),   # a type's standby draw at stops, a drive loss (degraded motor) fitted as a load moving
+    (0.0, 5.0, False),   # there while moving only
+    (0.2, 1.2, True),    # a difference within the units' band says nothing
+])
+def test_an_accessory_load_seen_only_while_moving_is_not_named(monkeypatch, at_stop, moving, passes):
+    d, maps, R0 = _stop_world(monkeypatch, at_stop, moving)
+    rows = [{"effect": "accessory_load", "accepted": True, "heldout_shrink": 0.8},
+            {"effect": "motor_degradation", "accepted": True, "heldout_shrink": 0.7}]
+    notes = []
+    ranking = D._accessory_check(rows, maps, R0, d, [None, None], VEH, notes)
+    acc = next(r for r in ranking if r["effect"] == "accessory_load")
+    step = (D.SPECS["accessory_load"].hi - D.SPECS["accessory_load"].lo) / (D.FINE - 1)
+    assert acc["stop_reading"]["stop"] == pytest.approx(at_stop, abs=step)
+    assert acc["stop_reading"]["move"] == pytest.approx(moving, abs=step)
+    assert acc["accepted"] is passes
+    assert [r["effect"] for r in ranking][0] == ("accessory_load" if passes else "motor_degradation")
+    assert bool(notes) is (not passes) and all("step 20" in n for n in notes)
+
+
+def test_without_enough_time_at_stops_the_accessory_check_says_nothing(monkeypatch):
+    d, maps, R0 = _stop_world(monkeypatch, 0.0, 5.0, stop_blocks=[])  # an interstate trip: no stop
+    rows = [{"effect": "accessory_load", "accepted": True, "heldout_shrink": 0.8}]
+    notes = []
+    ranking = D._accessory_check(rows, maps, R0, d, [None, None], VEH, notes)
+    assert ranking[0]["accepted"] and "stop_reading" not in ranking[0]
+    assert len(notes) == 1 and "not applied" in notes[0]
+
+
+def test_an_accessory_load_failing_its_signature_is_tried_neither_first_nor_second(monkeypatch):
+    """Forward selection never starts from, nor adds, an effect step 20 turned down, however well
+    superposition pairs it: the pair that would have been the answer is never simulated."""
+    d = _data()
+    w = World(d, crr_true=[0.013, 0.013], kw_true=[6.0, 6.0], noise=300.0, seed=8, offset=0.0)
+    names = ["rolling_resistance", "accessory_load"]
+    maps, dbs, ranking, J0b = _scored(w, names, d)
+    for r in ranking:
+        if r["effect"] == "accessory_load":
+            r["accepted"], r["signature_failed"] = False, "draws while moving only"
+    tried = []
+    monkeypatch.setattr(D, "_with_first", lambda m1, v1, first, name, *a, **k: tried.append((first, name)))
+    pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
+    folds, test_all = _folds(d), np.ones(J0b.size, bool)
+    chosen, _, _, _ = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1, np.random.default_rng(0), VEH,
+                                [], pair_rows)
+    assert all("accessory_load" not in t for t in tried), tried
+    assert "accessory_load" not in chosen

@@ -898,6 +898,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         ranking.append(row)
         dbs[name] = (d_b, after_b, fidx)
     ranking = _rank(ranking)
+    ranking = _accessory_check(ranking, maps, R0, d, trips_k, veh, notes)
     notes += _type_band_notes(ranking, veh)
 
     pair_rows = []
@@ -989,28 +990,74 @@ def _obs_speed(trips, d: _Data) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _speed_split(name, maps, R0, d: _Data, trips, items) -> dict | None:
-    """``name``'s parameter fitted on the slow and on the fast observations apart (below and above
-    :data:`SPLIT_KPH`, moving), the other effects of ``items`` held at their values: a rolling
-    resistance reads the same at every speed, a drag area's excess force grows with its square."""
+def _split_fit(name, maps, R0, d: _Data, sides, items=(), min_obs=SPLIT_MIN_OBS) -> dict | None:
+    """``name``'s parameter fitted on each of ``sides`` ({side: observation mask}) apart, the other
+    effects of ``items`` held at their values: {side: value, side_obs: count}; None when a side has
+    fewer than ``min_obs`` observations or the effect has no parameter."""
     m = maps[name]
     if SPECS[name].param is None:
         return None
-    v = _obs_speed(trips, d)
-    moving = v > MOVING_M_S * M_S_TO_KPH
     other = np.zeros_like(R0)  # the other named effects' change of the residuals (superposed)
     for n2, val in items:
         if n2 != name and n2 in maps:
             other = other + ((maps[n2].R[0] if SPECS[n2].param is None else maps[n2].at(val)) - R0)
     out = {}
-    for side, sel in (("slow", moving & (v < SPLIT_KPH)), ("fast", moving & (v >= SPLIT_KPH))):
-        if sel.sum() < SPLIT_MIN_OBS:
+    for side, sel in sides.items():
+        if sel.sum() < min_obs:
             return None
         ms, sub, other_s = _Map(m.name, m.values, m.R[:, sel], m.fine, None), _sub(d, sel), other[sel]
         J = np.array([float(_per_obs_J(other_s + ms.at(q), sub).sum()) for q in m.fine])
         out[side] = float(m.fine[int(np.argmin(J))])
         out[side + "_obs"] = int(sel.sum())
     return out
+
+
+def _speed_split(name, maps, R0, d: _Data, trips, items) -> dict | None:
+    """``name``'s parameter fitted on the slow and on the fast observations apart (below and above
+    :data:`SPLIT_KPH`, moving), the other effects of ``items`` held at their values: a rolling
+    resistance reads the same at every speed, a drag area's excess force grows with its square."""
+    v = _obs_speed(trips, d)
+    moving = v > MOVING_M_S * M_S_TO_KPH
+    return _split_fit(name, maps, R0, d, {"slow": moving & (v < SPLIT_KPH), "fast": moving & (v >= SPLIT_KPH)}, items)
+
+
+STOP_KPH = 0.5  # an observation at a stop: its mean road speed under this (km/h)
+STOP_MIN_OBS = 60  # stopped (and moving) observations the accessory check needs (_accessory_check)
+STOP_SHARE_MIN = 0.5  # an accessory load's excess read at stops at least this share of the one read moving
+
+
+def _accessory_check(ranking, maps, R0, d: _Data, trips, veh, notes) -> list:
+    """Step 20: a named accessory load must draw at a stop what it draws moving. Its parameter is
+    fitted on the stopped and on the moving observations apart (:func:`_split_fit`, alone against
+    the baseline). A load on the pack (a DC/DC's low-voltage loads, pumps, a blower, an electric
+    compressor) draws whether the wheels turn or not; a loss seen only while moving (the motor's or
+    the inverter's, the pack's resistance under current, the converter's) fitted as one reads as a
+    load where the bus moves and as none at its stops. When the excess over the vehicle's draw read
+    at stops is less than :data:`STOP_SHARE_MIN` of the one read moving (and the difference is
+    beyond the units' band), the accessory load is not accepted and is ranked after every candidate
+    that reads as its own signature: it is tried neither as a first nor as a second effect. Rows
+    get ``stop_reading`` {stop, move, stop_obs, move_obs} (kW)."""
+    name = "accessory_load"
+    row = next((r for r in ranking if r["effect"] == name), None)
+    if row is None or name not in maps:
+        return ranking
+    v = _obs_speed(trips, d)
+    sp = _split_fit(name, maps, R0, d, {"stop": v < STOP_KPH, "move": v > MOVING_M_S * M_S_TO_KPH}, (), STOP_MIN_OBS)
+    if sp is None:
+        notes.append(f"{name}: fewer than {STOP_MIN_OBS} s at stops, its draw at a stop is not read (step 20 not applied)")
+        return ranking
+    row["stop_reading"] = sp
+    null = float(SPECS[name].null(veh))
+    lo, hi = SPECS[name].band(veh)
+    e_s, e_m = sp["stop"] - null, sp["move"] - null
+    if e_m > 0 and e_s < STOP_SHARE_MIN * e_m and e_m - e_s > hi - lo:
+        row["accepted"] = False
+        row["signature_failed"] = "draws while moving only"
+        notes.append(f"{name} not accepted: fitted at {sp['move']:.2f} kW on the moving observations and {sp['stop']:.2f} kW "
+                     f"at stops (the vehicle's {null:.2f}): a load on the pack draws at a stop too; what is seen only while "
+                     "moving is a loss of the drive (step 20)")
+        ranking = [r for r in ranking if r is not row] + [row]
+    return ranking
 
 
 def _chosen_items(chosen, maps, refined, J0b) -> tuple:
@@ -1137,7 +1184,9 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             sh = 1 - dbs[r["effect"]][1][test_all].sum() / tot0 if tot0 > 0 else 0.0
             best = (sh, [r["effect"]], None, {})
             break
-    firsts = [r["effect"] for r in ranking[:BEAM] if r["heldout_shrink"] > 0] if pair_rows is not None else []
+    failed = {r["effect"] for r in ranking if r.get("signature_failed")}  # step 20: neither first nor second
+    firsts = [r["effect"] for r in ranking if r["effect"] not in failed][:BEAM] if pair_rows is not None else []
+    firsts = [f for f in firsts if by_name[f]["heldout_shrink"] > 0]
     tried, seen = [], set()
     dominant = {}  # first -> the second that makes it redundant (stepwise selection's backward step)
     for first in firsts:
@@ -1147,7 +1196,7 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         cand = None
         # the seconds worth real simulations: the best by superposition with this first (the
         # superposed pairs cost no simulation; an interaction they miss still ranks its partner high)
-        seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first][:SECONDS]
+        seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first and e not in failed][:SECONDS]
         # and every switch (one simulation per trip): a switch changes the regimes the first acts in
         # (the overrun converter sets the impeller balance engine braking drags through), which is
         # what superposition cannot see. Measured on the independent plant's seed pair (overrun +
