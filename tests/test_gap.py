@@ -50,6 +50,12 @@ def test_overrun_and_braking_named_and_the_gap_shrinks(ob):
     top = [(w["by"], w["bin"]) for w in s["where"][:3]]
     assert ("converter_state", "locked") in top
     assert s["holdout"] == "four contiguous time folds"
+    # step 20: the drag of the engine, fitted as an accessory load, draws kilowatts moving and nothing
+    # at the stops, where a load on the pack would draw the same: refused, and ranked last
+    acc = s["ranking"][-1]
+    assert acc["effect"] == "accessory_load" and not acc["accepted"] and acc["signature_failed"]
+    assert acc["stop_reading"]["move"] > 3.0 and acc["stop_reading"]["stop"] < 0.5, acc["stop_reading"]
+    assert any("step 20" in n for n in s["notes"])
     # the residuals table: per observation, both trips, logged and simulated before/after
     r = ob.residuals
     assert set(r.trip.unique()) == {p.name for p in OB}

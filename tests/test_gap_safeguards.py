@@ -904,6 +904,7 @@ def _stop_world(monkeypatch, at_stop_kw, moving_kw, stop_blocks=None):
     (7.7, 5.7, True),    # a 5.5 kW load beside a type's standby draw that the model lacks at stops
     (2.4, 7.2, False),   # a type's standby draw at stops, a drive loss (degraded motor) fitted as a load moving
     (0.0, 5.0, False),   # there while moving only
+    (4.0, 6.5, True),    # more while moving, but most of it there at a stop too: a load (beside a smaller loss)
     (0.2, 1.2, True),    # a difference within the units' band says nothing
 ])
 def test_an_accessory_load_seen_only_while_moving_is_not_named(monkeypatch, at_stop, moving, passes):
