@@ -931,21 +931,45 @@ def test_without_enough_time_at_stops_the_accessory_check_says_nothing(monkeypat
     assert len(notes) == 1 and "not applied" in notes[0]
 
 
-def test_an_accessory_load_failing_its_signature_is_tried_neither_first_nor_second(monkeypatch):
-    """Forward selection never starts from, nor adds, an effect step 20 turned down, however well
-    superposition pairs it: the pair that would have been the answer is never simulated."""
+@pytest.mark.parametrize("load_at_stops, second_tried", [
+    (True, True),    # a 2 kW load beside a tyre's drag: with the tyres fitted it reads as a load
+    (False, False),  # a draw only while moving, tyres or not: never a load
+])
+def test_an_accessory_load_failing_its_signature_is_no_first_and_a_second_only_where_the_first_makes_it_a_load(
+        monkeypatch, load_at_stops, second_tried):
+    """Forward selection never starts from an accessory load step 20 turned down, however well
+    superposition pairs it. As a second it is tried only where, with the first on, it reads at a stop
+    what it reads moving: alone, a load beside a drive loss reads the loss too where the bus moves."""
     d = _data()
-    w = World(d, crr_true=[0.013, 0.013], kw_true=[6.0, 6.0], noise=300.0, seed=8, offset=0.0)
-    names = ["rolling_resistance", "accessory_load"]
-    maps, dbs, ranking, J0b = _scored(w, names, d)
-    for r in ranking:
-        if r["effect"] == "accessory_load":
-            r["accepted"], r["signature_failed"] = False, "draws while moving only"
+    n = d.trip_of.size
+    stop = (np.arange(n) // PER_BLOCK) % 2 == 0
+    monkeypatch.setattr(D, "_obs_speed", lambda trips, dd: np.where(stop, 0.0, 30.0))
+    kw_true = np.where(stop, 2.0 if load_at_stops else 0.0, 2.0 if load_at_stops else 3.0)
+    crr_true = CRR0 + 0.0015  # tyre drag where the bus moves, in a shape of its own (orthogonal to a constant)
+    shape = np.where(stop, 0.0, 1.0 + 3.0 * np.sin(2 * np.pi * np.arange(n) / 30.0))
+    res = lambda crr=CRR0, kw=0.0: _R(K_CRR * (crr_true - crr) * shape + 1000.0 * (kw_true - kw))  # noqa: E731
+    maps = {"rolling_resistance": D._build_map("rolling_resistance", list(D.SPECS["rolling_resistance"].grid),
+                                               np.stack([res(crr=g) for g in D.SPECS["rolling_resistance"].grid]), d),
+            "accessory_load": D._build_map("accessory_load", list(D.SPECS["accessory_load"].grid),
+                                           np.stack([res(kw=g) for g in D.SPECS["accessory_load"].grid]), d)}
+    R0 = res()
+    d.base = R0
+    J0b = D._J_blocks(R0, d)
+    folds = _folds(d)
+    dbs, rows = {}, []
+    for name, m in maps.items():
+        row, d_b, after_b, fidx = D._score_single(m, d, J0b, folds, np.random.default_rng(0), VEH)
+        dbs[name] = (d_b, after_b, fidx)
+        rows.append(row)
+    ranking = D._accessory_check(D._rank(rows), maps, R0, d, [None, None], VEH, [])
+    acc = next(r for r in ranking if r["effect"] == "accessory_load")
+    assert acc["signature_failed"] and ranking[-1] is acc  # alone it reads the tyres' drag moving
     tried = []
     monkeypatch.setattr(D, "_with_first", lambda m1, v1, first, name, *a, **k: tried.append((first, name)))
-    pair_rows = [{"effect": "+".join(names), "effects": names, "train_shrink": 0.9}]
-    folds, test_all = _folds(d), np.ones(J0b.size, bool)
-    chosen, _, _, _ = D._select(maps, dbs, ranking, d, J0b, folds, test_all, [None, None], 1, np.random.default_rng(0), VEH,
-                                [], pair_rows)
-    assert all("accessory_load" not in t for t in tried), tried
+    pair_rows = [{"effect": "rolling_resistance+accessory_load", "effects": ["rolling_resistance", "accessory_load"],
+                  "train_shrink": 0.9}]
+    chosen, _, _, _ = D._select(maps, dbs, ranking, d, J0b, folds, np.ones(J0b.size, bool), [None, None], 1,
+                                np.random.default_rng(0), VEH, [], pair_rows)
+    assert all(f != "accessory_load" for f, _ in tried), tried  # never a first
+    assert (("rolling_resistance", "accessory_load") in tried) is second_tried, tried
     assert "accessory_load" not in chosen

@@ -1026,36 +1026,47 @@ STOP_MIN_OBS = 60  # stopped (and moving) observations the accessory check needs
 STOP_SHARE_MIN = 0.5  # an accessory load's excess read at stops at least this share of the one read moving
 
 
+def _accessory_reading(maps, R0, d: _Data, trips, veh, items=()) -> tuple:
+    """The accessory load's kW fitted at stops and moving apart (``items`` held at their values):
+    (reading {stop, move, stop_obs, move_obs} or None when either side has under
+    :data:`STOP_MIN_OBS` observations, whether it draws while moving only: step 20's rule)."""
+    name = "accessory_load"
+    v = _obs_speed(trips, d)
+    sp = _split_fit(name, maps, R0, d, {"stop": v < STOP_KPH, "move": v > MOVING_M_S * M_S_TO_KPH}, items, STOP_MIN_OBS)
+    if sp is None:
+        return None, False
+    null = float(SPECS[name].null(veh))
+    lo, hi = SPECS[name].band(veh)
+    e_s, e_m = sp["stop"] - null, sp["move"] - null
+    return sp, bool(e_m > 0 and e_s < STOP_SHARE_MIN * e_m and e_m - e_s > hi - lo)
+
+
 def _accessory_check(ranking, maps, R0, d: _Data, trips, veh, notes) -> list:
     """Step 20: a named accessory load must draw at a stop what it draws moving. Its parameter is
-    fitted on the stopped and on the moving observations apart (:func:`_split_fit`, alone against
-    the baseline). A load on the pack (a DC/DC's low-voltage loads, pumps, a blower, an electric
-    compressor) draws whether the wheels turn or not; a loss seen only while moving (the motor's or
-    the inverter's, the pack's resistance under current, the converter's) fitted as one reads as a
-    load where the bus moves and as none at its stops. When the excess over the vehicle's draw read
-    at stops is less than :data:`STOP_SHARE_MIN` of the one read moving (and the difference is
-    beyond the units' band), the accessory load is not accepted and is ranked after every candidate
-    that reads as its own signature: it is tried neither as a first nor as a second effect. Rows
-    get ``stop_reading`` {stop, move, stop_obs, move_obs} (kW)."""
+    fitted on the stopped and on the moving observations apart (:func:`_accessory_reading`, alone
+    against the baseline). A load on the pack (a DC/DC's low-voltage loads, pumps, a blower, an
+    electric compressor) draws whether the wheels turn or not; a loss seen only while moving (the
+    motor's or the inverter's, the converter's, the engine's drag) fitted as one reads as a load
+    where the bus moves and as none at its stops. When the excess over the vehicle's draw read at
+    stops is less than :data:`STOP_SHARE_MIN` of the one read moving (and the difference is beyond
+    the units' band), the accessory load is not accepted and is ranked after every other candidate:
+    it is no first effect of a pair, and a second only where the first's change makes it read as a
+    load (:func:`_select`). Rows get ``stop_reading`` {stop, move, stop_obs, move_obs} (kW)."""
     name = "accessory_load"
     row = next((r for r in ranking if r["effect"] == name), None)
     if row is None or name not in maps:
         return ranking
-    v = _obs_speed(trips, d)
-    sp = _split_fit(name, maps, R0, d, {"stop": v < STOP_KPH, "move": v > MOVING_M_S * M_S_TO_KPH}, (), STOP_MIN_OBS)
+    sp, fails = _accessory_reading(maps, R0, d, trips, veh)
     if sp is None:
         notes.append(f"{name}: fewer than {STOP_MIN_OBS} s at stops, its draw at a stop is not read (step 20 not applied)")
         return ranking
     row["stop_reading"] = sp
-    null = float(SPECS[name].null(veh))
-    lo, hi = SPECS[name].band(veh)
-    e_s, e_m = sp["stop"] - null, sp["move"] - null
-    if e_m > 0 and e_s < STOP_SHARE_MIN * e_m and e_m - e_s > hi - lo:
+    if fails:
         row["accepted"] = False
         row["signature_failed"] = "draws while moving only"
         notes.append(f"{name} not accepted: fitted at {sp['move']:.2f} kW on the moving observations and {sp['stop']:.2f} kW "
-                     f"at stops (the vehicle's {null:.2f}): a load on the pack draws at a stop too; what is seen only while "
-                     "moving is a loss of the drive (step 20)")
+                     f"at stops (the vehicle's {float(SPECS[name].null(veh)):.2f}): a load on the pack draws at a stop too; "
+                     "what is seen only while moving is a loss of the drive (step 20)")
         ranking = [r for r in ranking if r is not row] + [row]
     return ranking
 
@@ -1184,7 +1195,7 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             sh = 1 - dbs[r["effect"]][1][test_all].sum() / tot0 if tot0 > 0 else 0.0
             best = (sh, [r["effect"]], None, {})
             break
-    failed = {r["effect"] for r in ranking if r.get("signature_failed")}  # step 20: neither first nor second
+    failed = {r["effect"] for r in ranking if r.get("signature_failed")}  # step 20: no first
     firsts = [r["effect"] for r in ranking if r["effect"] not in failed][:BEAM] if pair_rows is not None else []
     firsts = [f for f in firsts if by_name[f]["heldout_shrink"] > 0]
     tried, seen = [], set()
@@ -1196,7 +1207,10 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         cand = None
         # the seconds worth real simulations: the best by superposition with this first (the
         # superposed pairs cost no simulation; an interaction they miss still ranks its partner high)
-        seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first and e not in failed][:SECONDS]
+        # a second refused alone by step 20 only where it reads as a load with the first on (an
+        # accessory load beside engine braking reads the engine's drag moving until that is fitted)
+        ok2 = {e: e not in failed or not _accessory_reading(maps, d.base, d, trips_k, veh, ((first, v1),))[1] for e in maps}
+        seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first and ok2[e]][:SECONDS]
         # and every switch (one simulation per trip): a switch changes the regimes the first acts in
         # (the overrun converter sets the impeller balance engine braking drags through), which is
         # what superposition cannot see. Measured on the independent plant's seed pair (overrun +
