@@ -931,15 +931,15 @@ def test_without_enough_time_at_stops_the_accessory_check_says_nothing(monkeypat
     assert len(notes) == 1 and "not applied" in notes[0]
 
 
-@pytest.mark.parametrize("load_at_stops, second_tried", [
-    (True, True),    # a 2 kW load beside a tyre's drag: with the tyres fitted it reads as a load
-    (False, False),  # a draw only while moving, tyres or not: never a load
+@pytest.mark.parametrize("load_at_stops", [
+    True,   # a 2 kW load beside a tyre's drag: alone it reads the drag too where the bus moves
+    False,  # a draw only while moving, tyres or not
 ])
-def test_an_accessory_load_failing_its_signature_is_no_first_and_a_second_only_where_the_first_makes_it_a_load(
-        monkeypatch, load_at_stops, second_tried):
-    """Forward selection never starts from an accessory load step 20 turned down, however well
-    superposition pairs it. As a second it is tried only where, with the first on, it reads at a stop
-    what it reads moving: alone, a load beside a drive loss reads the loss too where the bus moves."""
+def test_an_accessory_load_failing_its_signature_is_tried_neither_first_nor_second(monkeypatch, load_at_stops):
+    """Forward selection never starts from, nor adds, an accessory load step 20 turned down, however
+    well superposition pairs it. (Read again with the first on, a load the first leaves was tried as
+    a second and measured: on plant B a wrong first, a payload or a drag area, took part of a degraded
+    motor's loss and the rest read as a load evenly enough; docs/gap.md, the thirteenth session.)"""
     d = _data()
     n = d.trip_of.size
     stop = (np.arange(n) // PER_BLOCK) % 2 == 0
@@ -971,5 +971,5 @@ def test_an_accessory_load_failing_its_signature_is_no_first_and_a_second_only_w
     chosen, _, _, _ = D._select(maps, dbs, ranking, d, J0b, folds, np.ones(J0b.size, bool), [None, None], 1,
                                 np.random.default_rng(0), VEH, [], pair_rows)
     assert all(f != "accessory_load" for f, _ in tried), tried  # never a first
-    assert (("rolling_resistance", "accessory_load") in tried) is second_tried, tried
+    assert ("rolling_resistance", "accessory_load") not in tried, tried  # never a second
     assert "accessory_load" not in chosen
