@@ -931,25 +931,31 @@ def test_without_enough_time_at_stops_the_accessory_check_says_nothing(monkeypat
     assert len(notes) == 1 and "not applied" in notes[0]
 
 
-@pytest.mark.parametrize("load_at_stops", [
-    True,   # a 2 kW load beside a tyre's drag: alone it reads the drag too where the bus moves
-    False,  # a draw only while moving, tyres or not
+@pytest.mark.parametrize("first, load_at_stops, second_tried", [
+    ("rolling_resistance", True, False),   # a 2 kW load beside a tyre's drag: alone it reads the drag moving too
+    ("rolling_resistance", False, False),  # a draw only while moving, tyres or not
+    ("engine_braking", True, True),        # beside the engine's drag it is read again, and with that on it is a load
+    ("engine_braking", False, False),      # read again, still a draw only while moving
 ])
-def test_an_accessory_load_failing_its_signature_is_tried_neither_first_nor_second(monkeypatch, load_at_stops):
-    """Forward selection never starts from, nor adds, an accessory load step 20 turned down, however
-    well superposition pairs it. (Read again with the first on, a load the first leaves was tried as
-    a second and measured: on plant B a wrong first, a payload or a drag area, took part of a degraded
-    motor's loss and the rest read as a load evenly enough; docs/gap.md, the thirteenth session.)"""
+def test_an_accessory_load_failing_its_signature_is_no_first_and_a_second_only_beside_the_engines_drag(
+        monkeypatch, first, load_at_stops, second_tried):
+    """Forward selection never starts from an accessory load step 20 turned down, however well
+    superposition pairs it. As a second it is read again with the first on only beside the engine's
+    drag (ENGINE_DRAG), and tried where it then passes: alone, a load beside engine braking reads the
+    engine's drag too where the bus moves. (Read again beside any first, a load the first leaves was
+    measured: on plant B a wrong first, a payload or a drag area, took part of a degraded motor's loss
+    and the rest read as a load evenly enough; docs/gap.md, the thirteenth session.)"""
     d = _data()
     n = d.trip_of.size
     stop = (np.arange(n) // PER_BLOCK) % 2 == 0
     monkeypatch.setattr(D, "_obs_speed", lambda trips, dd: np.where(stop, 0.0, 30.0))
     kw_true = np.where(stop, 2.0 if load_at_stops else 0.0, 2.0 if load_at_stops else 3.0)
-    crr_true = CRR0 + 0.0015  # tyre drag where the bus moves, in a shape of its own (orthogonal to a constant)
-    shape = np.where(stop, 0.0, 1.0 + 3.0 * np.sin(2 * np.pi * np.arange(n) / 30.0))
-    res = lambda crr=CRR0, kw=0.0: _R(K_CRR * (crr_true - crr) * shape + 1000.0 * (kw_true - kw))  # noqa: E731
-    maps = {"rolling_resistance": D._build_map("rolling_resistance", list(D.SPECS["rolling_resistance"].grid),
-                                               np.stack([res(crr=g) for g in D.SPECS["rolling_resistance"].grid]), d),
+    sp1 = D.SPECS[first]
+    null = float(sp1.null(VEH)) if first == "rolling_resistance" else 0.0
+    p_true, k = (CRR0 + 0.0015, K_CRR) if first == "rolling_resistance" else (15.0, 400.0)  # 6 kW where it moves
+    shape = np.where(stop, 0.0, 1.0 + 3.0 * np.sin(2 * np.pi * np.arange(n) / 30.0))  # its own shape, not a constant's
+    res = lambda p=null, kw=0.0: _R(k * (p_true - p) * shape + 1000.0 * (kw_true - kw))  # noqa: E731
+    maps = {first: D._build_map(first, list(sp1.grid), np.stack([res(p=g) for g in sp1.grid]), d),
             "accessory_load": D._build_map("accessory_load", list(D.SPECS["accessory_load"].grid),
                                            np.stack([res(kw=g) for g in D.SPECS["accessory_load"].grid]), d)}
     R0 = res()
@@ -963,13 +969,12 @@ def test_an_accessory_load_failing_its_signature_is_tried_neither_first_nor_seco
         rows.append(row)
     ranking = D._accessory_check(D._rank(rows), maps, R0, d, [None, None], VEH, [])
     acc = next(r for r in ranking if r["effect"] == "accessory_load")
-    assert acc["signature_failed"] and ranking[-1] is acc  # alone it reads the tyres' drag moving
+    assert acc["signature_failed"] and ranking[-1] is acc  # alone it reads the first's drag moving
     tried = []
     monkeypatch.setattr(D, "_with_first", lambda m1, v1, first, name, *a, **k: tried.append((first, name)))
-    pair_rows = [{"effect": "rolling_resistance+accessory_load", "effects": ["rolling_resistance", "accessory_load"],
-                  "train_shrink": 0.9}]
+    pair_rows = [{"effect": f"{first}+accessory_load", "effects": [first, "accessory_load"], "train_shrink": 0.9}]
     chosen, _, _, _ = D._select(maps, dbs, ranking, d, J0b, folds, np.ones(J0b.size, bool), [None, None], 1,
                                 np.random.default_rng(0), VEH, [], pair_rows)
     assert all(f != "accessory_load" for f, _ in tried), tried  # never a first
-    assert ("rolling_resistance", "accessory_load") not in tried, tried  # never a second
+    assert ((first, "accessory_load") in tried) is second_tried, tried
     assert "accessory_load" not in chosen

@@ -1026,6 +1026,9 @@ STOP_MIN_OBS = 60  # stopped (and moving) observations the accessory check needs
 STOP_SHARE_MIN = 0.5  # an accessory load's excess read at stops at least this share of the one read moving
 
 
+ENGINE_DRAG = ("engine_braking", "converter_overrun")  # the firsts beside which step 20 reads a second again
+
+
 def _accessory_reading(maps, R0, d: _Data, trips, veh, items=()) -> tuple:
     """The accessory load's kW fitted at stops and moving apart (``items`` held at their values):
     (reading {stop, move, stop_obs, move_obs} or None when either side has under
@@ -1050,8 +1053,9 @@ def _accessory_check(ranking, maps, R0, d: _Data, trips, veh, notes) -> list:
     where the bus moves and as none at its stops. When the excess over the vehicle's draw read at
     stops is less than :data:`STOP_SHARE_MIN` of the one read moving (and the difference is beyond
     the units' band), the accessory load is not accepted and is ranked after every other candidate:
-    it is tried neither as a first nor as a second effect of a pair (:func:`_select`). Rows get
-    ``stop_reading`` {stop, move, stop_obs, move_obs} (kW)."""
+    it is no first effect of a pair, and a second only beside the engine's drag (:data:`ENGINE_DRAG`)
+    where, with that on, it passes the rule (:func:`_select`). Rows get ``stop_reading`` {stop, move,
+    stop_obs, move_obs} (kW)."""
     name = "accessory_load"
     row = next((r for r in ranking if r["effect"] == name), None)
     if row is None or name not in maps:
@@ -1195,7 +1199,7 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             sh = 1 - dbs[r["effect"]][1][test_all].sum() / tot0 if tot0 > 0 else 0.0
             best = (sh, [r["effect"]], None, {})
             break
-    failed = {r["effect"] for r in ranking if r.get("signature_failed")}  # step 20: neither first nor second
+    failed = {r["effect"] for r in ranking if r.get("signature_failed")}  # step 20: no first, a second beside ENGINE_DRAG
     firsts = [r["effect"] for r in ranking if r["effect"] not in failed][:BEAM] if pair_rows is not None else []
     firsts = [f for f in firsts if by_name[f]["heldout_shrink"] > 0]
     tried, seen = [], set()
@@ -1207,9 +1211,14 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         cand = None
         # the seconds worth real simulations: the best by superposition with this first (the
         # superposed pairs cost no simulation; an interaction they miss still ranks its partner high)
-        # a second refused by step 20 is tried no more than a first: read again with a wrong first
-        # on (a payload, a drag area), a degraded motor's loss read as a load evenly enough (plant B)
-        seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first and e not in failed][:SECONDS]
+        # a second refused by step 20 is read again only beside the engine's drag (ENGINE_DRAG: an
+        # accessory load beside engine braking reads the engine's drag moving until that is fitted);
+        # read again beside a payload or a drag area, which take a part of a degraded motor's loss,
+        # the rest read as a load evenly enough (plant B: outside 12 -> 10 of 16)
+        ok2 = {e: e not in failed or (first in ENGINE_DRAG and not _accessory_reading(maps, d.base, d, trips_k, veh,
+                                                                                        ((first, v1),))[1])
+               for e in maps}
+        seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first and ok2[e]][:SECONDS]
         # and every switch (one simulation per trip): a switch changes the regimes the first acts in
         # (the overrun converter sets the impeller balance engine braking drags through), which is
         # what superposition cannot see. Measured on the independent plant's seed pair (overrun +
