@@ -72,9 +72,14 @@ def test_the_form_fit_leaves_an_effect_to_the_library(buses):
     assert s["model_form"]["converter_capacity"]["value"] == pytest.approx(1.0, abs=0.12)
     assert s["effects"] == ["payload_mass"], s["ranking"][:3]
     assert s["fitted"]["payload_mass"]["value"] == pytest.approx(2500.0, rel=0.25)
-    # without a district the candidates are ranked with the null bands' help (step 15)
+    # without a district the candidates are ranked with the null bands' help (step 15), and one that
+    # fails its signature (step 20: a 2.5 t payload's extra power read as an accessory load moving
+    # only) after every other
     assert all(r.get("heldout_shrink_helped") is not None for r in s["ranking"])
-    assert [r["effect"] for r in s["ranking"]] == [r["effect"] for r in sorted(s["ranking"], key=lambda r: -r["heldout_shrink_helped"])]
+    key = lambda r: (bool(r.get("signature_failed")), -r["heldout_shrink_helped"])  # noqa: E731
+    assert [r["effect"] for r in s["ranking"]] == [r["effect"] for r in sorted(s["ranking"], key=key)]
+    acc = next(r for r in s["ranking"] if r["effect"] == "accessory_load")
+    assert acc.get("signature_failed") and s["ranking"][-1] is acc, acc.get("stop_reading")
 
 
 def test_a_district_calibration_keeps_its_own_form(buses, tmp_path):
