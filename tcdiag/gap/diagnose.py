@@ -1062,7 +1062,8 @@ def _accessory_check(ranking, maps, R0, d: _Data, trips, veh, notes) -> list:
         return ranking
     sp, fails = _accessory_reading(maps, R0, d, trips, veh)
     if sp is None:
-        notes.append(f"{name}: fewer than {STOP_MIN_OBS} s at stops, its draw at a stop is not read (step 20 not applied)")
+        notes.append(f"{name}: fewer than {STOP_MIN_OBS} s at stops (or moving), its draw at a stop is not read against "
+                     "the one moving (step 20 not applied)")
         return ranking
     row["stop_reading"] = sp
     if fails:
