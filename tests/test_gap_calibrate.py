@@ -52,8 +52,11 @@ def test_the_types_model_form_is_found_and_kept_out_of_the_library(district):
     base, veh, report, d = district
     assert veh.driveline.converter_capacity_factor == pytest.approx(1.0, abs=0.1)
     assert report["values"]["motor_linear_loss"] == pytest.approx(0.0, abs=1.5)  # the type has none
-    assert {n for n in SPECS if SPECS[n].calibration_only} == {"converter_capacity", "motor_linear_loss"}
-    assert not set(LIBRARY) & {"converter_capacity", "motor_linear_loss"}
+    assert report["values"]["battery_polarization"] == pytest.approx(0.0, abs=0.01)  # nor an RC branch
+    assert veh.battery.polarization_share == pytest.approx(0.0, abs=0.1)
+    form = {"converter_capacity", "motor_linear_loss", "battery_polarization"}
+    assert {n for n in SPECS if SPECS[n].calibration_only} == form
+    assert not set(LIBRARY) & form
     with pytest.raises(GapError, match="unknown effect"):
         diagnose([d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"], effects="converter_capacity")
 

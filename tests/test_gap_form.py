@@ -42,7 +42,7 @@ def test_a_converter_other_than_the_presets_is_found_on_the_bus_itself(buses):
 
     s = diagnose(buses["wide"], effects=["payload_mass"], **KW).summary
     form = s["model_form"]
-    assert set(form) == {"converter_capacity", "motor_linear_loss"}
+    assert set(form) == {"converter_capacity", "motor_linear_loss", "battery_polarization"}
     assert 1.15 < form["converter_capacity"]["value"] < 1.65
     assert form["converter_capacity"]["preset"] == pytest.approx(1.0)
     assert any("model form is fitted on this bus" in n for n in s["notes"])
@@ -50,6 +50,7 @@ def test_a_converter_other_than_the_presets_is_found_on_the_bus_itself(buses):
     s0 = diagnose(buses["preset"], effects=["payload_mass"], **KW).summary
     assert s0["model_form"]["converter_capacity"]["value"] == pytest.approx(1.0, abs=0.12)
     assert s0["model_form"]["motor_linear_loss"]["value"] == pytest.approx(0.0, abs=1.5)
+    assert s0["model_form"]["battery_polarization"]["value"] == pytest.approx(0.0, abs=0.01)  # a plain resistance
     # and the fit lowers the baseline's objective where the converter differs
     s_off = diagnose(buses["wide"], effects=["payload_mass"], form=None, **KW).summary
     assert s_off["model_form"] is None

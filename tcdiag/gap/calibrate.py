@@ -28,11 +28,11 @@ from . import correction as C
 from . import floor as F
 
 PARAMS = ("payload_mass", "rolling_resistance", "aero_drag", "accessory_load", "battery_resistance", "motor_degradation",
-          "final_drive", "converter_capacity", "motor_linear_loss")
+          "final_drive", "converter_capacity", "motor_linear_loss", "battery_polarization")
 """What a bus type differs in from the preset and the calibration corrects: the library's effects that
-change only the vehicle's parameters, and the two parameters of the type's model form that are no
-effect of one bus (``calibration_only`` in :data:`SPECS`): the torque converter's capacity and the
-inverter's loss linear in torque. Not the switches (converter overrun), not engine braking (a
+change only the vehicle's parameters, and the three parameters of the type's model form that are no
+effect of one bus (``calibration_only`` in :data:`SPECS`): the torque converter's capacity, the
+inverter's loss linear in torque and the share of the pack's resistance in its RC branch. Not the switches (converter overrun), not engine braking (a
 calibration cannot tell a type's retarder from one bus's dragging one without a clean majority's
 engine; it stays the diagnosis's), not the regeneration limit (a calibration of the controller)."""
 ROUNDS = 4
@@ -79,15 +79,58 @@ def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True) -> d
         maps[name] = D._build_map(name, list(grid), Rs, d)
     val = {n: float(SPECS[n].null(veh)) for n in names}
     delta = {n: np.zeros_like(R0) for n in names}
+    steps = []  # a parameter alone, or a pair of :data:`PAIRED` fitted together
+    for n in names:
+        pair = next((p for p in PAIRED if n in p and all(k in names for k in p)), None)
+        if pair is None:
+            steps.append((n,))
+        elif pair not in steps:
+            steps.append(pair)
     for _ in range(ROUNDS):
-        for n in names:
-            m = maps[n]
-            rest = R0 + sum(delta[k] for k in names if k != n)
-            J = np.array([float(D._J_blocks(rest + (m.at(q) - R0), d).sum()) for q in m.fine])
-            q = float(m.fine[int(np.argmin(J))])
-            val[n], delta[n] = q, m.at(q) - R0
+        for st in steps:
+            rest = R0 + sum(delta[k] for k in names if k not in st)
+            if len(st) == 1:
+                n = st[0]
+                m = maps[n]
+                J = np.array([float(D._J_blocks(rest + (m.at(q) - R0), d).sum()) for q in m.fine])
+                q = float(m.fine[int(np.argmin(J))])
+                val[n], delta[n] = q, m.at(q) - R0
+            else:
+                qa, qb = _fit_pair(maps[st[0]], maps[st[1]], rest, R0, d)
+                for n, q in zip(st, (qa, qb)):
+                    val[n], delta[n] = q, maps[n].at(q) - R0
     D._CTX.clear()
     return val
+
+
+PAIRED = (("battery_resistance", "battery_polarization"),)
+"""Parameters :func:`fit_joint` fits together, on a grid of both, rather than one after the other:
+their responses are nearly collinear (an aged pack's resistance and the RC branch's share of it both
+sag the voltage under current), so that coordinate descent stops in the valley between them. On the
+independent plant's clean bus (seed 7 case 0) it stopped at 0.72 × and 0.008 Ω, a voltage objective
+of about 1,300, where the pair's real simulations put the optimum at 1.0 × and 0.04 Ω (112)."""
+
+
+def _fit_pair(ma, mb, rest, R0, d, coarse: int = 2):
+    """The pair of parameters minimizing J with the rest held: every ``coarse``-th value of both fine
+    grids, then the full grids around the best."""
+    from . import diagnose as D
+
+    def search(ia, ib):
+        Da = {i: ma.at(ma.fine[i]) - R0 for i in ia}
+        best = (np.inf, 0, 0)
+        for j in ib:
+            base = rest + (mb.at(mb.fine[j]) - R0)
+            for i in ia:
+                J = float(D._J_blocks(base + Da[i], d).sum())
+                if J < best[0]:
+                    best = (J, i, j)
+        return best
+
+    na, nb = ma.fine.size, mb.fine.size
+    _, i, j = search(range(0, na, coarse), range(0, nb, coarse))
+    _, i, j = search(range(max(0, i - coarse), min(na, i + coarse + 1)), range(max(0, j - coarse), min(nb, j + coarse + 1)))
+    return float(ma.fine[i]), float(mb.fine[j])
 
 
 def calibrated_vehicle(veh: Vehicle, values: dict, name: str | None = None) -> Vehicle:

@@ -18,11 +18,12 @@ the vehicle parameters of the preset. Each effect changes one thing:
 | motor_degradation | a degraded motor/inverter (weakened magnets, worn bearings, aged power stage): every loss term times a factor | loss_factor (2.0) |
 | hvac_ambient | an air conditioner whose electric draw follows the logged ambient temperature (J1939 AMB, PGN 65269): w_per_k per kelvin above the cabin setpoint (22 °C); a candidate only where a trip logs an ambient above it | w_per_k (350) |
 
-Two more are a bus *type's* model form, fitted on a district's buses by `tcdiag gap calibrate` and
+Three more are a bus *type's* model form, fitted on a district's buses by `tcdiag gap calibrate` and
 never a diagnosis of one bus (:data:`LIBRARY` leaves them out):
 
 | converter_capacity | a torque converter of another capacity than the preset's table (another model of the transmission's converter family): its torques at given speeds times a factor | factor (1.4) |
 | motor_linear_loss | an inverter's conduction and switching losses, which grow with the phase current (so with the torque), a form the fixed + copper (τ²) + iron (ω) terms lack | w_per_nm (4.0) |
+| battery_polarization | the part of the pack's resistance in an RC branch (τ = 40 s; the Thevenin circuit's polarization), a form a plain resistance lacks: the voltage sags less at once and more after a minute of current | ohm (0.04) |
 
 Causes real buses have that are *not* effects here, and why: a dragging brake is a constant force
 while moving, the signature of rolling resistance in every signal a bus logs (the two cannot be told
@@ -119,6 +120,15 @@ def _motor_linear_loss(cfg: RunConfig, w_per_nm: float = 4.0) -> RunConfig:
     return cfg.with_(vehicle=cfg.vehicle.replace("motor", loss_linear_w_per_nm=float(w_per_nm)))
 
 
+def _battery_polarization(cfg: RunConfig, ohm: float = 0.04) -> RunConfig:
+    # R₁ in ohms of the pack's resistance as it stands (an ageing factor applied before it included):
+    # fitted beside the resistance's factor, R₁ in ohms keeps the two responses linear (the voltage
+    # ≈ −f·R·I + R₁·(I − I lagged)), where a share would make them a product (calibrate.PAIRED)
+    b = cfg.vehicle.battery
+    share = float(ohm) / b.resistance_ohm if b.resistance_ohm > 0 else 0.0
+    return cfg.with_(vehicle=cfg.vehicle.replace("battery", polarization_share=float(np.clip(share, 0.0, 0.9))))
+
+
 EFFECTS = {
     "converter_overrun": _converter_overrun,
     "engine_braking": _engine_braking,
@@ -133,6 +143,7 @@ EFFECTS = {
     "hvac_ambient": _hvac_ambient,
     "converter_capacity": _converter_capacity,
     "motor_linear_loss": _motor_linear_loss,
+    "battery_polarization": _battery_polarization,
 }
 
 
@@ -282,6 +293,11 @@ SPECS = {
     "motor_linear_loss": EffectSpec("motor_linear_loss", "w_per_nm", "W/N·m", 0.0, 8.0, (0.0, 4.0, 8.0),
                                     null=lambda v: v.motor.loss_linear_w_per_nm, calibration_only=True,
                                     signature="battery power beyond the motor's shaft power, in proportion to the torque"),
+    "battery_polarization": EffectSpec("battery_polarization", "ohm", "Ω", 0.0, 0.08, (0.0, 0.04, 0.08),
+                                       null=lambda v: v.battery.polarization_share * v.battery.resistance_ohm,
+                                       calibration_only=True,
+                                       signature="pack voltage that sags less than R·I at once and more after a "
+                                                 "minute of current (the RC branch's lag)"),
 }
 """The gap diagnosis's view of :data:`EFFECTS`: one spec per effect (add both when adding an effect)."""
 

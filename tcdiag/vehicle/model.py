@@ -112,6 +112,33 @@ ENGINE_DELIVERS_NM = 40.0  # a logged net engine torque above this, moving: the 
 MOTOR_RATING_MARGIN = 1.1  # the motor's torque rating when it follows a log: sensor gain and overload allowance
 
 
+def first_order_lag(x, dt, tau: float) -> np.ndarray:
+    """y' = (x − y)/τ from y = 0, exact for x held over each step of length ``dt`` (s), vectorized:
+    y_k = a_k·y_{k−1} + (1 − a_k)·x_k with a_k = exp(−dt_k/τ), solved in closed form within chunks of
+    of about 200 τ of time (so that the running products stay in floating-point range), the state
+    carried across chunks."""
+    x = np.asarray(x, float)
+    n = x.size
+    y = np.zeros(n)
+    if n == 0 or tau <= 0:
+        return x.copy() if tau <= 0 else y
+    dt = np.broadcast_to(np.asarray(dt, float), (n,))
+    # log a_k; a step longer than 50 τ (a gap in the log) forgets the state to within e⁻⁵⁰, so that
+    # no chunk's running product leaves floating-point range
+    la = np.maximum(-np.maximum(dt, 0.0) / float(tau), -50.0)
+    b = -np.expm1(la) * x  # (1 − a_k)·x_k
+    chunk = np.floor(np.cumsum(-la) / 200.0).astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, chunk[1:] != chunk[:-1]])
+    ends = np.r_[starts[1:], n]
+    y0 = 0.0
+    for a0, a1 in zip(starts, ends):
+        L = np.cumsum(la[a0:a1])  # log of a_{a0}···a_k
+        # y_k = exp(L_k)·(y0 + Σ_{j≤k} b_j·exp(−L_j))
+        y[a0:a1] = np.exp(L) * (y0 + np.cumsum(b[a0:a1] * np.exp(-L)))
+        y0 = y[a1 - 1]
+    return y
+
+
 class _ScaledConverter:
     """A converter of another capacity than the model it wraps: at the same speeds every torque
     (impeller, turbine, and so the slip loss) times ``c``, as a converter whose K-factor is the
@@ -364,17 +391,25 @@ class BusModel:
         bat = self.veh.battery
         # battery: OCV from SOC (one fixed-point pass on the charge drawn)
         cap_c = bat.capacity_kwh * 3.6e6 / (0.5 * (bat.ocv_empty_v + bat.ocv_full_v))  # coulombs
-        R = bat.resistance_ohm * self._resistance_factor(p_term.size)
+        kT = self._resistance_factor(p_term.size)
+        R = bat.resistance_ohm * kT
+        s = float(np.clip(bat.polarization_share, 0.0, 0.9))
+        R0 = R * (1.0 - s)  # the ohmic part; R₁ = s·R in the RC branch (Battery)
         soc = np.full(p_term.size, bat.soc_initial)
-        for _ in range(2):
+        v1 = np.zeros(p_term.size)  # the RC branch's voltage
+        for _ in range(3 if s > 0 else 2):
             ocv = bat.ocv_empty_v + (bat.ocv_full_v - bat.ocv_empty_v) * np.clip(soc, 0, 1)
-            disc = np.maximum(ocv * ocv - 4 * R * p_term, 0.0)
-            I = (ocv - np.sqrt(disc)) / (2 * R)
+            e = ocv - v1
+            disc = np.maximum(e * e - 4 * R0 * p_term, 0.0)
+            I = (e - np.sqrt(disc)) / (2 * R0)
             q = np.concatenate([[0.0], np.cumsum(I * dt)[:-1]])
             soc = bat.soc_initial - q / cap_c
+            v1_used = v1
+            if s > 0:  # the branch charged by this pass's current: the next pass's e
+                v1 = first_order_lag(I * (R * s), dt, bat.polarization_tau_s)
         p_chem = ocv * I
-        p_r = I * I * R
-        v_term = ocv - I * R
+        p_r = I * I * R0 + I * v1_used  # the ohmic loss and the power into the branch (its loss, but what C₁ holds)
+        v_term = ocv - v1_used - I * R0
         return I, soc, ocv, v_term, p_chem, p_r
 
     def _converter_and_split(self, n, stopped, locked, ratio, w_t, v, moving, T_out_target, T_ret, cap_out, regen_out,

@@ -84,7 +84,16 @@ class Battery:
     R(T) = R · exp(B (1/T − 1/T_ref)), with ``resistance_temp_k`` = B = E_a/R_gas; elsewhere it is
     ``resistance_ohm``. B = 3,000 K is E_a ≈ 25 kJ/mol, within the 20-35 kJ/mol published Arrhenius
     fits of Li-ion cells' DC (pulse) resistance report: the resistance about doubles from 25 to 5 °C
-    and falls by a third from 25 to 40 °C."""
+    and falls by a third from 25 to 40 °C.
+
+    ``polarization_share`` of that resistance sits in one RC branch of time constant
+    ``polarization_tau_s`` (the Thevenin equivalent circuit: an ohmic R₀ = (1 − s)·R in series with
+    R₁ = s·R ∥ C₁, τ = R₁C₁): a step of current sags the voltage by R₀·I at once and by R·I only once
+    the branch has charged, the diffusion and charge-transfer polarization of a cell. 0 (the preset)
+    is the plain resistance; the temperature and ageing (the ``battery_resistance`` effect) scale R,
+    so both parts. τ = 40 s lies within the tens of seconds published one-RC fits of Li-ion cells
+    report, and where both independent plants'
+    clean buses read it (30-60 s; docs/gap.md, fourteenth session)."""
     capacity_kwh: float
     ocv_empty_v: float
     ocv_full_v: float
@@ -92,6 +101,8 @@ class Battery:
     soc_initial: float
     resistance_temp_k: float = 3000.0
     resistance_ref_c: float = 25.0
+    polarization_share: float = 0.0
+    polarization_tau_s: float = 40.0
 
 
 @dataclass(frozen=True)
