@@ -978,3 +978,32 @@ def test_an_accessory_load_failing_its_signature_is_no_first_and_a_second_only_b
     assert all(f != "accessory_load" for f, _ in tried), tried  # never a first
     assert ((first, "accessory_load") in tried) is second_tried, tried
     assert "accessory_load" not in chosen
+
+
+@pytest.mark.parametrize("rel_hi, accepted", [((1.6, 1.6), True), ((0.9, 1.15), False)])
+def test_a_second_effect_beyond_its_band_only_on_the_whole_is_not_named_as_a_single_would_not_be(
+        monkeypatch, rel_hi, accepted):
+    """The second effect of a pair is held to the single's band rule (_score_single): at most a tenth
+    of its block-bootstrap refits may fall within the null band. Beside an accessory load, a rolling
+    resistance inside the band on one trip and 15 % beyond it on the other is fitted beyond the
+    band on the whole, but a fifth of the resamples put it inside: not named (plant B's clean bus, seed 5
+    case 36, was answered aero_drag + a payload of 1,000 kg against a band of 960); one 60 % beyond
+    on both trips is."""
+    d = _data()
+    lo, hi = D.SPECS["rolling_resistance"].null_band(VEH)
+    w = World(d, crr_true=[hi * r for r in rel_hi], kw_true=[6.0, 6.0], noise=300.0, seed=12, offset=0.0)
+    monkeypatch.setattr(D, "_run_tasks", w.run_tasks)
+    maps, dbs, ranking, J0b = _scored(w, ["rolling_resistance", "accessory_load"], d)
+    b = np.arange(J0b.size)  # time folds across both trips (the method's default), so that the held-out
+    folds = [(b % 3 != k, b % 3 == k) for k in range(3)]  # gain is there and the band rule decides
+    test_all = np.ones(J0b.size, bool)
+    m1 = maps["accessory_load"]
+    v1 = float(m1.fine[D._fit_idx(m1.Jb, test_all)])
+    c = D._with_first(m1, v1, "accessory_load", "rolling_resistance", d, J0b, folds, test_all, [None, None], 1,
+                      np.random.default_rng(0), VEH, dbs["accessory_load"][1])
+    assert c["v2"] > hi  # beyond the band on the whole, either way
+    assert c["p05"] > 0
+    if accepted:
+        assert c["null_band_boot_share"] <= D.SECOND_IN_BAND_MAX and c["accepted"]
+    else:
+        assert c["null_band_boot_share"] > 2 * D.SECOND_IN_BAND_MAX and not c["accepted"], c["null_band_boot_share"]

@@ -1131,6 +1131,7 @@ def _sub(d: _Data, sel):
 
 
 BEAM = 3  # first effects tried by forward selection: the best three singles by held-out shrink
+SECOND_IN_BAND_MAX = 0.1  # a second effect's block-bootstrap refits within its null band: at most this share (as a single's)
 SECONDS = 4  # second effects simulated with each first: its best partners by superposition
 
 
@@ -1181,9 +1182,18 @@ def _with_first(m1, v1, first_name, name, d, J0b, folds, test_all, trips_k, work
     ka = _fit_idx(cm.Jb, np.ones(J0b.size, bool))
     p2 = float(cm.fine[ka]) if spec2.param else None
     ok_band = True
+    in_band = 0.0
     if spec2.param and spec2.band is not None:
-        ok_band = spec2.beyond_band(veh, p2)  # beyond the band on the cause's side
+        # beyond the band on the cause's side, and as a single's must be (_score_single): at most a
+        # tenth of the block bootstrap's refits within it
+        ok_band = spec2.beyond_band(veh, p2)
+        if ok_band:
+            Cb = _boot_counts(J0b.size, rng, B=200)
+            pb = cm.fine[np.argmin(Cb @ cm.Jb.T, axis=1)]
+            in_band = float((~spec2.beyond_band(veh, pb)).mean())
+            ok_band = in_band <= SECOND_IN_BAND_MAX
     return {"effect": name, "with": first_name, "remainder_shrink": gshr, "remainder_shrink_above_floor": g_above, "p05": p05,
+            "null_band_boot_share": in_band,
             "accepted": bool(p05 > 0 and g_rule >= need and ok_band), "v1": v1, "v2": p2, "after_b": after_b,
             "fold_params": fold_p2}
 
