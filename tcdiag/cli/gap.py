@@ -35,7 +35,7 @@ def gap_diagnose(
     correction: bool = typer.Option(True, "--correction/--no-correction", help="with a --vehicle from `gap calibrate`: subtract "
                                     "the type's model correction (its calibration.json) from every simulation's residuals"),
     fit_form: bool = typer.Option(True, "--fit-form/--no-fit-form", help="without a --vehicle from `gap calibrate`: fit the "
-                                  "type's model form (converter capacity, inverter loss linear in torque) on these trips first"),
+                                  "type's model form (converter capacity, inverter loss linear in torque, the pack's RC branch) on these trips first"),
     as_json: bool = typer.Option(False, "--json", help="print gap.json"),
 ):
     """Simulate each trip on its logged speed (gear and lockup as logged), compare every logged
