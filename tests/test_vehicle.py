@@ -113,6 +113,15 @@ def test_effect_and_preset_errors(tmp_path):
     bad.write_text(text.replace("mass_kg = 12000.0", "mass_kg = -5.0"))
     with pytest.raises(VehicleConfigError, match="mass_kg"):
         load_vehicle(bad)
+    # the pack's RC branch: a share of the resistance in [0, 0.9] and a time constant above zero
+    for line, field in (("polarization_share = 1.5", "polarization_share"), ("polarization_share = -0.1", "polarization_share"),
+                        ("polarization_tau_s = 0.0", "polarization_tau_s")):
+        bad.write_text(text.replace("resistance_ohm = 0.10", "resistance_ohm = 0.10\n" + line))
+        with pytest.raises(VehicleConfigError, match=field):
+            load_vehicle(bad)
+    ok = tmp_path / "rc.toml"
+    ok.write_text(text.replace("resistance_ohm = 0.10", "resistance_ohm = 0.10\npolarization_share = 0.4"))
+    assert load_vehicle(ok).battery.polarization_share == 0.4
 
 
 def test_synth_decode_round_trip_within_quantization(tmp_path):

@@ -114,7 +114,7 @@ MOTOR_RATING_MARGIN = 1.1  # the motor's torque rating when it follows a log: se
 
 def first_order_lag(x, dt, tau: float) -> np.ndarray:
     """y' = (x − y)/τ from y = 0, exact for x held over each step of length ``dt`` (s), vectorized:
-    y_k = a_k·y_{k−1} + (1 − a_k)·x_k with a_k = exp(−dt_k/τ), solved in closed form within chunks of
+    y_k = a_k·y_{k−1} + (1 − a_k)·x_k with a_k = exp(−dt_k/τ), solved in closed form within chunks
     of about 200 τ of time (so that the running products stay in floating-point range), the state
     carried across chunks."""
     x = np.asarray(x, float)

@@ -92,8 +92,8 @@ class Battery:
     the branch has charged, the diffusion and charge-transfer polarization of a cell. 0 (the preset)
     is the plain resistance; the temperature and ageing (the ``battery_resistance`` effect) scale R,
     so both parts. τ = 40 s lies within the tens of seconds published one-RC fits of Li-ion cells
-    report, and where both independent plants'
-    clean buses read it (30-60 s; docs/gap.md, fourteenth session)."""
+    report, and where both independent plants' clean buses read it (30-60 s; docs/gap.md,
+    fourteenth session)."""
     capacity_kwh: float
     ocv_empty_v: float
     ocv_full_v: float
@@ -189,7 +189,7 @@ def vehicle_from_dict(d: dict, source: str = "<dict>") -> Vehicle:
 def _validate(v: Vehicle, source: str) -> None:
     pos = [("body", "mass_kg"), ("body", "wheel_radius_m"), ("body", "cda_m2"), ("driveline", "final_drive"),
            ("engine", "idle_rpm"), ("motor", "peak_kw"), ("motor", "max_torque_nm"), ("battery", "capacity_kwh"),
-           ("battery", "resistance_ohm")]
+           ("battery", "resistance_ohm"), ("battery", "polarization_tau_s")]
     for sec, name in pos:
         x = getattr(getattr(v, sec), name)
         if not (x > 0):
@@ -198,6 +198,9 @@ def _validate(v: Vehicle, source: str) -> None:
         x = getattr(getattr(v, sec), name)
         if not (0 < x <= 1):
             raise VehicleConfigError(f"{source}: [{sec}] {name} must be in (0, 1], got {x!r}")
+    if not (0 <= v.battery.polarization_share <= 0.9):
+        raise VehicleConfigError(f"{source}: [battery] polarization_share must be in [0, 0.9] (the share of the "
+                                 f"resistance in the RC branch), got {v.battery.polarization_share!r}")
     if v.control.strategy not in ("charge_depleting", "advisor_parallel"):
         raise VehicleConfigError(f"{source}: [control] strategy must be charge_depleting or advisor_parallel, got {v.control.strategy!r}")
     if not (0 <= v.control.cs_lo_soc < v.control.cs_hi_soc <= 1):
