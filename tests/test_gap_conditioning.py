@@ -26,13 +26,15 @@ def _trip(n=3000, gear=None, ratio=None, motor_rpm=None, v=None):
 def test_the_ratio_offset_of_a_tyre_goes_and_an_axles_stays():
     n = 3000
     k = 100.0  # motor rpm per km/h
-    for rel, kept in ((0.02, False), (-0.029, False), (0.05, True), (-0.04, True)):
+    c = D.RATIO_CALIBRATION
+    # the bound is relative to the logged ratio, k (1 + rel)
+    for rel, kept in ((0.02, 0.0), (-0.029, 0.0), (0.05, 0.05 - c * 1.05), (-0.04, -0.04 + c * 0.96)):
         tr = _trip(n, ratio=np.full(n, k * (1 + rel)))
-        sim = {c: np.zeros(n) for c in D.ALL_CHANNELS}
+        sim = {c_: np.zeros(n) for c_ in D.ALL_CHANNELS}
         sim["motor_speed_ratio"] = np.full(n, k)
         y = D.residual_obs(tr, sim)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
-        if kept:
-            assert np.nanmedian(y) == pytest.approx(rel * k, rel=1e-9), rel
+        if kept:  # the tyre takes what it can, the rest is the axle's
+            assert np.nanmedian(y) == pytest.approx(kept * k, rel=1e-6), rel
         else:
             assert np.nanmax(np.abs(y)) < 1e-9, rel
     # the variation around the offset stays: only the per-trip offset is a tyre's
@@ -42,6 +44,24 @@ def test_the_ratio_offset_of_a_tyre_goes_and_an_axles_stays():
     sim["motor_speed_ratio"] = np.full(n, k)
     y = D.residual_obs(tr, sim)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
     assert np.nanstd(y) == pytest.approx(np.std(wob), rel=0.05)
+
+
+def test_the_ratio_residual_is_continuous_across_the_tyres_bound():
+    """A simulation a hair's breadth from another must score alike: with a cut at the bound, a
+    payload that moved the simulated motor speed by 0.1 % turned a trip's objective from 22,400
+    to 8,400 (independent plant seed 11 case 23), and the response map between two grid values
+    reported a held-out shrink of 0.74 that the re-simulation gave as 0.41."""
+    n, k, c = 3000, 100.0, D.RATIO_CALIBRATION
+    med = []
+    for rel in (c - 0.001, c - 1e-6, c + 1e-6, c + 0.001):
+        tr = _trip(n, ratio=np.full(n, k * (1 + rel)))
+        sim = {c_: np.zeros(n) for c_ in D.ALL_CHANNELS}
+        sim["motor_speed_ratio"] = np.full(n, k)
+        med.append(float(np.nanmedian(D.residual_obs(tr, sim)[:, D.ALL_CHANNELS.index("motor_speed_ratio")])))
+    assert np.max(np.abs(np.diff(med))) < 0.0015 * k, med  # the offsets differ by at most 0.1 % of k
+    rel = c + 0.001
+    assert med[-1] == pytest.approx(rel * k - c * k * (1 + rel), rel=1e-6)
+    assert med[0] == 0.0 and med[1] == 0.0
 
 
 def test_observations_near_a_logged_shift_weigh_nothing():

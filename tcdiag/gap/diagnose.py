@@ -153,15 +153,18 @@ def residual_obs(trip: Trip, sim: dict) -> np.ndarray:
         if c in trip.logged:
             out[:, j] = _obs_mean(trip.logged[c] - sim[c], ob, n)
     # a tyre's rolling radius is not an effect: the motor/vehicle speed ratio's per-trip offset goes
-    # when it is within what wear, pressure and load do to the radius (RATIO_CALIBRATION); beyond
-    # it the axle ratio differs and the offset stays, the final drive's signature
+    # as far as wear, pressure and load change the radius (RATIO_CALIBRATION); what is beyond it
+    # stays, the axle's (the final drive's signature). The tyre is a bounded nuisance: its best
+    # value is the offset clipped to the bound, so the residual is continuous in the offset (a cut
+    # at the bound made a simulation's residual jump, and a response map between two grid values
+    # with it: a payload 0.1 % of motor speed apart scored 22,400 and 8,400 on one trip)
     j = ALL_CHANNELS.index("motor_speed_ratio")
     y = out[:, j]
     if RATIO_CALIBRATION > 0 and np.isfinite(y).sum() > 10 and "motor_speed_ratio" in trip.logged:
         off = float(np.nanmedian(y))
         ref = float(np.nanmedian(trip.logged["motor_speed_ratio"]))
-        if np.isfinite(ref) and ref > 0 and abs(off) <= RATIO_CALIBRATION * ref:
-            out[:, j] = y - off
+        if np.isfinite(ref) and ref > 0:
+            out[:, j] = y - float(np.clip(off, -RATIO_CALIBRATION * ref, RATIO_CALIBRATION * ref))
     # the pack's OCV calibration is not an effect: the voltage residual's offset and drift go
     j = ALL_CHANNELS.index("battery_voltage_v")
     y = out[:, j]
