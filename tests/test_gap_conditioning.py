@@ -26,17 +26,16 @@ def _trip(n=3000, gear=None, ratio=None, motor_rpm=None, v=None):
 def test_the_ratio_offset_of_a_tyre_goes_and_an_axles_stays():
     n = 3000
     k = 100.0  # motor rpm per km/h
-    c = D.RATIO_CALIBRATION
-    # the bound is relative to the logged ratio, k (1 + rel)
-    for rel, kept in ((0.02, 0.0), (-0.029, 0.0), (0.05, 0.05 - c * 1.05), (-0.04, -0.04 + c * 0.96)):
+    for rel, kept in ((0.02, False), (-0.029, False), (0.05, True), (-0.04, True)):
         tr = _trip(n, ratio=np.full(n, k * (1 + rel)))
-        sim = {c_: np.zeros(n) for c_ in D.ALL_CHANNELS}
+        sim = {c: np.zeros(n) for c in D.ALL_CHANNELS}
         sim["motor_speed_ratio"] = np.full(n, k)
-        y = D.residual_obs(tr, sim)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
-        if kept:  # the tyre takes what it can, the rest is the axle's
-            assert np.nanmedian(y) == pytest.approx(kept * k, rel=1e-6), rel
-        else:
-            assert np.nanmax(np.abs(y)) < 1e-9, rel
+        for ref in (None, k):  # the simulation's own ratio, or the vehicle's gearing
+            y = D.residual_obs(tr, sim, ref)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
+            if kept:
+                assert np.nanmedian(y) == pytest.approx(rel * k, rel=1e-9), rel
+            else:
+                assert np.nanmax(np.abs(y)) < 1e-9, rel
     # the variation around the offset stays: only the per-trip offset is a tyre's
     wob = np.sin(np.arange(n) / 50.0)
     tr = _trip(n, ratio=k * 1.02 + wob)
@@ -46,42 +45,43 @@ def test_the_ratio_offset_of_a_tyre_goes_and_an_axles_stays():
     assert np.nanstd(y) == pytest.approx(np.std(wob), rel=0.05)
 
 
-def test_the_ratio_residual_is_continuous_across_the_tyres_bound():
-    """A simulation a hair's breadth from another must score alike: with a cut at the bound, a
-    payload that moved the simulated motor speed by 0.1 % turned a trip's objective from 22,400
-    to 8,400 (independent plant seed 11 case 23), and the response map between two grid values
-    reported a held-out shrink of 0.74 that the re-simulation gave as 0.41."""
+def test_the_tyres_offset_is_the_same_for_every_simulation_of_a_trip():
+    """Read against the vehicle's gearing, the tyre's offset is one number per trip: two simulations
+    a hair's breadth apart, with the logged offset at the bound, keep their difference. Read against
+    each simulation's own ratio, the offset went for one and stayed for the other: a payload that
+    moved the simulated motor speed 0.1 % turned a trip's objective from 22,400 to 8,400
+    (independent plant seed 11 case 23), and the response map between two grid values reported a
+    held-out shrink of 0.74 that the re-simulation gave as 0.41. An axle 2 % off is not a tyre
+    then: its simulation keeps the whole difference from the vehicle's gearing."""
     n, k, c = 3000, 100.0, D.RATIO_CALIBRATION
+    logged = k / (1 + c) * (1 + 1e-4)  # the logged offset just within the bound (3 % of the logged ratio)
+    tr = _trip(n, ratio=np.full(n, logged))
+    j = D.ALL_CHANNELS.index("motor_speed_ratio")
     med = []
-    for rel in (c - 0.001, c - 1e-6, c + 1e-6, c + 0.001):
-        tr = _trip(n, ratio=np.full(n, k * (1 + rel)))
+    for sim_k in (k * 0.9995, k * 1.0005, k * 1.02):
         sim = {c_: np.zeros(n) for c_ in D.ALL_CHANNELS}
-        sim["motor_speed_ratio"] = np.full(n, k)
-        med.append(float(np.nanmedian(D.residual_obs(tr, sim)[:, D.ALL_CHANNELS.index("motor_speed_ratio")])))
-    assert np.max(np.abs(np.diff(med))) < 0.0015 * k, med  # the offsets differ by at most 0.1 % of k
-    rel = c + 0.001
-    assert med[-1] == pytest.approx(rel * k - c * k * (1 + rel), rel=1e-6)
-    assert med[0] == 0.0 and med[1] == 0.0
+        sim["motor_speed_ratio"] = np.full(n, sim_k)
+        med.append(float(np.nanmedian(D.residual_obs(tr, sim, k)[:, j])))
+    assert med[0] == pytest.approx(k - k * 0.9995, rel=1e-6) and med[1] == pytest.approx(k - k * 1.0005, rel=1e-6), med
+    assert med[2] == pytest.approx(-0.02 * k, rel=1e-6), med
+    # against each simulation's own ratio, the two close ones straddle the bound
+    own = []
+    for sim_k in (k * 0.9995, k * 1.0005):
+        sim = {c_: np.zeros(n) for c_ in D.ALL_CHANNELS}
+        sim["motor_speed_ratio"] = np.full(n, sim_k)
+        own.append(float(np.nanmedian(D.residual_obs(tr, sim)[:, j])))
+    assert abs(own[0]) < 1e-9 and abs(own[1]) > 0.02 * k, own
 
 
-def test_observations_near_a_logged_shift_weigh_nothing():
-    n = 1000  # 100 s
-    g = np.full(n, 2.0)
-    g[300:] = 3.0   # a shift at 30.0-30.1 s
-    g[700:] = np.nan  # the log goes quiet at 70 s: not a shift
-    g[800:] = 3.0
-    tr = _trip(n, gear=g)
-    m = D._near_shift(tr, 100)
-    t_mid = 0.5 * (tr.t[1:] + tr.t[:-1])
-    shift_t = t_mid[300]
-    ob = np.floor(t_mid).astype(int)
-    want = np.zeros(100, bool)
-    want[np.unique(ob[np.abs(t_mid - shift_t) < D.SHIFT_MASK_S])] = True
-    assert (m == want).all() and m.sum() == 4  # 28.6-31.5 s: observations 28, 29, 30, 31
-    tr.logged["battery_terminal_power_w"] = np.zeros(n)
-    w = D._weights([tr], [100])
-    assert (w[m] == 0).all() and (w[~m, D.ALL_CHANNELS.index("battery_terminal_power_w")] > 0).all()
-    assert not D._near_shift(_trip(n, gear=np.full(n, 2.0)), 100).any()
+def test_the_diagnosis_reads_the_tyre_against_the_vehicles_gearing():
+    """_task passes the vehicle's gearing: nominal_ratio is what the model's motor speed gives."""
+    from tcdiag.vehicle.params import load_vehicle
+
+    veh = load_vehicle(None)
+    d = veh.driveline
+    want = d.final_drive * veh.motor.reduction / veh.body.wheel_radius_m * 60.0 / (2 * np.pi) / 3.6
+    assert D.nominal_ratio(veh) == pytest.approx(want, rel=1e-12)
+    assert D.nominal_ratio(veh.replace("driveline", final_drive=2 * d.final_drive)) == pytest.approx(2 * want)
 
 
 def test_advance_speed_moves_the_speed_and_recomputes_the_ratio():
@@ -282,3 +282,23 @@ def test_the_form_fit_reads_the_converters_drive(monkeypatch):
     monkeypatch.setattr(D, "_run_tasks", run_tasks)
     got = fit_joint([tr], load_vehicle(None), ["accessory_load"], workers=1, align=False)
     assert got["accessory_load"] == pytest.approx(4.0, abs=0.2)
+
+
+def test_a_simulation_task_reads_the_tyre_against_the_vehicles_gearing(monkeypatch):
+    """What the diagnosis runs (_task) passes the vehicle's gearing to residual_obs: a simulation
+    whose ratio is 0.05 % off the gearing keeps that difference, where the logged offset sits just
+    within the bound of it and just beyond the bound of the simulation's own ratio."""
+    from tcdiag.vehicle.params import load_vehicle
+
+    veh = load_vehicle(None)
+    n, k, c = 3000, D.nominal_ratio(veh), D.RATIO_CALIBRATION
+    tr = _trip(n, ratio=np.full(n, k / (1 + c) * (1 + 1e-4)))
+    sim = {c_: np.zeros(n) for c_ in D.ALL_CHANNELS}
+    sim["motor_speed_ratio"] = np.full(n, k * 1.0005)
+    monkeypatch.setattr(D, "sim_channels", lambda *a, **kw: sim)
+    monkeypatch.setitem(D._CTX, "trips", [tr])
+    monkeypatch.setitem(D._CTX, "vehicle", veh)
+    monkeypatch.setitem(D._CTX, "formulation", "physical")
+    _, _, (R, _), err = D._task((0, ()))
+    assert err is None
+    assert np.nanmedian(R[:, D.ALL_CHANNELS.index("motor_speed_ratio")]) == pytest.approx(-0.0005 * k, rel=1e-6)

@@ -318,14 +318,14 @@ GAP_METHOD = "16"       # the diagnosis's method (5: time folds, ranked with the
 #                         12: a rolling resistance must read as one at every speed; 13: against a
 #                         preset, the accessories' band is a type's standby draw; 14: an accessory
 #                         load must draw at a stop what it draws moving; 15: the pack's RC branch in
-#                         the type's model form; 16: a tyre's ratio offset clipped to its bound,
-#                         not cut): in a bus's
+#                         the type's model form; 16: a tyre's ratio offset read against the gearing,
+#                         the same for every simulation): in a bus's
 #                         gap key, so a store's buses are diagnosed again when the method changes
 CAL_METHOD = "7"        # the calibration's method (2: + the type's floor, 3: + the model correction, 4: the logged
 #                         engine not driven where it does not deliver; 5: the floor and correction on
 #                         the objective without the converter's drive; 6: + the pack's RC branch,
-#                         fitted with its resistance as a pair; 7: a tyre's ratio offset clipped
-#                         to its bound): in its key,
+#                         fitted with its resistance as a pair; 7: a tyre's ratio offset against
+#                         the gearing): in its key,
 #                         so a store's district is calibrated again when the method changes
 
 

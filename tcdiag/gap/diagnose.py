@@ -145,26 +145,37 @@ def _obs_mean(x, ob, n):
         return np.where(c > 0, s / np.maximum(c, 1), np.nan)
 
 
-def residual_obs(trip: Trip, sim: dict) -> np.ndarray:
-    """Logged − simulated, averaged per observation: (n_obs, len(ALL_CHANNELS)), NaN where absent."""
+def nominal_ratio(veh: Vehicle) -> float:
+    """The motor/vehicle speed ratio (rpm per km/h) the vehicle's gearing gives: the final drive and
+    the motor's reduction over the wheel's rolling radius."""
+    return float(veh.driveline.final_drive * veh.motor.reduction / veh.body.wheel_radius_m * 60.0 / (2 * np.pi) / M_S_TO_KPH)
+
+
+def residual_obs(trip: Trip, sim: dict, ratio_ref: float | None = None) -> np.ndarray:
+    """Logged − simulated, averaged per observation: (n_obs, len(ALL_CHANNELS)), NaN where absent.
+    ``ratio_ref``: the vehicle's own motor/vehicle speed ratio (:func:`nominal_ratio`), which the
+    tyre's offset is read against (else the simulation's median ratio)."""
     ob, n = _obs_index(trip)
     out = np.full((n, len(ALL_CHANNELS)), np.nan)
     for j, c in enumerate(ALL_CHANNELS):
         if c in trip.logged:
             out[:, j] = _obs_mean(trip.logged[c] - sim[c], ob, n)
     # a tyre's rolling radius is not an effect: the motor/vehicle speed ratio's per-trip offset goes
-    # as far as wear, pressure and load change the radius (RATIO_CALIBRATION); what is beyond it
-    # stays, the axle's (the final drive's signature). The tyre is a bounded nuisance: its best
-    # value is the offset clipped to the bound, so the residual is continuous in the offset (a cut
-    # at the bound made a simulation's residual jump, and a response map between two grid values
-    # with it: a payload 0.1 % of motor speed apart scored 22,400 and 8,400 on one trip)
+    # when it is within what wear, pressure and load do to the radius (RATIO_CALIBRATION); beyond
+    # it the axle ratio differs and the offset stays, the final drive's signature. The offset is the
+    # logged ratio's against the vehicle's gearing (ratio_ref), the same for every simulation of the
+    # trip: read against each simulation's own ratio, it switched on and off between simulations a
+    # hair's breadth apart (a payload that moved the simulated motor speed 0.1 % at the bound:
+    # one trip's objective 22,400 at 3,600 kg, 8,400 at 3,700 kg), and clipped to the bound instead,
+    # it let an axle ratio 3 % off fit the motor's torque for free (fifteenth session of issue 22)
     j = ALL_CHANNELS.index("motor_speed_ratio")
     y = out[:, j]
     if RATIO_CALIBRATION > 0 and np.isfinite(y).sum() > 10 and "motor_speed_ratio" in trip.logged:
-        off = float(np.nanmedian(y))
-        ref = float(np.nanmedian(trip.logged["motor_speed_ratio"]))
-        if np.isfinite(ref) and ref > 0:
-            out[:, j] = y - float(np.clip(off, -RATIO_CALIBRATION * ref, RATIO_CALIBRATION * ref))
+        logged = float(np.nanmedian(trip.logged["motor_speed_ratio"]))
+        ref = float(ratio_ref) if ratio_ref is not None else float(np.nanmedian(sim["motor_speed_ratio"]))
+        off = logged - ref
+        if np.isfinite(logged) and logged > 0 and np.isfinite(off) and abs(off) <= RATIO_CALIBRATION * logged:
+            out[:, j] = y - off
     # the pack's OCV calibration is not an effect: the voltage residual's offset and drift go
     j = ALL_CHANNELS.index("battery_voltage_v")
     y = out[:, j]
@@ -184,7 +195,7 @@ def _task(args):
         sim = sim_channels(trip, veh, items, form)
     except Exception as e:  # a trip the model cannot run: reported, the others go on
         return ti, items, None, f"{type(e).__name__}: {e}"
-    R = residual_obs(trip, sim)
+    R = residual_obs(trip, sim, nominal_ratio(veh))
     delta = _CTX.get("delta", {}).get(id(trip))
     if delta is not None:  # the type's model correction of this trip's drive (gap/correction.py)
         R = R - delta
