@@ -819,16 +819,25 @@ def test_a_rolling_resistance_that_grows_as_drag_does_is_not_named(monkeypatch, 
     d, maps, R0, J0b = _road_world(monkeypatch, slow, fast)
     notes = []
     val = CRR0 + 0.5 * (slow + fast)
-    chosen, second = D._road_load_check(["rolling_resistance"], None, maps, {"rolling_resistance": val}, d, J0b, R0,
-                                        [None, None], VEH, notes)
+    chosen, second, _ = D._road_load_check(["rolling_resistance"], None, maps, {"rolling_resistance": val}, d, J0b, R0,
+                                           [None, None], VEH, notes)
     assert (chosen == ["rolling_resistance"]) is named
     assert bool(notes) is (not named) and all("step 18" in n for n in notes)
-    # in a pair the other effect stays, and the pair's fit is dropped with the rolling resistance
+    # in a pair the other effect stays as its single (accepted alone), the pair's fit dropped with
+    # the rolling resistance: the other's value the pair's refit gave it too
     maps["accessory_load"] = D._build_map("accessory_load", [0.0, 5.0, 10.0], np.stack([R0, R0, R0]), d)
-    chosen, second = D._road_load_check(["accessory_load", "rolling_resistance"], {"after_b": J0b}, maps,
-                                        {"rolling_resistance": val, "accessory_load": 0.0}, d, J0b, R0, [None, None], VEH, [])
-    assert chosen == (["accessory_load", "rolling_resistance"] if named else ["accessory_load"])
-    assert (second is not None) is named
+    pair_fit = {"rolling_resistance": val, "accessory_load": 2.5}
+    for accepted in (True, False):
+        ranking = [{"effect": "accessory_load", "accepted": accepted}, {"effect": "rolling_resistance", "accepted": True}]
+        notes = []
+        chosen, second, refined = D._road_load_check(["accessory_load", "rolling_resistance"], {"after_b": J0b}, maps, dict(pair_fit),
+                                                     d, J0b, R0, [None, None], VEH, notes, ranking)
+        if named:
+            assert chosen == ["accessory_load", "rolling_resistance"] and second is not None and refined == pair_fit
+        else:
+            assert chosen == (["accessory_load"] if accepted else []) and second is None
+            assert refined == {}  # the single's own fit (_chosen_items), not the pair's 2.5 kW
+            assert any("not accepted as a single" in n for n in notes) is (not accepted)
 
 
 def test_without_enough_driving_on_either_side_the_split_says_nothing(monkeypatch):

@@ -952,7 +952,7 @@ def diagnose(trips, vehicle=None, effects="all", holdout="auto", metric="battery
         pair_rows.sort(key=lambda r: -r["train_shrink"])
     chosen, second, refined, dominant = _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, veh,
                                                 notes, pair_rows if pairs else None)
-    chosen, second = _road_load_check(chosen, second, maps, refined, d, J0b, R0, trips_k, veh, notes)
+    chosen, second, refined = _road_load_check(chosen, second, maps, refined, d, J0b, R0, trips_k, veh, notes, ranking)
 
     # the final model: accepted effects at their fitted values (all trips), simulated for real
     final_items = _chosen_items(chosen, maps, refined, J0b)
@@ -1117,20 +1117,22 @@ def _chosen_items(chosen, maps, refined, J0b) -> tuple:
 ROLLING_GROWTH_MAX = 3.0  # a rolling resistance's excess read above SPLIT_KPH at most this times the one below it
 
 
-def _road_load_check(chosen, second, maps, refined, d: _Data, J0b, R0, trips, veh, notes):
+def _road_load_check(chosen, second, maps, refined, d: _Data, J0b, R0, trips, veh, notes, ranking=()):
     """Step 18: a named rolling resistance must read as one at every speed. Its parameter is fitted
     on the slow and on the fast observations apart (:func:`_speed_split`); a tyre's extra rolling
     resistance is a force nearly constant in speed (SAE J2452: its coefficient grows a few tens of
     per cent from town to highway speeds), while a force that grows as drag does is nine times
     larger at 60 km/h than at 20. When the excess over the vehicle's crr read on the fast
     observations is more than :data:`ROLLING_GROWTH_MAX` times the one read on the slow, the extra
-    road load is not the tyres': rolling resistance is not named (a pair keeps its other effect)."""
+    road load is not the tyres': rolling resistance is not named. A pair's other effect then stands
+    as the single it is: at its own fit (not the value the pair's refit gave it beside rolling
+    resistance), and only if the single was accepted. Returns (chosen, second, refined)."""
     name = "rolling_resistance"
     if name not in chosen or name not in maps:
-        return chosen, second
+        return chosen, second, refined
     sp = _speed_split(name, maps, R0, d, trips, _chosen_items(chosen, maps, refined, J0b))
     if sp is None:
-        return chosen, second
+        return chosen, second, refined
     null = float(SPECS[name].null(veh))
     slow, fast = sp["slow"] - null, sp["fast"] - null
     if fast > 0 and fast > ROLLING_GROWTH_MAX * max(slow, 0.0):
@@ -1139,8 +1141,16 @@ def _road_load_check(chosen, second, maps, refined, d: _Data, J0b, R0, trips, ve
                      f"grows as drag does, not as a tyre's (step 18)" if slow > 0 else
                      f"{name} not named: its crr read {sp['fast']:.4f} above {SPLIT_KPH:g} km/h and {sp['slow']:.4f} below "
                      f"(the vehicle's {null:.4f}): the extra road load is there at speed only, as drag's is, not a tyre's (step 18)")
-        return [n for n in chosen if n != name], None
-    return chosen, second
+        # the other of a pair as its single: kept the pair's refit, the final simulation reported a
+        # value the held-out shrink was not scored at (plant B seed 3 case 21: a degraded motor at
+        # 2.16 beside rolling resistance, 3.52 alone; reported 0.42 held out, re-simulated 0.31)
+        accepted = {r["effect"] for r in ranking if r.get("accepted")}
+        rest = [n for n in chosen if n != name and n in accepted]
+        dropped = [n for n in chosen if n != name and n not in accepted]
+        if dropped:
+            notes.append(f"{', '.join(dropped)} not named without {name}: not accepted as a single")
+        return rest, None, {}
+    return chosen, second, refined
 
 
 def _sub(d: _Data, sel):
