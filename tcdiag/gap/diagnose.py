@@ -684,9 +684,8 @@ def _speed_lag(trip: Trip, veh: Vehicle) -> float:
 
 FORM_PARAMS = ("converter_capacity", "motor_linear_loss", "battery_polarization", "battery_lag_excess")
 """The parameters of a bus type's model form that are no effect of one bus (``calibration_only``
-in :data:`SPECS`): the drive converter's capacity, the inverter's loss linear in torque, the
-share of the pack's resistance in its RC branch (fourteenth session of issue 22) and, on the bus
-only (:data:`FORM_ON_BUS`), the branch's resistance beyond the pack's level (fifteenth). A
+in :data:`SPECS`): the drive converter's capacity, the inverter's loss linear in torque and the
+share of the pack's resistance in its RC branch (fourteenth session of issue 22). A
 district calibration fits them on its buses; without one, :func:`_fit_form` fits them on the bus
 itself (docs/gap.md, method step 14)."""
 
