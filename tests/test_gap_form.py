@@ -42,7 +42,7 @@ def test_a_converter_other_than_the_presets_is_found_on_the_bus_itself(buses):
 
     s = diagnose(buses["wide"], effects=["payload_mass"], **KW).summary
     form = s["model_form"]
-    assert set(form) == {"converter_capacity", "motor_linear_loss", "battery_polarization", "battery_lag_excess"}
+    assert set(form) == {"converter_capacity", "motor_linear_loss", "battery_polarization"}
     assert 1.15 < form["converter_capacity"]["value"] < 1.65
     assert form["converter_capacity"]["preset"] == pytest.approx(1.0)
     assert any("model form is fitted on this bus" in n for n in s["notes"])

@@ -103,7 +103,7 @@ def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True) -> d
     return val
 
 
-PAIRED = (("battery_resistance", "battery_polarization"), ("battery_polarization", "battery_lag_excess"))
+PAIRED = (("battery_resistance", "battery_polarization"),)
 """Parameters :func:`fit_joint` fits together, on a grid of both, rather than one after the other:
 their responses are nearly collinear (an aged pack's resistance and the RC branch's share of it both
 sag the voltage under current), so that coordinate descent stops in the valley between them. On the

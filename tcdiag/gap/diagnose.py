@@ -682,7 +682,7 @@ def _speed_lag(trip: Trip, veh: Vehicle) -> float:
 
 # -- the type's model form, fitted on the bus when no district tells it ----------------------------
 
-FORM_PARAMS = ("converter_capacity", "motor_linear_loss", "battery_polarization", "battery_lag_excess")
+FORM_PARAMS = ("converter_capacity", "motor_linear_loss", "battery_polarization")
 """The parameters of a bus type's model form that are no effect of one bus (``calibration_only``
 in :data:`SPECS`): the drive converter's capacity, the inverter's loss linear in torque and the
 share of the pack's resistance in its RC branch (fourteenth session of issue 22). A
@@ -693,11 +693,6 @@ itself (docs/gap.md, method step 14)."""
 FORM_HELD = ("battery_resistance",)
 """Library parameters held at the vehicle's value while :func:`_fit_form` fits the form beside the
 others (the RC branch's share of the pack's resistance against that resistance's level)."""
-
-
-FORM_ON_BUS = ("battery_lag_excess",)
-"""Form parameters :func:`_fit_form` fits that a district's calibration does not (there the pack's
-level is free, and with the RC branch's share it says all of the pack)."""
 
 
 def _is_district(veh: Vehicle) -> bool:
@@ -723,7 +718,7 @@ def _fit_form(trips, veh: Vehicle, workers: int, notes: list) -> tuple:
         # split is the pack's own (R₁ / (f·R)) but, kept without f, it leaves a pack of another
         # level than the preset's worse off: plant B's packs are 1.2-1.3 × the preset's and took
         # battery_resistance as a second effect and on clean buses (fourteenth session)
-        joint = fit_joint(trips, veh, tuple(n for n in PARAMS if n not in FORM_HELD) + FORM_ON_BUS, workers, align=False)
+        joint = fit_joint(trips, veh, tuple(n for n in PARAMS if n not in FORM_HELD), workers, align=False)
         vals = {n: joint[n] for n in FORM_PARAMS}
     except CalibrationError as e:
         notes.append(f"the type's model form is not fitted ({e}): the vehicle's own is used")
