@@ -319,8 +319,8 @@ GAP_METHOD = "16"       # the diagnosis's method (5: time folds, ranked with the
 #                         preset, the accessories' band is a type's standby draw; 14: an accessory
 #                         load must draw at a stop what it draws moving; 15: the pack's RC branch in
 #                         the type's model form; 16: a tyre's ratio offset read against the gearing,
-#                         the same for every simulation, the pack's excess lag in the form on the
-#                         bus, a pair dissolved by step 18 leaves a single at its own fit): in a bus's
+#                         the same for every simulation; a pair dissolved by step 18 leaves a
+#                         single at its own fit): in a bus's
 #                         gap key, so a store's buses are diagnosed again when the method changes
 CAL_METHOD = "7"        # the calibration's method (2: + the type's floor, 3: + the model correction, 4: the logged
 #                         engine not driven where it does not deliver; 5: the floor and correction on
