@@ -30,18 +30,17 @@ def test_the_ratio_offset_of_a_tyre_goes_and_an_axles_stays():
         tr = _trip(n, ratio=np.full(n, k * (1 + rel)))
         sim = {c: np.zeros(n) for c in D.ALL_CHANNELS}
         sim["motor_speed_ratio"] = np.full(n, k)
-        for ref in (None, k):  # the simulation's own ratio, or the vehicle's gearing
-            y = D.residual_obs(tr, sim, ref)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
-            if kept:
-                assert np.nanmedian(y) == pytest.approx(rel * k, rel=1e-9), rel
-            else:
-                assert np.nanmax(np.abs(y)) < 1e-9, rel
+        y = D.residual_obs(tr, sim, k)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
+        if kept:
+            assert np.nanmedian(y) == pytest.approx(rel * k, rel=1e-9), rel
+        else:
+            assert np.nanmax(np.abs(y)) < 1e-9, rel
     # the variation around the offset stays: only the per-trip offset is a tyre's
     wob = np.sin(np.arange(n) / 50.0)
     tr = _trip(n, ratio=k * 1.02 + wob)
     sim = {c: np.zeros(n) for c in D.ALL_CHANNELS}
     sim["motor_speed_ratio"] = np.full(n, k)
-    y = D.residual_obs(tr, sim)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
+    y = D.residual_obs(tr, sim, k)[:, D.ALL_CHANNELS.index("motor_speed_ratio")]
     assert np.nanstd(y) == pytest.approx(np.std(wob), rel=0.05)
 
 
@@ -64,12 +63,12 @@ def test_the_tyres_offset_is_the_same_for_every_simulation_of_a_trip():
         med.append(float(np.nanmedian(D.residual_obs(tr, sim, k)[:, j])))
     assert med[0] == pytest.approx(k - k * 0.9995, rel=1e-6) and med[1] == pytest.approx(k - k * 1.0005, rel=1e-6), med
     assert med[2] == pytest.approx(-0.02 * k, rel=1e-6), med
-    # against each simulation's own ratio, the two close ones straddle the bound
+    # read against each simulation's own ratio (the old way), the two close ones straddle the bound
     own = []
     for sim_k in (k * 0.9995, k * 1.0005):
         sim = {c_: np.zeros(n) for c_ in D.ALL_CHANNELS}
         sim["motor_speed_ratio"] = np.full(n, sim_k)
-        own.append(float(np.nanmedian(D.residual_obs(tr, sim)[:, j])))
+        own.append(float(np.nanmedian(D.residual_obs(tr, sim, sim_k)[:, j])))
     assert abs(own[0]) < 1e-9 and abs(own[1]) > 0.02 * k, own
 
 

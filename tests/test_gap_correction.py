@@ -119,14 +119,14 @@ def test_a_broken_correction_is_refused():
 
 def test_features_of_a_trip_have_one_row_per_observation():
     from tcdiag.demo import sample_capture
-    from tcdiag.gap.diagnose import _obs_index, residual_obs, sim_channels
+    from tcdiag.gap.diagnose import _obs_index, nominal_ratio, residual_obs, sim_channels
     from tcdiag.gap.trips import load_trip
     from tcdiag.vehicle.params import load_vehicle
 
     veh = load_vehicle(None)
     trip = load_trip(sample_capture(), vehicle=veh)
     sim = sim_channels(trip, veh, ())
-    R = residual_obs(trip, sim)
+    R = residual_obs(trip, sim, nominal_ratio(veh))
     X = C.features(trip, sim, R.shape[0])
     assert X.shape == (R.shape[0], K) == (_obs_index(trip)[1], K)
     assert np.isfinite(X).all()

@@ -199,7 +199,7 @@ def deltas(trips, veh, corr: dict) -> dict:
     baseline's state, a δ that followed each candidate's own state would answer an effect's change
     of that state as the type's form error (a final drive's motor speed, a payload's torque) and
     take part of its gain away."""
-    from .diagnose import ALL_CHANNELS, residual_obs, sim_channels
+    from .diagnose import ALL_CHANNELS, nominal_ratio, residual_obs, sim_channels
 
     out = {}
     for t in trips:
@@ -207,7 +207,7 @@ def deltas(trips, veh, corr: dict) -> dict:
             sim = sim_channels(t, veh, ())
         except Exception:  # the trip the model cannot run is reported by the diagnosis itself
             continue
-        n = residual_obs(t, sim).shape[0]
+        n = residual_obs(t, sim, nominal_ratio(veh)).shape[0]
         out[id(t)] = predict(corr, features(t, sim, n), ALL_CHANNELS)
     return out
 

@@ -151,10 +151,10 @@ def nominal_ratio(veh: Vehicle) -> float:
     return float(veh.driveline.final_drive * veh.motor.reduction / veh.body.wheel_radius_m * 60.0 / (2 * np.pi) / M_S_TO_KPH)
 
 
-def residual_obs(trip: Trip, sim: dict, ratio_ref: float | None = None) -> np.ndarray:
+def residual_obs(trip: Trip, sim: dict, ratio_ref: float) -> np.ndarray:
     """Logged − simulated, averaged per observation: (n_obs, len(ALL_CHANNELS)), NaN where absent.
     ``ratio_ref``: the vehicle's own motor/vehicle speed ratio (:func:`nominal_ratio`), which the
-    tyre's offset is read against (else the simulation's median ratio)."""
+    tyre's offset is read against."""
     ob, n = _obs_index(trip)
     out = np.full((n, len(ALL_CHANNELS)), np.nan)
     for j, c in enumerate(ALL_CHANNELS):
@@ -172,8 +172,7 @@ def residual_obs(trip: Trip, sim: dict, ratio_ref: float | None = None) -> np.nd
     y = out[:, j]
     if RATIO_CALIBRATION > 0 and np.isfinite(y).sum() > 10 and "motor_speed_ratio" in trip.logged:
         logged = float(np.nanmedian(trip.logged["motor_speed_ratio"]))
-        ref = float(ratio_ref) if ratio_ref is not None else float(np.nanmedian(sim["motor_speed_ratio"]))
-        off = logged - ref
+        off = logged - float(ratio_ref)
         if np.isfinite(logged) and logged > 0 and np.isfinite(off) and abs(off) <= RATIO_CALIBRATION * logged:
             out[:, j] = y - off
     # the pack's OCV calibration is not an effect: the voltage residual's offset and drift go
@@ -673,7 +672,7 @@ def _speed_lag(trip: Trip, veh: Vehicle) -> float:
     for n in range(int(round(LAG_MAX_S / dt)) + 1):
         sh = {c: (np.concatenate([a[n:], np.repeat(a[-1:], n)]) if isinstance(a, np.ndarray) and a.size == trip.n_steps else a)
               for c, a in sim.items()}
-        R = residual_obs(trip, sh)
+        R = residual_obs(trip, sh, np.nan)  # no tyre's offset read: the ratio channel weighs nothing here
         J = float((np.nan_to_num(R * w) ** 2).sum())
         if J < best_J * (1 - 1e-3):  # the shortest lag unless a longer one is clearly better
             best, best_J = n, J
