@@ -283,6 +283,42 @@ def test_the_form_fit_reads_the_converters_drive(monkeypatch):
     assert got["accessory_load"] == pytest.approx(4.0, abs=0.2)
 
 
+def test_the_joint_fit_holds_each_set_on_the_same_simulations(monkeypatch):
+    """fit_joint(..., holds=[...]): one fit per set of held names on one set of simulations (the
+    form on the bus reads the pack's level free and held so): a held name stays at the vehicle's
+    value, the others are fitted as alone; without holds, one dict as always."""
+    from tcdiag.gap.calibrate import fit_joint
+    from tcdiag.vehicle.params import load_vehicle
+
+    n = 600
+    tr = _trip(n, v=np.full(n + 1, 8.0))
+    tr.logged["battery_terminal_power_w"] = np.zeros(n)
+    calls = []
+
+    def run_tasks(tasks, workers):
+        calls.append(len(tasks))
+        out = []
+        for ti, items in tasks:
+            it = dict((nm, val) for nm, val in items)
+            R = np.full((60, len(D.ALL_CHANNELS)), np.nan)
+            j = D.ALL_CHANNELS.index("battery_terminal_power_w")
+            R[:30, j] = 1000.0 * (3.0 - it.get("accessory_load", 0.0))  # the load's evidence
+            R[30:, j] = 2.0 * (2500.0 - it.get("payload_mass", 0.0))   # the payload's, elsewhere
+            out.append((ti, items, (R, None), None))
+        return out
+
+    monkeypatch.setattr(D, "_run_tasks", run_tasks)
+    veh = load_vehicle(None)
+    one = fit_joint([tr], veh, ["accessory_load", "payload_mass"], workers=1, align=False)
+    free, held = fit_joint([tr], veh, ["accessory_load", "payload_mass"], workers=1, align=False,
+                           holds=[(), ("payload_mass",)])
+    assert calls[0] == calls[1]  # the same simulations for both fits
+    assert free == one
+    assert one["accessory_load"] == pytest.approx(3.0, abs=0.2) and one["payload_mass"] == pytest.approx(2500, abs=150)
+    assert held["payload_mass"] == 0.0
+    assert held["accessory_load"] == pytest.approx(one["accessory_load"])
+
+
 def test_a_simulation_task_reads_the_tyre_against_the_vehicles_gearing(monkeypatch):
     """What the diagnosis runs (_task) passes the vehicle's gearing to residual_obs: a simulation
     whose ratio is 0.05 % off the gearing keeps that difference, where the logged offset sits just

@@ -85,8 +85,10 @@ def test_ageing_and_temperature_scale_both_parts():
 
 @pytest.fixture(scope="module")
 def buses(tmp_path_factory):
-    """Buses whose pack has 40 % of its resistance in the RC branch, clean and aged (× 2), and one
-    with half of it there on two other cycles."""
+    """Buses whose pack has 40 % of its resistance in the RC branch, clean and aged (× 2), one
+    with half of it there on two other cycles, one whose pack is 1.2 × the preset's (within
+    the resistance's null band) with all of the excess in the branch (R₀ 0.06, R₁ 0.06 Ω), and a
+    plain pack (no branch) aged 1.5 ×."""
     from tcdiag.synth.capture import synth_capture
 
     d = tmp_path_factory.mktemp("rc")
@@ -94,11 +96,15 @@ def buses(tmp_path_factory):
     out = {}
     for name, share, extra, cycles in (("clean", 0.4, [], ("udds_hdv", "new_york_bus")),
                                        ("aged", 0.4, ["battery_resistance:factor=2.0"], ("udds_hdv", "new_york_bus")),
-                                       ("half", 0.5, [], ("wvu_suburban", "cbd_bus"))):
+                                       ("half", 0.5, [], ("wvu_suburban", "cbd_bus")),
+                                       ("excess", 0.5, [], ("udds_hdv", "new_york_bus")),
+                                       ("aged_plain", 0.0, ["battery_resistance:factor=1.5"], ("udds_hdv", "new_york_bus"))):
         out[name] = []
+        r = 0.12 if name == "excess" else base.battery.resistance_ohm
         for k, cyc in enumerate(cycles):
             p = d / f"{name}_{cyc}.log"
-            synth_capture(cyc, p, effects=extra, vehicle=base.replace("battery", polarization_share=share), seed=60 + k, bus=name)
+            synth_capture(cyc, p, effects=extra, vehicle=base.replace("battery", polarization_share=share, resistance_ohm=r),
+                          seed=60 + k, bus=name)
             out[name].append(p)
     return out
 
@@ -127,7 +133,8 @@ def test_the_form_on_the_bus_moves_the_resistance_into_the_branch_and_never_adds
     """On the bus itself (no district) the split is fitted with the pack's resistance held at the
     vehicle's (diagnose.FORM_HELD): the clean bus's branch is found (0.04 Ω of the preset's 0.10),
     and the aged pack's form stays a plain resistance (a branch would lower the ohmic part where the
-    pack needs more of it): the ageing is the library's battery_resistance, found."""
+    pack needs more of it), with no excess lag (its level beyond the band): the ageing is the
+    library's battery_resistance, found."""
     from tcdiag.gap.diagnose import diagnose
 
     kw = dict(workers=1, pairs=False, align=False, effects=["battery_resistance", "payload_mass", "accessory_load"])
@@ -135,9 +142,76 @@ def test_the_form_on_the_bus_moves_the_resistance_into_the_branch_and_never_adds
     aged = diagnose(buses["aged"], **kw).summary
     assert clean["model_form"]["battery_polarization"]["value"] == pytest.approx(0.04, abs=0.008), clean["model_form"]
     assert clean["model_form"]["battery_polarization"]["preset"] == pytest.approx(0.0)
+    assert clean["model_form"]["battery_lag_excess"]["value"] < 0.04, clean["model_form"]  # none needed
     assert aged["model_form"]["battery_polarization"]["value"] < 0.01, aged["model_form"]
+    # the aged pack's level, fitted free beside the form, is an aged pack's (1.90 × here): its
+    # sag is no lag of the type's (without this gate the excess took it: 0.25 here)
+    assert aged["model_form"]["battery_lag_excess"]["value"] == 0.0, aged["model_form"]
+    assert any("an aged pack's" in n and "battery_lag_excess held at 0" in n for n in aged["notes"]), aged["notes"]
+    assert not any("battery_lag_excess held at 0" in n for n in clean["notes"]), clean["notes"]
     assert clean["effects"] == ["none"], clean["ranking"][:2]
     assert aged["effects"] == ["battery_resistance"], aged["ranking"][:2]
     # fitted as a plain resistance, the aged branch shows only in part: 1.55 here, short of the 2 its
     # whole resistance was raised by (what holding the level costs an aged pack with a branch)
     assert 1.4 < aged["fitted"]["battery_resistance"]["value"] < 2.2
+
+
+def test_the_form_on_the_bus_adds_to_the_branch_what_the_resistance_band_allows(buses):
+    """A pack 1.2 × the preset's, the excess all in the branch (R₀ 0.06, R₁ 0.06 Ω against the preset's
+    plain 0.10 Ω): with the resistance held, the share alone can only move 0.06 of 0.10 into the
+    branch, and the excess lag stays (plant B's packs, fifteenth session of issue 22). The form's
+    battery_lag_excess adds it, up to the band's 25 %: found near 0.2, and the bus is clean."""
+    from tcdiag.gap.diagnose import diagnose
+
+    kw = dict(workers=1, pairs=False, align=False, effects=["battery_resistance", "payload_mass", "accessory_load"])
+    s = diagnose(buses["excess"], **kw).summary
+    f = s["model_form"]
+    assert f["battery_lag_excess"]["value"] == pytest.approx(0.2, abs=0.05), f
+    assert f["battery_lag_excess"]["preset"] == 0.0
+    # the branch as the model ends with it: R₁ = m + x·R of R (1 + x)
+    r1 = f["battery_polarization"]["value"] + f["battery_lag_excess"]["value"] * 0.10
+    assert r1 == pytest.approx(0.06, abs=0.012), f
+    assert s["effects"] == ["none"], s["ranking"][:2]
+
+
+def test_the_lag_excess_adds_to_the_branch_and_to_the_resistance_alike():
+    """battery_lag_excess x on a pack of R with R₁ = s·R: R becomes (1 + x) R, R₁ becomes s·R + x·R,
+    the ohmic part (1 − s) R is unchanged."""
+    from tcdiag.vehicle.effects import apply_effects
+
+    base = load_vehicle(None)
+    cfg = apply_effects(RunConfig(vehicle=base), [("battery_polarization", {"ohm": 0.04}), ("battery_lag_excess", {"share": 0.2})])
+    b = cfg.vehicle.battery
+    assert b.resistance_ohm == pytest.approx(0.12)
+    assert b.polarization_share * b.resistance_ohm == pytest.approx(0.06)
+    assert (1 - b.polarization_share) * b.resistance_ohm == pytest.approx(0.06)
+
+
+def test_an_aged_pack_without_a_branch_keeps_no_excess_lag(buses):
+    """A plain pack aged 1.5 × (the model plant's aged packs: no branch): with its level free beside
+    the form its ohmic part lies beyond the resistance's band though the whole stays under
+    diagnose.AGED_PACK_FACTOR, so the excess is held at 0 (with the level held, the excess takes its
+    sag at the bound) and the ageing is the library's battery_resistance, found."""
+    from tcdiag.gap import diagnose as D
+
+    assert D.AGED_PACK_FACTOR > 1.5
+    kw = dict(workers=1, pairs=False, align=False, effects=["battery_resistance", "payload_mass", "accessory_load"])
+    s = D.diagnose(buses["aged_plain"], **kw).summary
+    assert s["model_form"]["battery_lag_excess"]["value"] == 0.0, s["model_form"]
+    assert any("ohmic resistance" in n and "battery_lag_excess held at 0" in n for n in s["notes"]), s["notes"]
+    assert s["effects"] == ["battery_resistance"], s["ranking"][:2]
+    assert s["fitted"]["battery_resistance"]["value"] == pytest.approx(1.5, abs=0.2)
+
+
+def test_the_aged_pack_gate_reads_the_whole_and_the_ohmic_part():
+    """_aged_pack: a whole resistance at AGED_PACK_FACTOR or an ohmic part beyond the band is aged; a
+    pack of 1.4 × whose difference sits in the branch (ohmic 0.8 ×) is not."""
+    from tcdiag.gap import diagnose as D
+
+    veh = load_vehicle(None)
+    r = veh.battery.resistance_ohm
+    assert D._aged_pack({"battery_resistance": D.AGED_PACK_FACTOR, "battery_polarization": 0.9 * r}, veh)[0]
+    assert D._aged_pack({"battery_resistance": 1.4, "battery_polarization": 0.0}, veh)[0]
+    assert not D._aged_pack({"battery_resistance": 1.4, "battery_polarization": 0.6 * r}, veh)[0]
+    assert not D._aged_pack({"battery_resistance": 1.0, "battery_polarization": 0.0}, veh)[0]
+    assert D._aged_pack({"battery_resistance": 1.3, "battery_polarization": 0.04 * r}, veh)[0]  # ohmic 1.26

@@ -43,10 +43,12 @@ class CalibrationError(TcdiagError, ValueError):
     """The calibration cannot run as asked (the message says why)."""
 
 
-def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True) -> dict:
+def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True, holds=None):
     """The parameters ``names`` fitted jointly on all of one bus's trips over their whole search
     ranges (response maps at each parameter's grid, superposed, coordinate descent): {name: value}.
-    ``align``: first move each trip's logged speed earlier by its lag (as the diagnosis does)."""
+    ``align``: first move each trip's logged speed earlier by its lag (as the diagnosis does).
+    ``holds``: a list of name sets; then one fit per set, its names held at the vehicle's value (on
+    the same simulations), and the list of their {name: value} is returned."""
     from . import diagnose as D
 
     names = tuple(names)
@@ -77,18 +79,26 @@ def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True) -> d
         grid = SPECS[name].grid
         Rs = np.stack([np.concatenate([out[(i, ((name, v),))] for i in range(len(trips))]) for v in grid])
         maps[name] = D._build_map(name, list(grid), Rs, d)
+    fits = [_descend(maps, R0, d, veh, tuple(n for n in names if n not in set(h)), names) for h in (holds or [()])]
+    D._CTX.clear()
+    return fits if holds is not None else fits[0]
+
+
+def _descend(maps, R0, d, veh: Vehicle, free, names) -> dict:
+    """Coordinate descent of the parameters ``free`` on their response maps (the others of ``names``
+    at the vehicle's value): {name: value} for all of ``names``."""
+    from . import diagnose as D
+
     val = {n: float(SPECS[n].null(veh)) for n in names}
-    delta = {n: np.zeros_like(R0) for n in names}
+    delta = {n: np.zeros_like(R0) for n in free}
     steps = []  # a parameter alone, or a pair of :data:`PAIRED` fitted together
-    for n in names:
-        pair = next((p for p in PAIRED if n in p and all(k in names for k in p)), None)
-        if pair is None:
-            steps.append((n,))
-        elif pair not in steps:
-            steps.append(pair)
+    for n in free:
+        for pair in [p for p in PAIRED if n in p and all(k in free for k in p)] or [(n,)]:
+            if pair not in steps:
+                steps.append(pair)
     for _ in range(ROUNDS):
         for st in steps:
-            rest = R0 + sum(delta[k] for k in names if k not in st)
+            rest = R0 + sum(delta[k] for k in free if k not in st)
             if len(st) == 1:
                 n = st[0]
                 m = maps[n]
@@ -99,11 +109,10 @@ def fit_joint(trips, veh: Vehicle, names, workers: int, align: bool = True) -> d
                 qa, qb = _fit_pair(maps[st[0]], maps[st[1]], rest, R0, d)
                 for n, q in zip(st, (qa, qb)):
                     val[n], delta[n] = q, maps[n].at(q) - R0
-    D._CTX.clear()
     return val
 
 
-PAIRED = (("battery_resistance", "battery_polarization"),)
+PAIRED = (("battery_resistance", "battery_polarization"), ("battery_polarization", "battery_lag_excess"))
 """Parameters :func:`fit_joint` fits together, on a grid of both, rather than one after the other:
 their responses are nearly collinear (an aged pack's resistance and the RC branch's share of it both
 sag the voltage under current), so that coordinate descent stops in the valley between them. On the

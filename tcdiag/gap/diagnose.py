@@ -681,7 +681,7 @@ def _speed_lag(trip: Trip, veh: Vehicle) -> float:
 
 # -- the type's model form, fitted on the bus when no district tells it ----------------------------
 
-FORM_PARAMS = ("converter_capacity", "motor_linear_loss", "battery_polarization")
+FORM_PARAMS = ("converter_capacity", "motor_linear_loss", "battery_polarization", "battery_lag_excess")
 """The parameters of a bus type's model form that are no effect of one bus (``calibration_only``
 in :data:`SPECS`): the drive converter's capacity, the inverter's loss linear in torque and the
 share of the pack's resistance in its RC branch (fourteenth session of issue 22). A
@@ -694,9 +694,42 @@ FORM_HELD = ("battery_resistance",)
 others (the RC branch's share of the pack's resistance against that resistance's level)."""
 
 
+FORM_ON_BUS = ("battery_lag_excess",)
+"""Form parameters :func:`_fit_form` fits that a district's calibration does not (there the pack's
+level is free, and with the RC branch's share it says all of the pack)."""
+
+
 def _is_district(veh: Vehicle) -> bool:
     """A vehicle written by ``gap calibrate`` (its description says so)."""
     return veh.district_calibrated
+
+
+AGED_PACK_FACTOR = 1.6
+"""A pack whose resistance, fitted with its level free beside the form, is at least this many times
+the vehicle's is an aged one (:func:`_aged_pack`): a pack's end of life is commonly set where its
+resistance has grown by half to double; plant B's packs of another type than the preset's fit at
+1.2-1.55 × (their difference a lag), aged ones at 1.64-2.2 ×."""
+
+
+def _aged_pack(free: dict, veh: Vehicle) -> tuple:
+    """Whether the pack of a joint fit with its level free (``free``: battery_resistance's factor and
+    battery_polarization's ohms among it) is an aged one, and why: its whole resistance at least
+    :data:`AGED_PACK_FACTOR` × the vehicle's, or its ohmic part alone (the factor less the branch's
+    share of the vehicle's resistance) beyond the resistance's null band. A pack of
+    another type than the preset's carries its difference in the branch (plant B's: 1.2-1.55 × in
+    all, an ohmic part of 0.71-0.91); an aged one in both parts or in the ohmic one (the model
+    plant's 1.68 × pack without a branch: 1.42 × all ohmic; the first plant's 1.94 ×: 1.81 ×, ohmic
+    1.06; sixteenth session of issue 22)."""
+    sp = SPECS["battery_resistance"]
+    lvl = float(free["battery_resistance"])
+    r = float(veh.battery.resistance_ohm)
+    ohmic = lvl - (float(free.get("battery_polarization", 0.0)) / r if r > 0 else 0.0)
+    blo, bhi = sp.null_band(veh)
+    if lvl >= AGED_PACK_FACTOR:
+        return True, f"the pack's resistance fitted beside the form is {lvl:.2f} × the vehicle's, an aged pack's (≥ {AGED_PACK_FACTOR:g} ×)"
+    if ohmic > bhi:
+        return True, f"the pack's ohmic resistance fitted beside the form is {ohmic:.2f} × the vehicle's, beyond its null band ({blo:g}-{bhi:g})"
+    return False, ""
 
 
 def _fit_form(trips, veh: Vehicle, workers: int, notes: list) -> tuple:
@@ -717,8 +750,18 @@ def _fit_form(trips, veh: Vehicle, workers: int, notes: list) -> tuple:
         # split is the pack's own (R₁ / (f·R)) but, kept without f, it leaves a pack of another
         # level than the preset's worse off: plant B's packs are 1.2-1.3 × the preset's and took
         # battery_resistance as a second effect and on clean buses (fourteenth session)
-        joint = fit_joint(trips, veh, tuple(n for n in PARAMS if n not in FORM_HELD), workers, align=False)
-        vals = {n: joint[n] for n in FORM_PARAMS}
+        #
+        # the branch's excess over that resistance (battery_lag_excess) is the type's only where the
+        # pack's level is: fitted on the same simulations with the level free, an aged pack's level
+        # lies beyond its null band and the excess is held at 0 (with the level held, an aged pack's
+        # ohmic sag went to the excess: the model plant's 1.68 × pack without a branch was taken at
+        # the excess's bound and its pair lost, fifteenth session)
+        free, held, plain = fit_joint(trips, veh, PARAMS + FORM_ON_BUS, workers, align=False,
+                                      holds=[(), FORM_HELD, FORM_HELD + FORM_ON_BUS])
+        aged, why = _aged_pack(free, veh)
+        vals = {n: (plain if aged else held)[n] for n in FORM_PARAMS}
+        if aged and held["battery_lag_excess"] > 0:
+            notes.append(f"{why}: its lag beyond the resistance is not read as the type's form (battery_lag_excess held at 0)")
     except CalibrationError as e:
         notes.append(f"the type's model form is not fitted ({e}): the vehicle's own is used")
         return veh, None

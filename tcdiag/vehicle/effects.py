@@ -18,12 +18,13 @@ the vehicle parameters of the preset. Each effect changes one thing:
 | motor_degradation | a degraded motor/inverter (weakened magnets, worn bearings, aged power stage): every loss term times a factor | loss_factor (2.0) |
 | hvac_ambient | an air conditioner whose electric draw follows the logged ambient temperature (J1939 AMB, PGN 65269): w_per_k per kelvin above the cabin setpoint (22 °C); a candidate only where a trip logs an ambient above it | w_per_k (350) |
 
-Three more are a bus *type's* model form, fitted on a district's buses by `tcdiag gap calibrate` and
+Four more are a bus *type's* model form, fitted on a district's buses by `tcdiag gap calibrate` and
 never a diagnosis of one bus (:data:`LIBRARY` leaves them out):
 
 | converter_capacity | a torque converter of another capacity than the preset's table (another model of the transmission's converter family): its torques at given speeds times a factor | factor (1.4) |
 | motor_linear_loss | an inverter's conduction and switching losses, which grow with the phase current (so with the torque), a form the fixed + copper (τ²) + iron (ω) terms lack | w_per_nm (4.0) |
 | battery_polarization | the part of the pack's resistance in an RC branch (τ = 40 s; the Thevenin circuit's polarization), a form a plain resistance lacks: the voltage sags less at once and more after a minute of current | ohm (0.04) |
+| battery_lag_excess | resistance in the RC branch beyond the pack's level, as a share of that level: the sag after a minute of current larger than the resistance gives, up to what the resistance's null band allows a bus (25 %) | share (0.1) |
 
 Causes real buses have that are *not* effects here, and why: a dragging brake is a constant force
 while moving, the signature of rolling resistance in every signal a bus logs (the two cannot be told
@@ -129,6 +130,17 @@ def _battery_polarization(cfg: RunConfig, ohm: float = 0.04) -> RunConfig:
     return cfg.with_(vehicle=cfg.vehicle.replace("battery", polarization_share=float(np.clip(share, 0.0, 0.9))))
 
 
+def _battery_lag_excess(cfg: RunConfig, share: float = 0.1) -> RunConfig:
+    # R₁ grows by share × R and R with it: the branch takes what the pack's resistance does not
+    # have (applied after battery_polarization, which moves a part of R into the branch)
+    b = cfg.vehicle.battery
+    add = float(share) * b.resistance_ohm
+    r = b.resistance_ohm + add
+    r1 = b.polarization_share * b.resistance_ohm + add
+    return cfg.with_(vehicle=cfg.vehicle.replace("battery", resistance_ohm=r,
+                                                 polarization_share=float(np.clip(r1 / r, 0.0, 0.9)) if r > 0 else 0.0))
+
+
 EFFECTS = {
     "converter_overrun": _converter_overrun,
     "engine_braking": _engine_braking,
@@ -144,6 +156,7 @@ EFFECTS = {
     "converter_capacity": _converter_capacity,
     "motor_linear_loss": _motor_linear_loss,
     "battery_polarization": _battery_polarization,
+    "battery_lag_excess": _battery_lag_excess,
 }
 
 
@@ -298,6 +311,10 @@ SPECS = {
                                        calibration_only=True,
                                        signature="pack voltage that sags less than R·I at once and more after a "
                                                  "minute of current (the RC branch's lag)"),
+    "battery_lag_excess": EffectSpec("battery_lag_excess", "share", "× R", 0.0, 0.25, (0.0, 0.125, 0.25),
+                                     null=lambda v: 0.0, calibration_only=True,
+                                     signature="pack voltage that sags more after a minute of current than the "
+                                               "pack's resistance gives"),
 }
 """The gap diagnosis's view of :data:`EFFECTS`: one spec per effect (add both when adding an effect)."""
 
