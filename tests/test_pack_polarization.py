@@ -86,8 +86,8 @@ def test_ageing_and_temperature_scale_both_parts():
 @pytest.fixture(scope="module")
 def buses(tmp_path_factory):
     """Buses whose pack has 40 % of its resistance in the RC branch, clean and aged (× 2), one
-    with half of it there on two other cycles, one whose pack is 1.2 × the preset's (within
-    the resistance's null band) with all of the excess in the branch (R₀ 0.06, R₁ 0.06 Ω), and a
+    with half of it there on two other cycles, one whose pack is 1.4 × the preset's with all of
+    the excess in the branch (R₀ 0.06, R₁ 0.08 Ω: a pack of another type, not an aged one), and a
     plain pack (no branch) aged 1.5 ×."""
     from tcdiag.synth.capture import synth_capture
 
@@ -97,10 +97,10 @@ def buses(tmp_path_factory):
     for name, share, extra, cycles in (("clean", 0.4, [], ("udds_hdv", "new_york_bus")),
                                        ("aged", 0.4, ["battery_resistance:factor=2.0"], ("udds_hdv", "new_york_bus")),
                                        ("half", 0.5, [], ("wvu_suburban", "cbd_bus")),
-                                       ("excess", 0.5, [], ("udds_hdv", "new_york_bus")),
+                                       ("excess", 0.08 / 0.14, [], ("udds_hdv", "new_york_bus")),
                                        ("aged_plain", 0.0, ["battery_resistance:factor=1.5"], ("udds_hdv", "new_york_bus"))):
         out[name] = []
-        r = 0.12 if name == "excess" else base.battery.resistance_ohm
+        r = 0.14 if name == "excess" else base.battery.resistance_ohm
         for k, cyc in enumerate(cycles):
             p = d / f"{name}_{cyc}.log"
             synth_capture(cyc, p, effects=extra, vehicle=base.replace("battery", polarization_share=share, resistance_ohm=r),
@@ -156,21 +156,23 @@ def test_the_form_on_the_bus_moves_the_resistance_into_the_branch_and_never_adds
     assert 1.4 < aged["fitted"]["battery_resistance"]["value"] < 2.2
 
 
-def test_the_form_on_the_bus_adds_to_the_branch_what_the_resistance_band_allows(buses):
-    """A pack 1.2 × the preset's, the excess all in the branch (R₀ 0.06, R₁ 0.06 Ω against the preset's
-    plain 0.10 Ω): with the resistance held, the share alone can only move 0.06 of 0.10 into the
+def test_the_form_on_the_bus_adds_to_the_branch_the_lag_beyond_the_resistance(buses):
+    """A pack 1.4 × the preset's, the excess all in the branch (R₀ 0.06, R₁ 0.08 Ω against the preset's
+    plain 0.10 Ω): with the resistance held, the share alone can only move 0.04 of 0.10 into the
     branch, and the excess lag stays (plant B's packs, fifteenth session of issue 22). The form's
-    battery_lag_excess adds it, up to the band's 25 %: found near 0.2, and the bus is clean."""
+    battery_lag_excess adds it (up to half the resistance again): found near 0.4, the pack not
+    taken for an aged one (its ohmic part 0.6 ×), and the bus is clean."""
     from tcdiag.gap.diagnose import diagnose
 
     kw = dict(workers=1, pairs=False, align=False, effects=["battery_resistance", "payload_mass", "accessory_load"])
     s = diagnose(buses["excess"], **kw).summary
     f = s["model_form"]
-    assert f["battery_lag_excess"]["value"] == pytest.approx(0.2, abs=0.05), f
+    assert f["battery_lag_excess"]["value"] == pytest.approx(0.4, abs=0.07), f
+    assert not any("battery_lag_excess held at 0" in n for n in s["notes"]), s["notes"]
     assert f["battery_lag_excess"]["preset"] == 0.0
     # the branch as the model ends with it: R₁ = m + x·R of R (1 + x)
     r1 = f["battery_polarization"]["value"] + f["battery_lag_excess"]["value"] * 0.10
-    assert r1 == pytest.approx(0.06, abs=0.012), f
+    assert r1 == pytest.approx(0.08, abs=0.012), f
     assert s["effects"] == ["none"], s["ranking"][:2]
 
 

@@ -24,7 +24,7 @@ never a diagnosis of one bus (:data:`LIBRARY` leaves them out):
 | converter_capacity | a torque converter of another capacity than the preset's table (another model of the transmission's converter family): its torques at given speeds times a factor | factor (1.4) |
 | motor_linear_loss | an inverter's conduction and switching losses, which grow with the phase current (so with the torque), a form the fixed + copper (τ²) + iron (ω) terms lack | w_per_nm (4.0) |
 | battery_polarization | the part of the pack's resistance in an RC branch (τ = 40 s; the Thevenin circuit's polarization), a form a plain resistance lacks: the voltage sags less at once and more after a minute of current | ohm (0.04) |
-| battery_lag_excess | resistance in the RC branch beyond the pack's level, as a share of that level: the sag after a minute of current larger than the resistance gives, up to what the resistance's null band allows a bus (25 %) | share (0.1) |
+| battery_lag_excess | resistance in the RC branch beyond the pack's level, as a share of that level: the sag after a minute of current larger than the resistance gives, up to half the resistance again (a cell's polarization resistance is of the order of its ohmic one); fitted on the bus only, and held at 0 for an aged pack (`gap.diagnose._aged_pack`) | share (0.1) |
 
 Causes real buses have that are *not* effects here, and why: a dragging brake is a constant force
 while moving, the signature of rolling resistance in every signal a bus logs (the two cannot be told
@@ -311,7 +311,7 @@ SPECS = {
                                        calibration_only=True,
                                        signature="pack voltage that sags less than R·I at once and more after a "
                                                  "minute of current (the RC branch's lag)"),
-    "battery_lag_excess": EffectSpec("battery_lag_excess", "share", "× R", 0.0, 0.25, (0.0, 0.125, 0.25),
+    "battery_lag_excess": EffectSpec("battery_lag_excess", "share", "× R", 0.0, 0.5, (0.0, 0.25, 0.5),
                                      null=lambda v: 0.0, calibration_only=True,
                                      signature="pack voltage that sags more after a minute of current than the "
                                                "pack's resistance gives"),
