@@ -54,9 +54,13 @@ def test_the_types_model_form_is_found_and_kept_out_of_the_library(district):
     assert report["values"]["motor_linear_loss"] == pytest.approx(0.0, abs=1.5)  # the type has none
     assert report["values"]["battery_polarization"] == pytest.approx(0.0, abs=0.01)  # nor an RC branch
     assert veh.battery.polarization_share == pytest.approx(0.0, abs=0.1)
-    form = {"converter_capacity", "motor_linear_loss", "battery_polarization"}
+    form = {"converter_capacity", "motor_linear_loss", "battery_polarization", "battery_lag_excess"}
     assert {n for n in SPECS if SPECS[n].calibration_only} == form
     assert not set(LIBRARY) & form
+    # the lag beyond the resistance is the form on the bus only: a district fits the pack's level
+    from tcdiag.gap.calibrate import PARAMS
+
+    assert "battery_lag_excess" not in PARAMS and "battery_lag_excess" not in report["values"]
     with pytest.raises(GapError, match="unknown effect"):
         diagnose([d / "bus0_new_york_bus.log", d / "bus0_cbd_bus.log"], effects="converter_capacity")
 

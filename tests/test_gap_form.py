@@ -42,7 +42,7 @@ def test_a_converter_other_than_the_presets_is_found_on_the_bus_itself(buses):
 
     s = diagnose(buses["wide"], effects=["payload_mass"], **KW).summary
     form = s["model_form"]
-    assert set(form) == {"converter_capacity", "motor_linear_loss", "battery_polarization"}
+    assert set(form) == {"converter_capacity", "motor_linear_loss", "battery_polarization", "battery_lag_excess"}
     assert 1.15 < form["converter_capacity"]["value"] < 1.65
     assert form["converter_capacity"]["preset"] == pytest.approx(1.0)
     assert any("model form is fitted on this bus" in n for n in s["notes"])
@@ -51,6 +51,7 @@ def test_a_converter_other_than_the_presets_is_found_on_the_bus_itself(buses):
     assert s0["model_form"]["converter_capacity"]["value"] == pytest.approx(1.0, abs=0.12)
     assert s0["model_form"]["motor_linear_loss"]["value"] == pytest.approx(0.0, abs=1.5)
     assert s0["model_form"]["battery_polarization"]["value"] == pytest.approx(0.0, abs=0.01)  # a plain resistance
+    assert s0["model_form"]["battery_lag_excess"]["value"] == pytest.approx(0.0, abs=0.05)  # and no lag beyond it
     # and the fit lowers the baseline's objective where the converter differs
     s_off = diagnose(buses["wide"], effects=["payload_mass"], form=None, **KW).summary
     assert s_off["model_form"] is None
