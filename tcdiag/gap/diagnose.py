@@ -683,8 +683,10 @@ def _speed_lag(trip: Trip, veh: Vehicle) -> float:
 
 FORM_PARAMS = ("converter_capacity", "motor_linear_loss", "battery_polarization", "battery_lag_excess")
 """The parameters of a bus type's model form that are no effect of one bus (``calibration_only``
-in :data:`SPECS`): the drive converter's capacity, the inverter's loss linear in torque and the
-share of the pack's resistance in its RC branch (fourteenth session of issue 22). A
+in :data:`SPECS`): the drive converter's capacity, the inverter's loss linear in torque, the
+share of the pack's resistance in its RC branch (fourteenth session of issue 22) and, on the bus
+only (:data:`FORM_ON_BUS`) and unless the pack is aged (:func:`_aged_pack`), the branch's
+resistance beyond the pack's level (sixteenth). A
 district calibration fits them on its buses; without one, :func:`_fit_form` fits them on the bus
 itself (docs/gap.md, method step 14)."""
 
@@ -752,8 +754,8 @@ def _fit_form(trips, veh: Vehicle, workers: int, notes: list) -> tuple:
         # battery_resistance as a second effect and on clean buses (fourteenth session)
         #
         # the branch's excess over that resistance (battery_lag_excess) is the type's only where the
-        # pack's level is: fitted on the same simulations with the level free, an aged pack's level
-        # lies beyond its null band and the excess is held at 0 (with the level held, an aged pack's
+        # pack is not aged: fitted on the same simulations with the level free, an aged pack (its
+        # whole or its ohmic part, _aged_pack) keeps the excess at 0 (with the level held, an aged pack's
         # ohmic sag went to the excess: the model plant's 1.68 × pack without a branch was taken at
         # the excess's bound and its pair lost, fifteenth session)
         free, held, plain = fit_joint(trips, veh, PARAMS + FORM_ON_BUS, workers, align=False,

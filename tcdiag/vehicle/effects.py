@@ -18,8 +18,9 @@ the vehicle parameters of the preset. Each effect changes one thing:
 | motor_degradation | a degraded motor/inverter (weakened magnets, worn bearings, aged power stage): every loss term times a factor | loss_factor (2.0) |
 | hvac_ambient | an air conditioner whose electric draw follows the logged ambient temperature (J1939 AMB, PGN 65269): w_per_k per kelvin above the cabin setpoint (22 °C); a candidate only where a trip logs an ambient above it | w_per_k (350) |
 
-Four more are a bus *type's* model form, fitted on a district's buses by `tcdiag gap calibrate` and
-never a diagnosis of one bus (:data:`LIBRARY` leaves them out):
+Four more are a bus *type's* model form, fitted on a district's buses by `tcdiag gap calibrate` (the
+fourth only on one bus's own trips, when `gap diagnose` has no district) and never a diagnosis of one
+bus (:data:`LIBRARY` leaves them out):
 
 | converter_capacity | a torque converter of another capacity than the preset's table (another model of the transmission's converter family): its torques at given speeds times a factor | factor (1.4) |
 | motor_linear_loss | an inverter's conduction and switching losses, which grow with the phase current (so with the torque), a form the fixed + copper (τ²) + iron (ω) terms lack | w_per_nm (4.0) |
