@@ -565,8 +565,9 @@ def test_without_a_floor_a_second_effect_needs_less_of_the_whole_remainder(monke
 
 def test_every_switch_is_tried_as_a_second_effect_whatever_superposition_says(monkeypatch):
     """Forward selection simulates, with each first effect on, its best partners by superposition
-    and every switch (an effect without a parameter): a switch changes the regimes the first acts
-    in, which superposition cannot see. Here the superposed pairs never name the converter."""
+    and every switch (an effect without a parameter) and the overrun converter (``REAL_SECONDS``,
+    a parameter since its scale): they change the regimes the first acts in, which superposition
+    cannot see. Here the superposed pairs never name the converter."""
     d = _data()
     w = World(d, crr_true=[0.013, 0.013], kw_true=[6.0, 6.0], noise=300.0, seed=8, offset=0.0)
     names = ["rolling_resistance", "accessory_load"]

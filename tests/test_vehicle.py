@@ -92,6 +92,32 @@ def test_physics_converter_costs_the_motor_more_in_overrun():
     assert both["sinks"]["engine_braking_wh"] > 0 and both["sinks"]["converter_loss_wh"] > 0
 
 
+def test_the_overrun_converters_scale_scales_its_torques_and_loss():
+    """converter_overrun:scale=s is a converter s times the seed's in capacity in overrun: at the
+    same speeds (the engine pinned at idle: engine braking off) every overrun torque, and so the
+    slip loss, is s times the scale-1 run's; the drive is untouched; energy still closes."""
+    one = simulate("wvu_suburban", effects=["converter_overrun"])
+    half = simulate("wvu_suburban", effects=["converter_overrun:scale=0.5"])
+    t1, th = one.trace, half.trace
+    # where both overrun at the same speeds (the control's split may differ elsewhere: the pack's state)
+    over = ((t1.state_code == 3) & (th.state_code == 3)).to_numpy().copy()
+    over &= np.isclose(t1.trans_input_speed_rpm, th.trans_input_speed_rpm) & np.isclose(t1.engine_speed_rpm, th.engine_speed_rpm)
+    assert over.sum() > 0.9 * (t1.state_code == 3).sum() > 200
+    np.testing.assert_allclose(th.impeller_torque_nm[over], 0.5 * t1.impeller_torque_nm[over], rtol=1e-9, atol=1e-9)
+    drive = ((t1.state_code == 1) & (th.state_code == 1)).to_numpy().copy()
+    drive &= np.isclose(t1.trans_input_speed_rpm, th.trans_input_speed_rpm) & np.isclose(t1.engine_speed_rpm, th.engine_speed_rpm)
+    np.testing.assert_allclose(th.impeller_torque_nm[drive], t1.impeller_torque_nm[drive], rtol=1e-9)
+    l1, lh = one.ledger, half.ledger
+    r1 = l1["by_state"]["regime-3"]["converter_loss_wh"]
+    # about half (the samples where the two runs' states part carry the rest: 0.56 measured)
+    assert 0.45 * r1 < lh["by_state"]["regime-3"]["converter_loss_wh"] < 0.65 * r1
+    base = simulate("wvu_suburban").ledger["battery_cell_kwh"]
+    assert base < lh["battery_cell_kwh"] < l1["battery_cell_kwh"]
+    assert abs(lh["closure_error_pct"]) < 0.5
+    with pytest.raises(TcdiagError, match="scale must be a positive number"):
+        simulate("wvu_suburban", effects=["converter_overrun:scale=-1"])
+
+
 def test_every_effect_changes_the_run():
     base = simulate("udds_hdv").ledger
     for name in EFFECTS:

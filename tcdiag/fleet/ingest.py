@@ -310,7 +310,7 @@ CAL_TRIPS_PER_BUS = 3   # a district's calibration reads each bus's latest trips
 CAL_MAX_BUSES = 15      # and at most this many buses (the median over them is the type)
 ANALYSIS_METHOD = "2"   # the analysis's method (2: the gear from ETC1's shaft speeds without ETC2, lockup inferred
 #                         without ETC1's bit): in a trip's key, so a store's trips are analyzed again when it changes
-GAP_METHOD = "17"       # the diagnosis's method (5: time folds, ranked with the bands' help; 6: 35 % without a floor;
+GAP_METHOD = "18"       # the diagnosis's method (5: time folds, ranked with the bands' help; 6: 35 % without a floor;
 #                         7: a second effect's 17.5 % without a floor, the engine followed without EEC3; 8: the
 #                         gear and lockup the speeds give without ETC2 / ETC1's bit, a tie not named; 9: the
 #                         logged engine not driven where it does not deliver; 10: the converter's drive out of
@@ -321,7 +321,8 @@ GAP_METHOD = "17"       # the diagnosis's method (5: time folds, ranked with the
 #                         the type's model form; 16: a tyre's ratio offset read against the gearing,
 #                         the same for every simulation; a pair dissolved by step 18 leaves a
 #                         single at its own fit; 17: the pack's lag beyond its resistance in the
-#                         form on the bus, unless the pack is aged): in a bus's
+#                         form on the bus, unless the pack is aged; 18: the overrun converter's
+#                         scale): in a bus's
 #                         gap key, so a store's buses are diagnosed again when the method changes
 CAL_METHOD = "7"        # the calibration's method (2: + the type's floor, 3: + the model correction, 4: the logged
 #                         engine not driven where it does not deliver; 5: the floor and correction on

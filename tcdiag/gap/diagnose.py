@@ -62,6 +62,7 @@ EXPLAINS_MOST_NO_FLOOR = 0.35  # without a floor (no district): of the whole hel
 # a pair's second effect without a floor: of the first's whole remainder, the quarter scaled as the
 # answer's half is (0.175; see _with_first)
 MIN_SHRINK_SECOND_NO_FLOOR = MIN_SHRINK * EXPLAINS_MOST_NO_FLOOR / EXPLAINS_MOST
+REAL_SECONDS = ("converter_overrun",)  # tried as every first's second on real simulations, as a switch is (_select)
 TIE_MARGIN = 0.05  # without a floor: a single ranked less than this far above the next candidate is not named (_summary)
 UNEXPLAINED_PCT = 12.0  # an energy gap above this that no effect explains is "unexplained", not "none"
 BOOT = 400
@@ -1315,7 +1316,7 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
         # what superposition cannot see. Measured on the independent plant's seed pair (overrun +
         # engine braking 28.6 N·m, New York bus + an urban route): the superposed ranking put the
         # converter 12th of engine braking's partners, and engine braking alone was fitted at 40 N·m
-        seconds += [e for e in maps if SPECS[e].param is None and e != first and e not in seconds]
+        seconds += [e for e in maps if (SPECS[e].param is None or e in REAL_SECONDS) and e != first and e not in seconds]
         for name in seconds:
             c = _with_first(m1, v1, first, name, d, J0b, folds, test_all, trips_k, workers, rng, veh, after1_b)
             if c is not None and c["accepted"] and (cand is None or c["remainder_shrink"] > cand["remainder_shrink"]):

@@ -46,6 +46,8 @@ def _draw_param(rng, name, veh):
     if spec.param is None:
         return None
     lo, hi = spec.realistic
+    if lo == hi:  # one value (the overrun converter's scale: the model plant's converter is the model's)
+        return float(lo)
     for _ in range(100):
         p = float(rng.uniform(lo, hi))
         if spec.band is None:

@@ -6,7 +6,7 @@ the vehicle parameters of the preset. Each effect changes one thing:
 
 | effect | physics | parameter (default) |
 |---|---|---|
-| converter_overrun | the physics converter (seed ch. 3, regime 3) instead of the lookup table in overrun | — |
+| converter_overrun | the physics converter (seed ch. 3, regime 3) instead of the lookup table in overrun, its torques at the same speeds × scale (a converter of another size or blading than the seed's) | scale (1.0) |
 | engine_braking | the impeller speed is the engine–converter balance τ_i(ω_i, ω_t) = −friction(ω_i) above idle; in lockup the motor drags the fuel-cut engine; a disengaged retarder adds spin loss | retarder_spin_nm (15 N·m at the output shaft) |
 | accessory_load | electric accessories (HVAC blower, DC/DC, pumps) on the pack | kw (3.0) |
 | regen_limit | a lower regeneration power limit (the seed saw little regeneration, Fig 1-5) | kw (30) |
@@ -55,6 +55,7 @@ class RunConfig:
     vehicle: Vehicle
     drive_model: str = "advisor-lookup"
     overrun_model: str = "advisor-lookup"
+    overrun_scale: float = 1.0  # the physics converter's overrun torques times this (converter_overrun's scale)
     engine_braking: bool = False
     retarder_spin_nm: float = 0.0
     formulation: str = "physical"  # or "seed": ADVISOR-style known-turbine with the idle floor
@@ -66,8 +67,10 @@ class RunConfig:
         return dataclasses.replace(self, **kw)
 
 
-def _converter_overrun(cfg: RunConfig) -> RunConfig:
-    return cfg.with_(overrun_model="physics")
+def _converter_overrun(cfg: RunConfig, scale: float = 1.0) -> RunConfig:
+    if not (np.isfinite(scale) and scale > 0):
+        raise EffectError(f"effect converter_overrun: scale must be a positive number (the physics converter's overrun torques times it), got {scale!r}")
+    return cfg.with_(overrun_model="physics", overrun_scale=float(scale))
 
 
 def _engine_braking(cfg: RunConfig, retarder_spin_nm: float = 15.0) -> RunConfig:
@@ -265,7 +268,12 @@ def _rel_band(get, rel):
 
 
 SPECS = {
-    "converter_overrun": EffectSpec("converter_overrun", None, signature="motor drag in overrun (regime 3) at low gears"),
+    # the seed's geometry is one converter (TC-210); a bus's may be another size or blading, so its
+    # overrun torques at the same speeds are the physics model's times a scale (as converter_capacity
+    # scales the drive). No null band: the effect off is the lookup table, whatever the scale
+    "converter_overrun": EffectSpec("converter_overrun", "scale", "×", 0.25, 2.0, (0.25, 0.5, 1.0, 2.0),
+                                    null=lambda v: 0.0, band=None, realistic=(1.0, 1.0), fault=+1,
+                                    signature="motor drag in overrun (regime 3) at low gears"),
     "engine_braking": EffectSpec("engine_braking", "retarder_spin_nm", "N·m", 0.0, 40.0, (0.0, 20.0, 40.0),
                                  null=lambda v: 0.0, band=None, realistic=(5.0, 30.0), fault=+1,
                                  signature="motor drag while locked and in overrun, engine speed above idle when coasting"),

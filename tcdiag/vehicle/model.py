@@ -178,6 +178,8 @@ class BusModel:
             self.over = get_model(cfg.overrun_model, cfg.geometry)
         if self.veh.driveline.converter_capacity_factor != 1.0:
             self.drive = _ScaledConverter(self.drive, self.veh.driveline.converter_capacity_factor)
+        if cfg.formulation != "seed" and cfg.overrun_model != "advisor-lookup" and cfg.overrun_scale != 1.0:
+            self.over = _ScaledConverter(self.over, cfg.overrun_scale)
         self.idle = self.veh.engine.idle_rpm * RPM
         self.grade_pct = None  # per-step road grade (%), set from a logged trace; else the body's constant
         self.engine_log = None  # per-step logged engine (simulate_trace(engine=...)): followed where it delivers
@@ -581,7 +583,7 @@ def _capability(model: BusModel, v_grid, locked_state: bool):
     only in the body, the pack or the loads)."""
     veh, cfg = model.veh, model.cfg
     key = (veh.engine, veh.driveline, veh.motor, veh.body.wheel_radius_m, cfg.retarder_spin_nm, cfg.drive_model,
-           cfg.overrun_model, cfg.engine_braking, cfg.formulation, cfg.geometry, bool(locked_state), float(v_grid[0]), float(v_grid[-1]), int(v_grid.size))
+           cfg.overrun_model, cfg.overrun_scale, cfg.engine_braking, cfg.formulation, cfg.geometry, bool(locked_state), float(v_grid[0]), float(v_grid[-1]), int(v_grid.size))
     hit = _CAPABILITY.get(key)
     if hit is None:
         if len(_CAPABILITY) >= 64:
