@@ -32,7 +32,7 @@ PARAMS = ("payload_mass", "rolling_resistance", "aero_drag", "accessory_load", "
 """What a bus type differs in from the preset and the calibration corrects: the library's effects that
 change only the vehicle's parameters, and the three parameters of the type's model form that are no
 effect of one bus (``calibration_only`` in :data:`SPECS`): the torque converter's capacity, the
-inverter's loss linear in torque and the share of the pack's resistance in its RC branch. Not the switches (converter overrun), not engine braking (a
+inverter's loss linear in torque and the share of the pack's resistance in its RC branch. Not the overrun converter, not engine braking (a
 calibration cannot tell a type's retarder from one bus's dragging one without a clean majority's
 engine; it stays the diagnosis's), not the regeneration limit (a calibration of the controller)."""
 ROUNDS = 4

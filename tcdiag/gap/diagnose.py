@@ -1311,7 +1311,8 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
                                                                                         ((first, v1),))[1])
                for e in maps}
         seconds = [e for r in pair_rows if first in r["effects"] for e in r["effects"] if e != first and ok2[e]][:SECONDS]
-        # and every switch (one simulation per trip): a switch changes the regimes the first acts in
+        # and every switch (one simulation per trip) and the overrun converter (REAL_SECONDS, its
+        # scale's grid: four per trip): they change the regimes the first acts in
         # (the overrun converter sets the impeller balance engine braking drags through), which is
         # what superposition cannot see. Measured on the independent plant's seed pair (overrun +
         # engine braking 28.6 N·m, New York bus + an urban route): the superposed ranking put the
