@@ -47,6 +47,13 @@ def test_overrun_and_braking_named_and_the_gap_shrinks(ob):
     # the capture's converter is the model's own (scale 1): found so
     assert s["fitted"]["converter_overrun"]["param"] == "scale"
     assert s["fitted"]["converter_overrun"]["value"] == pytest.approx(1.0, abs=0.15)
+    # a pair's values are its refit beside the other effect: the interval reported with them is the
+    # pair's spread over the folds, and it holds the value (the single's bootstrap interval, kept
+    # apart, need not: engine braking 18.5 N·m beside the single's [23.5, 36])
+    for name, f in s["fitted"].items():
+        lo, hi = f["interval"]
+        assert lo <= f["value"] <= hi and f["interval_kind"].startswith("the pair's"), (name, f)
+        assert f["single_interval"] == next(r for r in s["ranking"] if r["effect"] == name)["param_interval"][f["param"]]
     g = s["gap"]
     assert g["before_pct"] > 15  # the baseline (lookup converter, idle floor) misses a fifth of the energy
     assert abs(g["after"]) < 0.2 * abs(g["before"])

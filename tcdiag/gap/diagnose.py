@@ -1355,7 +1355,9 @@ def _select(maps, dbs, ranking, d, J0b, folds, test_all, trips_k, workers, rng, 
             continue
         if best is None or sh > best[0]:
             refined = {sec: cand["v2"], first: back["v2"] if SPECS[first].param else None}
-            best = (sh, [first, sec], cand, refined)
+            # the first's fits per fold beside the second (its backward check): with the second's
+            # own, the spread of the pair's values that gap.json reports (_summary's fitted)
+            best = (sh, [first, sec], {**cand, "first_fold_params": back["fold_params"]}, refined)
     if tried:
         notes.append("forward selection from the best singles, each pair checked backward: " + "; ".join(tried))
     if best is None:
@@ -1574,8 +1576,18 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
     for name, v in final_items:
         spec = SPECS[name]
         r = next(x for x in ranking if x["effect"] == name)
-        fitted[name] = {"param": spec.param, "value": v, "unit": spec.unit,
-                        "interval": r["param_interval"].get(spec.param) if spec.param else None}
+        single = r["param_interval"].get(spec.param) if spec.param else None
+        fitted[name] = {"param": spec.param, "value": v, "unit": spec.unit, "interval": single,
+                        "interval_kind": "bootstrap 5-95 % of the single" if single is not None else None}
+        if second is not None and len(final_items) == 2 and spec.param and name in (second["effect"], second["with"]):
+            # a pair's value is its refit beside the other effect, not the single's: the single's
+            # bootstrap interval need not hold it (engine braking 18.5 N·m beside [23.5, 36] on the
+            # bundled sample). The pair's spread is its fits on each fold's training blocks
+            folds = second["fold_params"] if name == second["effect"] else second.get("first_fold_params")
+            fv = [float(x) for x in (folds or []) if x is not None]
+            fitted[name].update({"interval": [min(fv + [v]), max(fv + [v])] if fv else None,
+                                 "interval_kind": "the pair's fits per fold, with its value" if fv else None,
+                                 "single_interval": single})
     return {
         "effects": effects,
         "answer": _answer(effects, fitted, heldout_shrink_total, where_after if partial and where_after else where, partial, above, tie),
