@@ -116,6 +116,8 @@ def test_the_overrun_converters_scale_scales_its_torques_and_loss():
     assert abs(lh["closure_error_pct"]) < 0.5
     with pytest.raises(TcdiagError, match="scale must be a positive number"):
         simulate("wvu_suburban", effects=["converter_overrun:scale=-1"])
+    with pytest.raises(TcdiagError, match="needs the physical formulation"):
+        simulate("wvu_suburban", effects=["converter_overrun:scale=0.5"], formulation="seed")
 
 
 def test_every_effect_changes_the_run():

@@ -1579,7 +1579,7 @@ def _summary(trips, d, R0, R1, J0b, J1b, after_b, test_all, ranking, pair_rows, 
         single = r["param_interval"].get(spec.param) if spec.param else None
         fitted[name] = {"param": spec.param, "value": v, "unit": spec.unit, "interval": single,
                         "interval_kind": "bootstrap 5-95 % of the single" if single is not None else None}
-        if second is not None and len(final_items) == 2 and spec.param and name in (second["effect"], second["with"]):
+        if second is not None and spec.param and name in (second["effect"], second["with"]):
             # a pair's value is its refit beside the other effect, not the single's: the single's
             # bootstrap interval need not hold it (engine braking 18.5 N·m beside [23.5, 36] on the
             # bundled sample). The pair's spread is its fits on each fold's training blocks

@@ -35,7 +35,7 @@ from ..converter.states import classify
 from ..defaults import DEFAULT_GEOMETRY
 from ..cycles import load_cycle
 from ..units import C_TO_K, G, J_PER_WH, L_PER_GAL, M_S_TO_KPH, MPH, RAD_S_TO_RPM, RPM, W_PER_KW, WH_PER_KWH
-from .effects import RunConfig, apply_effects
+from .effects import EffectError, RunConfig, apply_effects
 from .params import Vehicle, load_vehicle
 
 
@@ -170,6 +170,11 @@ class BusModel:
         self.cfg = cfg
         self.veh = cfg.vehicle
         if cfg.formulation == "seed":
+            if cfg.overrun_scale != 1.0:
+                # the seed's formulation is the seed's converter (one set of curve fits for both
+                # directions): a scaled overrun would be silently run at scale 1
+                raise EffectError(f"effect converter_overrun: scale {cfg.overrun_scale:g} needs the physical formulation "
+                                  "(the seed formulation runs the seed's own converter)")
             name = "seed-curvefit" if cfg.overrun_model == "physics" else "advisor-lookup"
             self.drive = get_model(name, cfg.geometry)
             self.over = self.drive
